@@ -1,0 +1,58 @@
+// Draws one mesh part into one 120×120 tile of the render atlas: Lambert diffuse plus ambient
+// light, from a directional light fixed relative to the camera, times the part's diffuse colour
+// and texture. Both faces of open surfaces are lit: a back face uses the flipped normal.
+
+struct View {
+    // Projection × view matrix of this tile's camera.
+    view_proj: mat4x4<f32>,
+    // Unit direction towards the light, world space (xyz); w unused.
+    light_dir: vec4<f32>,
+    // x: ambient strength, y: diffuse strength; zw unused.
+    lighting: vec4<f32>,
+};
+
+struct MaterialUniform {
+    // rgb: diffuse colour; a: 1 when the texture is to be sampled, 0 for a plain colour.
+    diffuse: vec4<f32>,
+};
+
+@group(0) @binding(0) var<uniform> view: View;
+@group(1) @binding(0) var<uniform> material: MaterialUniform;
+@group(1) @binding(1) var diffuse_texture: texture_2d<f32>;
+@group(1) @binding(2) var diffuse_sampler: sampler;
+
+struct VertexInput {
+    @location(0) position: vec3<f32>,
+    @location(1) normal: vec3<f32>,
+    @location(2) uv: vec2<f32>,
+};
+
+struct VertexOutput {
+    @builtin(position) clip_position: vec4<f32>,
+    @location(0) normal: vec3<f32>,
+    @location(1) uv: vec2<f32>,
+};
+
+@vertex
+fn vs_main(in: VertexInput) -> VertexOutput {
+    var out: VertexOutput;
+    out.clip_position = view.view_proj * vec4<f32>(in.position, 1.0);
+    out.normal = in.normal;
+    out.uv = in.uv;
+    return out;
+}
+
+@fragment
+fn fs_main(in: VertexOutput, @builtin(front_facing) front_facing: bool) -> @location(0) vec4<f32> {
+    var n = normalize(in.normal);
+    if (!front_facing) {
+        n = -n;
+    }
+    let lambert = max(dot(n, view.light_dir.xyz), 0.0);
+    let shade = view.lighting.x + view.lighting.y * lambert;
+    var albedo = material.diffuse.rgb;
+    // Sample unconditionally (uniform control flow), then choose.
+    let texel = textureSample(diffuse_texture, diffuse_sampler, in.uv).rgb;
+    albedo = albedo * mix(vec3<f32>(1.0), texel, material.diffuse.a);
+    return vec4<f32>(clamp(albedo * shade, vec3<f32>(0.0), vec3<f32>(1.0)), 1.0);
+}

@@ -1,0 +1,83 @@
+//! Benchmarks that print the figures the issues ask for, one line per figure.
+
+use std::time::{Duration, Instant};
+
+use anyhow::Result;
+
+use crate::camera::{Viewpoint, ViewpointRanges, ViewpointSampler};
+use crate::mesh::procedural::{self, Category};
+use crate::render::{RenderSettings, Renderer, describe};
+
+/// What `shapepose bench render` measures.
+#[derive(Debug, Clone)]
+pub struct RenderBenchOptions {
+    /// Views per submission to measure, each its own figure.
+    pub batches: Vec<usize>,
+    /// The procedural mesh to draw.
+    pub category: Category,
+    /// Its instance id.
+    pub instance: u64,
+    /// Measuring time per batch size (after one warm-up submission).
+    pub seconds: f64,
+    /// Renderer settings (MSAA, tiles per pass).
+    pub settings: RenderSettings,
+}
+
+/// One measured figure.
+#[derive(Debug, Clone)]
+pub struct RenderBenchResult {
+    /// Views per submission.
+    pub batch: usize,
+    /// Views rendered and read back per second.
+    pub views_per_second: f64,
+    /// Mean milliseconds per submission.
+    pub ms_per_batch: f64,
+    /// Submissions timed.
+    pub submissions: usize,
+}
+
+/// A finished render benchmark: the figures and what they were measured on.
+#[derive(Debug, Clone)]
+pub struct RenderBench {
+    /// The adapter, as `name (backend, type)`.
+    pub adapter: String,
+    /// Triangles of the mesh drawn.
+    pub triangles: usize,
+    /// One result per batch size.
+    pub results: Vec<RenderBenchResult>,
+}
+
+/// Renders batches of seeded random views of one mesh for `seconds` per batch size and reports
+/// views per second including read-back into host memory.
+pub fn render(options: &RenderBenchOptions) -> Result<RenderBench> {
+    let renderer = Renderer::new(options.settings)?;
+    let mesh = procedural::instance(options.category, options.instance);
+    let gpu_mesh = renderer.upload(&mesh);
+    let mut results = Vec::new();
+    for &batch in &options.batches {
+        anyhow::ensure!(batch > 0, "batch sizes must be at least 1");
+        let mut sampler = ViewpointSampler::new(ViewpointRanges::default(), batch as u64)?;
+        let poses: Vec<_> = sampler.sample_many(batch).iter().map(Viewpoint::pose).collect();
+        renderer.render_poses(&gpu_mesh, &poses)?; // warm-up: buffers and atlas targets
+        let budget = Duration::from_secs_f64(options.seconds);
+        let started = Instant::now();
+        let mut submissions = 0;
+        while submissions < 3 || started.elapsed() < budget {
+            let images = renderer.render_poses(&gpu_mesh, &poses)?;
+            std::hint::black_box(images);
+            submissions += 1;
+        }
+        let elapsed = started.elapsed().as_secs_f64();
+        results.push(RenderBenchResult {
+            batch,
+            views_per_second: (submissions * batch) as f64 / elapsed,
+            ms_per_batch: elapsed * 1e3 / submissions as f64,
+            submissions,
+        });
+    }
+    Ok(RenderBench {
+        adapter: describe(renderer.adapter_info()),
+        triangles: mesh.triangle_count(),
+        results,
+    })
+}

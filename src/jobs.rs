@@ -1,0 +1,185 @@
+//! The command-line jobs: rendering views of one mesh to a folder, and the main pipeline job.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use serde::Serialize;
+
+use crate::camera::{Viewpoint, ViewpointRanges, ViewpointSampler};
+use crate::mesh::Mesh;
+use crate::mesh::obj::{self, ObjOptions};
+use crate::mesh::procedural::{self, Category, Split};
+use crate::mesh::shapenet;
+use crate::render::{ImageBatch, RenderSettings, Renderer, contact_sheet, describe, save_png};
+
+/// Where a mesh comes from.
+#[derive(Debug, Clone)]
+pub enum MeshSource {
+    /// A procedural instance.
+    Procedural {
+        /// Its category.
+        category: Category,
+        /// Its instance id.
+        instance: u64,
+    },
+    /// An `.obj` file or a folder of them.
+    Obj {
+        /// The file or folder.
+        path: PathBuf,
+        /// How to load it.
+        options: ObjOptions,
+    },
+    /// A model in a ShapeNetCore v2 folder.
+    ShapeNet {
+        /// The ShapeNet root folder.
+        root: PathBuf,
+        /// Its category.
+        category: Category,
+        /// The model's id (its folder name).
+        model_id: String,
+        /// How to load it.
+        options: ObjOptions,
+    },
+}
+
+impl MeshSource {
+    /// Loads or generates the mesh.
+    pub fn load(&self) -> Result<Mesh> {
+        Ok(match self {
+            MeshSource::Procedural { category, instance } => {
+                procedural::instance(*category, *instance)
+            }
+            MeshSource::Obj { path, options } => obj::load(path, options)?,
+            MeshSource::ShapeNet {
+                root,
+                category,
+                model_id,
+                options,
+            } => shapenet::load_model(root, *category, model_id, options)?,
+        })
+    }
+}
+
+/// Which views to render.
+#[derive(Debug, Clone, Copy)]
+pub enum ViewChoice {
+    /// `count` seeded random viewpoints from the default ranges.
+    Random {
+        /// How many.
+        count: usize,
+        /// The sampler's seed.
+        seed: u64,
+    },
+    /// One given viewpoint.
+    Given(Viewpoint),
+}
+
+/// One rendered view as written to `poses.json`.
+#[derive(Debug, Serialize)]
+struct ViewRecord {
+    file: String,
+    azimuth: f32,
+    elevation: f32,
+    radius: f32,
+    /// `[x, y, z, qx, qy, qz, qw]`.
+    pose: [f32; 7],
+}
+
+/// What [`render_to_folder`] wrote.
+#[derive(Debug)]
+pub struct RenderReport {
+    /// The adapter it ran on.
+    pub adapter: String,
+    /// Views written.
+    pub views: usize,
+    /// Triangles of the mesh.
+    pub triangles: usize,
+    /// Seconds spent rendering and reading back (excluding PNG encoding).
+    pub render_seconds: f64,
+}
+
+/// Renders `views` of `source` into `out`: `view_000.png`, … (120×120 RGB), `poses.json` and a
+/// contact sheet `sheet.png`.
+pub fn render_to_folder(source: &MeshSource, views: ViewChoice, out: &Path) -> Result<RenderReport> {
+    let mesh = source.load()?;
+    let viewpoints = match views {
+        ViewChoice::Random { count, seed } => {
+            ViewpointSampler::new(ViewpointRanges::default(), seed)?.sample_many(count)
+        }
+        ViewChoice::Given(v) => vec![v],
+    };
+    let renderer = Renderer::new(RenderSettings::default())?;
+    let gpu_mesh = renderer.upload(&mesh);
+    let poses: Vec<_> = viewpoints.iter().map(Viewpoint::pose).collect();
+    let started = Instant::now();
+    let batch = renderer.render_poses(&gpu_mesh, &poses)?;
+    let render_seconds = started.elapsed().as_secs_f64();
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let mut records = Vec::with_capacity(viewpoints.len());
+    for (i, (viewpoint, pose)) in viewpoints.iter().zip(&poses).enumerate() {
+        let file = format!("view_{i:03}.png");
+        save_png(&batch.to_image(i), &out.join(&file))?;
+        records.push(ViewRecord {
+            file,
+            azimuth: viewpoint.azimuth,
+            elevation: viewpoint.elevation,
+            radius: viewpoint.radius,
+            pose: pose.to_array(),
+        });
+    }
+    let json = serde_json::to_string_pretty(&records)?;
+    std::fs::write(out.join("poses.json"), json + "\n")
+        .with_context(|| format!("cannot write {}", out.join("poses.json").display()))?;
+    save_png(&batch.contact_sheet(sheet_columns(batch.len())), &out.join("sheet.png"))?;
+    Ok(RenderReport {
+        adapter: describe(renderer.adapter_info()),
+        views: batch.len(),
+        triangles: mesh.triangle_count(),
+        render_seconds,
+    })
+}
+
+fn sheet_columns(views: usize) -> usize {
+    (views as f64).sqrt().ceil() as usize
+}
+
+/// Instances per category in the pipeline's contact sheets (rows), and views of each (columns).
+const SHEET_INSTANCES: u64 = 4;
+const SHEET_VIEWS: usize = 6;
+
+/// The main job on the built-in default: for every category, renders training instances from
+/// several seeded viewpoints into `out/<category>.png` (instances in rows, views in columns).
+/// Later stages (train → evaluate → serve) grow from here.
+pub fn pipeline(out: &Path, seed: u64) -> Result<Vec<PathBuf>> {
+    let renderer = Renderer::new(RenderSettings::default())?;
+    tracing::info!(adapter = %describe(renderer.adapter_info()), "pipeline: rendering contact sheets");
+    let mut written = Vec::new();
+    for category in Category::ALL {
+        let started = Instant::now();
+        let mut images = Vec::new();
+        let mut triangles = 0;
+        for id in Split::Train.instance_ids().take(SHEET_INSTANCES as usize) {
+            let mesh = procedural::instance(category, id);
+            triangles += mesh.triangle_count();
+            let gpu_mesh = renderer.upload(&mesh);
+            let mut sampler = ViewpointSampler::new(ViewpointRanges::default(), seed)?;
+            let poses: Vec<_> = sampler.sample_many(SHEET_VIEWS).iter().map(Viewpoint::pose).collect();
+            let batch: ImageBatch = renderer.render_poses(&gpu_mesh, &poses)?;
+            images.extend((0..batch.len()).map(|i| batch.to_image(i)));
+        }
+        let path = out.join(format!("{category}.png"));
+        save_png(&contact_sheet(&images, SHEET_VIEWS), &path)?;
+        tracing::info!(
+            %category,
+            instances = SHEET_INSTANCES,
+            views = images.len(),
+            mean_triangles = triangles / SHEET_INSTANCES as usize,
+            seconds = format!("{:.2}", started.elapsed().as_secs_f64()),
+            path = %path.display(),
+            "wrote contact sheet"
+        );
+        written.push(path);
+    }
+    Ok(written)
+}

@@ -1,0 +1,28 @@
+//! shapepose: renders 3D objects headlessly on the GPU, trains object-centric deep active inference
+//! models on those renders, and serves them, reproducing Ferraro et al., "Disentangling Shape and
+//! Pose for Object-Centric Deep Active Inference Models".
+//!
+//! The stages follow DESIGN.md, data flowing one way:
+//! [`mesh`] → [`render`] (with the conventions of [`camera`]) → trainer → agent → service.
+//! [`jobs`] holds the command-line jobs built on them and [`bench`] their benchmarks.
+//!
+//! ```no_run
+//! use shapepose::camera::{ViewpointRanges, ViewpointSampler, Viewpoint};
+//! use shapepose::mesh::procedural::{instance, Category};
+//! use shapepose::render::{RenderSettings, Renderer};
+//!
+//! let renderer = Renderer::new(RenderSettings::default())?;
+//! let can = renderer.upload(&instance(Category::Can, 0));
+//! let mut sampler = ViewpointSampler::new(ViewpointRanges::default(), 42)?;
+//! let poses: Vec<_> = sampler.sample_many(64).iter().map(Viewpoint::pose).collect();
+//! let batch = renderer.render_poses(&can, &poses)?; // [64, 3, 120, 120] f32 in [0, 1]
+//! assert_eq!(batch.as_slice().len(), 64 * 3 * 120 * 120);
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+#![deny(missing_docs)]
+
+pub mod bench;
+pub mod camera;
+pub mod jobs;
+pub mod mesh;
+pub mod render;

@@ -1,0 +1,230 @@
+//! The `shapepose` command line: parses arguments and hands them to the library's jobs.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{Result, bail};
+use clap::{Args, Parser, Subcommand};
+use shapepose::bench::{self, RenderBenchOptions};
+use shapepose::camera::{DEFAULT_RADIUS, Viewpoint};
+use shapepose::jobs::{self, MeshSource, ViewChoice};
+use shapepose::mesh::DEFAULT_TRIANGLE_BUDGET;
+use shapepose::mesh::obj::{ObjOptions, UpAxis};
+use shapepose::mesh::procedural::Category;
+use shapepose::render::RenderSettings;
+
+/// Headless renderer, trainer and server for object-centric deep active inference models.
+#[derive(Parser)]
+#[command(name = "shapepose", version)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// The main job on the built-in procedural meshes: a contact sheet of every category.
+    Pipeline {
+        /// Output folder.
+        #[arg(long, default_value = "out/pipeline")]
+        out: PathBuf,
+        /// Seed of the viewpoints.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Render views of one mesh to PNG files, poses.json and sheet.png.
+    Render(RenderArgs),
+    /// Measure performance.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCommand,
+    },
+}
+
+#[derive(Args)]
+struct RenderArgs {
+    /// Procedural category (mug, bottle, bowl, can); with --shapenet, the ShapeNet category.
+    #[arg(long)]
+    category: Option<String>,
+    /// Procedural instance id (0–14 train, 1000–1049 test; any id works).
+    #[arg(long)]
+    instance: Option<u64>,
+    /// An .obj file, or a folder whose .obj files are merged into one model.
+    #[arg(long, conflicts_with_all = ["instance", "shapenet"])]
+    mesh: Option<PathBuf>,
+    /// Up axis of the OBJ file: y (default) or z.
+    #[arg(long, default_value = "y")]
+    up: String,
+    /// Root of a ShapeNetCore v2 copy.
+    #[arg(long, requires = "model_id", conflicts_with = "instance")]
+    shapenet: Option<PathBuf>,
+    /// ShapeNet model id (its folder name), with --shapenet.
+    #[arg(long)]
+    model_id: Option<String>,
+    /// Loaded meshes with more triangles are simplified to about this many.
+    #[arg(long, default_value_t = DEFAULT_TRIANGLE_BUDGET)]
+    triangle_budget: usize,
+    /// Number of seeded random views.
+    #[arg(long, default_value_t = 16, conflicts_with_all = ["azimuth", "elevation"])]
+    views: usize,
+    /// Seed of the random views.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Azimuth of one given view, degrees (with --elevation).
+    #[arg(long, requires = "elevation", allow_hyphen_values = true)]
+    azimuth: Option<f32>,
+    /// Elevation of one given view, degrees (with --azimuth).
+    #[arg(long, requires = "azimuth", allow_hyphen_values = true)]
+    elevation: Option<f32>,
+    /// Camera distance of the given view.
+    #[arg(long, requires = "azimuth")]
+    radius: Option<f32>,
+    /// Output folder.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Views per second (render + read-back) for each batch size.
+    Render {
+        /// Batch sizes, comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "1,64,512")]
+        batch: Vec<usize>,
+        /// Category of the procedural mesh drawn.
+        #[arg(long, default_value = "can")]
+        category: String,
+        /// Instance id of the mesh drawn.
+        #[arg(long, default_value_t = 0)]
+        instance: u64,
+        /// Seconds of measurement per batch size.
+        #[arg(long, default_value_t = 3.0)]
+        seconds: f64,
+        /// MSAA samples (4, or 1 for none).
+        #[arg(long, default_value_t = 4)]
+        msaa: u32,
+        /// At most tiles-per-side² views per render pass.
+        #[arg(long, default_value_t = RenderSettings::default().tiles_per_side)]
+        tiles_per_side: u32,
+    },
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+                "info,wgpu_core=warn,wgpu_hal=error,naga=warn".into()
+            }),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Pipeline { out, seed } => {
+            for path in jobs::pipeline(&out, seed)? {
+                println!("wrote {}", path.display());
+            }
+        }
+        Command::Render(args) => render(args)?,
+        Command::Bench {
+            what:
+                BenchCommand::Render {
+                    batch,
+                    category,
+                    instance,
+                    seconds,
+                    msaa,
+                    tiles_per_side,
+                },
+        } => {
+            if !(seconds.is_finite() && seconds > 0.0) {
+                bail!("--seconds must be a positive number, got {seconds}");
+            }
+            let options = RenderBenchOptions {
+                batches: batch,
+                category: category.parse()?,
+                instance,
+                seconds,
+                settings: RenderSettings {
+                    msaa_samples: msaa,
+                    tiles_per_side,
+                    ..RenderSettings::default()
+                },
+            };
+            let report = bench::render(&options)?;
+            println!("adapter: {}", report.adapter);
+            for r in &report.results {
+                println!(
+                    "render {category} instance {instance} ({} triangles) batch {:>4}: {:>8.1} views/s  {:>8.2} ms/batch  ({} batches)",
+                    report.triangles, r.batch, r.views_per_second, r.ms_per_batch, r.submissions
+                );
+            }
+        }
+    }
+    Ok(())
+}
+
+fn render(args: RenderArgs) -> Result<()> {
+    let options = ObjOptions {
+        up: args.up.parse::<UpAxis>()?,
+        triangle_budget: args.triangle_budget,
+    };
+    let source = match (&args.mesh, &args.shapenet) {
+        (Some(path), None) => MeshSource::Obj {
+            path: path.clone(),
+            options,
+        },
+        (None, Some(root)) => MeshSource::ShapeNet {
+            root: root.clone(),
+            category: required_category(&args)?,
+            model_id: args.model_id.clone().unwrap_or_default(),
+            options,
+        },
+        _ => MeshSource::Procedural {
+            category: required_category(&args)?,
+            instance: args.instance.unwrap_or(0),
+        },
+    };
+    let views = match (args.azimuth, args.elevation) {
+        (Some(azimuth), Some(elevation)) => ViewChoice::Given(Viewpoint::new(
+            azimuth,
+            elevation,
+            args.radius.unwrap_or(DEFAULT_RADIUS),
+        )?),
+        _ => {
+            if args.views == 0 {
+                bail!("--views must be at least 1");
+            }
+            ViewChoice::Random {
+                count: args.views,
+                seed: args.seed,
+            }
+        }
+    };
+    let report = jobs::render_to_folder(&source, views, &args.out)?;
+    println!(
+        "rendered {} views of a {}-triangle mesh in {:.3} s on {}; wrote {}",
+        report.views,
+        report.triangles,
+        report.render_seconds,
+        report.adapter,
+        args.out.display()
+    );
+    Ok(())
+}
+
+fn required_category(args: &RenderArgs) -> Result<Category> {
+    match &args.category {
+        Some(name) => Ok(name.parse()?),
+        None => bail!("--category is required (mug, bottle, bowl or can) unless --mesh is given"),
+    }
+}

@@ -1,0 +1,357 @@
+//! Real meshes from Wavefront OBJ files through `tobj`.
+//!
+//! A path is one `.obj` file or a folder whose `.obj` files (searched recursively, in name order)
+//! are merged into one model. Polygons are triangulated, MTL diffuse colours (`Kd`) and diffuse
+//! textures (`map_Kd`, PNG or JPEG) are read, faces without normals get computed ones. A missing or
+//! broken MTL file or texture is a logged warning and a default material, never a failure. The
+//! result is normalised (DESIGN.md) and simplified to a triangle budget.
+
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+
+use glam::Vec3;
+
+use super::{DEFAULT_TRIANGLE_BUDGET, Material, Mesh, MeshError, MeshPart, Texture, Vertex};
+
+/// Which axis of the file points up. The project's world is +Y up; files from Z-up tools are
+/// rotated on load.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum UpAxis {
+    /// +Y up (ShapeNet, most OBJ exporters): loaded as is.
+    #[default]
+    Y,
+    /// +Z up (Blender's and CAD tools' authoring convention): rotated −90° about X.
+    Z,
+}
+
+impl FromStr for UpAxis {
+    type Err = MeshError;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "y" => Ok(UpAxis::Y),
+            "z" => Ok(UpAxis::Z),
+            other => Err(MeshError::Invalid(format!(
+                "unknown up axis '{other}'; expected y or z"
+            ))),
+        }
+    }
+}
+
+impl UpAxis {
+    fn to_y_up(self, v: [f32; 3]) -> [f32; 3] {
+        match self {
+            UpAxis::Y => v,
+            UpAxis::Z => [v[0], v[2], -v[1]],
+        }
+    }
+}
+
+/// How to load an OBJ mesh.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ObjOptions {
+    /// The file's up axis.
+    pub up: UpAxis,
+    /// Meshes with more triangles are simplified to about this many.
+    pub triangle_budget: usize,
+}
+
+impl Default for ObjOptions {
+    fn default() -> Self {
+        Self {
+            up: UpAxis::Y,
+            triangle_budget: DEFAULT_TRIANGLE_BUDGET,
+        }
+    }
+}
+
+/// Loads an `.obj` file, or every `.obj` file under a folder merged into one model; normalised and
+/// simplified to `options.triangle_budget`.
+pub fn load(path: &Path, options: &ObjOptions) -> Result<Mesh, MeshError> {
+    let metadata = std::fs::metadata(path).map_err(|source| MeshError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let files = if metadata.is_dir() {
+        let mut files = Vec::new();
+        collect_obj_files(path, &mut files)?;
+        if files.is_empty() {
+            return Err(MeshError::Invalid(format!(
+                "folder {} has no .obj files; expected at least one",
+                path.display()
+            )));
+        }
+        files.sort();
+        files
+    } else {
+        vec![path.to_path_buf()]
+    };
+    let mut merged: Option<Mesh> = None;
+    for file in &files {
+        let mesh = load_file(file, options.up)?;
+        merged = Some(match merged {
+            Some(m) => m.merge(mesh),
+            None => mesh,
+        });
+    }
+    let mesh = merged.expect("at least one file was loaded");
+    tracing::info!(
+        path = %path.display(),
+        files = files.len(),
+        triangles = mesh.triangle_count(),
+        materials = mesh.materials().len(),
+        "loaded OBJ mesh"
+    );
+    Ok(mesh.normalized().simplified(options.triangle_budget))
+}
+
+fn collect_obj_files(dir: &Path, out: &mut Vec<PathBuf>) -> Result<(), MeshError> {
+    let io_error = |source| MeshError::Io {
+        path: dir.to_path_buf(),
+        source,
+    };
+    for entry in std::fs::read_dir(dir).map_err(io_error)? {
+        let path = entry.map_err(io_error)?.path();
+        if path.is_dir() {
+            collect_obj_files(&path, out)?;
+        } else if path
+            .extension()
+            .is_some_and(|e| e.eq_ignore_ascii_case("obj"))
+        {
+            out.push(path);
+        }
+    }
+    Ok(())
+}
+
+/// Loads one OBJ file as it is (not normalised, not simplified).
+fn load_file(path: &Path, up: UpAxis) -> Result<Mesh, MeshError> {
+    if !path.is_file() {
+        return Err(MeshError::Io {
+            path: path.to_path_buf(),
+            source: std::io::Error::new(std::io::ErrorKind::NotFound, "no such file"),
+        });
+    }
+    let options = tobj::LoadOptions {
+        triangulate: true,
+        single_index: true,
+        ignore_points: true,
+        ignore_lines: true,
+        ..Default::default()
+    };
+    let (models, materials) = tobj::load_obj(path, &options).map_err(|e| MeshError::Obj {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    })?;
+    let folder = path.parent().unwrap_or(Path::new("."));
+    let mut materials: Vec<Material> = match materials {
+        Ok(list) => list.iter().map(|m| convert_material(m, folder)).collect(),
+        Err(e) => {
+            tracing::warn!(path = %path.display(), error = %e, "cannot read the MTL file; using the default material");
+            Vec::new()
+        }
+    };
+    let fallback = materials.len();
+    materials.push(Material::fallback());
+
+    let mut vertices = Vec::new();
+    let mut indices = Vec::new();
+    let mut parts = Vec::new();
+    for model in &models {
+        let m = &model.mesh;
+        if m.indices.is_empty() {
+            continue;
+        }
+        let count = m.positions.len() / 3;
+        let has_normals = m.normals.len() == m.positions.len();
+        let has_uvs = m.texcoords.len() == count * 2;
+        let base = vertices.len() as u32;
+        let mut model_vertices: Vec<Vertex> = (0..count)
+            .map(|i| Vertex {
+                position: up.to_y_up([
+                    m.positions[3 * i],
+                    m.positions[3 * i + 1],
+                    m.positions[3 * i + 2],
+                ]),
+                normal: if has_normals {
+                    up.to_y_up([m.normals[3 * i], m.normals[3 * i + 1], m.normals[3 * i + 2]])
+                } else {
+                    [0.0; 3]
+                },
+                // OBJ's v runs up from the bottom of the image; textures here start at the top.
+                uv: if has_uvs {
+                    [m.texcoords[2 * i], 1.0 - m.texcoords[2 * i + 1]]
+                } else {
+                    [0.0; 2]
+                },
+            })
+            .collect();
+        if let Some(&bad) = m.indices.iter().find(|&&i| i as usize >= count) {
+            return Err(MeshError::IndexOutOfRange {
+                triangle: 0,
+                index: bad,
+                vertex_count: count,
+            });
+        }
+        if has_normals {
+            for v in &mut model_vertices {
+                let n = Vec3::from(v.normal);
+                v.normal = n.try_normalize().unwrap_or(Vec3::Y).into();
+            }
+        } else {
+            super::compute_normals(&mut model_vertices, &m.indices);
+        }
+        let material = match m.material_id {
+            Some(id) if id < fallback => id,
+            Some(id) => {
+                tracing::warn!(model = %model.name, material = id, "face group names a material the MTL file lacks; using the default");
+                fallback
+            }
+            None => fallback,
+        };
+        parts.push(MeshPart {
+            material,
+            first_index: indices.len() as u32,
+            index_count: m.indices.len() as u32,
+        });
+        indices.extend(m.indices.iter().map(|i| i + base));
+        vertices.extend(model_vertices);
+    }
+    Mesh::new(vertices, indices, parts, materials).map_err(|e| match e {
+        MeshError::Empty => MeshError::Obj {
+            path: path.to_path_buf(),
+            reason: "no faces found; expected 'v' and 'f' lines".into(),
+        },
+        other => other,
+    })
+}
+
+fn convert_material(m: &tobj::Material, folder: &Path) -> Material {
+    let diffuse = m.diffuse.unwrap_or([0.7, 0.7, 0.7]).map(|c| {
+        if c.is_finite() {
+            c.clamp(0.0, 1.0)
+        } else {
+            0.7
+        }
+    });
+    let texture = m
+        .diffuse_texture
+        .as_deref()
+        .and_then(|name| load_texture(&folder.join(name.trim())));
+    Material {
+        name: m.name.clone(),
+        diffuse,
+        texture,
+    }
+}
+
+/// Reads a PNG or JPEG texture; a missing or unreadable image is a warning and no texture.
+fn load_texture(path: &Path) -> Option<Texture> {
+    match image::open(path) {
+        Ok(img) => {
+            let rgba = img.to_rgba8();
+            let (w, h) = rgba.dimensions();
+            Texture::new(w, h, rgba.into_raw()).ok()
+        }
+        Err(e) => {
+            tracing::warn!(path = %path.display(), error = %e, "cannot read texture; using the plain diffuse colour");
+            None
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const QUAD_OBJ: &str = "mtllib quad.mtl\nv 0 0 0\nv 1 0 0\nv 1 0 2\nv 0 0 2\nvt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\nusemtl red\nf 1/1 2/2 3/3 4/4\n";
+
+    fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
+        let path = dir.join(name);
+        std::fs::write(&path, text).unwrap();
+        path
+    }
+
+    #[test]
+    fn quad_is_triangulated_with_material_and_computed_normals() {
+        let dir = tempfile::tempdir().unwrap();
+        write(dir.path(), "quad.mtl", "newmtl red\nKd 1 0 0\n");
+        let path = write(dir.path(), "quad.obj", QUAD_OBJ);
+        let mesh = load(&path, &ObjOptions::default()).unwrap();
+        assert_eq!(mesh.triangle_count(), 2);
+        assert_eq!(mesh.materials()[mesh.parts()[0].material].diffuse, [1.0, 0.0, 0.0]);
+        // Counter-clockwise in the XZ plane seen from... the computed normal is ±Y, unit length.
+        let n = Vec3::from(mesh.vertices()[0].normal);
+        assert!((n.abs() - Vec3::Y).length() < 1e-5, "{n}");
+        // v is flipped: OBJ's v = 1 is the top row of the texture.
+        assert_eq!(mesh.vertices()[2].uv, [1.0, 0.0]);
+    }
+
+    #[test]
+    fn z_up_file_is_rotated_to_y_up() {
+        let dir = tempfile::tempdir().unwrap();
+        // A tall thin box along +Z.
+        let obj = "v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nv 0 0 1\nf 1 2 3\nf 1 2 4\nf 1 3 4\n";
+        let path = write(dir.path(), "tall.obj", obj);
+        let options = ObjOptions {
+            up: UpAxis::Z,
+            ..ObjOptions::default()
+        };
+        let (lo, hi) = load(&path, &options).unwrap().bounds();
+        let extent = hi - lo;
+        assert!(extent.y > 5.0 * extent.x && extent.y > 5.0 * extent.z, "{extent}");
+    }
+
+    #[test]
+    fn missing_mtl_and_texture_are_warnings_with_default_material() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = write(dir.path(), "quad.obj", QUAD_OBJ);
+        let mesh = load(&path, &ObjOptions::default()).unwrap();
+        assert_eq!(mesh.materials()[mesh.parts()[0].material], Material::fallback());
+
+        write(dir.path(), "quad.mtl", "newmtl red\nKd 0 1 0\nmap_Kd missing.png\n");
+        let mesh = load(&path, &ObjOptions::default()).unwrap();
+        let material = &mesh.materials()[mesh.parts()[0].material];
+        assert_eq!(material.diffuse, [0.0, 1.0, 0.0]);
+        assert!(material.texture.is_none());
+    }
+
+    #[test]
+    fn folder_of_parts_is_merged() {
+        let dir = tempfile::tempdir().unwrap();
+        write(dir.path(), "a.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n");
+        std::fs::create_dir(dir.path().join("sub")).unwrap();
+        write(&dir.path().join("sub"), "b.OBJ", "v 0 0 1\nv 1 0 1\nv 0 1 1\nf 1 2 3\n");
+        let mesh = load(dir.path(), &ObjOptions::default()).unwrap();
+        assert_eq!(mesh.triangle_count(), 2);
+        assert_eq!(mesh.parts().len(), 2);
+    }
+
+    #[test]
+    fn malformed_inputs_are_errors_that_say_what_was_wrong() {
+        let dir = tempfile::tempdir().unwrap();
+        let cases = [
+            ("empty.obj", "", "no faces"),
+            ("garbage.obj", "hello world\n\u{1}\u{2} not an obj\n", "not a valid OBJ"),
+            ("nan.obj", "v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n", "non-finite"),
+            ("range.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n", "OBJ"),
+            ("points.obj", "v 0 0 0\nv 0 0 0\nv 0 0 0\nf 1 2 3\n", "one point"),
+        ];
+        for (name, text, expected) in cases {
+            let path = write(dir.path(), name, text);
+            let err = load(&path, &ObjOptions::default()).unwrap_err().to_string();
+            assert!(err.contains(expected), "{name}: {err}");
+        }
+        let err = load(&dir.path().join("absent.obj"), &ObjOptions::default()).unwrap_err();
+        assert!(err.to_string().contains("cannot read"), "{err}");
+        let empty_dir = tempfile::tempdir().unwrap();
+        let err = load(empty_dir.path(), &ObjOptions::default()).unwrap_err();
+        assert!(err.to_string().contains("no .obj files"), "{err}");
+    }
+
+    #[test]
+    fn up_axis_parses() {
+        assert_eq!("Z".parse::<UpAxis>().unwrap(), UpAxis::Z);
+        assert!("x".parse::<UpAxis>().is_err());
+    }
+}

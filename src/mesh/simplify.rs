@@ -1,0 +1,109 @@
+//! Triangle-budget simplification with `meshopt`: lavapipe's cost is per triangle and a 120×120
+//! view has only 14,400 pixels, so high-poly real meshes are reduced before they are rendered.
+
+use super::{Mesh, MeshPart, Vertex};
+
+/// Default triangle budget for loaded meshes: a few thousand, as many as a 120×120 view can show.
+pub const DEFAULT_TRIANGLE_BUDGET: usize = 4000;
+
+/// How much the simplifier weighs normals and UVs against position error (meshopt's attribute
+/// weights); UVs weigh more so that texture seams survive.
+const NORMAL_WEIGHT: f32 = 0.5;
+const UV_WEIGHT: f32 = 1.0;
+
+/// Simplifies `mesh` to about `budget` triangles, each part in proportion to its share; a mesh
+/// within the budget is returned as it is.
+pub(super) fn simplify_to_budget(mesh: Mesh, budget: usize) -> Mesh {
+    let before = mesh.triangle_count();
+    if before <= budget || budget == 0 {
+        return mesh;
+    }
+    let (vertices, indices, parts, materials) =
+        (mesh.vertices, mesh.indices, mesh.parts, mesh.materials);
+    let vertex_bytes: &[u8] = bytemuck::cast_slice(&vertices);
+    let adapter = meshopt::VertexDataAdapter::new(vertex_bytes, size_of::<Vertex>(), 0)
+        .expect("vertex stride is a whole number of bytes");
+    let attributes: Vec<f32> = vertices
+        .iter()
+        .flat_map(|v| [v.normal[0], v.normal[1], v.normal[2], v.uv[0], v.uv[1]])
+        .collect();
+    let weights = [
+        NORMAL_WEIGHT,
+        NORMAL_WEIGHT,
+        NORMAL_WEIGHT,
+        UV_WEIGHT,
+        UV_WEIGHT,
+    ];
+    // meshopt reads one lock flag per vertex: an empty slice would be read past its end.
+    let no_locks = vec![false; vertices.len()];
+    let mut new_indices = Vec::with_capacity(budget * 3);
+    let mut new_parts = Vec::with_capacity(parts.len());
+    for part in &parts {
+        let range = part.first_index as usize..(part.first_index + part.index_count) as usize;
+        let part_indices = &indices[range];
+        let share = part_indices.len() as f64 / (before * 3) as f64;
+        // At least one triangle per part, so no material disappears.
+        let target = ((budget as f64 * share).round() as usize).max(1) * 3;
+        let mut reduced = meshopt::simplify_with_attributes_and_locks(
+            part_indices,
+            &adapter,
+            &attributes,
+            &weights,
+            size_of::<[f32; 5]>(), // attribute stride, in bytes
+            &no_locks,
+            target,
+            0.05,
+            meshopt::SimplifyOptions::None,
+            None,
+        );
+        if reduced.len() > target * 3 / 2 {
+            // Topology (many small disconnected pieces) stopped the edge-collapse simplifier far
+            // above the budget: fall back to the sloppy one, which ignores topology.
+            reduced = meshopt::simplify_sloppy(part_indices, &adapter, target, 0.05, None);
+        }
+        if reduced.is_empty() {
+            reduced = part_indices[..3].to_vec();
+        }
+        new_parts.push(MeshPart {
+            material: part.material,
+            first_index: new_indices.len() as u32,
+            index_count: reduced.len() as u32,
+        });
+        new_indices.extend(reduced);
+    }
+    let simplified = Mesh::new(vertices, new_indices, new_parts, materials)
+        .expect("simplification keeps indices within the vertex buffer");
+    tracing::info!(
+        before,
+        after = simplified.triangle_count(),
+        budget,
+        "simplified mesh to its triangle budget"
+    );
+    simplified
+}
+
+#[cfg(test)]
+mod tests {
+    use glam::Vec3;
+
+    use crate::mesh::Material;
+    use crate::mesh::procedural::uv_sphere;
+
+    #[test]
+    fn high_poly_sphere_is_reduced_to_the_budget_and_keeps_its_silhouette() {
+        let mesh = uv_sphere(1.0, Vec3::ZERO, 100, 200, Material::fallback());
+        assert!(mesh.triangle_count() > 30_000);
+        let (lo, hi) = mesh.bounds();
+        let small = mesh.simplified(2000);
+        let n = small.triangle_count();
+        assert!((1000..=3000).contains(&n), "{n} triangles");
+        let (slo, shi) = small.bounds();
+        assert!(lo.abs_diff_eq(slo, 0.05) && hi.abs_diff_eq(shi, 0.05), "{slo} {shi}");
+    }
+
+    #[test]
+    fn mesh_within_budget_is_unchanged() {
+        let mesh = uv_sphere(1.0, Vec3::ZERO, 8, 16, Material::fallback());
+        assert_eq!(mesh.clone().simplified(10_000), mesh);
+    }
+}

@@ -1,0 +1,92 @@
+//! Choosing the wgpu adapter and opening the device: a real GPU where there is one, Mesa's
+//! software Vulkan (lavapipe) otherwise.
+
+use super::RenderError;
+
+/// Environment variable that picks an adapter by (case-insensitive) substring of its name, e.g.
+/// `SHAPEPOSE_ADAPTER=llvmpipe` to force the software rasteriser on a machine with a GPU.
+pub const ADAPTER_ENV: &str = "SHAPEPOSE_ADAPTER";
+
+/// An open wgpu device with the adapter it came from.
+pub struct GpuContext {
+    /// The device that owns every buffer, texture and pipeline.
+    pub device: wgpu::Device,
+    /// Its queue.
+    pub queue: wgpu::Queue,
+    /// Name, backend and type of the adapter, for logs and benchmark lines.
+    pub info: wgpu::AdapterInfo,
+}
+
+/// A one-line description of an adapter: `name (backend, type)`.
+pub fn describe(info: &wgpu::AdapterInfo) -> String {
+    format!(
+        "{} ({:?}, {:?})",
+        info.name, info.backend, info.device_type
+    )
+}
+
+/// How much an adapter is preferred: discrete GPUs first, software rasterisers last, and on the
+/// same kind Vulkan before GL (lavapipe is faster and more complete than GL llvmpipe).
+fn preference(info: &wgpu::AdapterInfo) -> (u8, u8) {
+    let kind = match info.device_type {
+        wgpu::DeviceType::DiscreteGpu => 0,
+        wgpu::DeviceType::IntegratedGpu => 1,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Other => 3,
+        wgpu::DeviceType::Cpu => 4,
+    };
+    let backend = match info.backend {
+        wgpu::Backend::Vulkan => 0,
+        wgpu::Backend::Metal | wgpu::Backend::Dx12 => 1,
+        _ => 2,
+    };
+    (kind, backend)
+}
+
+/// Opens the preferred adapter (see [`ADAPTER_ENV`] to choose one by name).
+pub fn open() -> Result<GpuContext, RenderError> {
+    pollster::block_on(open_async())
+}
+
+async fn open_async() -> Result<GpuContext, RenderError> {
+    let instance =
+        wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+    let mut adapters = instance.enumerate_adapters(wgpu::Backends::all()).await;
+    let names: Vec<String> = adapters.iter().map(|a| describe(&a.get_info())).collect();
+    tracing::debug!(?names, "found adapters");
+    if let Ok(wanted) = std::env::var(ADAPTER_ENV) {
+        let wanted = wanted.to_lowercase();
+        adapters.retain(|a| a.get_info().name.to_lowercase().contains(&wanted));
+        if adapters.is_empty() {
+            return Err(RenderError::NoAdapter(format!(
+                "{ADAPTER_ENV}={wanted} matches none of the adapters found: {names:?}"
+            )));
+        }
+    }
+    adapters.sort_by_key(|a| preference(&a.get_info()));
+    let adapter = adapters.into_iter().next().ok_or_else(|| {
+        RenderError::NoAdapter(
+            "no GPU or software adapter found; on a machine without a GPU install Mesa's software \
+             Vulkan driver (Debian/Ubuntu: apt-get install mesa-vulkan-drivers)"
+                .into(),
+        )
+    })?;
+    let info = adapter.get_info();
+    let (device, queue) = adapter
+        .request_device(&wgpu::DeviceDescriptor {
+            label: Some("shapepose"),
+            required_features: wgpu::Features::empty(),
+            required_limits: wgpu::Limits::default().using_resolution(adapter.limits()),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        })
+        .await
+        .map_err(|e| RenderError::NoAdapter(format!("cannot open {}: {e}", describe(&info))))?;
+    tracing::info!(adapter = %describe(&info), "opened render device");
+    Ok(GpuContext {
+        device,
+        queue,
+        info,
+    })
+}

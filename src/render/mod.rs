@@ -1,0 +1,96 @@
+//! The offscreen `wgpu` renderer: many 120×120 views of uploaded meshes per submission, read back
+//! straight into the trainer's `[batch, 3, 120, 120]` `f32` layout.
+//!
+//! Views are drawn as tiles of a render atlas (one viewport per view) in one render pass per
+//! chunk, resolved from 4× MSAA, and a compute shader (`shaders/pack.wgsl`) repacks the atlas into
+//! planar floats, so a whole batch costs one submission and one read-back. The device, pipelines
+//! and uploaded meshes are created once and reused.
+//!
+//! ```no_run
+//! use shapepose::camera::Viewpoint;
+//! use shapepose::mesh::procedural::{instance, Category};
+//! use shapepose::render::{RenderSettings, Renderer};
+//!
+//! let renderer = Renderer::new(RenderSettings::default())?;
+//! let mug = renderer.upload(&instance(Category::Mug, 3));
+//! let pose = Viewpoint::new(30.0, 20.0, 1.6)?.pose();
+//! let images = renderer.render_poses(&mug, &[pose])?; // [1, 3, 120, 120]
+//! assert_eq!(images.len(), 1);
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+
+mod device;
+mod images;
+mod renderer;
+
+use std::path::PathBuf;
+
+use glam::Vec3;
+
+pub use device::{ADAPTER_ENV, GpuContext, describe};
+pub use images::{ImageBatch, VIEW_LEN, contact_sheet, save_png};
+pub use renderer::{GpuMesh, Renderer, View};
+
+/// Side of every rendered view, in pixels.
+pub const IMAGE_SIZE: u32 = 120;
+
+/// Lighting and quality knobs of the renderer.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RenderSettings {
+    /// Ambient light strength (a surface's colour times this where the light does not reach).
+    pub ambient: f32,
+    /// Diffuse (Lambert) light strength.
+    pub diffuse: f32,
+    /// Direction towards the light in the camera's frame (+X right, +Y up, +Z backwards): the
+    /// light moves with the camera, so every view of an object is lit alike.
+    pub light_direction: Vec3,
+    /// Multisample anti-aliasing samples: 4, or 1 to turn it off.
+    pub msaa_samples: u32,
+    /// Views drawn per render pass are at most `tiles_per_side²`, laid out in a square atlas.
+    pub tiles_per_side: u32,
+}
+
+impl Default for RenderSettings {
+    fn default() -> Self {
+        Self {
+            ambient: 0.3,
+            diffuse: 0.75,
+            // Up and to the left of the camera, slightly in front of it.
+            light_direction: Vec3::new(-0.4, 0.5, 1.0).normalize(),
+            msaa_samples: 4,
+            tiles_per_side: 8,
+        }
+    }
+}
+
+impl RenderSettings {
+    /// Flat, unlit shading: every covered pixel is its surface's colour, so rendered coverage can
+    /// be compared with analytic areas.
+    pub fn unlit() -> Self {
+        Self {
+            ambient: 1.0,
+            diffuse: 0.0,
+            ..Self::default()
+        }
+    }
+}
+
+/// What went wrong while rendering.
+#[derive(Debug, thiserror::Error)]
+pub enum RenderError {
+    /// No adapter could be opened.
+    #[error("no usable graphics adapter: {0}")]
+    NoAdapter(String),
+    /// The settings or a request were out of range.
+    #[error("invalid render request: {0}")]
+    Invalid(String),
+    /// An image had the wrong size or values.
+    #[error("invalid image: {0}")]
+    BadImage(String),
+    /// The GPU failed to finish the work or hand back its results.
+    #[error("GPU read-back failed: {0}")]
+    ReadBack(String),
+    /// An output file could not be written.
+    #[error("cannot write {0}: {1}")]
+    Output(PathBuf, String),
+}
