@@ -12,9 +12,13 @@ struct View {
 };
 
 struct MaterialUniform {
-    // rgb: diffuse colour; a: 1 when the texture is to be sampled, 0 for a plain colour.
+    // rgb: diffuse colour; a unused.
     diffuse: vec4<f32>,
 };
+
+// Whether this pipeline samples the diffuse texture (parts without one use the plain colour and
+// skip the sampling, which is a large share of a software rasteriser's fragment cost).
+override TEXTURED: bool = true;
 
 @group(0) @binding(0) var<uniform> view: View;
 @group(1) @binding(0) var<uniform> material: MaterialUniform;
@@ -51,8 +55,8 @@ fn fs_main(in: VertexOutput, @builtin(front_facing) front_facing: bool) -> @loca
     let lambert = max(dot(n, view.light_dir.xyz), 0.0);
     let shade = view.lighting.x + view.lighting.y * lambert;
     var albedo = material.diffuse.rgb;
-    // Sample unconditionally (uniform control flow), then choose.
-    let texel = textureSample(diffuse_texture, diffuse_sampler, in.uv).rgb;
-    albedo = albedo * mix(vec3<f32>(1.0), texel, material.diffuse.a);
+    if (TEXTURED) {
+        albedo = albedo * textureSample(diffuse_texture, diffuse_sampler, in.uv).rgb;
+    }
     return vec4<f32>(clamp(albedo * shade, vec3<f32>(0.0), vec3<f32>(1.0)), 1.0);
 }

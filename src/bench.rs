@@ -4,9 +4,9 @@ use std::time::{Duration, Instant};
 
 use anyhow::Result;
 
-use crate::camera::{Viewpoint, ViewpointRanges, ViewpointSampler};
+use crate::camera::{ViewpointRanges, ViewpointSampler};
 use crate::mesh::procedural::{self, Category};
-use crate::render::{RenderSettings, Renderer, describe};
+use crate::render::{ImageBatch, RenderSettings, Renderer, View, describe};
 
 /// What `shapepose bench render` measures.
 #[derive(Debug, Clone)]
@@ -57,14 +57,24 @@ pub fn render(options: &RenderBenchOptions) -> Result<RenderBench> {
     for &batch in &options.batches {
         anyhow::ensure!(batch > 0, "batch sizes must be at least 1");
         let mut sampler = ViewpointSampler::new(ViewpointRanges::default(), batch as u64)?;
-        let poses: Vec<_> = sampler.sample_many(batch).iter().map(Viewpoint::pose).collect();
-        renderer.render_poses(&gpu_mesh, &poses)?; // warm-up: buffers and atlas targets
+        let views: Vec<View<'_>> = sampler
+            .sample_many(batch)
+            .iter()
+            .map(|v| View {
+                mesh: &gpu_mesh,
+                pose: v.pose(),
+            })
+            .collect();
+        // As a trainer would: one reused output batch. The first submission warms up buffers and
+        // atlas targets and is not timed.
+        let mut images = ImageBatch::default();
+        renderer.render_into(&views, &mut images)?;
         let budget = Duration::from_secs_f64(options.seconds);
         let started = Instant::now();
         let mut submissions = 0;
         while submissions < 3 || started.elapsed() < budget {
-            let images = renderer.render_poses(&gpu_mesh, &poses)?;
-            std::hint::black_box(images);
+            renderer.render_into(&views, &mut images)?;
+            std::hint::black_box(images.as_slice());
             submissions += 1;
         }
         let elapsed = started.elapsed().as_secs_f64();

@@ -363,7 +363,13 @@ mod tests {
 
     #[test]
     fn camera_looks_at_origin_from_every_viewpoint_including_poles() {
-        for (az, el) in [(0.0, 0.0), (123.0, 45.0), (-70.0, -30.0), (10.0, 90.0), (0.0, -90.0)] {
+        for (az, el) in [
+            (0.0, 0.0),
+            (123.0, 45.0),
+            (-70.0, -30.0),
+            (10.0, 90.0),
+            (0.0, -90.0),
+        ] {
             let pose = Viewpoint::new(az, el, 1.6).unwrap().pose();
             let origin_in_view = pose.view_matrix().transform_point3(Vec3::ZERO);
             assert!(

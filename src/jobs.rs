@@ -101,7 +101,11 @@ pub struct RenderReport {
 
 /// Renders `views` of `source` into `out`: `view_000.png`, … (120×120 RGB), `poses.json` and a
 /// contact sheet `sheet.png`.
-pub fn render_to_folder(source: &MeshSource, views: ViewChoice, out: &Path) -> Result<RenderReport> {
+pub fn render_to_folder(
+    source: &MeshSource,
+    views: ViewChoice,
+    out: &Path,
+) -> Result<RenderReport> {
     let mesh = source.load()?;
     let viewpoints = match views {
         ViewChoice::Random { count, seed } => {
@@ -131,7 +135,10 @@ pub fn render_to_folder(source: &MeshSource, views: ViewChoice, out: &Path) -> R
     let json = serde_json::to_string_pretty(&records)?;
     std::fs::write(out.join("poses.json"), json + "\n")
         .with_context(|| format!("cannot write {}", out.join("poses.json").display()))?;
-    save_png(&batch.contact_sheet(sheet_columns(batch.len())), &out.join("sheet.png"))?;
+    save_png(
+        &batch.contact_sheet(sheet_columns(batch.len())),
+        &out.join("sheet.png"),
+    )?;
     Ok(RenderReport {
         adapter: describe(renderer.adapter_info()),
         views: batch.len(),
@@ -164,7 +171,11 @@ pub fn pipeline(out: &Path, seed: u64) -> Result<Vec<PathBuf>> {
             triangles += mesh.triangle_count();
             let gpu_mesh = renderer.upload(&mesh);
             let mut sampler = ViewpointSampler::new(ViewpointRanges::default(), seed)?;
-            let poses: Vec<_> = sampler.sample_many(SHEET_VIEWS).iter().map(Viewpoint::pose).collect();
+            let poses: Vec<_> = sampler
+                .sample_many(SHEET_VIEWS)
+                .iter()
+                .map(Viewpoint::pose)
+                .collect();
             let batch: ImageBatch = renderer.render_poses(&gpu_mesh, &poses)?;
             images.extend((0..batch.len()).map(|i| batch.to_image(i)));
         }

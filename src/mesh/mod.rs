@@ -300,7 +300,11 @@ impl Mesh {
             .collect();
         let mut edges: HashMap<(u32, u32), i32> = HashMap::with_capacity(self.indices.len());
         for tri in self.indices.chunks_exact(3) {
-            let t = [ids[tri[0] as usize], ids[tri[1] as usize], ids[tri[2] as usize]];
+            let t = [
+                ids[tri[0] as usize],
+                ids[tri[1] as usize],
+                ids[tri[2] as usize],
+            ];
             if t[0] == t[1] || t[1] == t[2] || t[0] == t[2] {
                 continue; // a degenerate triangle covers no pixels and has no edges that matter
             }
@@ -365,7 +369,9 @@ pub enum MeshError {
     #[error("mesh has no triangles; expected at least one face")]
     Empty,
     /// A vertex had a NaN or infinite component.
-    #[error("vertex {vertex} has a non-finite component (position {position:?}); expected finite numbers")]
+    #[error(
+        "vertex {vertex} has a non-finite component (position {position:?}); expected finite numbers"
+    )]
     NotFinite {
         /// The vertex index.
         vertex: usize,
@@ -373,7 +379,9 @@ pub enum MeshError {
         position: [f32; 3],
     },
     /// A face referred to a vertex that does not exist.
-    #[error("triangle {triangle} refers to vertex {index}, but the mesh has {vertex_count} vertices")]
+    #[error(
+        "triangle {triangle} refers to vertex {index}, but the mesh has {vertex_count} vertices"
+    )]
     IndexOutOfRange {
         /// The triangle.
         triangle: usize,
@@ -402,7 +410,13 @@ pub(crate) mod tests {
         rings: u32,
         slices: u32,
     ) -> Mesh {
-        crate::mesh::procedural::uv_sphere(radius, centre, rings, slices, Material::color("s", color))
+        crate::mesh::procedural::uv_sphere(
+            radius,
+            centre,
+            rings,
+            slices,
+            Material::color("s", color),
+        )
     }
 
     fn triangle() -> (Vec<Vertex>, Vec<u32>) {
@@ -425,7 +439,10 @@ pub(crate) mod tests {
         let (mut vertices, indices) = triangle();
         vertices[1].position[2] = f32::NAN;
         let err = Mesh::single_part(vertices, indices, Material::fallback()).unwrap_err();
-        assert!(err.to_string().contains("vertex 1 has a non-finite"), "{err}");
+        assert!(
+            err.to_string().contains("vertex 1 has a non-finite"),
+            "{err}"
+        );
 
         let (vertices, _) = triangle();
         let err = Mesh::single_part(vertices, vec![0, 1, 7], Material::fallback()).unwrap_err();
@@ -479,7 +496,10 @@ pub(crate) mod tests {
         let b = sphere(1.0, Vec3::X * 3.0, [0.0, 0.0, 1.0], 4, 8);
         let (na, nb) = (a.vertices().len() as u32, a.indices().len() as u32);
         let merged = a.clone().merge(b.clone());
-        assert_eq!(merged.triangle_count(), a.triangle_count() + b.triangle_count());
+        assert_eq!(
+            merged.triangle_count(),
+            a.triangle_count() + b.triangle_count()
+        );
         assert_eq!(merged.parts()[1].first_index, nb);
         assert_eq!(merged.parts()[1].material, 1);
         assert_eq!(merged.indices()[nb as usize], b.indices()[0] + na);

@@ -279,7 +279,10 @@ mod tests {
         let path = write(dir.path(), "quad.obj", QUAD_OBJ);
         let mesh = load(&path, &ObjOptions::default()).unwrap();
         assert_eq!(mesh.triangle_count(), 2);
-        assert_eq!(mesh.materials()[mesh.parts()[0].material].diffuse, [1.0, 0.0, 0.0]);
+        assert_eq!(
+            mesh.materials()[mesh.parts()[0].material].diffuse,
+            [1.0, 0.0, 0.0]
+        );
         // Counter-clockwise in the XZ plane seen from... the computed normal is ±Y, unit length.
         let n = Vec3::from(mesh.vertices()[0].normal);
         assert!((n.abs() - Vec3::Y).length() < 1e-5, "{n}");
@@ -299,7 +302,10 @@ mod tests {
         };
         let (lo, hi) = load(&path, &options).unwrap().bounds();
         let extent = hi - lo;
-        assert!(extent.y > 5.0 * extent.x && extent.y > 5.0 * extent.z, "{extent}");
+        assert!(
+            extent.y > 5.0 * extent.x && extent.y > 5.0 * extent.z,
+            "{extent}"
+        );
     }
 
     #[test]
@@ -307,9 +313,16 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = write(dir.path(), "quad.obj", QUAD_OBJ);
         let mesh = load(&path, &ObjOptions::default()).unwrap();
-        assert_eq!(mesh.materials()[mesh.parts()[0].material], Material::fallback());
+        assert_eq!(
+            mesh.materials()[mesh.parts()[0].material],
+            Material::fallback()
+        );
 
-        write(dir.path(), "quad.mtl", "newmtl red\nKd 0 1 0\nmap_Kd missing.png\n");
+        write(
+            dir.path(),
+            "quad.mtl",
+            "newmtl red\nKd 0 1 0\nmap_Kd missing.png\n",
+        );
         let mesh = load(&path, &ObjOptions::default()).unwrap();
         let material = &mesh.materials()[mesh.parts()[0].material];
         assert_eq!(material.diffuse, [0.0, 1.0, 0.0]);
@@ -321,7 +334,11 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         write(dir.path(), "a.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n");
         std::fs::create_dir(dir.path().join("sub")).unwrap();
-        write(&dir.path().join("sub"), "b.OBJ", "v 0 0 1\nv 1 0 1\nv 0 1 1\nf 1 2 3\n");
+        write(
+            &dir.path().join("sub"),
+            "b.OBJ",
+            "v 0 0 1\nv 1 0 1\nv 0 1 1\nf 1 2 3\n",
+        );
         let mesh = load(dir.path(), &ObjOptions::default()).unwrap();
         assert_eq!(mesh.triangle_count(), 2);
         assert_eq!(mesh.parts().len(), 2);
@@ -332,10 +349,22 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let cases = [
             ("empty.obj", "", "no faces"),
-            ("garbage.obj", "hello world\n\u{1}\u{2} not an obj\n", "not a valid OBJ"),
-            ("nan.obj", "v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n", "non-finite"),
+            (
+                "garbage.obj",
+                "hello world\n\u{1}\u{2} not an obj\n",
+                "not a valid OBJ",
+            ),
+            (
+                "nan.obj",
+                "v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n",
+                "non-finite",
+            ),
             ("range.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n", "OBJ"),
-            ("points.obj", "v 0 0 0\nv 0 0 0\nv 0 0 0\nf 1 2 3\n", "one point"),
+            (
+                "points.obj",
+                "v 0 0 0\nv 0 0 0\nv 0 0 0\nf 1 2 3\n",
+                "one point",
+            ),
         ];
         for (name, text, expected) in cases {
             let path = write(dir.path(), name, text);

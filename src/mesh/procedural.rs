@@ -337,7 +337,9 @@ impl Builder {
         let middle = path.len() / 2 - 1;
         let winding = |v: &[Vertex], [a, b, c]: [u32; 3]| {
             let [pa, pb, pc] = [a, b, c].map(|i| Vec3::from(v[i as usize].position));
-            (pb - pa).cross(pc - pa).dot(Vec3::from(v[a as usize].normal))
+            (pb - pa)
+                .cross(pc - pa)
+                .dot(Vec3::from(v[a as usize].normal))
         };
         let (m0, m1) = (&rings[middle], &rings[middle + 1]);
         let flip = winding(&self.vertices, [m0[0], m0[1], m1[1]]) < 0.0;
@@ -450,7 +452,11 @@ fn label_texture(rng: &mut ChaCha8Rng) -> Texture {
         .map(|_| {
             let y0 = rng.random_range(0..H - 3);
             let height = rng.random_range(2..=6);
-            (y0, y0 + height, to_u8(random_color(rng, [0.3, 1.0], [0.2, 1.0])))
+            (
+                y0,
+                y0 + height,
+                to_u8(random_color(rng, [0.3, 1.0], [0.2, 1.0])),
+            )
         })
         .collect();
     let logo_color = to_u8(random_color(rng, [0.5, 1.0], [0.3, 1.0]));
@@ -522,7 +528,10 @@ fn can(rng: &mut ChaCha8Rng) -> Builder {
     // Necked-in shoulder, then the rolled rim over the top and down into the recessed lid.
     let neck_r = r - 0.5 * bevel;
     for (cr, cy) in curve(4, |t| {
-        (neck_r + 0.5 * bevel * (t * PI / 2.0).cos(), h - bevel + bevel * t)
+        (
+            neck_r + 0.5 * bevel * (t * PI / 2.0).cos(),
+            h - bevel + bevel * t,
+        )
     }) {
         p.to(cr, cy, metal);
     }
@@ -623,7 +632,10 @@ fn bowl(rng: &mut ChaCha8Rng) -> Builder {
     // Rounded lip from the outer to the inner wall.
     for (cr, cy) in curve(4, |t| {
         let a = PI * t;
-        (r - wall * 0.5 + wall * 0.5 * a.cos(), depth + wall * 0.5 * a.sin())
+        (
+            r - wall * 0.5 + wall * 0.5 * a.cos(),
+            depth + wall * 0.5 * a.sin(),
+        )
     }) {
         p.to(cr, cy, outside);
     }
@@ -712,7 +724,11 @@ fn mug(rng: &mut ChaCha8Rng) -> Builder {
             let angle = PI * k as f32 / steps as f32 - PI / 2.0;
             let y = y_mid - half_height * angle.sin();
             let bulge = angle.cos().max(0.0).powf(squareness);
-            Vec3::new(outer_r(y) - 0.5 * wall + (reach + 0.5 * wall) * bulge, y, 0.0)
+            Vec3::new(
+                outer_r(y) - 0.5 * wall + (reach + 0.5 * wall) * bulge,
+                y,
+                0.0,
+            )
         })
         .collect();
     b.tube(handle, &path, tube, depth, 10);
@@ -792,7 +808,10 @@ mod tests {
         }
         assert_eq!("MUG".parse::<Category>().unwrap(), Category::Mug);
         let err = "teapot".parse::<Category>().unwrap_err();
-        assert!(err.to_string().contains("unknown category 'teapot'"), "{err}");
+        assert!(
+            err.to_string().contains("unknown category 'teapot'"),
+            "{err}"
+        );
     }
 
     #[test]

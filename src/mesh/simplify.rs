@@ -98,7 +98,10 @@ mod tests {
         let n = small.triangle_count();
         assert!((1000..=3000).contains(&n), "{n} triangles");
         let (slo, shi) = small.bounds();
-        assert!(lo.abs_diff_eq(slo, 0.05) && hi.abs_diff_eq(shi, 0.05), "{slo} {shi}");
+        assert!(
+            lo.abs_diff_eq(slo, 0.05) && hi.abs_diff_eq(shi, 0.05),
+            "{slo} {shi}"
+        );
     }
 
     #[test]

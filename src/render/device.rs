@@ -19,10 +19,7 @@ pub struct GpuContext {
 
 /// A one-line description of an adapter: `name (backend, type)`.
 pub fn describe(info: &wgpu::AdapterInfo) -> String {
-    format!(
-        "{} ({:?}, {:?})",
-        info.name, info.backend, info.device_type
-    )
+    format!("{} ({:?}, {:?})", info.name, info.backend, info.device_type)
 }
 
 /// How much an adapter is preferred: discrete GPUs first, software rasterisers last, and on the
@@ -51,7 +48,12 @@ pub fn open() -> Result<GpuContext, RenderError> {
 async fn open_async() -> Result<GpuContext, RenderError> {
     let instance =
         wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
-    let mut adapters = instance.enumerate_adapters(wgpu::Backends::all()).await;
+    // Vulkan, Metal and DX12 first; GL only where none of those has an adapter (probing GL on a
+    // headless machine logs EGL errors, and GL llvmpipe is slower than lavapipe).
+    let mut adapters = instance.enumerate_adapters(wgpu::Backends::PRIMARY).await;
+    if adapters.is_empty() {
+        adapters = instance.enumerate_adapters(wgpu::Backends::GL).await;
+    }
     let names: Vec<String> = adapters.iter().map(|a| describe(&a.get_info())).collect();
     tracing::debug!(?names, "found adapters");
     if let Ok(wanted) = std::env::var(ADAPTER_ENV) {

@@ -11,7 +11,7 @@ use super::{IMAGE_SIZE, RenderError};
 pub const VIEW_LEN: usize = 3 * (IMAGE_SIZE * IMAGE_SIZE) as usize;
 
 /// A batch of RGB views, planar: `[view][channel][row][column]`, row 0 at the top.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct ImageBatch {
     data: Vec<f32>,
 }
@@ -52,9 +52,9 @@ impl ImageBatch {
         Ok(Self { data })
     }
 
-    pub(super) fn from_render(data: Vec<f32>) -> Self {
-        debug_assert!(data.len().is_multiple_of(VIEW_LEN));
-        Self { data }
+    /// The renderer's access to the values, which it refills with whole views.
+    pub(super) fn values_mut(&mut self) -> &mut Vec<f32> {
+        &mut self.data
     }
 
     /// Number of views.
@@ -93,14 +93,21 @@ impl ImageBatch {
     /// View `i` as an 8-bit RGB image.
     pub fn to_image(&self, i: usize) -> RgbImage {
         RgbImage::from_fn(IMAGE_SIZE, IMAGE_SIZE, |x, y| {
-            Rgb(self.pixel(i, x, y).map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8))
+            Rgb(self
+                .pixel(i, x, y)
+                .map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8))
         })
     }
 
     /// The views laid out left to right, top to bottom, `columns` to a row, with a 2-pixel grey
     /// gutter between them.
     pub fn contact_sheet(&self, columns: usize) -> RgbImage {
-        contact_sheet(&(0..self.len()).map(|i| self.to_image(i)).collect::<Vec<_>>(), columns)
+        contact_sheet(
+            &(0..self.len())
+                .map(|i| self.to_image(i))
+                .collect::<Vec<_>>(),
+            columns,
+        )
     }
 }
 
@@ -133,7 +140,8 @@ pub fn contact_sheet(images: &[RgbImage], columns: usize) -> RgbImage {
 /// Writes an image as PNG, creating the parent folder.
 pub fn save_png(image: &RgbImage, path: &Path) -> Result<(), RenderError> {
     if let Some(parent) = path.parent() {
-        std::fs::create_dir_all(parent).map_err(|e| RenderError::Output(path.into(), e.to_string()))?;
+        std::fs::create_dir_all(parent)
+            .map_err(|e| RenderError::Output(path.into(), e.to_string()))?;
     }
     image
         .save_with_format(path, image::ImageFormat::Png)

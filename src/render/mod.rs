@@ -2,9 +2,9 @@
 //! straight into the trainer's `[batch, 3, 120, 120]` `f32` layout.
 //!
 //! Views are drawn as tiles of a render atlas (one viewport per view) in one render pass per
-//! chunk, resolved from 4× MSAA, and a compute shader (`shaders/pack.wgsl`) repacks the atlas into
-//! planar floats, so a whole batch costs one submission and one read-back. The device, pipelines
-//! and uploaded meshes are created once and reused.
+//! chunk, resolved from 4× MSAA and copied into one mappable buffer, so a whole batch costs one
+//! submission and one read-back; the texels are then unpacked into planar floats on all cores.
+//! The device, pipelines and uploaded meshes are created once and reused.
 //!
 //! ```no_run
 //! use shapepose::camera::Viewpoint;
@@ -22,6 +22,7 @@
 mod device;
 mod images;
 mod renderer;
+mod texture;
 
 use std::path::PathBuf;
 

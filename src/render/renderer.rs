@@ -1,4 +1,10 @@
 //! The renderer proper: pipelines, mesh upload, batched drawing and read-back.
+//!
+//! A submission draws its views as 120×120 tiles of square atlases (at most
+//! `tiles_per_side²` views per render pass), resolves each from MSAA, copies each atlas into one
+//! mappable buffer, and then converts the RGBA8 texels into planar `f32` views on the CPU, on all
+//! cores. Reading back bytes rather than floats moves a quarter of the data, which is what costs
+//! on both a software rasteriser (memory bandwidth) and a real GPU (the bus).
 
 use std::collections::HashMap;
 use std::num::NonZeroU64;
@@ -9,19 +15,16 @@ use wgpu::util::DeviceExt;
 
 use super::device::{self, GpuContext};
 use super::images::{ImageBatch, VIEW_LEN};
+use super::texture::{COLOR_FORMAT, upload_texture};
 use super::{IMAGE_SIZE, RenderError, RenderSettings};
 use crate::camera::{Pose, projection_matrix};
 use crate::mesh::{Mesh, Texture, Vertex};
 
-const COLOR_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8Unorm;
 const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
-/// Bytes of one view in the planar `f32` output.
-const VIEW_BYTES: u64 = (VIEW_LEN * size_of::<f32>()) as u64;
-/// Views per submission at most: bounds the read-back buffers (≈ 177 MB); larger batches are
-/// rendered in several submissions.
+/// Views per submission at most, bounding the read-back buffer; larger batches take several.
 const MAX_VIEWS_PER_SUBMISSION: usize = 1024;
-/// Workgroup side of `shaders/pack.wgsl`.
-const PACK_WORKGROUP: u32 = 8;
+/// Bytes per RGBA8 texel.
+const TEXEL_BYTES: u32 = 4;
 
 /// Per-view uniform block of `shaders/mesh.wgsl`.
 #[repr(C)]
@@ -32,14 +35,11 @@ struct ViewUniform {
     lighting: [f32; 4],
 }
 
-/// Uniform block of `shaders/pack.wgsl`.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct PackUniform {
-    columns: u32,
-    views: u32,
-    size: u32,
-    _pad: u32,
+/// One part of an uploaded mesh: its material and index range.
+struct GpuPart {
+    material: wgpu::BindGroup,
+    indices: Range<u32>,
+    textured: bool,
 }
 
 /// A mesh uploaded to the renderer's device, ready to be drawn any number of times.
@@ -48,8 +48,7 @@ struct PackUniform {
 pub struct GpuMesh {
     vertices: wgpu::Buffer,
     indices: wgpu::Buffer,
-    /// One material bind group and index range per part.
-    parts: Vec<(wgpu::BindGroup, Range<u32>)>,
+    parts: Vec<GpuPart>,
     /// Open surfaces are drawn with both faces; closed ones cull back faces.
     two_sided: bool,
     triangles: usize,
@@ -79,17 +78,45 @@ pub struct View<'a> {
 /// Render targets of one atlas size, kept between calls.
 struct AtlasTargets {
     multisampled: Option<wgpu::TextureView>,
-    resolved: wgpu::TextureView,
+    resolved: wgpu::Texture,
+    resolved_view: wgpu::TextureView,
     depth: wgpu::TextureView,
+}
+
+/// Where one render pass's views land in the read-back buffer.
+struct PassLayout {
+    grid: (u32, u32),
+    /// Byte offset of this atlas in the read-back buffer.
+    offset: u64,
+    /// Bytes per atlas row in the read-back buffer (padded to 256).
+    row_bytes: u32,
 }
 
 /// Buffers that grow with the largest batch seen and are reused after that.
 #[derive(Default)]
 struct Scratch {
     view_uniforms: Option<(wgpu::Buffer, wgpu::BindGroup, usize)>,
-    pack_uniforms: Option<(wgpu::Buffer, usize)>,
-    output: Option<(wgpu::Buffer, wgpu::Buffer, usize)>,
+    read_back: Option<wgpu::Buffer>,
     atlases: HashMap<(u32, u32), AtlasTargets>,
+}
+
+/// The four variants of the mesh pipeline: closed or two-sided, textured or plain colour.
+struct MeshPipelines {
+    closed_plain: wgpu::RenderPipeline,
+    closed_textured: wgpu::RenderPipeline,
+    two_sided_plain: wgpu::RenderPipeline,
+    two_sided_textured: wgpu::RenderPipeline,
+}
+
+impl MeshPipelines {
+    fn get(&self, two_sided: bool, textured: bool) -> &wgpu::RenderPipeline {
+        match (two_sided, textured) {
+            (false, false) => &self.closed_plain,
+            (false, true) => &self.closed_textured,
+            (true, false) => &self.two_sided_plain,
+            (true, true) => &self.two_sided_textured,
+        }
+    }
 }
 
 /// The offscreen renderer: one device, its pipelines, and reusable buffers.
@@ -99,10 +126,7 @@ pub struct Renderer {
     uniform_stride: u64,
     view_layout: wgpu::BindGroupLayout,
     material_layout: wgpu::BindGroupLayout,
-    pack_layout: wgpu::BindGroupLayout,
-    culled_pipeline: wgpu::RenderPipeline,
-    two_sided_pipeline: wgpu::RenderPipeline,
-    pack_pipeline: wgpu::ComputePipeline,
+    pipelines: MeshPipelines,
     sampler: wgpu::Sampler,
     white: wgpu::TextureView,
     scratch: Mutex<Scratch>,
@@ -115,7 +139,7 @@ impl Renderer {
     }
 
     /// Builds the renderer on a device opened elsewhere (for example the one burn's wgpu backend
-    /// trains on, so rendered images never leave the GPU).
+    /// trains on, so both share one device).
     pub fn with_context(gpu: GpuContext, settings: RenderSettings) -> Result<Self, RenderError> {
         validate_settings(&settings)?;
         let device = &gpu.device;
@@ -147,46 +171,19 @@ impl Renderer {
                 },
             ],
         });
-        let pack_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-            label: Some("pack"),
-            entries: &[
-                wgpu::BindGroupLayoutEntry {
-                    binding: 0,
-                    visibility: wgpu::ShaderStages::COMPUTE,
-                    ty: wgpu::BindingType::Texture {
-                        sample_type: wgpu::TextureSampleType::Float { filterable: false },
-                        view_dimension: wgpu::TextureViewDimension::D2,
-                        multisampled: false,
-                    },
-                    count: None,
-                },
-                wgpu::BindGroupLayoutEntry {
-                    binding: 1,
-                    visibility: wgpu::ShaderStages::COMPUTE,
-                    ty: wgpu::BindingType::Buffer {
-                        ty: wgpu::BufferBindingType::Storage { read_only: false },
-                        has_dynamic_offset: false,
-                        min_binding_size: None,
-                    },
-                    count: None,
-                },
-                uniform_entry(2, wgpu::ShaderStages::COMPUTE, true),
-            ],
-        });
-
-        let mesh_shader = device.create_shader_module(wgpu::include_wgsl!("../../shaders/mesh.wgsl"));
-        let mesh_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+        let shader = device.create_shader_module(wgpu::include_wgsl!("../../shaders/mesh.wgsl"));
+        let layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
             label: Some("mesh"),
             bind_group_layouts: &[Some(&view_layout), Some(&material_layout)],
             immediate_size: 0,
         });
-        let samples = settings.msaa_samples;
-        let mesh_pipeline = |cull_mode, label| {
+        let pipeline = |two_sided: bool, textured: bool| {
+            let constants = [("TEXTURED", if textured { 1.0 } else { 0.0 })];
             device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
-                label: Some(label),
-                layout: Some(&mesh_layout),
+                label: Some("mesh"),
+                layout: Some(&layout),
                 vertex: wgpu::VertexState {
-                    module: &mesh_shader,
+                    module: &shader,
                     entry_point: Some("vs_main"),
                     compilation_options: Default::default(),
                     buffers: &[Some(wgpu::VertexBufferLayout {
@@ -198,7 +195,7 @@ impl Renderer {
                 primitive: wgpu::PrimitiveState {
                     topology: wgpu::PrimitiveTopology::TriangleList,
                     front_face: wgpu::FrontFace::Ccw,
-                    cull_mode,
+                    cull_mode: (!two_sided).then_some(wgpu::Face::Back),
                     ..Default::default()
                 },
                 depth_stencil: Some(wgpu::DepthStencilState {
@@ -209,36 +206,28 @@ impl Renderer {
                     bias: Default::default(),
                 }),
                 multisample: wgpu::MultisampleState {
-                    count: samples,
+                    count: settings.msaa_samples,
                     ..Default::default()
                 },
                 fragment: Some(wgpu::FragmentState {
-                    module: &mesh_shader,
+                    module: &shader,
                     entry_point: Some("fs_main"),
-                    compilation_options: Default::default(),
+                    compilation_options: wgpu::PipelineCompilationOptions {
+                        constants: &constants,
+                        ..Default::default()
+                    },
                     targets: &[Some(COLOR_FORMAT.into())],
                 }),
                 multiview_mask: None,
                 cache: None,
             })
         };
-        let culled_pipeline = mesh_pipeline(Some(wgpu::Face::Back), "mesh (closed)");
-        let two_sided_pipeline = mesh_pipeline(None, "mesh (two-sided)");
-
-        let pack_shader = device.create_shader_module(wgpu::include_wgsl!("../../shaders/pack.wgsl"));
-        let pack_pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-            label: Some("pack"),
-            bind_group_layouts: &[Some(&pack_layout)],
-            immediate_size: 0,
-        });
-        let pack_pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-            label: Some("pack"),
-            layout: Some(&pack_pipeline_layout),
-            module: &pack_shader,
-            entry_point: Some("cs_main"),
-            compilation_options: Default::default(),
-            cache: None,
-        });
+        let pipelines = MeshPipelines {
+            closed_plain: pipeline(false, false),
+            closed_textured: pipeline(false, true),
+            two_sided_plain: pipeline(true, false),
+            two_sided_textured: pipeline(true, true),
+        };
         let sampler = device.create_sampler(&wgpu::SamplerDescriptor {
             label: Some("diffuse"),
             address_mode_u: wgpu::AddressMode::Repeat,
@@ -250,17 +239,18 @@ impl Renderer {
         });
         let white_texture = Texture::new(1, 1, vec![255; 4]).expect("1×1 RGBA is 4 bytes");
         let white = upload_texture(&gpu, &white_texture);
-        tracing::info!(adapter = %device::describe(&gpu.info), msaa = samples, "renderer ready");
+        tracing::info!(
+            adapter = %device::describe(&gpu.info),
+            msaa = settings.msaa_samples,
+            "renderer ready"
+        );
         Ok(Self {
             gpu,
             settings,
             uniform_stride,
             view_layout,
             material_layout,
-            pack_layout,
-            culled_pipeline,
-            two_sided_pipeline,
-            pack_pipeline,
+            pipelines,
             sampler,
             white,
             scratch: Mutex::new(Scratch::default()),
@@ -303,10 +293,9 @@ impl Renderer {
                 let material = &mesh.materials()[part.material];
                 let texture = textures[part.material].as_ref();
                 let [r, g, b] = material.diffuse;
-                let uniform = [r, g, b, if texture.is_some() { 1.0 } else { 0.0 }];
                 let buffer = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
                     label: Some("material"),
-                    contents: bytemuck::cast_slice(&uniform),
+                    contents: bytemuck::cast_slice(&[r, g, b, 1.0]),
                     usage: wgpu::BufferUsages::UNIFORM,
                 });
                 let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
@@ -329,10 +318,11 @@ impl Renderer {
                         },
                     ],
                 });
-                (
-                    bind_group,
-                    part.first_index..part.first_index + part.index_count,
-                )
+                GpuPart {
+                    material: bind_group,
+                    indices: part.first_index..part.first_index + part.index_count,
+                    textured: texture.is_some(),
+                }
             })
             .collect();
         GpuMesh {
@@ -353,6 +343,14 @@ impl Renderer {
     /// Renders every view (each its own mesh and pose) and reads them back together as one
     /// `[views.len(), 3, 120, 120]` batch, in order.
     pub fn render(&self, views: &[View<'_>]) -> Result<ImageBatch, RenderError> {
+        let mut batch = ImageBatch::default();
+        self.render_into(views, &mut batch)?;
+        Ok(batch)
+    }
+
+    /// Like [`Renderer::render`], but reuses `out`'s allocation: a hot loop that renders batch after
+    /// batch into the same [`ImageBatch`] skips allocating (and page-faulting) 173 KB per view.
+    pub fn render_into(&self, views: &[View<'_>], out: &mut ImageBatch) -> Result<(), RenderError> {
         if let Some((i, v)) = views
             .iter()
             .enumerate()
@@ -363,122 +361,86 @@ impl Renderer {
                 v.pose.to_array()
             )));
         }
-        let mut data = Vec::with_capacity(views.len() * VIEW_LEN);
+        let data = out.values_mut();
+        data.clear();
+        data.resize(views.len() * VIEW_LEN, 0.0);
         let mut scratch = self
             .scratch
             .lock()
             .map_err(|_| RenderError::ReadBack("an earlier render panicked".into()))?;
-        for submission in views.chunks(MAX_VIEWS_PER_SUBMISSION) {
-            self.render_submission(&mut scratch, submission, &mut data)?;
+        let submissions = views
+            .chunks(MAX_VIEWS_PER_SUBMISSION)
+            .zip(data.chunks_mut(MAX_VIEWS_PER_SUBMISSION * VIEW_LEN));
+        for (submission, out) in submissions {
+            if let Err(e) = self.render_submission(&mut scratch, submission, out) {
+                data.clear();
+                return Err(e);
+            }
         }
-        Ok(ImageBatch::from_render(data))
+        Ok(())
     }
 
-    /// Renders at most [`MAX_VIEWS_PER_SUBMISSION`] views in one submission and appends their
-    /// planar floats to `out`.
+    /// Renders at most [`MAX_VIEWS_PER_SUBMISSION`] views in one submission and writes their
+    /// planar floats into `out` (exactly `views.len() * VIEW_LEN` values).
     fn render_submission(
         &self,
         scratch: &mut Scratch,
         views: &[View<'_>],
-        out: &mut Vec<f32>,
+        out: &mut [f32],
     ) -> Result<(), RenderError> {
         let device = &self.gpu.device;
-        let queue = &self.gpu.queue;
         let per_pass = (self.settings.tiles_per_side * self.settings.tiles_per_side) as usize;
         let chunks: Vec<&[View<'_>]> = views.chunks(per_pass).collect();
-        self.ensure_capacity(scratch, views.len(), chunks.len());
+        let mut layouts = Vec::with_capacity(chunks.len());
+        let mut read_back_bytes = 0u64;
+        for chunk in &chunks {
+            let grid = atlas_grid(chunk.len());
+            let row_bytes = (grid.0 * IMAGE_SIZE * TEXEL_BYTES)
+                .next_multiple_of(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT);
+            layouts.push(PassLayout {
+                grid,
+                offset: read_back_bytes,
+                row_bytes,
+            });
+            read_back_bytes += u64::from(row_bytes) * u64::from(grid.1 * IMAGE_SIZE);
+        }
+        self.prepare(scratch, views, &layouts, read_back_bytes);
+        let (_, view_bind_group, _) = scratch.view_uniforms.as_ref().expect("prepared");
+        let read_back = scratch.read_back.as_ref().expect("prepared");
 
-        // Phase 1: per-view and per-pass uniforms.
-        let projection = projection_matrix();
-        let mut uniforms = vec![0u8; views.len() * self.uniform_stride as usize];
-        for (i, view) in views.iter().enumerate() {
-            let light = view.pose.rotation * self.settings.light_direction;
-            let block = ViewUniform {
-                view_proj: (projection * view.pose.view_matrix()).to_cols_array_2d(),
-                light_dir: [light.x, light.y, light.z, 0.0],
-                lighting: [self.settings.ambient, self.settings.diffuse, 0.0, 0.0],
-            };
-            let at = i * self.uniform_stride as usize;
-            uniforms[at..at + size_of::<ViewUniform>()].copy_from_slice(bytemuck::bytes_of(&block));
-        }
-        let (view_buffer, view_bind_group, _) = scratch.view_uniforms.as_ref().expect("ensured");
-        queue.write_buffer(view_buffer, 0, &uniforms);
-        let grids: Vec<(u32, u32)> = chunks.iter().map(|c| atlas_grid(c.len())).collect();
-        let mut pack_uniforms = vec![0u8; chunks.len() * self.uniform_stride as usize];
-        for (c, (chunk, &(columns, _))) in chunks.iter().zip(&grids).enumerate() {
-            let block = PackUniform {
-                columns,
-                views: chunk.len() as u32,
-                size: IMAGE_SIZE,
-                _pad: 0,
-            };
-            let at = c * self.uniform_stride as usize;
-            pack_uniforms[at..at + size_of::<PackUniform>()]
-                .copy_from_slice(bytemuck::bytes_of(&block));
-        }
-        let (pack_buffer, _) = scratch.pack_uniforms.as_ref().expect("ensured");
-        queue.write_buffer(pack_buffer, 0, &pack_uniforms);
-        for &grid in &grids {
-            if !scratch.atlases.contains_key(&grid) {
-                let targets = self.atlas_targets(grid);
-                scratch.atlases.insert(grid, targets);
-            }
-        }
-        let (storage, staging, _) = scratch.output.as_ref().expect("ensured");
-
-        // Phase 2: encode one render pass and one pack dispatch per chunk.
+        // Encode one render pass and one copy into the read-back buffer per atlas.
         let mut encoder = device.create_command_encoder(&wgpu::CommandEncoderDescriptor {
             label: Some("render batch"),
         });
-        let mut first_view = 0usize;
-        for (c, (chunk, &grid)) in chunks.iter().zip(&grids).enumerate() {
-            let targets = &scratch.atlases[&grid];
-            self.encode_pass(&mut encoder, targets, view_bind_group, chunk, first_view, grid.0);
-            let pack_bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some("pack"),
-                layout: &self.pack_layout,
-                entries: &[
-                    wgpu::BindGroupEntry {
-                        binding: 0,
-                        resource: wgpu::BindingResource::TextureView(&targets.resolved),
+        let mut first_view = 0;
+        for (chunk, layout) in chunks.iter().zip(&layouts) {
+            let targets = &scratch.atlases[&layout.grid];
+            self.encode_pass(
+                &mut encoder,
+                targets,
+                view_bind_group,
+                chunk,
+                first_view,
+                layout.grid.0,
+            );
+            encoder.copy_texture_to_buffer(
+                targets.resolved.as_image_copy(),
+                wgpu::TexelCopyBufferInfo {
+                    buffer: read_back,
+                    layout: wgpu::TexelCopyBufferLayout {
+                        offset: layout.offset,
+                        bytes_per_row: Some(layout.row_bytes),
+                        rows_per_image: None,
                     },
-                    wgpu::BindGroupEntry {
-                        binding: 1,
-                        resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                            buffer: storage,
-                            offset: first_view as u64 * VIEW_BYTES,
-                            size: NonZeroU64::new(chunk.len() as u64 * VIEW_BYTES),
-                        }),
-                    },
-                    wgpu::BindGroupEntry {
-                        binding: 2,
-                        resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                            buffer: pack_buffer,
-                            offset: 0,
-                            size: NonZeroU64::new(size_of::<PackUniform>() as u64),
-                        }),
-                    },
-                ],
-            });
-            {
-                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                    label: Some("pack"),
-                    timestamp_writes: None,
-                });
-                pass.set_pipeline(&self.pack_pipeline);
-                let offset = (c as u64 * self.uniform_stride) as u32;
-                pass.set_bind_group(0, &pack_bind_group, &[offset]);
-                let groups = IMAGE_SIZE.div_ceil(PACK_WORKGROUP);
-                pass.dispatch_workgroups(groups, groups, chunk.len() as u32);
-            }
+                },
+                targets.resolved.size(),
+            );
             first_view += chunk.len();
         }
-        let bytes = views.len() as u64 * VIEW_BYTES;
-        encoder.copy_buffer_to_buffer(storage, 0, staging, 0, bytes);
-        queue.submit([encoder.finish()]);
+        self.gpu.queue.submit([encoder.finish()]);
 
-        // Phase 3: map and read back.
-        let slice = staging.slice(..bytes);
+        // Map, then unpack every atlas tile into its planar view.
+        let slice = read_back.slice(..read_back_bytes);
         let (sender, receiver) = std::sync::mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |result| {
             let _ = sender.send(result);
@@ -494,10 +456,91 @@ impl Renderer {
             let mapped = slice
                 .get_mapped_range()
                 .map_err(|e| RenderError::ReadBack(e.to_string()))?;
-            out.extend_from_slice(bytemuck::cast_slice(&mapped));
+            let mut tiles = Vec::with_capacity(views.len());
+            for (chunk, layout) in chunks.iter().zip(&layouts) {
+                for k in 0..chunk.len() as u32 {
+                    let (column, row) = (k % layout.grid.0, k / layout.grid.0);
+                    let first_byte = layout.offset
+                        + u64::from(row * IMAGE_SIZE) * u64::from(layout.row_bytes)
+                        + u64::from(column * IMAGE_SIZE * TEXEL_BYTES);
+                    tiles.push((first_byte as usize, layout.row_bytes as usize));
+                }
+            }
+            unpack_tiles(&mapped, &tiles, out);
         }
-        staging.unmap();
+        read_back.unmap();
         Ok(())
+    }
+
+    /// Writes the per-view uniforms and makes sure the uniform buffer, the read-back buffer and the
+    /// atlas targets are large enough.
+    fn prepare(
+        &self,
+        scratch: &mut Scratch,
+        views: &[View<'_>],
+        layouts: &[PassLayout],
+        read_back_bytes: u64,
+    ) {
+        let device = &self.gpu.device;
+        if scratch
+            .view_uniforms
+            .as_ref()
+            .is_none_or(|(_, _, n)| *n < views.len())
+        {
+            let buffer = device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("view uniforms"),
+                size: views.len() as u64 * self.uniform_stride,
+                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            });
+            let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some("view"),
+                layout: &self.view_layout,
+                entries: &[wgpu::BindGroupEntry {
+                    binding: 0,
+                    resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                        buffer: &buffer,
+                        offset: 0,
+                        size: NonZeroU64::new(size_of::<ViewUniform>() as u64),
+                    }),
+                }],
+            });
+            scratch.view_uniforms = Some((buffer, bind_group, views.len()));
+        }
+        if scratch
+            .read_back
+            .as_ref()
+            .is_none_or(|b| b.size() < read_back_bytes)
+        {
+            scratch.read_back = Some(device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("read-back"),
+                size: read_back_bytes,
+                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            }));
+        }
+        for layout in layouts {
+            if !scratch.atlases.contains_key(&layout.grid) {
+                let targets = self.atlas_targets(layout.grid);
+                scratch.atlases.insert(layout.grid, targets);
+            }
+        }
+        let projection = projection_matrix();
+        let mut uniforms = vec![0u8; views.len() * self.uniform_stride as usize];
+        for (view, block) in views
+            .iter()
+            .zip(uniforms.chunks_exact_mut(self.uniform_stride as usize))
+        {
+            let light = view.pose.rotation * self.settings.light_direction;
+            let values = ViewUniform {
+                view_proj: (projection * view.pose.view_matrix()).to_cols_array_2d(),
+                light_dir: [light.x, light.y, light.z, 0.0],
+                lighting: [self.settings.ambient, self.settings.diffuse, 0.0, 0.0],
+            };
+            block[..size_of::<ViewUniform>()].copy_from_slice(bytemuck::bytes_of(&values));
+        }
+        let (buffer, _, _) = scratch.view_uniforms.as_ref().expect("created above");
+        self.gpu.queue.write_buffer(buffer, 0, &uniforms);
     }
 
     /// Encodes the render pass that draws `chunk` into the atlas, view `k` in tile `k`.
@@ -511,8 +554,8 @@ impl Renderer {
         columns: u32,
     ) {
         let (view, resolve_target, store) = match &targets.multisampled {
-            Some(msaa) => (msaa, Some(&targets.resolved), wgpu::StoreOp::Discard),
-            None => (&targets.resolved, None, wgpu::StoreOp::Store),
+            Some(msaa) => (msaa, Some(&targets.resolved_view), wgpu::StoreOp::Discard),
+            None => (&targets.resolved_view, None, wgpu::StoreOp::Store),
         };
         let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
             label: Some("views"),
@@ -537,80 +580,33 @@ impl Renderer {
             occlusion_query_set: None,
             multiview_mask: None,
         });
-        let mut bound: Option<*const GpuMesh> = None;
+        let mut bound_mesh: Option<*const GpuMesh> = None;
+        let mut bound_pipeline: Option<*const wgpu::RenderPipeline> = None;
         for (k, view) in chunk.iter().enumerate() {
-            let (x, y) = ((k as u32 % columns) * IMAGE_SIZE, (k as u32 / columns) * IMAGE_SIZE);
+            let (x, y) = (
+                (k as u32 % columns) * IMAGE_SIZE,
+                (k as u32 / columns) * IMAGE_SIZE,
+            );
             let size = IMAGE_SIZE as f32;
             pass.set_viewport(x as f32, y as f32, size, size, 0.0, 1.0);
             pass.set_scissor_rect(x, y, IMAGE_SIZE, IMAGE_SIZE);
             let offset = ((first_view + k) as u64 * self.uniform_stride) as u32;
             pass.set_bind_group(0, view_bind_group, &[offset]);
             let mesh = view.mesh;
-            if bound != Some(mesh as *const GpuMesh) {
-                pass.set_pipeline(if mesh.two_sided {
-                    &self.two_sided_pipeline
-                } else {
-                    &self.culled_pipeline
-                });
+            if bound_mesh != Some(mesh as *const GpuMesh) {
                 pass.set_vertex_buffer(0, mesh.vertices.slice(..));
                 pass.set_index_buffer(mesh.indices.slice(..), wgpu::IndexFormat::Uint32);
-                bound = Some(mesh as *const GpuMesh);
+                bound_mesh = Some(mesh as *const GpuMesh);
             }
-            for (material, range) in &mesh.parts {
-                pass.set_bind_group(1, material, &[]);
-                pass.draw_indexed(range.clone(), 0, 0..1);
+            for part in &mesh.parts {
+                let pipeline = self.pipelines.get(mesh.two_sided, part.textured);
+                if bound_pipeline != Some(pipeline as *const _) {
+                    pass.set_pipeline(pipeline);
+                    bound_pipeline = Some(pipeline as *const _);
+                }
+                pass.set_bind_group(1, &part.material, &[]);
+                pass.draw_indexed(part.indices.clone(), 0, 0..1);
             }
-        }
-    }
-
-    /// Grows the reusable buffers to hold `views` views and `passes` passes.
-    fn ensure_capacity(&self, scratch: &mut Scratch, views: usize, passes: usize) {
-        let device = &self.gpu.device;
-        if scratch.view_uniforms.as_ref().is_none_or(|(_, _, n)| *n < views) {
-            let buffer = device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("view uniforms"),
-                size: views as u64 * self.uniform_stride,
-                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
-                mapped_at_creation: false,
-            });
-            let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some("view"),
-                layout: &self.view_layout,
-                entries: &[wgpu::BindGroupEntry {
-                    binding: 0,
-                    resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                        buffer: &buffer,
-                        offset: 0,
-                        size: NonZeroU64::new(size_of::<ViewUniform>() as u64),
-                    }),
-                }],
-            });
-            scratch.view_uniforms = Some((buffer, bind_group, views));
-        }
-        if scratch.pack_uniforms.as_ref().is_none_or(|(_, n)| *n < passes) {
-            let buffer = device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("pack uniforms"),
-                size: passes as u64 * self.uniform_stride,
-                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
-                mapped_at_creation: false,
-            });
-            scratch.pack_uniforms = Some((buffer, passes));
-        }
-        if scratch.output.as_ref().is_none_or(|(_, _, n)| *n < views) {
-            let size = views as u64 * VIEW_BYTES;
-            let storage = device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("planar views"),
-                size,
-                usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
-                mapped_at_creation: false,
-            });
-            let staging = device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("read-back"),
-                size,
-                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-                mapped_at_creation: false,
-            });
-            scratch.output = Some((storage, staging, views));
         }
     }
 
@@ -623,47 +619,91 @@ impl Renderer {
             depth_or_array_layers: 1,
         };
         let samples = self.settings.msaa_samples;
-        let target = |label, format, sample_count, usage| {
-            device
-                .create_texture(&wgpu::TextureDescriptor {
-                    label: Some(label),
-                    size,
-                    mip_level_count: 1,
-                    sample_count,
-                    dimension: wgpu::TextureDimension::D2,
-                    format,
-                    usage,
-                    view_formats: &[],
-                })
-                .create_view(&Default::default())
+        let texture = |label, format, sample_count, usage| {
+            device.create_texture(&wgpu::TextureDescriptor {
+                label: Some(label),
+                size,
+                mip_level_count: 1,
+                sample_count,
+                dimension: wgpu::TextureDimension::D2,
+                format,
+                usage,
+                view_formats: &[],
+            })
         };
+        let resolved = texture(
+            "atlas",
+            COLOR_FORMAT,
+            1,
+            wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC,
+        );
         AtlasTargets {
             multisampled: (samples > 1).then(|| {
-                target(
+                texture(
                     "atlas (multisampled)",
                     COLOR_FORMAT,
                     samples,
                     wgpu::TextureUsages::RENDER_ATTACHMENT,
                 )
+                .create_view(&Default::default())
             }),
-            resolved: target(
-                "atlas",
-                COLOR_FORMAT,
-                1,
-                wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::TEXTURE_BINDING,
-            ),
-            depth: target(
+            resolved_view: resolved.create_view(&Default::default()),
+            resolved,
+            depth: texture(
                 "atlas depth",
                 DEPTH_FORMAT,
                 samples,
                 wgpu::TextureUsages::RENDER_ATTACHMENT,
-            ),
+            )
+            .create_view(&Default::default()),
         }
     }
 }
 
+/// Converts RGBA8 atlas tiles into planar `[3, 120, 120]` floats in `[0, 1]`, one tile per view,
+/// spread over the machine's cores. `tiles[i]` is the byte offset of view `i`'s top-left texel in
+/// `texels` and the atlas's row pitch in bytes.
+fn unpack_tiles(texels: &[u8], tiles: &[(usize, usize)], out: &mut [f32]) {
+    let unpack_one = |(first, pitch): (usize, usize), view: &mut [f32]| {
+        let plane = (IMAGE_SIZE * IMAGE_SIZE) as usize;
+        let (red, rest) = view.split_at_mut(plane);
+        let (green, blue) = rest.split_at_mut(plane);
+        let width = IMAGE_SIZE as usize;
+        for y in 0..width {
+            let row = &texels[first + y * pitch..][..width * TEXEL_BYTES as usize];
+            let at = y * width;
+            for (x, texel) in row.chunks_exact(TEXEL_BYTES as usize).enumerate() {
+                red[at + x] = f32::from(texel[0]) / 255.0;
+                green[at + x] = f32::from(texel[1]) / 255.0;
+                blue[at + x] = f32::from(texel[2]) / 255.0;
+            }
+        }
+    };
+    let workers = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let per_worker = tiles.len().div_ceil(workers).max(1);
+    if workers == 1 || tiles.len() < 8 {
+        for (&tile, view) in tiles.iter().zip(out.chunks_exact_mut(VIEW_LEN)) {
+            unpack_one(tile, view);
+        }
+        return;
+    }
+    std::thread::scope(|scope| {
+        for (tiles, out) in tiles
+            .chunks(per_worker)
+            .zip(out.chunks_mut(per_worker * VIEW_LEN))
+        {
+            scope.spawn(move || {
+                for (&tile, view) in tiles.iter().zip(out.chunks_exact_mut(VIEW_LEN)) {
+                    unpack_one(tile, view);
+                }
+            });
+        }
+    });
+}
+
 /// The tile grid `(columns, rows)` of an atlas holding `views` views: as square as possible, so
-/// small batches get small targets (clearing a large target costs real time on lavapipe).
+/// small batches get small targets (clearing and resolving a large target costs real time on
+/// lavapipe).
 fn atlas_grid(views: usize) -> (u32, u32) {
     let columns = (views as f64).sqrt().ceil().max(1.0) as u32;
     let rows = (views as u32).div_ceil(columns).max(1);
@@ -683,8 +723,8 @@ fn validate_settings(settings: &RenderSettings) -> Result<(), RenderError> {
             settings.tiles_per_side
         )));
     }
-    let numbers = [settings.ambient, settings.diffuse];
-    if numbers.iter().any(|x| !x.is_finite() || *x < 0.0)
+    let strengths = [settings.ambient, settings.diffuse];
+    if strengths.iter().any(|x| !x.is_finite() || *x < 0.0)
         || settings.light_direction.try_normalize().is_none()
     {
         return Err(RenderError::Invalid(
@@ -712,72 +752,6 @@ fn uniform_entry(
     }
 }
 
-/// Uploads an RGBA8 texture with a full mip chain (box-filtered on the CPU), so that labels seen
-/// small in a 120×120 view are filtered rather than aliased.
-fn upload_texture(gpu: &GpuContext, texture: &Texture) -> wgpu::TextureView {
-    let levels = mip_chain(texture);
-    let handle = gpu.device.create_texture(&wgpu::TextureDescriptor {
-        label: Some("diffuse texture"),
-        size: wgpu::Extent3d {
-            width: texture.width,
-            height: texture.height,
-            depth_or_array_layers: 1,
-        },
-        mip_level_count: levels.len() as u32,
-        sample_count: 1,
-        dimension: wgpu::TextureDimension::D2,
-        format: COLOR_FORMAT,
-        usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
-        view_formats: &[],
-    });
-    for (level, mip) in levels.iter().enumerate() {
-        gpu.queue.write_texture(
-            wgpu::TexelCopyTextureInfo {
-                texture: &handle,
-                mip_level: level as u32,
-                origin: wgpu::Origin3d::ZERO,
-                aspect: wgpu::TextureAspect::All,
-            },
-            &mip.rgba,
-            wgpu::TexelCopyBufferLayout {
-                offset: 0,
-                bytes_per_row: Some(mip.width * 4),
-                rows_per_image: Some(mip.height),
-            },
-            wgpu::Extent3d {
-                width: mip.width,
-                height: mip.height,
-                depth_or_array_layers: 1,
-            },
-        );
-    }
-    handle.create_view(&Default::default())
-}
-
-/// The texture and each half-size level below it, down to 1×1.
-fn mip_chain(texture: &Texture) -> Vec<Texture> {
-    let mut levels = vec![texture.clone()];
-    while let Some(last) = levels.last().filter(|t| t.width > 1 || t.height > 1) {
-        let (w, h) = ((last.width / 2).max(1), (last.height / 2).max(1));
-        let mut rgba = Vec::with_capacity((w * h * 4) as usize);
-        for y in 0..h {
-            for x in 0..w {
-                for c in 0..4 {
-                    let mut sum = 0u32;
-                    for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
-                        let sx = (2 * x + dx).min(last.width - 1);
-                        let sy = (2 * y + dy).min(last.height - 1);
-                        sum += u32::from(last.rgba[((sy * last.width + sx) * 4 + c) as usize]);
-                    }
-                    rgba.push(((sum + 2) / 4) as u8);
-                }
-            }
-        }
-        levels.push(Texture::new(w, h, rgba).expect("mip level size matches its bytes"));
-    }
-    levels
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -795,14 +769,19 @@ mod tests {
     }
 
     #[test]
-    fn mip_chain_halves_down_to_one_texel_and_averages() {
-        let texture = Texture::new(4, 2, [[0, 0, 0, 255], [255, 255, 255, 255]].repeat(4).concat())
-            .unwrap();
-        let levels = mip_chain(&texture);
-        let sizes: Vec<(u32, u32)> = levels.iter().map(|t| (t.width, t.height)).collect();
-        assert_eq!(sizes, [(4, 2), (2, 1), (1, 1)]);
-        // Alternating black and white columns average to mid grey.
-        assert_eq!(&levels[2].rgba, &[128, 128, 128, 255]);
+    fn unpack_places_each_tile_in_its_planar_view() {
+        // A 2×1 atlas of two views, rows padded to 1024 bytes; view 1's texel (3, 2) is special.
+        let pitch = 1024;
+        let mut texels = vec![0u8; pitch * IMAGE_SIZE as usize];
+        let tile1 = (IMAGE_SIZE * TEXEL_BYTES) as usize;
+        let at = tile1 + 2 * pitch + 3 * TEXEL_BYTES as usize;
+        texels[at..at + 4].copy_from_slice(&[255, 51, 0, 255]);
+        let mut out = vec![-1.0; 2 * VIEW_LEN];
+        unpack_tiles(&texels, &[(0, pitch), (tile1, pitch)], &mut out);
+        let batch = ImageBatch::from_planar(out).unwrap();
+        assert_eq!(batch.pixel(1, 3, 2), [1.0, 0.2, 0.0]);
+        assert_eq!(batch.pixel(0, 3, 2), [0.0, 0.0, 0.0]);
+        assert_eq!(batch.pixel(1, 2, 3), [0.0, 0.0, 0.0]);
     }
 
     #[test]
@@ -811,7 +790,12 @@ mod tests {
             msaa_samples: 2,
             ..RenderSettings::default()
         };
-        assert!(validate_settings(&bad).unwrap_err().to_string().contains("expected 1 or 4"));
+        assert!(
+            validate_settings(&bad)
+                .unwrap_err()
+                .to_string()
+                .contains("expected 1 or 4")
+        );
         let dark = RenderSettings {
             ambient: f32::NAN,
             ..RenderSettings::default()
