@@ -350,12 +350,12 @@ pub(crate) fn compute_normals(vertices: &mut [Vertex], indices: &[u32]) {
 #[derive(Debug, thiserror::Error)]
 pub enum MeshError {
     /// A file or folder could not be read.
-    #[error("cannot read {path}: {source}")]
+    #[error("cannot read {path}: {cause}")]
     Io {
         /// The path that failed.
         path: PathBuf,
-        /// Why.
-        source: std::io::Error,
+        /// Why (part of the message, so not also reported as a source).
+        cause: std::io::Error,
     },
     /// `tobj` rejected an OBJ file.
     #[error("{path} is not a valid OBJ file: {reason}")]

@@ -68,9 +68,9 @@ impl Default for ObjOptions {
 /// Loads an `.obj` file, or every `.obj` file under a folder merged into one model; normalised and
 /// simplified to `options.triangle_budget`.
 pub fn load(path: &Path, options: &ObjOptions) -> Result<Mesh, MeshError> {
-    let metadata = std::fs::metadata(path).map_err(|source| MeshError::Io {
+    let metadata = std::fs::metadata(path).map_err(|cause| MeshError::Io {
         path: path.to_path_buf(),
-        source,
+        cause,
     })?;
     let files = if metadata.is_dir() {
         let mut files = Vec::new();
@@ -106,9 +106,9 @@ pub fn load(path: &Path, options: &ObjOptions) -> Result<Mesh, MeshError> {
 }
 
 fn collect_obj_files(dir: &Path, out: &mut Vec<PathBuf>) -> Result<(), MeshError> {
-    let io_error = |source| MeshError::Io {
+    let io_error = |cause| MeshError::Io {
         path: dir.to_path_buf(),
-        source,
+        cause,
     };
     for entry in std::fs::read_dir(dir).map_err(io_error)? {
         let path = entry.map_err(io_error)?.path();
@@ -129,7 +129,7 @@ fn load_file(path: &Path, up: UpAxis) -> Result<Mesh, MeshError> {
     if !path.is_file() {
         return Err(MeshError::Io {
             path: path.to_path_buf(),
-            source: std::io::Error::new(std::io::ErrorKind::NotFound, "no such file"),
+            cause: std::io::Error::new(std::io::ErrorKind::NotFound, "no such file"),
         });
     }
     let options = tobj::LoadOptions {
@@ -137,7 +137,6 @@ fn load_file(path: &Path, up: UpAxis) -> Result<Mesh, MeshError> {
         single_index: true,
         ignore_points: true,
         ignore_lines: true,
-        ..Default::default()
     };
     let (models, materials) = tobj::load_obj(path, &options).map_err(|e| MeshError::Obj {
         path: path.to_path_buf(),

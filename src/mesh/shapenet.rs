@@ -20,9 +20,9 @@ pub fn model_path(root: &Path, category: Category, model_id: &str) -> PathBuf {
 /// The ids of a category's models that have a `model_normalized.obj`, sorted.
 pub fn list_models(root: &Path, category: Category) -> Result<Vec<String>, MeshError> {
     let synset_dir = root.join(category.shapenet_synset());
-    let entries = std::fs::read_dir(&synset_dir).map_err(|source| MeshError::Io {
+    let entries = std::fs::read_dir(&synset_dir).map_err(|cause| MeshError::Io {
         path: synset_dir.clone(),
-        source,
+        cause,
     })?;
     let mut ids: Vec<String> = entries
         .filter_map(Result::ok)

@@ -46,13 +46,22 @@ pub fn open() -> Result<GpuContext, RenderError> {
 }
 
 async fn open_async() -> Result<GpuContext, RenderError> {
-    let instance =
-        wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
-    // Vulkan, Metal and DX12 first; GL only where none of those has an adapter (probing GL on a
-    // headless machine logs EGL errors, and GL llvmpipe is slower than lavapipe).
-    let mut adapters = instance.enumerate_adapters(wgpu::Backends::PRIMARY).await;
-    if adapters.is_empty() {
-        adapters = instance.enumerate_adapters(wgpu::Backends::GL).await;
+    let mut adapters = Vec::new();
+    let chosen_by_env = std::env::var_os("WGPU_BACKEND").is_some();
+    // Vulkan, Metal and DX12 first; GL only where none of those has an adapter (initialising GL on
+    // a headless machine logs EGL errors, and GL llvmpipe is slower than lavapipe). WGPU_BACKEND,
+    // where set, decides instead.
+    for backends in [wgpu::Backends::PRIMARY, wgpu::Backends::GL] {
+        let mut descriptor = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+        if !chosen_by_env {
+            descriptor.backends = backends;
+        }
+        adapters = wgpu::Instance::new(descriptor)
+            .enumerate_adapters(wgpu::Backends::all())
+            .await;
+        if !adapters.is_empty() || chosen_by_env {
+            break;
+        }
     }
     let names: Vec<String> = adapters.iter().map(|a| describe(&a.get_info())).collect();
     tracing::debug!(?names, "found adapters");

@@ -520,10 +520,10 @@ impl Renderer {
             }));
         }
         for layout in layouts {
-            if !scratch.atlases.contains_key(&layout.grid) {
-                let targets = self.atlas_targets(layout.grid);
-                scratch.atlases.insert(layout.grid, targets);
-            }
+            scratch
+                .atlases
+                .entry(layout.grid)
+                .or_insert_with(|| self.atlas_targets(layout.grid));
         }
         let projection = projection_matrix();
         let mut uniforms = vec![0u8; views.len() * self.uniform_stride as usize];

@@ -1,0 +1,317 @@
+//! End-to-end tests of the `shapepose` command line: the real binary, the real renderer.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn shapepose(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_shapepose"))
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("the shapepose binary runs")
+}
+
+/// Runs a command that must fail and returns its error line, checking that it is one line that
+/// says `error:` and no panic or backtrace.
+fn failure(args: &[&str]) -> String {
+    let out = shapepose(args);
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(
+        !out.status.success(),
+        "{args:?} should fail; stderr: {stderr}"
+    );
+    assert!(
+        !stderr.contains("panicked") && !stderr.contains("backtrace"),
+        "{args:?} panicked: {stderr}"
+    );
+    let errors: Vec<&str> = stderr
+        .lines()
+        .filter(|l| l.starts_with("error: ") && !l.contains("XDG_RUNTIME_DIR"))
+        .collect();
+    assert_eq!(
+        errors.len(),
+        1,
+        "{args:?}: expected one error line in {stderr}"
+    );
+    errors[0].to_string()
+}
+
+fn png_size(path: &Path) -> (u32, u32) {
+    image::open(path)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+        .into_rgb8()
+        .dimensions()
+}
+
+#[test]
+fn render_writes_views_poses_and_a_contact_sheet() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("mug");
+    let result = shapepose(&[
+        "render",
+        "--category",
+        "mug",
+        "--instance",
+        "3",
+        "--views",
+        "5",
+        "--seed",
+        "0",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        result.status.success(),
+        "{}",
+        String::from_utf8_lossy(&result.stderr)
+    );
+    for i in 0..5 {
+        assert_eq!(png_size(&out.join(format!("view_{i:03}.png"))), (120, 120));
+    }
+    assert!(!out.join("view_005.png").exists());
+    let poses: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("poses.json")).unwrap()).unwrap();
+    let poses = poses.as_array().unwrap();
+    assert_eq!(poses.len(), 5);
+    for p in poses {
+        let (az, el, r) = (
+            p["azimuth"].as_f64().unwrap(),
+            p["elevation"].as_f64().unwrap(),
+            p["radius"].as_f64().unwrap(),
+        );
+        let pose: Vec<f64> = p["pose"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        assert_eq!(pose.len(), 7);
+        // The position is on the sphere of the viewpoint, and the quaternion is unit, w >= 0.
+        let (x, y, z) = (pose[0], pose[1], pose[2]);
+        assert!(((x * x + y * y + z * z).sqrt() - r).abs() < 1e-4);
+        assert!((y - r * el.to_radians().sin()).abs() < 1e-4);
+        assert!(
+            (x.atan2(z).to_degrees() - az)
+                .rem_euclid(360.0)
+                .min((az - x.atan2(z).to_degrees()).rem_euclid(360.0))
+                < 1e-2
+        );
+        let q_len = pose[3..].iter().map(|v| v * v).sum::<f64>().sqrt();
+        assert!((q_len - 1.0).abs() < 1e-5 && pose[6] >= 0.0);
+    }
+    let (w, h) = png_size(&out.join("sheet.png"));
+    assert!(w > 2 * 120 && h > 120, "sheet is {w}×{h}");
+    // The same seed renders the same images.
+    let again = dir.path().join("again");
+    assert!(
+        shapepose(&[
+            "render",
+            "--category",
+            "mug",
+            "--instance",
+            "3",
+            "--views",
+            "5",
+            "--out",
+            again.to_str().unwrap()
+        ])
+        .status
+        .success()
+    );
+    assert_eq!(
+        std::fs::read(out.join("view_004.png")).unwrap(),
+        std::fs::read(again.join("view_004.png")).unwrap()
+    );
+}
+
+#[test]
+fn render_one_given_view_of_an_obj_file_with_z_up() {
+    let dir = tempfile::tempdir().unwrap();
+    let mesh = dir.path().join("tetra.obj");
+    std::fs::write(
+        &mesh,
+        "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n",
+    )
+    .unwrap();
+    let out = dir.path().join("out");
+    let result = shapepose(&[
+        "render",
+        "--mesh",
+        mesh.to_str().unwrap(),
+        "--up",
+        "z",
+        "--azimuth",
+        "-30",
+        "--elevation",
+        "20",
+        "--radius",
+        "1.8",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        result.status.success(),
+        "{}",
+        String::from_utf8_lossy(&result.stderr)
+    );
+    let poses: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("poses.json")).unwrap()).unwrap();
+    assert_eq!(poses.as_array().unwrap().len(), 1);
+    assert_eq!(poses[0]["azimuth"].as_f64().unwrap(), -30.0);
+    assert_eq!(poses[0]["radius"].as_f64().unwrap() as f32, 1.8);
+    let img = image::open(out.join("view_000.png")).unwrap().into_rgb8();
+    assert!(
+        img.pixels().any(|p| p.0 != [0, 0, 0]),
+        "the tetrahedron should be visible"
+    );
+}
+
+#[test]
+fn render_a_shapenet_model_by_id() {
+    let root = tempfile::tempdir().unwrap();
+    let model = root.path().join("02946921/abc123/models");
+    std::fs::create_dir_all(&model).unwrap();
+    std::fs::write(
+        model.join("model_normalized.obj"),
+        "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n",
+    )
+    .unwrap();
+    let out = root.path().join("out");
+    let ok = shapepose(&[
+        "render",
+        "--shapenet",
+        root.path().to_str().unwrap(),
+        "--category",
+        "can",
+        "--model-id",
+        "abc123",
+        "--views",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    assert!(out.join("view_001.png").exists());
+    let err = failure(&[
+        "render",
+        "--shapenet",
+        root.path().to_str().unwrap(),
+        "--category",
+        "can",
+        "--model-id",
+        "nope",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(err.contains("no ShapeNet model 'nope'"), "{err}");
+}
+
+#[test]
+fn bad_input_exits_non_zero_with_one_line_that_says_what_was_wrong() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out");
+    let out = out.to_str().unwrap();
+    let garbage = dir.path().join("garbage.obj");
+    std::fs::write(&garbage, [0xff, 0xfe, 0x00, 0x12, 0x80]).unwrap();
+    let nan = dir.path().join("nan.obj");
+    std::fs::write(&nan, "v 0 0 0\nv NaN 0 0\nv 0 1 0\nf 1 2 3\n").unwrap();
+    let cases: [(&[&str], &str); 9] = [
+        (
+            &["render", "--category", "teapot", "--out", out],
+            "unknown category 'teapot'",
+        ),
+        (
+            &["render", "--mesh", "/nonexistent/mesh.obj", "--out", out],
+            "cannot read /nonexistent/mesh.obj",
+        ),
+        (
+            &["render", "--mesh", garbage.to_str().unwrap(), "--out", out],
+            "garbage.obj",
+        ),
+        (
+            &["render", "--mesh", nan.to_str().unwrap(), "--out", out],
+            "non-finite",
+        ),
+        (
+            &[
+                "render",
+                "--category",
+                "can",
+                "--azimuth",
+                "0",
+                "--elevation",
+                "100",
+                "--out",
+                out,
+            ],
+            "elevation 100 is out of range",
+        ),
+        (
+            &[
+                "render",
+                "--category",
+                "can",
+                "--azimuth",
+                "nan",
+                "--elevation",
+                "0",
+                "--out",
+                out,
+            ],
+            "non-finite",
+        ),
+        (
+            &["render", "--category", "can", "--views", "0", "--out", out],
+            "--views must be at least 1",
+        ),
+        (
+            &["render", "--instance", "2", "--out", out],
+            "--category is required",
+        ),
+        (
+            &["bench", "render", "--category", "can", "--msaa", "3"],
+            "expected 1 or 4",
+        ),
+    ];
+    for (args, expected) in cases {
+        let line = failure(args);
+        assert!(line.contains(expected), "{args:?}: {line}");
+    }
+}
+
+#[test]
+fn pipeline_writes_a_contact_sheet_per_category() {
+    let dir = tempfile::tempdir().unwrap();
+    let result = shapepose(&["pipeline", "--out", dir.path().to_str().unwrap()]);
+    assert!(
+        result.status.success(),
+        "{}",
+        String::from_utf8_lossy(&result.stderr)
+    );
+    for category in ["bottle", "bowl", "can", "mug"] {
+        let (w, h) = png_size(&dir.path().join(format!("{category}.png")));
+        assert!(w >= 6 * 120 && h >= 4 * 120, "{category}: {w}×{h}");
+    }
+}
+
+#[test]
+fn bench_render_prints_one_figure_per_batch_size() {
+    let result = shapepose(&["bench", "render", "--batch", "1,8", "--seconds", "0.2"]);
+    assert!(
+        result.status.success(),
+        "{}",
+        String::from_utf8_lossy(&result.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&result.stdout);
+    assert!(
+        stdout.lines().next().unwrap().starts_with("adapter: "),
+        "{stdout}"
+    );
+    let figures: Vec<&str> = stdout.lines().filter(|l| l.contains("views/s")).collect();
+    assert_eq!(figures.len(), 2, "{stdout}");
+    assert!(figures[1].contains("batch    8"), "{stdout}");
+}
