@@ -11,7 +11,9 @@ use crate::mesh::Mesh;
 use crate::mesh::obj::{self, ObjOptions};
 use crate::mesh::procedural::{self, Category, Split};
 use crate::mesh::shapenet;
-use crate::render::{ImageBatch, RenderSettings, Renderer, contact_sheet, describe, save_png};
+use crate::render::{
+    ImageBatch, RenderSettings, Renderer, View, contact_sheet, describe, save_png,
+};
 
 /// Where a mesh comes from.
 #[derive(Debug, Clone)]
@@ -99,8 +101,15 @@ pub struct RenderReport {
     pub render_seconds: f64,
 }
 
+/// Views rendered and written per step of [`render_to_folder`]; each step logs progress.
+const RENDER_STEP: usize = 256;
+
+/// Views shown in `sheet.png` at most (a sheet of thousands of views helps nobody).
+pub const SHEET_MAX_VIEWS: usize = 64;
+
 /// Renders `views` of `source` into `out`: `view_000.png`, … (120×120 RGB), `poses.json` and a
-/// contact sheet `sheet.png`.
+/// contact sheet `sheet.png` of the first [`SHEET_MAX_VIEWS`] views. Long runs log progress with
+/// rate and ETA.
 pub fn render_to_folder(
     source: &MeshSource,
     views: ViewChoice,
@@ -115,33 +124,64 @@ pub fn render_to_folder(
     };
     let renderer = Renderer::new(RenderSettings::default())?;
     let gpu_mesh = renderer.upload(&mesh);
-    let poses: Vec<_> = viewpoints.iter().map(Viewpoint::pose).collect();
-    let started = Instant::now();
-    let batch = renderer.render_poses(&gpu_mesh, &poses)?;
-    let render_seconds = started.elapsed().as_secs_f64();
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let digits = (viewpoints.len().saturating_sub(1))
+        .to_string()
+        .len()
+        .max(3);
     let mut records = Vec::with_capacity(viewpoints.len());
-    for (i, (viewpoint, pose)) in viewpoints.iter().zip(&poses).enumerate() {
-        let file = format!("view_{i:03}.png");
-        save_png(&batch.to_image(i), &out.join(&file))?;
-        records.push(ViewRecord {
-            file,
-            azimuth: viewpoint.azimuth,
-            elevation: viewpoint.elevation,
-            radius: viewpoint.radius,
-            pose: pose.to_array(),
-        });
+    let mut sheet = Vec::new();
+    let mut batch = ImageBatch::default();
+    let mut render_seconds = 0.0;
+    let started = Instant::now();
+    for (step, chunk) in viewpoints.chunks(RENDER_STEP).enumerate() {
+        let poses: Vec<_> = chunk.iter().map(Viewpoint::pose).collect();
+        let views: Vec<View<'_>> = poses
+            .iter()
+            .map(|&pose| View {
+                mesh: &gpu_mesh,
+                pose,
+            })
+            .collect();
+        let render_started = Instant::now();
+        renderer.render_into(&views, &mut batch)?;
+        render_seconds += render_started.elapsed().as_secs_f64();
+        for (k, (viewpoint, pose)) in chunk.iter().zip(&poses).enumerate() {
+            let index = step * RENDER_STEP + k;
+            let file = format!("view_{index:0digits$}.png");
+            let image = batch.to_image(k);
+            save_png(&image, &out.join(&file))?;
+            if sheet.len() < SHEET_MAX_VIEWS {
+                sheet.push(image);
+            }
+            records.push(ViewRecord {
+                file,
+                azimuth: viewpoint.azimuth,
+                elevation: viewpoint.elevation,
+                radius: viewpoint.radius,
+                pose: pose.to_array(),
+            });
+        }
+        if viewpoints.len() > RENDER_STEP {
+            let done = records.len();
+            let rate = done as f64 / started.elapsed().as_secs_f64();
+            let eta = (viewpoints.len() - done) as f64 / rate;
+            tracing::info!(
+                "rendered {done}/{} views, {rate:.0} views/s written, ETA {eta:.0} s",
+                viewpoints.len()
+            );
+        }
     }
     let json = serde_json::to_string_pretty(&records)?;
     std::fs::write(out.join("poses.json"), json + "\n")
         .with_context(|| format!("cannot write {}", out.join("poses.json").display()))?;
     save_png(
-        &batch.contact_sheet(sheet_columns(batch.len())),
+        &contact_sheet(&sheet, sheet_columns(sheet.len())),
         &out.join("sheet.png"),
     )?;
     Ok(RenderReport {
         adapter: describe(renderer.adapter_info()),
-        views: batch.len(),
+        views: records.len(),
         triangles: mesh.triangle_count(),
         render_seconds,
     })
