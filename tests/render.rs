@@ -124,7 +124,8 @@ fn same_pose_gives_identical_images_and_different_poses_differ() {
 
 #[test]
 fn batching_does_not_change_any_view() {
-    // Tiles of 2×2 per pass force several passes and atlas sizes within one submission.
+    // Tiles of 2×2 per pass force several passes and atlas sizes within one submission, and every
+    // lane must draw a view exactly as lane 0 does alone.
     let r = Renderer::new(RenderSettings {
         tiles_per_side: 2,
         ..RenderSettings::default()
@@ -135,7 +136,8 @@ fn batching_does_not_change_any_view() {
         .map(|&c| r.upload(&procedural::instance(c, 1)))
         .collect();
     let mut sampler = ViewpointSampler::new(ViewpointRanges::default(), 3).unwrap();
-    let views: Vec<View<'_>> = (0..11)
+    // Enough views that a software rasteriser splits them across its lanes (devices).
+    let views: Vec<View<'_>> = (0..40)
         .map(|i| View {
             mesh: &meshes[i % meshes.len()],
             pose: sampler.sample().pose(),

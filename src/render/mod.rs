@@ -49,6 +49,9 @@ pub struct RenderSettings {
     pub msaa_samples: u32,
     /// Views drawn per render pass are at most `tiles_per_side²`, laid out in a square atlas.
     pub tiles_per_side: u32,
+    /// On a software rasteriser, at most this many devices render a batch in parallel (one per
+    /// core); a real GPU always gets one.
+    pub max_cpu_lanes: usize,
 }
 
 impl Default for RenderSettings {
@@ -60,6 +63,7 @@ impl Default for RenderSettings {
             light_direction: Vec3::new(-0.4, 0.5, 1.0).normalize(),
             msaa_samples: 4,
             tiles_per_side: 8,
+            max_cpu_lanes: 4,
         }
     }
 }

@@ -42,13 +42,19 @@ struct GpuPart {
     textured: bool,
 }
 
-/// A mesh uploaded to the renderer's device, ready to be drawn any number of times.
-///
-/// Only the [`Renderer`] that uploaded it may draw it.
-pub struct GpuMesh {
+/// A mesh's buffers and materials on one lane's device.
+struct LaneMesh {
     vertices: wgpu::Buffer,
     indices: wgpu::Buffer,
     parts: Vec<GpuPart>,
+}
+
+/// A mesh uploaded to the renderer's devices, ready to be drawn any number of times.
+///
+/// Only the [`Renderer`] that uploaded it may draw it.
+pub struct GpuMesh {
+    /// One copy per lane, in lane order.
+    lanes: Vec<LaneMesh>,
     /// Open surfaces are drawn with both faces; closed ones cull back faces.
     two_sided: bool,
     triangles: usize,
@@ -119,8 +125,24 @@ impl MeshPipelines {
     }
 }
 
-/// The offscreen renderer: one device, its pipelines, and reusable buffers.
+/// Views per lane below which a batch is not split across lanes (threads cost more than they
+/// save on a handful of views).
+const MIN_VIEWS_PER_LANE: usize = 8;
+
+/// The offscreen renderer: one or more lanes (a device each) that render parts of a batch in
+/// parallel.
+///
+/// A real GPU gets one lane. A software rasteriser (lavapipe) gets one lane per core, up to
+/// [`RenderSettings::max_cpu_lanes`]: lavapipe prepares each device's triangles on one thread, so
+/// a second device keeps the second core busy.
 pub struct Renderer {
+    lanes: Vec<Lane>,
+    settings: RenderSettings,
+}
+
+/// One device with its pipelines and reusable buffers.
+struct Lane {
+    index: usize,
     gpu: GpuContext,
     settings: RenderSettings,
     uniform_stride: u64,
@@ -133,15 +155,142 @@ pub struct Renderer {
 }
 
 impl Renderer {
-    /// Opens the preferred adapter (a real GPU, else lavapipe) and builds the pipelines.
+    /// Opens the preferred adapter (a real GPU, else lavapipe), and on a software rasteriser one
+    /// more device per core up to [`RenderSettings::max_cpu_lanes`], and builds the pipelines.
     pub fn new(settings: RenderSettings) -> Result<Self, RenderError> {
-        Self::with_context(device::open()?, settings)
+        validate_settings(&settings)?;
+        let first = device::open()?;
+        let lanes = if first.info.device_type == wgpu::DeviceType::Cpu {
+            let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+            cores.min(settings.max_cpu_lanes).max(1)
+        } else {
+            1
+        };
+        let mut contexts = vec![first];
+        for _ in 1..lanes {
+            contexts.push(device::open()?);
+        }
+        Self::with_contexts(contexts, settings)
     }
 
     /// Builds the renderer on a device opened elsewhere (for example the one burn's wgpu backend
-    /// trains on, so both share one device).
+    /// trains on, so both share one device): one lane.
     pub fn with_context(gpu: GpuContext, settings: RenderSettings) -> Result<Self, RenderError> {
+        Self::with_contexts(vec![gpu], settings)
+    }
+
+    fn with_contexts(
+        contexts: Vec<GpuContext>,
+        settings: RenderSettings,
+    ) -> Result<Self, RenderError> {
         validate_settings(&settings)?;
+        let lanes: Vec<Lane> = contexts
+            .into_iter()
+            .enumerate()
+            .map(|(index, gpu)| Lane::new(index, gpu, settings))
+            .collect();
+        tracing::info!(
+            adapter = %device::describe(&lanes[0].gpu.info),
+            lanes = lanes.len(),
+            msaa = settings.msaa_samples,
+            "renderer ready"
+        );
+        Ok(Self { lanes, settings })
+    }
+
+    /// The adapter this renderer draws on.
+    pub fn adapter_info(&self) -> &wgpu::AdapterInfo {
+        &self.lanes[0].gpu.info
+    }
+
+    /// The settings it was built with.
+    pub fn settings(&self) -> &RenderSettings {
+        &self.settings
+    }
+
+    /// How many devices render in parallel.
+    pub fn lane_count(&self) -> usize {
+        self.lanes.len()
+    }
+
+    /// Uploads a mesh to every lane: vertex and index buffers, and one material (colour +
+    /// mipmapped texture) per part. Closed meshes are drawn with back faces culled, open ones
+    /// two-sided.
+    pub fn upload(&self, mesh: &Mesh) -> GpuMesh {
+        GpuMesh {
+            lanes: self.lanes.iter().map(|lane| lane.upload(mesh)).collect(),
+            two_sided: !mesh.is_watertight(),
+            triangles: mesh.triangle_count(),
+        }
+    }
+
+    /// Renders `mesh` from each of `poses`.
+    pub fn render_poses(&self, mesh: &GpuMesh, poses: &[Pose]) -> Result<ImageBatch, RenderError> {
+        let views: Vec<View<'_>> = poses.iter().map(|&pose| View { mesh, pose }).collect();
+        self.render(&views)
+    }
+
+    /// Renders every view (each its own mesh and pose) and reads them back together as one
+    /// `[views.len(), 3, 120, 120]` batch, in order.
+    pub fn render(&self, views: &[View<'_>]) -> Result<ImageBatch, RenderError> {
+        let mut batch = ImageBatch::default();
+        self.render_into(views, &mut batch)?;
+        Ok(batch)
+    }
+
+    /// Like [`Renderer::render`], but reuses `out`'s allocation: a hot loop that renders batch after
+    /// batch into the same [`ImageBatch`] skips allocating (and page-faulting) 173 KB per view.
+    pub fn render_into(&self, views: &[View<'_>], out: &mut ImageBatch) -> Result<(), RenderError> {
+        if let Some((i, v)) = views
+            .iter()
+            .enumerate()
+            .find(|(_, v)| v.pose.to_array().iter().any(|x| !x.is_finite()))
+        {
+            return Err(RenderError::Invalid(format!(
+                "view {i} has a non-finite pose {:?}; expected finite numbers",
+                v.pose.to_array()
+            )));
+        }
+        let data = out.values_mut();
+        data.clear();
+        data.resize(views.len() * VIEW_LEN, 0.0);
+        // Contiguous shares of the batch, one per lane, each written straight into its part of
+        // the output.
+        let lanes = (views.len() / MIN_VIEWS_PER_LANE).clamp(1, self.lanes.len());
+        let share = views.len().div_ceil(lanes).max(1);
+        let work = self
+            .lanes
+            .iter()
+            .zip(views.chunks(share).zip(data.chunks_mut(share * VIEW_LEN)));
+        let results: Vec<Result<(), RenderError>> = if lanes == 1 {
+            // Small batches stay on the calling thread: no spawn on the latency path.
+            work.map(|(lane, (views, out))| lane.render(views, out))
+                .collect()
+        } else {
+            std::thread::scope(|scope| {
+                let handles: Vec<_> = work
+                    .map(|(lane, (views, out))| scope.spawn(move || lane.render(views, out)))
+                    .collect();
+                handles
+                    .into_iter()
+                    .map(|h| {
+                        h.join().unwrap_or_else(|_| {
+                            Err(RenderError::ReadBack("a render lane panicked".into()))
+                        })
+                    })
+                    .collect()
+            })
+        };
+        if let Some(error) = results.into_iter().find_map(Result::err) {
+            data.clear();
+            return Err(error);
+        }
+        Ok(())
+    }
+}
+
+impl Lane {
+    fn new(index: usize, gpu: GpuContext, settings: RenderSettings) -> Self {
         let device = &gpu.device;
         let uniform_stride = u64::from(device.limits().min_uniform_buffer_offset_alignment)
             .max(size_of::<ViewUniform>() as u64);
@@ -239,12 +388,8 @@ impl Renderer {
         });
         let white_texture = Texture::new(1, 1, vec![255; 4]).expect("1×1 RGBA is 4 bytes");
         let white = upload_texture(&gpu, &white_texture);
-        tracing::info!(
-            adapter = %device::describe(&gpu.info),
-            msaa = settings.msaa_samples,
-            "renderer ready"
-        );
-        Ok(Self {
+        Self {
+            index,
             gpu,
             settings,
             uniform_stride,
@@ -254,22 +399,10 @@ impl Renderer {
             sampler,
             white,
             scratch: Mutex::new(Scratch::default()),
-        })
+        }
     }
 
-    /// The adapter this renderer draws on.
-    pub fn adapter_info(&self) -> &wgpu::AdapterInfo {
-        &self.gpu.info
-    }
-
-    /// The settings it was built with.
-    pub fn settings(&self) -> &RenderSettings {
-        &self.settings
-    }
-
-    /// Uploads a mesh: vertex and index buffers, and one material (colour + mipmapped texture)
-    /// per part. Closed meshes are drawn with back faces culled, open ones two-sided.
-    pub fn upload(&self, mesh: &Mesh) -> GpuMesh {
+    fn upload(&self, mesh: &Mesh) -> LaneMesh {
         let device = &self.gpu.device;
         let vertices = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
             label: Some("vertices"),
@@ -325,57 +458,25 @@ impl Renderer {
                 }
             })
             .collect();
-        GpuMesh {
+        LaneMesh {
             vertices,
             indices,
             parts,
-            two_sided: !mesh.is_watertight(),
-            triangles: mesh.triangle_count(),
         }
     }
 
-    /// Renders `mesh` from each of `poses`.
-    pub fn render_poses(&self, mesh: &GpuMesh, poses: &[Pose]) -> Result<ImageBatch, RenderError> {
-        let views: Vec<View<'_>> = poses.iter().map(|&pose| View { mesh, pose }).collect();
-        self.render(&views)
-    }
-
-    /// Renders every view (each its own mesh and pose) and reads them back together as one
-    /// `[views.len(), 3, 120, 120]` batch, in order.
-    pub fn render(&self, views: &[View<'_>]) -> Result<ImageBatch, RenderError> {
-        let mut batch = ImageBatch::default();
-        self.render_into(views, &mut batch)?;
-        Ok(batch)
-    }
-
-    /// Like [`Renderer::render`], but reuses `out`'s allocation: a hot loop that renders batch after
-    /// batch into the same [`ImageBatch`] skips allocating (and page-faulting) 173 KB per view.
-    pub fn render_into(&self, views: &[View<'_>], out: &mut ImageBatch) -> Result<(), RenderError> {
-        if let Some((i, v)) = views
-            .iter()
-            .enumerate()
-            .find(|(_, v)| v.pose.to_array().iter().any(|x| !x.is_finite()))
-        {
-            return Err(RenderError::Invalid(format!(
-                "view {i} has a non-finite pose {:?}; expected finite numbers",
-                v.pose.to_array()
-            )));
-        }
-        let data = out.values_mut();
-        data.clear();
-        data.resize(views.len() * VIEW_LEN, 0.0);
+    /// Renders this lane's share of a batch into `out` (`views.len() * VIEW_LEN` values), in
+    /// submissions of at most [`MAX_VIEWS_PER_SUBMISSION`] views.
+    fn render(&self, views: &[View<'_>], out: &mut [f32]) -> Result<(), RenderError> {
         let mut scratch = self
             .scratch
             .lock()
             .map_err(|_| RenderError::ReadBack("an earlier render panicked".into()))?;
         let submissions = views
             .chunks(MAX_VIEWS_PER_SUBMISSION)
-            .zip(data.chunks_mut(MAX_VIEWS_PER_SUBMISSION * VIEW_LEN));
+            .zip(out.chunks_mut(MAX_VIEWS_PER_SUBMISSION * VIEW_LEN));
         for (submission, out) in submissions {
-            if let Err(e) = self.render_submission(&mut scratch, submission, out) {
-                data.clear();
-                return Err(e);
-            }
+            self.render_submission(&mut scratch, submission, out)?;
         }
         Ok(())
     }
@@ -580,7 +681,7 @@ impl Renderer {
             occlusion_query_set: None,
             multiview_mask: None,
         });
-        let mut bound_mesh: Option<*const GpuMesh> = None;
+        let mut bound_mesh: Option<*const LaneMesh> = None;
         let mut bound_pipeline: Option<*const wgpu::RenderPipeline> = None;
         for (k, view) in chunk.iter().enumerate() {
             let (x, y) = (
@@ -592,14 +693,14 @@ impl Renderer {
             pass.set_scissor_rect(x, y, IMAGE_SIZE, IMAGE_SIZE);
             let offset = ((first_view + k) as u64 * self.uniform_stride) as u32;
             pass.set_bind_group(0, view_bind_group, &[offset]);
-            let mesh = view.mesh;
-            if bound_mesh != Some(mesh as *const GpuMesh) {
+            let mesh = &view.mesh.lanes[self.index];
+            if bound_mesh != Some(mesh as *const LaneMesh) {
                 pass.set_vertex_buffer(0, mesh.vertices.slice(..));
                 pass.set_index_buffer(mesh.indices.slice(..), wgpu::IndexFormat::Uint32);
-                bound_mesh = Some(mesh as *const GpuMesh);
+                bound_mesh = Some(mesh as *const LaneMesh);
             }
             for part in &mesh.parts {
-                let pipeline = self.pipelines.get(mesh.two_sided, part.textured);
+                let pipeline = self.pipelines.get(view.mesh.two_sided, part.textured);
                 if bound_pipeline != Some(pipeline as *const _) {
                     pass.set_pipeline(pipeline);
                     bound_pipeline = Some(pipeline as *const _);
