@@ -11,6 +11,17 @@ fn shapepose(args: &[&str]) -> Output {
         .expect("the shapepose binary runs")
 }
 
+/// Runs a command that must succeed and returns its output.
+fn succeed(args: &[&str]) -> Output {
+    let out = shapepose(args);
+    assert!(
+        out.status.success(),
+        "{args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
 /// Runs a command that must fail and returns its error line, checking that it is one line that
 /// says `error:` and no panic or backtrace.
 fn failure(args: &[&str]) -> String {
@@ -46,25 +57,23 @@ fn png_size(path: &Path) -> (u32, u32) {
 #[test]
 fn render_writes_views_poses_and_a_contact_sheet() {
     let dir = tempfile::tempdir().unwrap();
+    let render_mug = |out: &Path| {
+        succeed(&[
+            "render",
+            "--category",
+            "mug",
+            "--instance",
+            "3",
+            "--views",
+            "5",
+            "--seed",
+            "0",
+            "--out",
+            out.to_str().unwrap(),
+        ])
+    };
     let out = dir.path().join("mug");
-    let result = shapepose(&[
-        "render",
-        "--category",
-        "mug",
-        "--instance",
-        "3",
-        "--views",
-        "5",
-        "--seed",
-        "0",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
-    assert!(
-        result.status.success(),
-        "{}",
-        String::from_utf8_lossy(&result.stderr)
-    );
+    render_mug(&out);
     for i in 0..5 {
         assert_eq!(png_size(&out.join(format!("view_{i:03}.png"))), (120, 120));
     }
@@ -103,21 +112,7 @@ fn render_writes_views_poses_and_a_contact_sheet() {
     assert!(w > 2 * 120 && h > 120, "sheet is {w}×{h}");
     // The same seed renders the same images.
     let again = dir.path().join("again");
-    assert!(
-        shapepose(&[
-            "render",
-            "--category",
-            "mug",
-            "--instance",
-            "3",
-            "--views",
-            "5",
-            "--out",
-            again.to_str().unwrap()
-        ])
-        .status
-        .success()
-    );
+    render_mug(&again);
     assert_eq!(
         std::fs::read(out.join("view_004.png")).unwrap(),
         std::fs::read(again.join("view_004.png")).unwrap()
@@ -134,7 +129,7 @@ fn render_one_given_view_of_an_obj_file_with_z_up() {
     )
     .unwrap();
     let out = dir.path().join("out");
-    let result = shapepose(&[
+    succeed(&[
         "render",
         "--mesh",
         mesh.to_str().unwrap(),
@@ -149,11 +144,6 @@ fn render_one_given_view_of_an_obj_file_with_z_up() {
         "--out",
         out.to_str().unwrap(),
     ]);
-    assert!(
-        result.status.success(),
-        "{}",
-        String::from_utf8_lossy(&result.stderr)
-    );
     let poses: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("poses.json")).unwrap()).unwrap();
     assert_eq!(poses.as_array().unwrap().len(), 1);
@@ -177,7 +167,7 @@ fn render_a_shapenet_model_by_id() {
     )
     .unwrap();
     let out = root.path().join("out");
-    let ok = shapepose(&[
+    succeed(&[
         "render",
         "--shapenet",
         root.path().to_str().unwrap(),
@@ -190,11 +180,6 @@ fn render_a_shapenet_model_by_id() {
         "--out",
         out.to_str().unwrap(),
     ]);
-    assert!(
-        ok.status.success(),
-        "{}",
-        String::from_utf8_lossy(&ok.stderr)
-    );
     assert!(out.join("view_001.png").exists());
     let err = failure(&[
         "render",
@@ -286,12 +271,7 @@ fn bad_input_exits_non_zero_with_one_line_that_says_what_was_wrong() {
 #[test]
 fn pipeline_writes_a_contact_sheet_per_category() {
     let dir = tempfile::tempdir().unwrap();
-    let result = shapepose(&["pipeline", "--out", dir.path().to_str().unwrap()]);
-    assert!(
-        result.status.success(),
-        "{}",
-        String::from_utf8_lossy(&result.stderr)
-    );
+    succeed(&["pipeline", "--out", dir.path().to_str().unwrap()]);
     for category in ["bottle", "bowl", "can", "mug"] {
         let (w, h) = png_size(&dir.path().join(format!("{category}.png")));
         assert!(w >= 6 * 120 && h >= 4 * 120, "{category}: {w}×{h}");
@@ -300,12 +280,7 @@ fn pipeline_writes_a_contact_sheet_per_category() {
 
 #[test]
 fn bench_render_prints_one_figure_per_batch_size() {
-    let result = shapepose(&["bench", "render", "--batch", "1,8", "--seconds", "0.2"]);
-    assert!(
-        result.status.success(),
-        "{}",
-        String::from_utf8_lossy(&result.stderr)
-    );
+    let result = succeed(&["bench", "render", "--batch", "1,8", "--seconds", "0.2"]);
     let stdout = String::from_utf8_lossy(&result.stdout);
     assert!(
         stdout.lines().next().unwrap().starts_with("adapter: "),

@@ -271,18 +271,26 @@ mod tests {
         path
     }
 
+    /// Loads the quad of [`QUAD_OBJ`] beside `quad.mtl` holding `mtl` (no MTL file for `None`).
+    fn quad_with_mtl(mtl: Option<&str>) -> Mesh {
+        let dir = tempfile::tempdir().unwrap();
+        if let Some(text) = mtl {
+            write(dir.path(), "quad.mtl", text);
+        }
+        let path = write(dir.path(), "quad.obj", QUAD_OBJ);
+        load(&path, &ObjOptions::default()).unwrap()
+    }
+
+    fn first_material(mesh: &Mesh) -> &Material {
+        &mesh.materials()[mesh.parts()[0].material]
+    }
+
     #[test]
     fn quad_is_triangulated_with_material_and_computed_normals() {
-        let dir = tempfile::tempdir().unwrap();
-        write(dir.path(), "quad.mtl", "newmtl red\nKd 1 0 0\n");
-        let path = write(dir.path(), "quad.obj", QUAD_OBJ);
-        let mesh = load(&path, &ObjOptions::default()).unwrap();
+        let mesh = quad_with_mtl(Some("newmtl red\nKd 1 0 0\n"));
         assert_eq!(mesh.triangle_count(), 2);
-        assert_eq!(
-            mesh.materials()[mesh.parts()[0].material].diffuse,
-            [1.0, 0.0, 0.0]
-        );
-        // Counter-clockwise in the XZ plane seen from... the computed normal is ±Y, unit length.
+        assert_eq!(first_material(&mesh).diffuse, [1.0, 0.0, 0.0]);
+        // The file has no normals: the computed one is ±Y, unit length.
         let n = Vec3::from(mesh.vertices()[0].normal);
         assert!((n.abs() - Vec3::Y).length() < 1e-5, "{n}");
         // v is flipped: OBJ's v = 1 is the top row of the texture.
@@ -309,23 +317,69 @@ mod tests {
 
     #[test]
     fn missing_mtl_and_texture_are_warnings_with_default_material() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = write(dir.path(), "quad.obj", QUAD_OBJ);
-        let mesh = load(&path, &ObjOptions::default()).unwrap();
-        assert_eq!(
-            mesh.materials()[mesh.parts()[0].material],
-            Material::fallback()
-        );
+        assert_eq!(first_material(&quad_with_mtl(None)), &Material::fallback());
+        let mesh = quad_with_mtl(Some("newmtl red\nKd 0 1 0\nmap_Kd missing.png\n"));
+        assert_eq!(first_material(&mesh).diffuse, [0.0, 1.0, 0.0]);
+        assert!(first_material(&mesh).texture.is_none());
+    }
 
-        write(
-            dir.path(),
-            "quad.mtl",
-            "newmtl red\nKd 0 1 0\nmap_Kd missing.png\n",
+    #[test]
+    fn broken_mtl_is_a_warning_with_default_material() {
+        let mesh = quad_with_mtl(Some("newmtl red\nKd one two\n"));
+        assert_eq!(first_material(&mesh), &Material::fallback());
+    }
+
+    #[test]
+    fn mesh_over_the_budget_is_simplified_on_load_keeping_its_extent_and_uvs() {
+        // A 100×100 grid of quads (20,000 triangles) with UVs across it.
+        let n = 100;
+        let mut text = String::new();
+        for j in 0..=n {
+            for i in 0..=n {
+                let (u, v) = (i as f32 / n as f32, j as f32 / n as f32);
+                let z = 0.1 * (6.0 * u).sin() * (6.0 * v).cos();
+                text += &format!("v {u} {v} {z}\nvt {u} {v}\n");
+            }
+        }
+        let at = |i: u32, j: u32| j * (n + 1) + i + 1;
+        for j in 0..n {
+            for i in 0..n {
+                let (a, b, c, d) = (at(i, j), at(i + 1, j), at(i + 1, j + 1), at(i, j + 1));
+                text += &format!("f {a}/{a} {b}/{b} {c}/{c} {d}/{d}\n");
+            }
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let path = write(dir.path(), "grid.obj", &text);
+        let options = ObjOptions {
+            triangle_budget: 1000,
+            ..ObjOptions::default()
+        };
+        let full = load(
+            &path,
+            &ObjOptions {
+                triangle_budget: usize::MAX,
+                ..options
+            },
+        )
+        .unwrap();
+        let small = load(&path, &options).unwrap();
+        assert_eq!(full.triangle_count(), 20_000);
+        assert!(
+            small.triangle_count() <= 1500,
+            "{} triangles",
+            small.triangle_count()
         );
-        let mesh = load(&path, &ObjOptions::default()).unwrap();
-        let material = &mesh.materials()[mesh.parts()[0].material];
-        assert_eq!(material.diffuse, [0.0, 1.0, 0.0]);
-        assert!(material.texture.is_none());
+        let ((lo, hi), (slo, shi)) = (full.bounds(), small.bounds());
+        assert!(
+            lo.abs_diff_eq(slo, 0.02) && hi.abs_diff_eq(shi, 0.02),
+            "{slo} {shi}"
+        );
+        // Every kept vertex keeps its own UV: u still follows x across the grid.
+        let used: std::collections::HashSet<u32> = small.indices().iter().copied().collect();
+        for v in used.iter().map(|&i| small.vertices()[i as usize]) {
+            let expected_u = (v.position[0] - lo.x) / (hi.x - lo.x);
+            assert!((v.uv[0] - expected_u).abs() < 1e-3, "{v:?}");
+        }
     }
 
     #[test]

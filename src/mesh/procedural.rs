@@ -179,6 +179,19 @@ impl Profile {
         self.points.push(Vec2::new(r.max(0.0), y));
         self
     }
+
+    /// Continues from the outer wall's top `(outer_r, y)` over a half-round lip of thickness
+    /// `wall` to the inner wall's top `(outer_r − wall, y)`.
+    fn rounded_lip(&mut self, outer_r: f32, y: f32, wall: f32, material: usize) -> &mut Self {
+        let centre = outer_r - 0.5 * wall;
+        for (r, ly) in curve(4, |t| {
+            let a = PI * t;
+            (centre + 0.5 * wall * a.cos(), y + 0.5 * wall * a.sin())
+        }) {
+            self.to(r, ly, material);
+        }
+        self
+    }
 }
 
 /// Accumulates triangles per material, then packs them into a [`Mesh`] with one part a material.
@@ -195,6 +208,24 @@ impl Builder {
         self.materials.push(material);
         self.triangles.push(Vec::new());
         self.materials.len() - 1
+    }
+
+    /// With probability `p_same` reuses material `same`; otherwise adds a new plain material
+    /// named `name` with a random colour (saturation and value ranges as in [`random_color`]).
+    fn material_or_same(
+        &mut self,
+        rng: &mut ChaCha8Rng,
+        p_same: f64,
+        same: usize,
+        name: &str,
+        saturation: [f32; 2],
+        value: [f32; 2],
+    ) -> usize {
+        if rng.random_bool(p_same) {
+            same
+        } else {
+            self.material(Material::color(name, random_color(rng, saturation, value)))
+        }
     }
 
     fn vertex(&mut self, position: Vec3, normal: Vec3, uv: Vec2) -> u32 {
@@ -603,14 +634,7 @@ fn bowl(rng: &mut ChaCha8Rng) -> Builder {
         "outer glaze",
         random_color(rng, [0.1, 0.9], [0.35, 0.95]),
     ));
-    let inside = if rng.random_bool(0.5) {
-        outside
-    } else {
-        b.material(Material::color(
-            "inner glaze",
-            random_color(rng, [0.0, 0.6], [0.6, 1.0]),
-        ))
-    };
+    let inside = b.material_or_same(rng, 0.5, outside, "inner glaze", [0.0, 0.6], [0.6, 1.0]);
     let r = 1.0;
     let depth = rng.random_range(0.3..0.75_f32);
     let foot_r = rng.random_range(0.3..0.55_f32);
@@ -629,16 +653,7 @@ fn bowl(rng: &mut ChaCha8Rng) -> Builder {
     for (cr, cy) in curve(9, outer) {
         p.to(cr, cy, outside);
     }
-    // Rounded lip from the outer to the inner wall.
-    for (cr, cy) in curve(4, |t| {
-        let a = PI * t;
-        (
-            r - wall * 0.5 + wall * 0.5 * a.cos(),
-            depth + wall * 0.5 * a.sin(),
-        )
-    }) {
-        p.to(cr, cy, outside);
-    }
+    p.rounded_lip(r, depth, wall, outside);
     let inner = |t: f32| {
         let (cr, cy) = outer(1.0 - t);
         ((cr - wall).max(0.0), (cy + wall).min(depth))
@@ -655,22 +670,8 @@ fn mug(rng: &mut ChaCha8Rng) -> Builder {
     let mut b = Builder::default();
     let body_color = random_color(rng, [0.1, 0.9], [0.3, 0.95]);
     let body = b.material(Material::color("body", body_color));
-    let inside = if rng.random_bool(0.6) {
-        body
-    } else {
-        b.material(Material::color(
-            "inside",
-            random_color(rng, [0.0, 0.2], [0.8, 1.0]),
-        ))
-    };
-    let handle = if rng.random_bool(0.7) {
-        body
-    } else {
-        b.material(Material::color(
-            "handle",
-            random_color(rng, [0.3, 1.0], [0.3, 1.0]),
-        ))
-    };
+    let inside = b.material_or_same(rng, 0.6, body, "inside", [0.0, 0.2], [0.8, 1.0]);
+    let handle = b.material_or_same(rng, 0.7, body, "handle", [0.3, 1.0], [0.3, 1.0]);
     let band = b.material(Material::color(
         "band",
         random_color(rng, [0.4, 1.0], [0.2, 1.0]),
@@ -692,16 +693,7 @@ fn mug(rng: &mut ChaCha8Rng) -> Builder {
         p.to(outer_r(band_lo), band_lo, body)
             .to(outer_r(band_hi), band_hi, band);
     }
-    p.to(r_top, h, body);
-    for (cr, cy) in curve(4, |t| {
-        let a = PI * t;
-        (
-            r_top - wall * 0.5 + wall * 0.5 * a.cos(),
-            h + wall * 0.5 * a.sin(),
-        )
-    }) {
-        p.to(cr, cy, body);
-    }
+    p.to(r_top, h, body).rounded_lip(r_top, h, wall, body);
     p.to(outer_r(floor + wall) - wall, floor + wall, inside)
         .to(outer_r(floor) - wall - 0.05, floor, inside)
         .to(0.0, floor, inside);
