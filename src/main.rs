@@ -11,7 +11,7 @@ use shapepose::jobs::{self, MeshSource, ViewChoice};
 use shapepose::mesh::DEFAULT_TRIANGLE_BUDGET;
 use shapepose::mesh::obj::{ObjOptions, UpAxis};
 use shapepose::mesh::procedural::Category;
-use shapepose::render::RenderSettings;
+use shapepose::render::{MAX_VIEWS_PER_CALL, RenderSettings};
 
 /// Headless renderer, trainer and server for object-centric deep active inference models.
 #[derive(Parser)]
@@ -165,6 +165,11 @@ fn run(cli: Cli) -> Result<()> {
                     tiles_per_side,
                 },
         } => {
+            if let Some(&too_big) = batch.iter().find(|&&b| b > MAX_VIEWS_PER_CALL) {
+                bail!(
+                    "--batch {too_big} is too large; expected at most {MAX_VIEWS_PER_CALL} views"
+                );
+            }
             if !(seconds.is_finite() && seconds > 0.0) {
                 bail!("--seconds must be a positive number, got {seconds}");
             }
@@ -192,7 +197,13 @@ fn run(cli: Cli) -> Result<()> {
     Ok(())
 }
 
+/// The most views one `render` run writes (each is a PNG file).
+const MAX_VIEWS: usize = 1_000_000;
+
 fn render(args: RenderArgs) -> Result<()> {
+    if args.triangle_budget == 0 {
+        bail!("--triangle-budget must be at least 1");
+    }
     let options = ObjOptions {
         up: args.up.parse::<UpAxis>()?,
         triangle_budget: args.triangle_budget,
@@ -220,8 +231,8 @@ fn render(args: RenderArgs) -> Result<()> {
             args.radius.unwrap_or(DEFAULT_RADIUS),
         )?),
         _ => {
-            if args.views == 0 {
-                bail!("--views must be at least 1");
+            if !(1..=MAX_VIEWS).contains(&args.views) {
+                bail!("--views must be from 1 to {MAX_VIEWS}, got {}", args.views);
             }
             ViewChoice::Random {
                 count: args.views,

@@ -204,7 +204,7 @@ fn bad_input_exits_non_zero_with_one_line_that_says_what_was_wrong() {
     std::fs::write(&garbage, [0xff, 0xfe, 0x00, 0x12, 0x80]).unwrap();
     let nan = dir.path().join("nan.obj");
     std::fs::write(&nan, "v 0 0 0\nv NaN 0 0\nv 0 1 0\nf 1 2 3\n").unwrap();
-    let cases: [(&[&str], &str); 9] = [
+    let cases: [(&[&str], &str); 12] = [
         (
             &["render", "--category", "teapot", "--out", out],
             "unknown category 'teapot'",
@@ -251,7 +251,7 @@ fn bad_input_exits_non_zero_with_one_line_that_says_what_was_wrong() {
         ),
         (
             &["render", "--category", "can", "--views", "0", "--out", out],
-            "--views must be at least 1",
+            "--views must be from 1 to 1000000, got 0",
         ),
         (
             &["render", "--instance", "2", "--out", out],
@@ -260,6 +260,26 @@ fn bad_input_exits_non_zero_with_one_line_that_says_what_was_wrong() {
         (
             &["bench", "render", "--category", "can", "--msaa", "3"],
             "expected 1 or 4",
+        ),
+        (
+            &["bench", "render", "--batch", "100000"],
+            "--batch 100000 is too large",
+        ),
+        (
+            &[
+                "render",
+                "--category",
+                "can",
+                "--triangle-budget",
+                "0",
+                "--out",
+                out,
+            ],
+            "--triangle-budget must be at least 1",
+        ),
+        (
+            &["render", "--category", "vase", "--out", out],
+            "expected one of mug, bottle, bowl, can",
         ),
     ];
     for (args, expected) in cases {

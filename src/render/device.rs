@@ -24,15 +24,15 @@ pub fn describe(info: &wgpu::AdapterInfo) -> String {
 
 /// How much an adapter is preferred: discrete GPUs first, software rasterisers last, and on the
 /// same kind Vulkan before GL (lavapipe is faster and more complete than GL llvmpipe).
-fn preference(info: &wgpu::AdapterInfo) -> (u8, u8) {
-    let kind = match info.device_type {
+fn preference(device_type: wgpu::DeviceType, backend: wgpu::Backend) -> (u8, u8) {
+    let kind = match device_type {
         wgpu::DeviceType::DiscreteGpu => 0,
         wgpu::DeviceType::IntegratedGpu => 1,
         wgpu::DeviceType::VirtualGpu => 2,
         wgpu::DeviceType::Other => 3,
         wgpu::DeviceType::Cpu => 4,
     };
-    let backend = match info.backend {
+    let backend = match backend {
         wgpu::Backend::Vulkan => 0,
         wgpu::Backend::Metal | wgpu::Backend::Dx12 => 1,
         _ => 2,
@@ -74,7 +74,10 @@ async fn open_async() -> Result<GpuContext, RenderError> {
             )));
         }
     }
-    adapters.sort_by_key(|a| preference(&a.get_info()));
+    adapters.sort_by_key(|a| {
+        let info = a.get_info();
+        preference(info.device_type, info.backend)
+    });
     let adapter = adapters.into_iter().next().ok_or_else(|| {
         RenderError::NoAdapter(
             "no GPU or software adapter found; on a machine without a GPU install Mesa's software \
@@ -100,4 +103,32 @@ async fn open_async() -> Result<GpuContext, RenderError> {
         queue,
         info,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn real_gpus_are_preferred_to_software_and_vulkan_to_gl() {
+        use wgpu::{Backend, DeviceType};
+        let mut adapters = [
+            (DeviceType::Cpu, Backend::Gl),
+            (DeviceType::Cpu, Backend::Vulkan),
+            (DeviceType::IntegratedGpu, Backend::Vulkan),
+            (DeviceType::DiscreteGpu, Backend::Gl),
+            (DeviceType::DiscreteGpu, Backend::Vulkan),
+        ];
+        adapters.sort_by_key(|&(kind, backend)| preference(kind, backend));
+        assert_eq!(
+            adapters,
+            [
+                (DeviceType::DiscreteGpu, Backend::Vulkan),
+                (DeviceType::DiscreteGpu, Backend::Gl),
+                (DeviceType::IntegratedGpu, Backend::Vulkan),
+                (DeviceType::Cpu, Backend::Vulkan),
+                (DeviceType::Cpu, Backend::Gl),
+            ]
+        );
+    }
 }

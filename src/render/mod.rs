@@ -30,7 +30,7 @@ use glam::Vec3;
 
 pub use device::{ADAPTER_ENV, GpuContext, describe};
 pub use images::{ImageBatch, VIEW_LEN, contact_sheet, save_png};
-pub use renderer::{GpuMesh, Renderer, View};
+pub use renderer::{GpuMesh, MAX_VIEWS_PER_CALL, Renderer, View};
 
 /// Side of every rendered view, in pixels.
 pub const IMAGE_SIZE: u32 = 120;

@@ -23,6 +23,9 @@ use crate::mesh::{Mesh, Texture, Vertex};
 const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
 /// Views per submission at most, bounding the read-back buffer; larger batches take several.
 const MAX_VIEWS_PER_SUBMISSION: usize = 1024;
+/// Views per call at most: 16,384 views are 2.8 GB of floats; a larger request is an error, not an
+/// out-of-memory abort.
+pub const MAX_VIEWS_PER_CALL: usize = 16_384;
 /// Bytes per RGBA8 texel.
 const TEXEL_BYTES: u32 = 4;
 
@@ -249,6 +252,12 @@ impl Renderer {
             return Err(RenderError::Invalid(format!(
                 "view {i} has a non-finite pose {:?}; expected finite numbers",
                 v.pose.to_array()
+            )));
+        }
+        if views.len() > MAX_VIEWS_PER_CALL {
+            return Err(RenderError::Invalid(format!(
+                "{} views in one call; expected at most {MAX_VIEWS_PER_CALL} (render larger sets in parts)",
+                views.len()
             )));
         }
         let data = out.values_mut();
