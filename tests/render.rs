@@ -315,7 +315,7 @@ fn every_category_fills_the_frame_without_clipping_and_instances_differ() {
 }
 
 #[test]
-fn non_finite_pose_is_an_error_not_a_panic() {
+fn non_finite_pose_and_oversized_batch_are_errors_not_panics() {
     let r = renderer();
     let mesh = r.upload(&procedural::instance(Category::Can, 0));
     let mut bad = pose(0.0, 0.0, 1.6);
@@ -327,4 +327,8 @@ fn non_finite_pose_is_an_error_not_a_panic() {
         err.to_string().contains("view 1 has a non-finite pose"),
         "{err}"
     );
+    // An oversized request is refused up front rather than allocating gigabytes.
+    let too_many = vec![pose(0.0, 0.0, 1.6); shapepose::render::MAX_VIEWS_PER_CALL + 1];
+    let err = r.render_poses(&mesh, &too_many).unwrap_err();
+    assert!(err.to_string().contains("expected at most 16384"), "{err}");
 }
