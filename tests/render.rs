@@ -332,3 +332,23 @@ fn non_finite_pose_and_oversized_batch_are_errors_not_panics() {
     let err = r.render_poses(&mesh, &too_many).unwrap_err();
     assert!(err.to_string().contains("expected at most 16384"), "{err}");
 }
+
+#[test]
+fn textures_larger_than_the_device_allows_still_upload_and_render() {
+    // A texture wider than any device's limit (wgpu's default maximum is 8192 texels).
+    let width = 20_000;
+    let rgba: Vec<u8> = (0..width).flat_map(|_| [0, 0, 255, 255]).collect();
+    let texture = shapepose::mesh::Texture::new(width, 1, rgba).unwrap();
+    let material = Material {
+        name: "wide".into(),
+        diffuse: [1.0; 3],
+        texture: Some(texture),
+    };
+    let sphere = uv_sphere(0.3, Vec3::ZERO, 16, 32, material);
+    let r = unlit_renderer();
+    let images = r
+        .render_poses(&r.upload(&sphere), &[pose(0.0, 0.0, 1.6)])
+        .unwrap();
+    let c = IMAGE_SIZE / 2;
+    assert_eq!(images.pixel(0, c, c), [0.0, 0.0, 1.0]);
+}

@@ -244,10 +244,25 @@ fn convert_material(m: &tobj::Material, folder: &Path) -> Material {
     }
 }
 
-/// Reads a PNG or JPEG texture; a missing or unreadable image is a warning and no texture.
+/// Textures are scaled down to at most this many texels on their longer side.
+pub const MAX_TEXTURE_SIDE: u32 = 1024;
+
+/// Reads a PNG or JPEG texture, scaled down to [`MAX_TEXTURE_SIDE`]; a missing or unreadable
+/// image is a warning and no texture.
 fn load_texture(path: &Path) -> Option<Texture> {
     match image::open(path) {
         Ok(img) => {
+            // A 120×120 view never shows more texels than this; larger images only cost upload
+            // time and memory.
+            let img = if img.width().max(img.height()) > MAX_TEXTURE_SIDE {
+                img.resize(
+                    MAX_TEXTURE_SIDE,
+                    MAX_TEXTURE_SIDE,
+                    image::imageops::FilterType::Triangle,
+                )
+            } else {
+                img
+            };
             let rgba = img.to_rgba8();
             let (w, h) = rgba.dimensions();
             Texture::new(w, h, rgba.into_raw()).ok()
@@ -321,6 +336,17 @@ mod tests {
         let mesh = quad_with_mtl(Some("newmtl red\nKd 0 1 0\nmap_Kd missing.png\n"));
         assert_eq!(first_material(&mesh).diffuse, [0.0, 1.0, 0.0]);
         assert!(first_material(&mesh).texture.is_none());
+    }
+
+    #[test]
+    fn large_textures_are_scaled_down_keeping_their_aspect() {
+        let dir = tempfile::tempdir().unwrap();
+        image::RgbImage::from_pixel(2048, 16, image::Rgb([10, 200, 30]))
+            .save(dir.path().join("wide.png"))
+            .unwrap();
+        let texture = load_texture(&dir.path().join("wide.png")).unwrap();
+        assert_eq!((texture.width, texture.height), (MAX_TEXTURE_SIDE, 8));
+        assert_eq!(&texture.rgba[..4], &[10, 200, 30, 255]);
     }
 
     #[test]

@@ -71,6 +71,7 @@ pub(super) fn simplify_to_budget(mesh: Mesh, budget: usize) -> Mesh {
         });
         new_indices.extend(reduced);
     }
+    let vertices = drop_unused_vertices(&vertices, &mut new_indices);
     let simplified = Mesh::new(vertices, new_indices, new_parts, materials)
         .expect("simplification keeps indices within the vertex buffer");
     tracing::info!(
@@ -80,6 +81,22 @@ pub(super) fn simplify_to_budget(mesh: Mesh, budget: usize) -> Mesh {
         "simplified mesh to its triangle budget"
     );
     simplified
+}
+
+/// Keeps only the vertices `indices` use, in first-use order (which also suits the GPU's vertex
+/// cache), and renumbers `indices` to match.
+fn drop_unused_vertices(vertices: &[Vertex], indices: &mut [u32]) -> Vec<Vertex> {
+    let mut new_index = vec![u32::MAX; vertices.len()];
+    let mut kept = Vec::new();
+    for i in indices.iter_mut() {
+        let slot = &mut new_index[*i as usize];
+        if *slot == u32::MAX {
+            *slot = kept.len() as u32;
+            kept.push(vertices[*i as usize]);
+        }
+        *i = *slot;
+    }
+    kept
 }
 
 #[cfg(test)]
@@ -102,6 +119,9 @@ mod tests {
             lo.abs_diff_eq(slo, 0.05) && hi.abs_diff_eq(shi, 0.05),
             "{slo} {shi}"
         );
+        // Vertices no triangle uses are gone.
+        let used: std::collections::HashSet<u32> = small.indices().iter().copied().collect();
+        assert_eq!(used.len(), small.vertices().len());
     }
 
     #[test]

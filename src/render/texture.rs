@@ -9,13 +9,20 @@ pub(super) const COLOR_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8U
 
 /// Uploads an RGBA8 texture with a full mip chain (box-filtered on the CPU), so that labels seen
 /// small in a 120×120 view are filtered rather than aliased.
+///
+/// Levels larger than the device allows are left out, so any texture uploads: the largest
+/// remaining level becomes level 0.
 pub(super) fn upload_texture(gpu: &GpuContext, texture: &Texture) -> wgpu::TextureView {
-    let levels = mip_chain(texture);
+    let max_side = gpu.device.limits().max_texture_dimension_2d;
+    let levels: Vec<Texture> = mip_chain(texture)
+        .into_iter()
+        .skip_while(|t| t.width > max_side || t.height > max_side)
+        .collect();
     let handle = gpu.device.create_texture(&wgpu::TextureDescriptor {
         label: Some("diffuse texture"),
         size: wgpu::Extent3d {
-            width: texture.width,
-            height: texture.height,
+            width: levels[0].width,
+            height: levels[0].height,
             depth_or_array_layers: 1,
         },
         mip_level_count: levels.len() as u32,
