@@ -52,7 +52,7 @@ pub struct RenderBench {
 pub fn render(options: &RenderBenchOptions) -> Result<RenderBench> {
     let renderer = Renderer::new(options.settings)?;
     let mesh = procedural::instance(options.category, options.instance);
-    let gpu_mesh = renderer.upload(&mesh);
+    let gpu_mesh = renderer.upload(&mesh)?;
     let mut results = Vec::new();
     for &batch in &options.batches {
         anyhow::ensure!(batch > 0, "batch sizes must be at least 1");

@@ -123,7 +123,7 @@ pub fn render_to_folder(
         ViewChoice::Given(v) => vec![v],
     };
     let renderer = Renderer::new(RenderSettings::default())?;
-    let gpu_mesh = renderer.upload(&mesh);
+    let gpu_mesh = renderer.upload(&mesh)?;
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let digits = (viewpoints.len().saturating_sub(1))
         .to_string()
@@ -209,7 +209,7 @@ pub fn pipeline(out: &Path, seed: u64) -> Result<Vec<PathBuf>> {
         for id in Split::Train.instance_ids().take(SHEET_INSTANCES as usize) {
             let mesh = procedural::instance(category, id);
             triangles += mesh.triangle_count();
-            let gpu_mesh = renderer.upload(&mesh);
+            let gpu_mesh = renderer.upload(&mesh)?;
             let mut sampler = ViewpointSampler::new(ViewpointRanges::default(), seed)?;
             let poses: Vec<_> = sampler
                 .sample_many(SHEET_VIEWS)

@@ -12,7 +12,7 @@
 //! use shapepose::render::{RenderSettings, Renderer};
 //!
 //! let renderer = Renderer::new(RenderSettings::default())?;
-//! let can = renderer.upload(&instance(Category::Can, 0));
+//! let can = renderer.upload(&instance(Category::Can, 0))?;
 //! let mut sampler = ViewpointSampler::new(ViewpointRanges::default(), 42)?;
 //! let poses: Vec<_> = sampler.sample_many(64).iter().map(Viewpoint::pose).collect();
 //! let batch = renderer.render_poses(&can, &poses)?; // [64, 3, 120, 120] f32 in [0, 1]

@@ -25,7 +25,7 @@ fn sphere_silhouette_matches_its_analytic_projected_area() {
         Material::color("white", [1.0; 3]),
     );
     let r = unlit_renderer();
-    let mesh = r.upload(&sphere);
+    let mesh = r.upload(&sphere).unwrap();
     let focal = (IMAGE_SIZE as f32 / 2.0) / (FIELD_OF_VIEW_DEG.to_radians() / 2.0).tan();
     for (az, el, d) in [
         (0.0, 0.0, 1.6),
@@ -64,8 +64,8 @@ fn near_object_occludes_far_one_whatever_the_draw_order() {
         Material::color("blue", [0.0, 0.0, 1.0]),
     );
     let r = unlit_renderer();
-    let near_first = r.upload(&near.clone().merge(far.clone()));
-    let far_first = r.upload(&far.merge(near));
+    let near_first = r.upload(&near.clone().merge(far.clone())).unwrap();
+    let far_first = r.upload(&far.merge(near)).unwrap();
     let front = pose(0.0, 0.0, 2.0);
     let images = r
         .render(&[
@@ -99,7 +99,9 @@ fn near_object_occludes_far_one_whatever_the_draw_order() {
 
 #[test]
 fn same_pose_gives_identical_images_and_different_poses_differ() {
-    let mesh = renderer().upload(&procedural::instance(Category::Mug, 4));
+    let mesh = renderer()
+        .upload(&procedural::instance(Category::Mug, 4))
+        .unwrap();
     let mut sampler = ViewpointSampler::new(ViewpointRanges::default(), 9).unwrap();
     let poses: Vec<_> = sampler.sample_many(6).iter().map(Viewpoint::pose).collect();
     let a = renderer().render_poses(&mesh, &poses).unwrap();
@@ -109,7 +111,9 @@ fn same_pose_gives_identical_images_and_different_poses_differ() {
     let other = Renderer::new(RenderSettings::default()).unwrap();
     let c = other
         .render_poses(
-            &other.upload(&procedural::instance(Category::Mug, 4)),
+            &other
+                .upload(&procedural::instance(Category::Mug, 4))
+                .unwrap(),
             &poses,
         )
         .unwrap();
@@ -133,7 +137,7 @@ fn batching_does_not_change_any_view() {
     .unwrap();
     let meshes: Vec<_> = Category::ALL
         .iter()
-        .map(|&c| r.upload(&procedural::instance(c, 1)))
+        .map(|&c| r.upload(&procedural::instance(c, 1)).unwrap())
         .collect();
     let mut sampler = ViewpointSampler::new(ViewpointRanges::default(), 3).unwrap();
     // Enough views that a software rasteriser splits them across its lanes (devices).
@@ -173,7 +177,7 @@ fn inside_of_a_bowl_is_visible_from_above() {
     let c = IMAGE_SIZE / 2;
     // A closed procedural bowl (thick wall): looking down, the centre is the lit inner floor.
     let bowl = procedural::instance(Category::Bowl, 0);
-    let mesh = renderer().upload(&bowl);
+    let mesh = renderer().upload(&bowl).unwrap();
     assert!(!mesh.is_two_sided());
     let top = renderer()
         .render_poses(&mesh, &[pose(0.0, 85.0, 1.6)])
@@ -191,7 +195,7 @@ fn inside_of_a_bowl_is_visible_from_above() {
     std::fs::write(&path, hemisphere_obj(12, 24)).unwrap();
     std::fs::write(dir.path().join("cup.mtl"), "newmtl green\nKd 0 1 0\n").unwrap();
     let cup = obj::load(&path, &ObjOptions::default()).unwrap();
-    let mesh = renderer().upload(&cup);
+    let mesh = renderer().upload(&cup).unwrap();
     assert!(mesh.is_two_sided());
     let inside = renderer()
         .render_poses(&mesh, &[pose(0.0, 89.0, 1.6)])
@@ -254,7 +258,7 @@ fn obj_with_mtl_and_png_texture_renders_the_texture() {
     assert!(quad.materials()[0].texture.is_some());
     let r = unlit_renderer();
     let images = r
-        .render_poses(&r.upload(&quad), &[pose(0.0, 0.0, 1.6)])
+        .render_poses(&r.upload(&quad).unwrap(), &[pose(0.0, 0.0, 1.6)])
         .unwrap();
     let c = IMAGE_SIZE / 2;
     let upper = images.pixel(0, c, c - 15);
@@ -281,10 +285,16 @@ fn every_category_fills_the_frame_without_clipping_and_instances_differ() {
     let last = IMAGE_SIZE - 1;
     for category in Category::ALL {
         let a = r
-            .render_poses(&r.upload(&procedural::instance(category, 0)), &poses)
+            .render_poses(
+                &r.upload(&procedural::instance(category, 0)).unwrap(),
+                &poses,
+            )
             .unwrap();
         let b = r
-            .render_poses(&r.upload(&procedural::instance(category, 1)), &poses)
+            .render_poses(
+                &r.upload(&procedural::instance(category, 1)).unwrap(),
+                &poses,
+            )
             .unwrap();
         for i in 0..poses.len() {
             // Nothing touches the border: the object is not clipped.
@@ -317,7 +327,7 @@ fn every_category_fills_the_frame_without_clipping_and_instances_differ() {
 #[test]
 fn non_finite_pose_and_oversized_batch_are_errors_not_panics() {
     let r = renderer();
-    let mesh = r.upload(&procedural::instance(Category::Can, 0));
+    let mesh = r.upload(&procedural::instance(Category::Can, 0)).unwrap();
     let mut bad = pose(0.0, 0.0, 1.6);
     bad.position.x = f32::NAN;
     let err = r
@@ -347,7 +357,7 @@ fn textures_larger_than_the_device_allows_still_upload_and_render() {
     let sphere = uv_sphere(0.3, Vec3::ZERO, 16, 32, material);
     let r = unlit_renderer();
     let images = r
-        .render_poses(&r.upload(&sphere), &[pose(0.0, 0.0, 1.6)])
+        .render_poses(&r.upload(&sphere).unwrap(), &[pose(0.0, 0.0, 1.6)])
         .unwrap();
     let c = IMAGE_SIZE / 2;
     assert_eq!(images.pixel(0, c, c), [0.0, 0.0, 1.0]);

@@ -12,7 +12,7 @@
 //! use shapepose::render::{RenderSettings, Renderer};
 //!
 //! let renderer = Renderer::new(RenderSettings::default())?;
-//! let mug = renderer.upload(&instance(Category::Mug, 3));
+//! let mug = renderer.upload(&instance(Category::Mug, 3))?;
 //! let pose = Viewpoint::new(30.0, 20.0, 1.6)?.pose();
 //! let images = renderer.render_poses(&mug, &[pose])?; // [1, 3, 120, 120]
 //! assert_eq!(images.len(), 1);

@@ -219,12 +219,24 @@ impl Renderer {
     /// Uploads a mesh to every lane: vertex and index buffers, and one material (colour +
     /// mipmapped texture) per part. Closed meshes are drawn with back faces culled, open ones
     /// two-sided.
-    pub fn upload(&self, mesh: &Mesh) -> GpuMesh {
-        GpuMesh {
+    ///
+    /// Fails, rather than overrunning the device, when a buffer would exceed its size limit (a
+    /// mesh of millions of triangles loaded with a huge triangle budget).
+    pub fn upload(&self, mesh: &Mesh) -> Result<GpuMesh, RenderError> {
+        let limit = self.lanes[0].gpu.device.limits().max_buffer_size;
+        let bytes = size_of_val(mesh.vertices()).max(size_of_val(mesh.indices())) as u64;
+        if bytes > limit {
+            return Err(RenderError::Invalid(format!(
+                "a mesh of {} triangles needs a {bytes}-byte buffer, over this device's limit of \
+                 {limit} bytes; load it with a smaller triangle budget",
+                mesh.triangle_count()
+            )));
+        }
+        Ok(GpuMesh {
             lanes: self.lanes.iter().map(|lane| lane.upload(mesh)).collect(),
             two_sided: !mesh.is_watertight(),
             triangles: mesh.triangle_count(),
-        }
+        })
     }
 
     /// Renders `mesh` from each of `poses`.
@@ -865,6 +877,14 @@ fn uniform_entry(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn renderer_and_meshes_can_be_shared_across_threads() {
+        // The trainer renders on a producer thread while it optimises on another.
+        fn shareable<T: Send + Sync>() {}
+        shareable::<Renderer>();
+        shareable::<GpuMesh>();
+    }
 
     #[test]
     fn atlas_grid_is_square_and_holds_every_view() {
