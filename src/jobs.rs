@@ -113,6 +113,7 @@ pub const SHEET_MAX_VIEWS: usize = 64;
 pub fn render_to_folder(
     source: &MeshSource,
     views: ViewChoice,
+    settings: RenderSettings,
     out: &Path,
 ) -> Result<RenderReport> {
     let mesh = source.load()?;
@@ -122,7 +123,7 @@ pub fn render_to_folder(
         }
         ViewChoice::Given(v) => vec![v],
     };
-    let renderer = Renderer::new(RenderSettings::default())?;
+    let renderer = Renderer::new(settings)?;
     let gpu_mesh = renderer.upload(&mesh)?;
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let digits = (viewpoints.len().saturating_sub(1))

@@ -79,6 +79,9 @@ struct RenderArgs {
     /// Camera distance of the given view.
     #[arg(long, requires = "azimuth")]
     radius: Option<f32>,
+    /// MSAA samples (4, or 1 for no anti-aliasing: about three times faster on lavapipe).
+    #[arg(long, default_value_t = RenderSettings::default().msaa_samples)]
+    msaa: u32,
     /// Output folder.
     #[arg(long)]
     out: PathBuf,
@@ -101,7 +104,7 @@ enum BenchCommand {
         #[arg(long, default_value_t = 3.0)]
         seconds: f64,
         /// MSAA samples (4, or 1 for none).
-        #[arg(long, default_value_t = 4)]
+        #[arg(long, default_value_t = RenderSettings::default().msaa_samples)]
         msaa: u32,
         /// At most tiles-per-side² views per render pass.
         #[arg(long, default_value_t = RenderSettings::default().tiles_per_side)]
@@ -240,7 +243,11 @@ fn render(args: RenderArgs) -> Result<()> {
             }
         }
     };
-    let report = jobs::render_to_folder(&source, views, &args.out)?;
+    let settings = RenderSettings {
+        msaa_samples: args.msaa,
+        ..RenderSettings::default()
+    };
+    let report = jobs::render_to_folder(&source, views, settings, &args.out)?;
     println!(
         "rendered {} views of a {}-triangle mesh in {:.3} s on {}; wrote {}",
         report.views,
