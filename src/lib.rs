@@ -4,7 +4,7 @@
 //!
 //! The stages follow DESIGN.md, data flowing one way:
 //! [`mesh`] → [`render`] (with the conventions of [`camera`]) → trainer → agent → service.
-//! [`jobs`] holds the command-line jobs built on them and [`bench`] their benchmarks.
+//! [`jobs`] holds the command-line jobs built on them and [`bench`](mod@bench) their benchmarks.
 //!
 //! ```no_run
 //! use shapepose::camera::{ViewpointRanges, ViewpointSampler, Viewpoint};

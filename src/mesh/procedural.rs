@@ -6,7 +6,7 @@
 //! and `1000..1050` the test instances ([`Split`]), like the paper's 15 training instances and
 //! unseen test meshes; any other id works too.
 //!
-//! Every body is a surface of revolution about +Y built from a 2-D profile ([`Profile`]), so walls
+//! Every body is a surface of revolution about +Y built from a 2-D profile, so walls
 //! have thickness and open objects (mugs, bowls) have a real inside surface; the mug handle is a
 //! swept, capped tube. Each piece is closed and outward-facing, so the renderer may cull back
 //! faces. Meshes stay at a few thousand triangles: lavapipe's cost is per triangle and a 120×120
