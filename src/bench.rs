@@ -69,7 +69,12 @@ pub fn render(options: &RenderBenchOptions) -> Result<RenderBench> {
         // atlas targets and is not timed.
         let mut images = ImageBatch::default();
         renderer.render_into(&views, &mut images)?;
-        let budget = Duration::from_secs_f64(options.seconds);
+        let budget = Duration::try_from_secs_f64(options.seconds).map_err(|_| {
+            anyhow::anyhow!(
+                "--seconds {} is not a usable duration; expected a positive number of seconds",
+                options.seconds
+            )
+        })?;
         let started = Instant::now();
         let mut submissions = 0;
         while submissions < 3 || started.elapsed() < budget {

@@ -34,6 +34,10 @@ pub const MAX_ABS_ELEVATION_DEG: f32 = 85.0;
 /// Default camera distance from the origin, the middle of [`ViewpointRanges::default`]'s range.
 pub const DEFAULT_RADIUS: f32 = 1.6;
 
+/// The farthest a camera may be from the origin: beyond it the far plane would cut into the
+/// normalised object (which reaches 0.5 from the origin).
+pub const MAX_RADIUS: f32 = FAR_PLANE - 0.5;
+
 /// A camera on a sphere around the origin: azimuth and elevation in degrees, radius in world units.
 ///
 /// Azimuth 0 with elevation 0 puts the camera on +Z; positive azimuth turns it towards +X; positive
@@ -65,11 +69,11 @@ impl Viewpoint {
                 expected: "between -90 and 90 degrees",
             });
         }
-        if radius <= NEAR_PLANE {
+        if radius <= NEAR_PLANE || radius > MAX_RADIUS {
             return Err(CameraError::OutOfRange {
                 what: "radius",
                 value: radius,
-                expected: "greater than the near plane distance 0.05",
+                expected: "greater than the near plane distance 0.05 and at most 9.5",
             });
         }
         Ok(Self {
@@ -143,11 +147,15 @@ impl ViewpointRanges {
                 expected: "within ±85 degrees (the camera must not look straight down the pole)",
             });
         }
-        if self.radius[0] <= NEAR_PLANE {
+        if self.radius[0] <= NEAR_PLANE || self.radius[1] > MAX_RADIUS {
             return Err(CameraError::OutOfRange {
                 what: "radius range",
-                value: self.radius[0],
-                expected: "radii greater than the near plane distance 0.05",
+                value: if self.radius[0] <= NEAR_PLANE {
+                    self.radius[0]
+                } else {
+                    self.radius[1]
+                },
+                expected: "radii greater than the near plane distance 0.05 and at most 9.5",
             });
         }
         Ok(())
@@ -244,9 +252,10 @@ impl Pose {
         [p.x, p.y, p.z, q.x, q.y, q.z, q.w]
     }
 
-    /// The world-to-camera (view) matrix.
+    /// The world-to-camera (view) matrix. The rotation is normalised first, so a pose whose
+    /// public fields were set by hand still gives a rigid view.
     pub fn view_matrix(&self) -> Mat4 {
-        Mat4::from_rotation_translation(self.rotation, self.position).inverse()
+        Mat4::from_rotation_translation(self.rotation.normalize(), self.position).inverse()
     }
 
     /// The relative action that moves the camera from `self` to `next`, in `self`'s frame.
@@ -266,11 +275,15 @@ impl Pose {
         )
     }
 
-    /// Whether two poses are the same within `tolerance` on every component (quaternions compared
-    /// up to sign, so `q` and `−q` are the same rotation).
+    /// Whether two poses are the same within `tolerance`: positions on every component, and
+    /// rotations up to sign (`q` and `−q` are one rotation), as `1 − |q·p| <= tolerance`.
     pub fn approx_eq(&self, other: &Pose, tolerance: f32) -> bool {
-        self.position.abs_diff_eq(other.position, tolerance)
-            && canonical(self.rotation).abs_diff_eq(canonical(other.rotation), tolerance)
+        let alignment = self
+            .rotation
+            .normalize()
+            .dot(other.rotation.normalize())
+            .abs();
+        self.position.abs_diff_eq(other.position, tolerance) && 1.0 - alignment <= tolerance
     }
 }
 
@@ -393,6 +406,33 @@ mod tests {
     }
 
     #[test]
+    fn action_is_expressed_in_the_current_camera_frame() {
+        // Moving a quarter turn around the object looks the same from wherever it starts: the
+        // next camera sits at (r, 0, −r) in the current camera's frame, turned 90° about its +Y.
+        let r = 1.6;
+        let half = std::f32::consts::FRAC_1_SQRT_2;
+        let expected = [r, 0.0, -r, 0.0, half, 0.0, half];
+        for start in [0.0_f32, 90.0, -135.0] {
+            let p = Viewpoint::new(start, 0.0, r).unwrap().pose();
+            let q = Viewpoint::new(start + 90.0, 0.0, r).unwrap().pose();
+            let action = p.action_to(&q).to_array();
+            for (a, e) in action.iter().zip(expected) {
+                assert!((a - e).abs() < 1e-5, "from {start}°: {action:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn approx_eq_treats_q_and_minus_q_as_one_rotation() {
+        // Azimuths just either side of 180° have quaternions near w = 0 with opposite signs.
+        let a = Viewpoint::new(179.999, 0.0, 1.6).unwrap().pose();
+        let b = Viewpoint::new(-179.999, 0.0, 1.6).unwrap().pose();
+        assert!(a.approx_eq(&b, 1e-4));
+        let c = Viewpoint::new(170.0, 0.0, 1.6).unwrap().pose();
+        assert!(!a.approx_eq(&c, 1e-4));
+    }
+
+    #[test]
     fn action_to_self_is_identity() {
         let p = Viewpoint::new(50.0, 20.0, 1.6).unwrap().pose();
         let action = p.action_to(&p);
@@ -455,6 +495,8 @@ mod tests {
         assert!(Viewpoint::new(0.0, 95.0, 1.6).is_err());
         assert!(Viewpoint::new(f32::NAN, 0.0, 1.6).is_err());
         assert!(Viewpoint::new(0.0, 0.0, 0.0).is_err());
+        let far = Viewpoint::new(0.0, 0.0, 20.0).unwrap_err();
+        assert!(far.to_string().contains("at most 9.5"), "{far}");
     }
 
     #[test]

@@ -42,9 +42,10 @@ enum Command {
 }
 
 #[derive(Args)]
+#[command(group(clap::ArgGroup::new("loaded").args(["mesh", "shapenet"])))]
 struct RenderArgs {
     /// Procedural category (mug, bottle, bowl, can); with --shapenet, the ShapeNet category.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "mesh")]
     category: Option<String>,
     /// Procedural instance id (0–14 train, 1000–1049 test; any id works).
     #[arg(long)]
@@ -53,22 +54,22 @@ struct RenderArgs {
     #[arg(long, conflicts_with_all = ["instance", "shapenet"])]
     mesh: Option<PathBuf>,
     /// Up axis of the OBJ file: y (default) or z.
-    #[arg(long, default_value = "y")]
-    up: String,
+    #[arg(long, requires = "loaded")]
+    up: Option<String>,
     /// Root of a ShapeNetCore v2 copy.
     #[arg(long, requires = "model_id", conflicts_with = "instance")]
     shapenet: Option<PathBuf>,
     /// ShapeNet model id (its folder name), with --shapenet.
-    #[arg(long)]
+    #[arg(long, requires = "shapenet")]
     model_id: Option<String>,
-    /// Loaded meshes with more triangles are simplified to about this many.
-    #[arg(long, default_value_t = DEFAULT_TRIANGLE_BUDGET)]
-    triangle_budget: usize,
+    /// Loaded meshes with more triangles are simplified to about this many [default: 4000].
+    #[arg(long, requires = "loaded")]
+    triangle_budget: Option<usize>,
     /// Number of seeded random views.
     #[arg(long, default_value_t = 16, conflicts_with_all = ["azimuth", "elevation"])]
     views: usize,
     /// Seed of the random views.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, conflicts_with = "azimuth")]
     seed: u64,
     /// Azimuth of one given view, degrees (with --elevation).
     #[arg(long, requires = "elevation", allow_hyphen_values = true)]
@@ -204,12 +205,13 @@ fn run(cli: Cli) -> Result<()> {
 const MAX_VIEWS: usize = 1_000_000;
 
 fn render(args: RenderArgs) -> Result<()> {
-    if args.triangle_budget == 0 {
+    let triangle_budget = args.triangle_budget.unwrap_or(DEFAULT_TRIANGLE_BUDGET);
+    if triangle_budget == 0 {
         bail!("--triangle-budget must be at least 1");
     }
     let options = ObjOptions {
-        up: args.up.parse::<UpAxis>()?,
-        triangle_budget: args.triangle_budget,
+        up: args.up.as_deref().unwrap_or("y").parse::<UpAxis>()?,
+        triangle_budget,
     };
     let source = match (&args.mesh, &args.shapenet) {
         (Some(path), None) => MeshSource::Obj {

@@ -204,7 +204,7 @@ fn bad_input_exits_non_zero_with_one_line_that_says_what_was_wrong() {
     std::fs::write(&garbage, [0xff, 0xfe, 0x00, 0x12, 0x80]).unwrap();
     let nan = dir.path().join("nan.obj");
     std::fs::write(&nan, "v 0 0 0\nv NaN 0 0\nv 0 1 0\nf 1 2 3\n").unwrap();
-    let cases: [(&[&str], &str); 12] = [
+    let cases: [(&[&str], &str); 15] = [
         (
             &["render", "--category", "teapot", "--out", out],
             "unknown category 'teapot'",
@@ -268,8 +268,8 @@ fn bad_input_exits_non_zero_with_one_line_that_says_what_was_wrong() {
         (
             &[
                 "render",
-                "--category",
-                "can",
+                "--mesh",
+                nan.to_str().unwrap(),
                 "--triangle-budget",
                 "0",
                 "--out",
@@ -280,6 +280,38 @@ fn bad_input_exits_non_zero_with_one_line_that_says_what_was_wrong() {
         (
             &["render", "--category", "vase", "--out", out],
             "expected one of mug, bottle, bowl, can",
+        ),
+        (
+            &[
+                "render",
+                "--category",
+                "can",
+                "--model-id",
+                "x",
+                "--out",
+                out,
+            ],
+            "required arguments were not provided",
+        ),
+        (
+            &["render", "--category", "can", "--up", "z", "--out", out],
+            "required arguments were not provided",
+        ),
+        (
+            &[
+                "render",
+                "--category",
+                "can",
+                "--azimuth",
+                "0",
+                "--elevation",
+                "0",
+                "--radius",
+                "20",
+                "--out",
+                out,
+            ],
+            "radius 20 is out of range",
         ),
     ];
     for (args, expected) in cases {

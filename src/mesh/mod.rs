@@ -251,14 +251,70 @@ impl Mesh {
 
     /// The mesh re-centred on the centre of its bounding box and scaled so that the box's diagonal
     /// is 1 (ShapeNet's `model_normalized` convention, recomputed).
+    ///
+    /// Computed in `f64`, so that coordinates near `f32`'s range cannot overflow to NaN.
     pub fn normalized(mut self) -> Self {
         let (lo, hi) = self.bounds();
+        let (lo, hi) = (lo.as_dvec3(), hi.as_dvec3());
         let centre = (lo + hi) * 0.5;
         let scale = 1.0 / (hi - lo).length();
         for v in &mut self.vertices {
-            v.position = ((Vec3::from(v.position) - centre) * scale).into();
+            v.position = ((Vec3::from(v.position).as_dvec3() - centre) * scale)
+                .as_vec3()
+                .into();
         }
         self
+    }
+
+    /// The volume enclosed by the triangles, positive when they wind counter-clockwise seen from
+    /// outside (meaningful for closed surfaces only).
+    pub fn signed_volume(&self) -> f64 {
+        self.indices
+            .chunks_exact(3)
+            .map(|t| {
+                let [a, b, c] =
+                    [0, 1, 2].map(|k| Vec3::from(self.vertices[t[k] as usize].position).as_dvec3());
+                a.dot(b.cross(c)) / 6.0
+            })
+            .sum()
+    }
+
+    /// Whether the surface is closed, consistently oriented and facing outward: the meshes whose
+    /// back faces can never be seen, which the renderer culls.
+    pub fn is_closed_outward(&self) -> bool {
+        self.is_watertight() && self.signed_volume() > 0.0
+    }
+
+    /// Turns a closed surface that is wound inside out (negative volume) the right way round:
+    /// reverses every triangle and, where the normals agreed with the old winding, the normals
+    /// too. Open surfaces are left as they are. Returns whether anything changed.
+    pub fn orient_outward(&mut self) -> bool {
+        if !self.is_watertight() || self.signed_volume() >= 0.0 {
+            return false;
+        }
+        for t in self.indices.chunks_exact_mut(3) {
+            t.swap(1, 2);
+        }
+        // Area-weighted agreement of vertex normals with the (new) geometric normals.
+        let agreement: f32 = self
+            .indices
+            .chunks_exact(3)
+            .map(|t| {
+                let [a, b, c] =
+                    [0, 1, 2].map(|k| Vec3::from(self.vertices[t[k] as usize].position));
+                let n: Vec3 = t
+                    .iter()
+                    .map(|&i| Vec3::from(self.vertices[i as usize].normal))
+                    .sum();
+                (b - a).cross(c - a).dot(n)
+            })
+            .sum();
+        if agreement < 0.0 {
+            for v in &mut self.vertices {
+                v.normal = (-Vec3::from(v.normal)).into();
+            }
+        }
+        true
     }
 
     /// Appends `other`'s triangles and materials to this mesh (a multi-part model from several
@@ -488,6 +544,63 @@ pub(crate) mod tests {
         let flipped =
             Mesh::single_part(mesh.vertices().to_vec(), flipped, Material::fallback()).unwrap();
         assert!(!flipped.is_watertight());
+    }
+
+    #[test]
+    fn sphere_volume_is_positive_and_an_inside_out_sphere_is_turned_outward() {
+        let mesh = sphere(1.0, Vec3::ZERO, [1.0; 3], 32, 64);
+        let volume = mesh.signed_volume();
+        let exact = 4.0 / 3.0 * std::f64::consts::PI;
+        assert!((volume - exact).abs() / exact < 0.01, "{volume}");
+        assert!(mesh.is_closed_outward());
+
+        // Wound inside out, normals still pointing out: only the winding is reversed back.
+        let mut indices = mesh.indices().to_vec();
+        indices.chunks_exact_mut(3).for_each(|t| t.swap(0, 1));
+        let mut inside_out = Mesh::single_part(
+            mesh.vertices().to_vec(),
+            indices.clone(),
+            Material::fallback(),
+        )
+        .unwrap();
+        assert!(inside_out.is_watertight() && !inside_out.is_closed_outward());
+        assert!(inside_out.orient_outward());
+        assert!(inside_out.is_closed_outward());
+        assert_eq!(inside_out.vertices(), mesh.vertices());
+
+        // Wound inside out with inward normals too: both are turned around.
+        let mut flipped_vertices = mesh.vertices().to_vec();
+        flipped_vertices
+            .iter_mut()
+            .for_each(|v| v.normal = (-Vec3::from(v.normal)).into());
+        let mut both = Mesh::single_part(flipped_vertices, indices, Material::fallback()).unwrap();
+        assert!(both.orient_outward());
+        let top = both
+            .vertices()
+            .iter()
+            .max_by(|a, b| a.position[1].total_cmp(&b.position[1]))
+            .unwrap();
+        assert!(top.normal[1] > 0.9, "{top:?}");
+        // An outward mesh is left alone.
+        let mut same = mesh.clone();
+        assert!(!same.orient_outward());
+        assert_eq!(same, mesh);
+    }
+
+    #[test]
+    fn normalising_huge_coordinates_stays_finite() {
+        let mut mesh = sphere(1.0, Vec3::ZERO, [1.0; 3], 4, 8);
+        for v in &mut mesh.vertices {
+            v.position = (Vec3::from(v.position) * 1.0e37 + 2.0e38).into();
+        }
+        let mesh = mesh.normalized();
+        assert!(
+            mesh.vertices()
+                .iter()
+                .all(|v| v.position.iter().all(|x| x.is_finite()))
+        );
+        let (lo, hi) = mesh.bounds();
+        assert!(((hi - lo).length() - 1.0).abs() < 1e-3);
     }
 
     #[test]

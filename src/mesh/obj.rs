@@ -94,7 +94,10 @@ pub fn load(path: &Path, options: &ObjOptions) -> Result<Mesh, MeshError> {
             None => mesh,
         });
     }
-    let mesh = merged.expect("at least one file was loaded");
+    let mut mesh = merged.expect("at least one file was loaded");
+    if mesh.orient_outward() {
+        tracing::warn!(path = %path.display(), "closed mesh was wound inside out; turned it outward");
+    }
     tracing::info!(
         path = %path.display(),
         files = files.len(),
@@ -111,8 +114,10 @@ fn collect_obj_files(dir: &Path, out: &mut Vec<PathBuf>) -> Result<(), MeshError
         cause,
     };
     for entry in std::fs::read_dir(dir).map_err(io_error)? {
-        let path = entry.map_err(io_error)?.path();
-        if path.is_dir() {
+        let entry = entry.map_err(io_error)?;
+        let path = entry.path();
+        // Symlinked folders are not followed: a link loop would never end.
+        if entry.file_type().map_err(io_error)?.is_dir() {
             collect_obj_files(&path, out)?;
         } else if path
             .extension()
@@ -236,12 +241,22 @@ fn convert_material(m: &tobj::Material, folder: &Path) -> Material {
     let texture = m
         .diffuse_texture
         .as_deref()
-        .and_then(|name| load_texture(&folder.join(name.trim())));
+        .and_then(|name| load_texture(&texture_path(folder, name)));
     Material {
         name: m.name.clone(),
         diffuse,
         texture,
     }
+}
+
+/// Where a `map_Kd` value points: the whole value where that file exists (names with spaces),
+/// else its last word, after options such as `-s 1 1 1` or `-bm 0.5`.
+fn texture_path(folder: &Path, value: &str) -> PathBuf {
+    let whole = folder.join(value.trim());
+    if whole.is_file() {
+        return whole;
+    }
+    folder.join(value.split_whitespace().last().unwrap_or_default())
 }
 
 /// Textures are scaled down to at most this many texels on their longer side.
@@ -347,6 +362,24 @@ mod tests {
         let texture = load_texture(&dir.path().join("wide.png")).unwrap();
         assert_eq!((texture.width, texture.height), (MAX_TEXTURE_SIDE, 8));
         assert_eq!(&texture.rgba[..4], &[10, 200, 30, 255]);
+    }
+
+    #[test]
+    fn texture_options_before_the_file_name_are_skipped() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("my tex.png"), b"").unwrap();
+        assert_eq!(
+            texture_path(dir.path(), "-s 1 1 1 -bm 0.5 tex.png"),
+            dir.path().join("tex.png")
+        );
+        assert_eq!(
+            texture_path(dir.path(), "my tex.png"),
+            dir.path().join("my tex.png")
+        );
+        assert_eq!(
+            texture_path(dir.path(), " ../images/t.jpg "),
+            dir.path().join("../images/t.jpg")
+        );
     }
 
     #[test]

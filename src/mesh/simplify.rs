@@ -57,9 +57,10 @@ pub(super) fn simplify_to_budget(mesh: Mesh, budget: usize) -> Mesh {
             None,
         );
         if reduced.len() > target * 3 / 2 {
-            // Topology (many small disconnected pieces) stopped the edge-collapse simplifier far
-            // above the budget: fall back to the sloppy one, which ignores topology.
-            reduced = meshopt::simplify_sloppy(part_indices, &adapter, target, 0.05, None);
+            // Topology (many small disconnected pieces) or the error limit stopped the
+            // edge-collapse simplifier far above the budget: fall back to the sloppy one, which
+            // ignores topology, with no error limit so that it reaches the budget.
+            reduced = meshopt::simplify_sloppy(part_indices, &adapter, target, 1.0, None);
         }
         if reduced.is_empty() {
             reduced = part_indices[..3].to_vec();
@@ -74,12 +75,22 @@ pub(super) fn simplify_to_budget(mesh: Mesh, budget: usize) -> Mesh {
     let vertices = drop_unused_vertices(&vertices, &mut new_indices);
     let simplified = Mesh::new(vertices, new_indices, new_parts, materials)
         .expect("simplification keeps indices within the vertex buffer");
-    tracing::info!(
-        before,
-        after = simplified.triangle_count(),
-        budget,
-        "simplified mesh to its triangle budget"
-    );
+    let after = simplified.triangle_count();
+    if after > budget * 3 / 2 {
+        tracing::warn!(
+            before,
+            after,
+            budget,
+            "simplification stopped well above the triangle budget"
+        );
+    } else {
+        tracing::info!(
+            before,
+            after,
+            budget,
+            "simplified mesh to its triangle budget"
+        );
+    }
     simplified
 }
 

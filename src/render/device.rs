@@ -78,31 +78,42 @@ async fn open_async() -> Result<GpuContext, RenderError> {
         let info = a.get_info();
         preference(info.device_type, info.backend)
     });
-    let adapter = adapters.into_iter().next().ok_or_else(|| {
-        RenderError::NoAdapter(
-            "no GPU or software adapter found; on a machine without a GPU install Mesa's software \
-             Vulkan driver (Debian/Ubuntu: apt-get install mesa-vulkan-drivers)"
-                .into(),
-        )
-    })?;
-    let info = adapter.get_info();
-    let (device, queue) = adapter
-        .request_device(&wgpu::DeviceDescriptor {
-            label: Some("shapepose"),
-            required_features: wgpu::Features::empty(),
-            required_limits: wgpu::Limits::default().using_resolution(adapter.limits()),
-            experimental_features: wgpu::ExperimentalFeatures::disabled(),
-            memory_hints: wgpu::MemoryHints::Performance,
-            trace: wgpu::Trace::Off,
-        })
-        .await
-        .map_err(|e| RenderError::NoAdapter(format!("cannot open {}: {e}", describe(&info))))?;
-    tracing::info!(adapter = %describe(&info), "opened render device");
-    Ok(GpuContext {
-        device,
-        queue,
-        info,
-    })
+    // The preferred adapter first; where its device cannot be opened (a broken driver), the next.
+    let mut failures = Vec::new();
+    for adapter in adapters {
+        let info = adapter.get_info();
+        let opened = adapter
+            .request_device(&wgpu::DeviceDescriptor {
+                label: Some("shapepose"),
+                required_features: wgpu::Features::empty(),
+                required_limits: wgpu::Limits::default().using_resolution(adapter.limits()),
+                experimental_features: wgpu::ExperimentalFeatures::disabled(),
+                memory_hints: wgpu::MemoryHints::Performance,
+                trace: wgpu::Trace::Off,
+            })
+            .await;
+        match opened {
+            Ok((device, queue)) => {
+                tracing::info!(adapter = %describe(&info), "opened render device");
+                return Ok(GpuContext {
+                    device,
+                    queue,
+                    info,
+                });
+            }
+            Err(e) => {
+                tracing::warn!(adapter = %describe(&info), error = %e, "cannot open device; trying the next adapter");
+                failures.push(format!("{}: {e}", describe(&info)));
+            }
+        }
+    }
+    Err(RenderError::NoAdapter(if failures.is_empty() {
+        "no GPU or software adapter found; on a machine without a GPU install Mesa's software \
+         Vulkan driver (Debian/Ubuntu: apt-get install mesa-vulkan-drivers)"
+            .into()
+    } else {
+        format!("no adapter could be opened: {}", failures.join("; "))
+    }))
 }
 
 #[cfg(test)]

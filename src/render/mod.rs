@@ -95,6 +95,9 @@ pub enum RenderError {
     /// The GPU failed to finish the work or hand back its results.
     #[error("GPU read-back failed: {0}")]
     ReadBack(String),
+    /// The device reported an error (out of memory, or a request it could not carry out).
+    #[error("the GPU reported an error: {0}")]
+    Gpu(String),
     /// An output file could not be written.
     #[error("cannot write {0}: {1}")]
     Output(PathBuf, String),

@@ -26,6 +26,8 @@ const MAX_VIEWS_PER_SUBMISSION: usize = 1024;
 /// Views per call at most: 16,384 views are 2.8 GB of floats; a larger request is an error, not an
 /// out-of-memory abort.
 pub const MAX_VIEWS_PER_CALL: usize = 16_384;
+/// Atlas sizes whose targets are kept between calls at most.
+const MAX_CACHED_ATLASES: usize = 16;
 /// Bytes per RGBA8 texel.
 const TEXEL_BYTES: u32 = 4;
 
@@ -56,6 +58,8 @@ struct LaneMesh {
 ///
 /// Only the [`Renderer`] that uploaded it may draw it.
 pub struct GpuMesh {
+    /// The [`Renderer::id`] of the renderer that uploaded it.
+    renderer: u64,
     /// One copy per lane, in lane order.
     lanes: Vec<LaneMesh>,
     /// Open surfaces are drawn with both faces; closed ones cull back faces.
@@ -139,6 +143,8 @@ const MIN_VIEWS_PER_LANE: usize = 8;
 /// [`RenderSettings::max_cpu_lanes`]: lavapipe prepares each device's triangles on one thread, so
 /// a second device keeps the second core busy.
 pub struct Renderer {
+    /// Tells this renderer's meshes from another's.
+    id: u64,
     lanes: Vec<Lane>,
     settings: RenderSettings,
 }
@@ -198,7 +204,13 @@ impl Renderer {
             msaa = settings.msaa_samples,
             "renderer ready"
         );
-        Ok(Self { lanes, settings })
+        static NEXT_ID: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let id = NEXT_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        Ok(Self {
+            id,
+            lanes,
+            settings,
+        })
     }
 
     /// The adapter this renderer draws on.
@@ -232,9 +244,17 @@ impl Renderer {
                 mesh.triangle_count()
             )));
         }
+        let lanes = self
+            .lanes
+            .iter()
+            .map(|lane| lane.checked(|| lane.upload(mesh)))
+            .collect::<Result<_, _>>()?;
         Ok(GpuMesh {
-            lanes: self.lanes.iter().map(|lane| lane.upload(mesh)).collect(),
-            two_sided: !mesh.is_watertight(),
+            renderer: self.id,
+            lanes,
+            // Back faces of a closed, outward-facing surface can never be seen; anything else
+            // (open, or wound inside out) is drawn two-sided.
+            two_sided: !mesh.is_closed_outward(),
             triangles: mesh.triangle_count(),
         })
     }
@@ -264,6 +284,11 @@ impl Renderer {
             return Err(RenderError::Invalid(format!(
                 "view {i} has a non-finite pose {:?}; expected finite numbers",
                 v.pose.to_array()
+            )));
+        }
+        if let Some(i) = views.iter().position(|v| v.mesh.renderer != self.id) {
+            return Err(RenderError::Invalid(format!(
+                "view {i} draws a mesh uploaded by another renderer; upload it to this one"
             )));
         }
         if views.len() > MAX_VIEWS_PER_CALL {
@@ -313,8 +338,10 @@ impl Renderer {
 impl Lane {
     fn new(index: usize, gpu: GpuContext, settings: RenderSettings) -> Self {
         let device = &gpu.device;
-        let uniform_stride = u64::from(device.limits().min_uniform_buffer_offset_alignment)
-            .max(size_of::<ViewUniform>() as u64);
+        // Dynamic offsets must be multiples of the alignment, and blocks must not overlap.
+        let uniform_stride = (size_of::<ViewUniform>() as u64).next_multiple_of(u64::from(
+            device.limits().min_uniform_buffer_offset_alignment,
+        ));
         let view_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
             label: Some("view"),
             entries: &[uniform_entry(0, wgpu::ShaderStages::VERTEX_FRAGMENT, true)],
@@ -497,9 +524,26 @@ impl Lane {
             .chunks(MAX_VIEWS_PER_SUBMISSION)
             .zip(out.chunks_mut(MAX_VIEWS_PER_SUBMISSION * VIEW_LEN));
         for (submission, out) in submissions {
-            self.render_submission(&mut scratch, submission, out)?;
+            self.checked(|| self.render_submission(&mut scratch, submission, out))??;
         }
         Ok(())
+    }
+
+    /// Runs `work` on this lane's device inside validation and out-of-memory error scopes, so a
+    /// GPU error becomes a [`RenderError`] instead of a panic in wgpu's default handler.
+    fn checked<T>(&self, work: impl FnOnce() -> T) -> Result<T, RenderError> {
+        let device = &self.gpu.device;
+        let validation = device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let out_of_memory = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let result = work();
+        let errors = [
+            pollster::block_on(out_of_memory.pop()),
+            pollster::block_on(validation.pop()),
+        ];
+        match errors.into_iter().flatten().next() {
+            Some(error) => Err(RenderError::Gpu(error.to_string())),
+            None => Ok(result),
+        }
     }
 
     /// Renders at most [`MAX_VIEWS_PER_SUBMISSION`] views in one submission and writes their
@@ -641,6 +685,10 @@ impl Lane {
                 mapped_at_creation: false,
             }));
         }
+        // Each batch size has its own atlas sizes; keep the cache from growing without bound.
+        if scratch.atlases.len() + layouts.len() > MAX_CACHED_ATLASES {
+            scratch.atlases.clear();
+        }
         for layout in layouts {
             scratch
                 .atlases
@@ -653,7 +701,7 @@ impl Lane {
             .iter()
             .zip(uniforms.chunks_exact_mut(self.uniform_stride as usize))
         {
-            let light = view.pose.rotation * self.settings.light_direction;
+            let light = view.pose.rotation * self.settings.light_direction.normalize();
             let values = ViewUniform {
                 view_proj: (projection * view.pose.view_matrix()).to_cols_array_2d(),
                 light_dir: [light.x, light.y, light.z, 0.0],
