@@ -119,41 +119,84 @@ fn render_writes_views_poses_and_a_contact_sheet() {
     );
 }
 
+/// OBJ text of a box `sx × sy × sz` centred on the origin, faces wound outward.
+fn box_obj(sx: f32, sy: f32, sz: f32) -> String {
+    let mut text = String::new();
+    for i in 0..8 {
+        let corner = |bit: usize, size: f32| {
+            if i & bit == 0 {
+                -size / 2.0
+            } else {
+                size / 2.0
+            }
+        };
+        text += &format!("v {} {} {}\n", corner(1, sx), corner(2, sy), corner(4, sz));
+    }
+    // Quads as 1-based corner indices, counter-clockwise seen from outside.
+    for [a, b, c, d] in [
+        [1, 3, 4, 2],
+        [5, 6, 8, 7],
+        [1, 2, 6, 5],
+        [3, 7, 8, 4],
+        [1, 5, 7, 3],
+        [2, 4, 8, 6],
+    ] {
+        text += &format!("f {a} {b} {c} {d}\n");
+    }
+    text
+}
+
+/// Width and height of the non-black part of a PNG.
+fn silhouette_size(path: &Path) -> (u32, u32) {
+    let img = image::open(path).unwrap().into_rgb8();
+    let lit: Vec<(u32, u32)> = img
+        .enumerate_pixels()
+        .filter(|(_, _, p)| p.0 != [0, 0, 0])
+        .map(|(x, y, _)| (x, y))
+        .collect();
+    assert!(!lit.is_empty(), "{} is all black", path.display());
+    let (xs, ys): (Vec<u32>, Vec<u32>) = lit.into_iter().unzip();
+    let span = |v: &[u32]| v.iter().max().unwrap() - v.iter().min().unwrap() + 1;
+    (span(&xs), span(&ys))
+}
+
 #[test]
 fn render_one_given_view_of_an_obj_file_with_z_up() {
     let dir = tempfile::tempdir().unwrap();
-    let mesh = dir.path().join("tetra.obj");
-    std::fs::write(
-        &mesh,
-        "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n",
-    )
-    .unwrap();
-    let out = dir.path().join("out");
-    succeed(&[
-        "render",
-        "--mesh",
-        mesh.to_str().unwrap(),
-        "--up",
-        "z",
-        "--azimuth",
-        "-30",
-        "--elevation",
-        "20",
-        "--radius",
-        "1.8",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    // A post standing along +Z, as a Z-up tool would write it.
+    let mesh = dir.path().join("post.obj");
+    std::fs::write(&mesh, box_obj(0.2, 0.2, 2.0)).unwrap();
+    let render = |up: &str, out: &Path| {
+        succeed(&[
+            "render",
+            "--mesh",
+            mesh.to_str().unwrap(),
+            "--up",
+            up,
+            "--azimuth",
+            "-30",
+            "--elevation",
+            "0",
+            "--radius",
+            "1.8",
+            "--out",
+            out.to_str().unwrap(),
+        ])
+    };
+    let (z_up, y_up) = (dir.path().join("z"), dir.path().join("y"));
+    render("z", &z_up);
+    render("y", &y_up);
     let poses: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("poses.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(z_up.join("poses.json")).unwrap()).unwrap();
     assert_eq!(poses.as_array().unwrap().len(), 1);
     assert_eq!(poses[0]["azimuth"].as_f64().unwrap(), -30.0);
     assert_eq!(poses[0]["radius"].as_f64().unwrap() as f32, 1.8);
-    let img = image::open(out.join("view_000.png")).unwrap().into_rgb8();
-    assert!(
-        img.pixels().any(|p| p.0 != [0, 0, 0]),
-        "the tetrahedron should be visible"
-    );
+    // Read as Z-up the post stands upright: a tall, narrow silhouette. Read as Y-up it lies
+    // along the ground, pointing mostly at the camera: wider than tall.
+    let (w, h) = silhouette_size(&z_up.join("view_000.png"));
+    assert!(h > 3 * w, "z-up post is {w}×{h}");
+    let (w, h) = silhouette_size(&y_up.join("view_000.png"));
+    assert!(w > h, "y-up post is {w}×{h}");
 }
 
 #[test]

@@ -140,8 +140,9 @@ fn batching_does_not_change_any_view() {
         .map(|&c| r.upload(&procedural::instance(c, 1)).unwrap())
         .collect();
     let mut sampler = ViewpointSampler::new(ViewpointRanges::default(), 3).unwrap();
-    // Enough views that a software rasteriser splits them across its lanes (devices).
-    let views: Vec<View<'_>> = (0..40)
+    // Enough views that a software rasteriser splits them across its lanes (devices), and a count
+    // that leaves partly filled atlases.
+    let views: Vec<View<'_>> = (0..39)
         .map(|i| View {
             mesh: &meshes[i % meshes.len()],
             pose: sampler.sample().pose(),
@@ -182,10 +183,17 @@ fn inside_of_a_bowl_is_visible_from_above() {
     let top = renderer()
         .render_poses(&mesh, &[pose(0.0, 85.0, 1.6)])
         .unwrap();
+    // Lit by the light, not only by ambient light: facing the camera and the light, the floor is
+    // well above the ambient share of its glaze colour.
+    let glaze = bowl.materials().last().unwrap().diffuse;
     let centre = top.pixel(0, c, c);
+    let ambient_only: f32 = glaze
+        .iter()
+        .map(|g| g * RenderSettings::default().ambient)
+        .sum();
     assert!(
-        centre.iter().sum::<f32>() > 0.3,
-        "bowl floor is dark: {centre:?}"
+        centre.iter().sum::<f32>() > 2.0 * ambient_only,
+        "bowl floor {centre:?} is no brighter than ambient light on {glaze:?}"
     );
 
     // An open, zero-thickness hemisphere (normals outward only): its inside is made of back faces,
@@ -361,4 +369,23 @@ fn textures_larger_than_the_device_allows_still_upload_and_render() {
         .unwrap();
     let c = IMAGE_SIZE / 2;
     assert_eq!(images.pixel(0, c, c), [0.0, 0.0, 1.0]);
+}
+
+#[test]
+fn closed_surfaces_face_outward_and_are_lit_from_the_camera_side() {
+    // If normals or winding were inside out, the visible side of a sphere would get ambient light
+    // only (or be culled away entirely).
+    let sphere = uv_sphere(0.3, Vec3::ZERO, 32, 64, Material::color("white", [1.0; 3]));
+    assert!(sphere.is_closed_outward());
+    let r = renderer();
+    let mesh = r.upload(&sphere).unwrap();
+    assert!(!mesh.is_two_sided());
+    let images = r.render_poses(&mesh, &[pose(20.0, 10.0, 1.6)]).unwrap();
+    let c = IMAGE_SIZE / 2;
+    let settings = RenderSettings::default();
+    let centre = images.pixel(0, c, c)[0];
+    assert!(
+        centre > settings.ambient + 0.5 * settings.diffuse,
+        "centre {centre}"
+    );
 }

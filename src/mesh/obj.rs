@@ -471,7 +471,11 @@ mod tests {
                 "v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n",
                 "non-finite",
             ),
-            ("range.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n", "OBJ"),
+            (
+                "range.obj",
+                "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n",
+                "face vertex index out of bounds",
+            ),
             (
                 "points.obj",
                 "v 0 0 0\nv 0 0 0\nv 0 0 0\nf 1 2 3\n",

@@ -745,7 +745,10 @@ mod tests {
             let (lo, hi) = mesh.bounds();
             assert!(((hi - lo).length() - 1.0).abs() < 1e-4, "{category} {id}");
             assert!(((lo + hi) * 0.5).length() < 1e-4, "{category} {id}");
-            assert!(mesh.is_watertight(), "{category} {id} is not closed");
+            assert!(
+                mesh.is_closed_outward(),
+                "{category} {id} is not closed or not facing outward"
+            );
             let n = mesh.triangle_count();
             assert!((500..=5000).contains(&n), "{category} {id}: {n} triangles");
         }
