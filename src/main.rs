@@ -11,6 +11,7 @@ use shapepose::jobs::{self, MeshSource, ViewChoice};
 use shapepose::mesh::DEFAULT_TRIANGLE_BUDGET;
 use shapepose::mesh::obj::{ObjOptions, UpAxis};
 use shapepose::mesh::procedural::Category;
+use shapepose::mesh::shapenet;
 use shapepose::render::{MAX_VIEWS_PER_CALL, RenderSettings};
 
 /// Headless renderer, trainer and server for object-centric deep active inference models.
@@ -34,6 +35,15 @@ enum Command {
     },
     /// Render views of one mesh to PNG files, poses.json and sheet.png.
     Render(RenderArgs),
+    /// List the model ids of a category in a ShapeNetCore v2 folder, one per line.
+    List {
+        /// Root of a ShapeNetCore v2 copy.
+        #[arg(long)]
+        shapenet: PathBuf,
+        /// Category (mug, bottle, bowl, can).
+        #[arg(long)]
+        category: String,
+    },
     /// Measure performance.
     Bench {
         #[command(subcommand)]
@@ -158,6 +168,18 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
         Command::Render(args) => render(args)?,
+        Command::List { shapenet, category } => {
+            let ids = shapenet::list_models(&shapenet, category.parse()?)?;
+            if ids.is_empty() {
+                bail!(
+                    "no {category} models under {}: expected <synset>/<id>/models/model_normalized.obj",
+                    shapenet.display()
+                );
+            }
+            for id in ids {
+                println!("{id}");
+            }
+        }
         Command::Bench {
             what:
                 BenchCommand::Render {

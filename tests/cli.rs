@@ -209,6 +209,22 @@ fn render_a_shapenet_model_by_id() {
         "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n",
     )
     .unwrap();
+    let listed = succeed(&[
+        "list",
+        "--shapenet",
+        root.path().to_str().unwrap(),
+        "--category",
+        "can",
+    ]);
+    assert_eq!(String::from_utf8_lossy(&listed.stdout), "abc123\n");
+    let none = failure(&[
+        "list",
+        "--shapenet",
+        root.path().to_str().unwrap(),
+        "--category",
+        "mug",
+    ]);
+    assert!(none.contains("cannot read"), "{none}");
     let out = root.path().join("out");
     succeed(&[
         "render",
