@@ -180,6 +180,25 @@ impl Profile {
         self
     }
 
+    /// Continues from the current point up (or down) to height `y_to` in `steps` segments of
+    /// `material`, at the radius `radius(y)` of a curved wall.
+    fn along(
+        &mut self,
+        y_to: f32,
+        steps: usize,
+        radius: impl Fn(f32) -> f32,
+        material: usize,
+    ) -> &mut Self {
+        let y_from = self.points.last().expect("a profile starts with a point").y;
+        for (r, y) in curve(steps, |t| {
+            let y = y_from + (y_to - y_from) * t;
+            (radius(y), y)
+        }) {
+            self.to(r, y, material);
+        }
+        self
+    }
+
     /// Continues from the outer wall's top `(outer_r, y)` over a half-round lip of thickness
     /// `wall` to the inner wall's top `(outer_r − wall, y)`.
     fn rounded_lip(&mut self, outer_r: f32, y: f32, wall: f32, material: usize) -> &mut Self {
@@ -605,13 +624,16 @@ fn bottle(rng: &mut ChaCha8Rng) -> Builder {
     let roundness = rng.random_range(1.0..2.5_f32);
     let label_lo = rng.random_range(0.1..0.3_f32) * body;
     let label_hi = rng.random_range(0.65..0.95_f32) * body;
+    // Body sides: straight, bellied (> 0) or waisted (< 0).
+    let bulge = rng.random_range(-0.06..0.1_f32);
+    let side = move |y: f32| r + bulge * (PI * y / body).sin();
     let mut p = Profile::new();
     p.to(0.0, 0.06, glass)
         .to(0.85 * r, 0.0, glass)
-        .to(r, 0.12, glass)
-        .to(r, label_lo, glass)
-        .to(r, label_hi, label)
-        .to(r, body, glass);
+        .to(side(0.12), 0.12, glass)
+        .along(label_lo, 1, side, glass)
+        .along(label_hi, 3, side, label)
+        .along(body, 1, side, glass);
     for (sr, sy) in curve(8, |t| {
         let blend = (1.0 - (t * PI / 2.0).sin().powf(roundness)).max(0.0);
         (neck_r + (r - neck_r) * blend.sqrt(), body + shoulder * t)
@@ -684,17 +706,24 @@ fn mug(rng: &mut ChaCha8Rng) -> Builder {
     let has_band = rng.random_bool(0.5);
     let band_lo = rng.random_range(0.3..0.6_f32) * h;
     let band_hi = band_lo + rng.random_range(0.08..0.25_f32) * h;
-    let outer_r = move |y: f32| r_bottom + (r_top - r_bottom) * (y / h);
+    // Body: tapered from r_bottom to r_top, bellied (> 0) or waisted (< 0).
+    let belly = rng.random_range(-0.06..0.12_f32);
+    let outer_r =
+        move |y: f32| r_bottom + (r_top - r_bottom) * (y / h) + belly * (PI * y / h).sin();
+    let inner_r = move |y: f32| outer_r(y) - wall;
     let mut p = Profile::new();
     p.to(0.0, 0.03, body)
         .to(r_bottom - 0.08, 0.0, body)
         .to(outer_r(0.06), 0.06, body);
     if has_band {
-        p.to(outer_r(band_lo), band_lo, body)
-            .to(outer_r(band_hi), band_hi, band);
+        p.along(band_lo, 2, outer_r, body)
+            .along(band_hi, 1, outer_r, band)
+            .along(h, 2, outer_r, body);
+    } else {
+        p.along(h, 4, outer_r, body);
     }
-    p.to(r_top, h, body).rounded_lip(r_top, h, wall, body);
-    p.to(outer_r(floor + wall) - wall, floor + wall, inside)
+    p.rounded_lip(r_top, h, wall, body)
+        .along(floor + wall, 4, inner_r, inside)
         .to(outer_r(floor) - wall - 0.05, floor, inside)
         .to(0.0, floor, inside);
     b.revolve(&p, SLICES);
