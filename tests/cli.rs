@@ -209,21 +209,11 @@ fn render_a_shapenet_model_by_id() {
         "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n",
     )
     .unwrap();
-    let listed = succeed(&[
-        "list",
-        "--shapenet",
-        root.path().to_str().unwrap(),
-        "--category",
-        "can",
-    ]);
+    let root_arg = root.path().to_str().unwrap();
+    let list = |category| ["list", "--shapenet", root_arg, "--category", category];
+    let listed = succeed(&list("can"));
     assert_eq!(String::from_utf8_lossy(&listed.stdout), "abc123\n");
-    let none = failure(&[
-        "list",
-        "--shapenet",
-        root.path().to_str().unwrap(),
-        "--category",
-        "mug",
-    ]);
+    let none = failure(&list("mug"));
     assert!(none.contains("cannot read"), "{none}");
     let out = root.path().join("out");
     succeed(&[
