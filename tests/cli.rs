@@ -216,31 +216,25 @@ fn render_a_shapenet_model_by_id() {
     let none = failure(&list("mug"));
     assert!(none.contains("cannot read"), "{none}");
     let out = root.path().join("out");
-    succeed(&[
-        "render",
-        "--shapenet",
-        root.path().to_str().unwrap(),
-        "--category",
-        "can",
-        "--model-id",
-        "abc123",
-        "--views",
-        "2",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let out_arg = out.to_str().unwrap();
+    let render = |id| {
+        [
+            "render",
+            "--shapenet",
+            root_arg,
+            "--category",
+            "can",
+            "--model-id",
+            id,
+            "--views",
+            "2",
+            "--out",
+            out_arg,
+        ]
+    };
+    succeed(&render("abc123"));
     assert!(out.join("view_001.png").exists());
-    let err = failure(&[
-        "render",
-        "--shapenet",
-        root.path().to_str().unwrap(),
-        "--category",
-        "can",
-        "--model-id",
-        "nope",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let err = failure(&render("nope"));
     assert!(err.contains("no ShapeNet model 'nope'"), "{err}");
 }
 
