@@ -299,15 +299,7 @@ impl Mesh {
         let agreement: f32 = self
             .indices
             .chunks_exact(3)
-            .map(|t| {
-                let [a, b, c] =
-                    [0, 1, 2].map(|k| Vec3::from(self.vertices[t[k] as usize].position));
-                let n: Vec3 = t
-                    .iter()
-                    .map(|&i| Vec3::from(self.vertices[i as usize].normal))
-                    .sum();
-                (b - a).cross(c - a).dot(n)
-            })
+            .map(|t| winding_agreement(&self.vertices, t))
             .sum();
         if agreement < 0.0 {
             for v in &mut self.vertices {
@@ -391,8 +383,7 @@ impl Mesh {
 pub(crate) fn compute_normals(vertices: &mut [Vertex], indices: &[u32]) {
     let mut sums = vec![Vec3::ZERO; vertices.len()];
     for tri in indices.chunks_exact(3) {
-        let [a, b, c] = [0, 1, 2].map(|k| Vec3::from(vertices[tri[k] as usize].position));
-        let weighted_normal = (b - a).cross(c - a); // length = twice the area
+        let weighted_normal = face_normal(vertices, tri);
         for &i in tri {
             sums[i as usize] += weighted_normal;
         }
@@ -400,6 +391,23 @@ pub(crate) fn compute_normals(vertices: &mut [Vertex], indices: &[u32]) {
     for (v, n) in vertices.iter_mut().zip(sums) {
         v.normal = n.try_normalize().unwrap_or(Vec3::Y).into();
     }
+}
+
+/// The geometric normal of triangle `tri` (three indices into `vertices`), pointing to the side
+/// from which it winds counter-clockwise; its length is twice the triangle's area.
+pub(crate) fn face_normal(vertices: &[Vertex], tri: &[u32]) -> Vec3 {
+    let [a, b, c] = [0, 1, 2].map(|k| Vec3::from(vertices[tri[k] as usize].position));
+    (b - a).cross(c - a)
+}
+
+/// How a triangle's winding agrees with its vertex normals: its [`face_normal`] dotted with the
+/// sum of the three vertex normals, positive where they point to the same side.
+pub(crate) fn winding_agreement(vertices: &[Vertex], tri: &[u32]) -> f32 {
+    let shading: Vec3 = tri
+        .iter()
+        .map(|&i| Vec3::from(vertices[i as usize].normal))
+        .sum();
+    face_normal(vertices, tri).dot(shading)
 }
 
 /// What was wrong with a mesh or the file it came from.

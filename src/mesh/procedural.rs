@@ -20,7 +20,7 @@ use glam::{Vec2, Vec3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::{Material, Mesh, MeshError, MeshPart, Texture, Vertex};
+use super::{Material, Mesh, MeshError, MeshPart, Texture, Vertex, face_normal, winding_agreement};
 
 /// The four object categories of the paper.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
@@ -259,21 +259,8 @@ impl Builder {
     /// Adds triangle `a, b, c`, wound counter-clockwise around the side its vertex normals point
     /// to; degenerate triangles are dropped.
     fn triangle(&mut self, material: usize, a: u32, b: u32, c: u32) {
-        let [pa, pb, pc] = [a, b, c].map(|i| Vec3::from(self.vertices[i as usize].position));
-        let geometric = (pb - pa).cross(pc - pa);
-        if geometric.length_squared() < 1e-14 {
-            return;
-        }
-        let shading: Vec3 = [a, b, c]
-            .iter()
-            .map(|&i| Vec3::from(self.vertices[i as usize].normal))
-            .sum();
-        let tris = &mut self.triangles[material];
-        if geometric.dot(shading) >= 0.0 {
-            tris.extend([a, b, c]);
-        } else {
-            tris.extend([a, c, b]);
-        }
+        let flip = winding_agreement(&self.vertices, &[a, b, c]) < 0.0;
+        self.triangle_wound(material, [a, b, c], flip);
     }
 
     fn quad(&mut self, material: usize, a0: u32, a1: u32, b0: u32, b1: u32) {
@@ -284,8 +271,7 @@ impl Builder {
     /// Adds triangle `a, b, c` as wound, or `a, c, b` when `flip`: for surfaces that fold (a tube
     /// bending sharply), where a per-triangle vote of the normals would be inconsistent.
     fn triangle_wound(&mut self, material: usize, [a, b, c]: [u32; 3], flip: bool) {
-        let [pa, pb, pc] = [a, b, c].map(|i| Vec3::from(self.vertices[i as usize].position));
-        if (pb - pa).cross(pc - pa).length_squared() < 1e-14 {
+        if face_normal(&self.vertices, &[a, b, c]).length_squared() < 1e-14 {
             return;
         }
         let tris = &mut self.triangles[material];
@@ -385,14 +371,8 @@ impl Builder {
         // One winding for the whole tube, chosen where it is straightest (the middle), so that
         // sharp bends near the ends cannot flip single triangles.
         let middle = path.len() / 2 - 1;
-        let winding = |v: &[Vertex], [a, b, c]: [u32; 3]| {
-            let [pa, pb, pc] = [a, b, c].map(|i| Vec3::from(v[i as usize].position));
-            (pb - pa)
-                .cross(pc - pa)
-                .dot(Vec3::from(v[a as usize].normal))
-        };
         let (m0, m1) = (&rings[middle], &rings[middle + 1]);
-        let flip = winding(&self.vertices, [m0[0], m0[1], m1[1]]) < 0.0;
+        let flip = winding_agreement(&self.vertices, &[m0[0], m0[1], m1[1]]) < 0.0;
         for k in 0..path.len() - 1 {
             for j in 0..sides {
                 let (a, b) = (&rings[k], &rings[k + 1]);
@@ -786,15 +766,10 @@ mod tests {
     #[test]
     fn triangles_wind_counter_clockwise_around_their_normals() {
         for (category, id, mesh) in all_instances() {
-            let v = mesh.vertices();
             let disagreeing = mesh
                 .indices()
                 .chunks_exact(3)
-                .filter(|t| {
-                    let [a, b, c] = [0, 1, 2].map(|k| Vec3::from(v[t[k] as usize].position));
-                    let n: Vec3 = t.iter().map(|&i| Vec3::from(v[i as usize].normal)).sum();
-                    (b - a).cross(c - a).dot(n) < 0.0
-                })
+                .filter(|t| winding_agreement(mesh.vertices(), t) < 0.0)
                 .count();
             assert_eq!(disagreeing, 0, "{category} {id}");
         }
