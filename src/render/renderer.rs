@@ -185,14 +185,16 @@ impl Renderer {
     /// Builds the renderer on a device opened elsewhere (for example the one burn's wgpu backend
     /// trains on, so both share one device): one lane.
     pub fn with_context(gpu: GpuContext, settings: RenderSettings) -> Result<Self, RenderError> {
+        validate_settings(&settings)?;
         Self::with_contexts(vec![gpu], settings)
     }
 
+    /// Builds the lanes on already opened devices; callers validate `settings` first, before any
+    /// device is opened.
     fn with_contexts(
         contexts: Vec<GpuContext>,
         settings: RenderSettings,
     ) -> Result<Self, RenderError> {
-        validate_settings(&settings)?;
         let lanes: Vec<Lane> = contexts
             .into_iter()
             .enumerate()
