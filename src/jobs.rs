@@ -193,7 +193,7 @@ fn sheet_columns(views: usize) -> usize {
 }
 
 /// Instances per category in the pipeline's contact sheets (rows), and views of each (columns).
-const SHEET_INSTANCES: u64 = 4;
+const SHEET_INSTANCES: usize = 4;
 const SHEET_VIEWS: usize = 6;
 
 /// The main job on the built-in default: for every category, renders training instances from
@@ -202,21 +202,21 @@ const SHEET_VIEWS: usize = 6;
 pub fn pipeline(out: &Path, seed: u64) -> Result<Vec<PathBuf>> {
     let renderer = Renderer::new(RenderSettings::default())?;
     tracing::info!(adapter = %describe(renderer.adapter_info()), "pipeline: rendering contact sheets");
+    // Every instance is shown from the same viewpoints, so columns compare like with like.
+    let poses: Vec<_> = ViewpointSampler::new(ViewpointRanges::default(), seed)?
+        .sample_many(SHEET_VIEWS)
+        .iter()
+        .map(Viewpoint::pose)
+        .collect();
     let mut written = Vec::new();
     for category in Category::ALL {
         let started = Instant::now();
         let mut images = Vec::new();
         let mut triangles = 0;
-        for id in Split::Train.instance_ids().take(SHEET_INSTANCES as usize) {
+        for id in Split::Train.instance_ids().take(SHEET_INSTANCES) {
             let mesh = procedural::instance(category, id);
             triangles += mesh.triangle_count();
             let gpu_mesh = renderer.upload(&mesh)?;
-            let mut sampler = ViewpointSampler::new(ViewpointRanges::default(), seed)?;
-            let poses: Vec<_> = sampler
-                .sample_many(SHEET_VIEWS)
-                .iter()
-                .map(Viewpoint::pose)
-                .collect();
             let batch: ImageBatch = renderer.render_poses(&gpu_mesh, &poses)?;
             images.extend((0..batch.len()).map(|i| batch.to_image(i)));
         }
@@ -226,7 +226,7 @@ pub fn pipeline(out: &Path, seed: u64) -> Result<Vec<PathBuf>> {
             %category,
             instances = SHEET_INSTANCES,
             views = images.len(),
-            mean_triangles = triangles / SHEET_INSTANCES as usize,
+            mean_triangles = triangles / SHEET_INSTANCES,
             seconds = format!("{:.2}", started.elapsed().as_secs_f64()),
             path = %path.display(),
             "wrote contact sheet"
