@@ -204,6 +204,9 @@ impl ViewpointSampler {
     }
 }
 
+/// Length of the 7-D pose and action vectors (`x, y, z, qx, qy, qz, qw`).
+pub const POSE_LEN: usize = 7;
+
 /// A camera pose: position and camera-to-world rotation (the 7-D layout of DESIGN.md).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Pose {

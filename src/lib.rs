@@ -23,6 +23,8 @@
 
 pub mod bench;
 pub mod camera;
+pub mod config;
 pub mod jobs;
 pub mod mesh;
+pub mod model;
 pub mod render;

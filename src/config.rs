@@ -1,0 +1,412 @@
+//! Training configuration: one TOML file per category (`config/<category>.toml`) holding every
+//! hyper-parameter of a run, validated before anything starts.
+//!
+//! Unknown keys are refused by serde (`deny_unknown_fields`), and every out-of-range value is
+//! reported with the dotted name of its key (`geco.tolerance`, `data.elevation`, …), so a typo
+//! never silently falls back to a default.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::camera::{MAX_ABS_ELEVATION_DEG, MAX_RADIUS, NEAR_PLANE, ViewpointRanges};
+use crate::mesh::procedural::Category;
+
+/// A configuration that cannot be used, naming the key at fault.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("cannot read config {path}: {source}")]
+    Read {
+        /// The file.
+        path: String,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// The TOML is malformed, has an unknown key or a value of the wrong type.
+    #[error("invalid config {path}: {message}")]
+    Parse {
+        /// The file.
+        path: String,
+        /// The parser's message, which names the key.
+        message: String,
+    },
+    /// A value is out of its range.
+    #[error("config key `{key}` {problem}")]
+    Invalid {
+        /// Dotted key name, e.g. `geco.tolerance`.
+        key: &'static str,
+        /// What is wrong and what is expected.
+        problem: String,
+    },
+}
+
+/// Every hyper-parameter of a training run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Object category trained on.
+    pub category: Category,
+    /// Seed of every random choice: weights, instances, viewpoints and latent noise.
+    pub seed: u64,
+    /// Model sizes.
+    pub model: ModelConfig,
+    /// The GECO constraint on the reconstruction error.
+    pub geco: GecoConfig,
+    /// Optimisation schedule.
+    pub train: ScheduleConfig,
+    /// Where the training views come from.
+    pub data: DataConfig,
+}
+
+/// Sizes of the three models (the paper's values by default).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// Latent size of the VAE and the GQN (24 in the paper).
+    pub latent_dim: usize,
+    /// Shape latent size of the VAEsp (16).
+    pub shape_dim: usize,
+    /// Pose latent size of the VAEsp (8).
+    pub pose_dim: usize,
+    /// Output channels of the six stride-2 encoder convolutions (4, 8, 16, 32, 64, 128); the decoder
+    /// mirrors them.
+    pub encoder_channels: Vec<usize>,
+    /// Hidden widths of the transition MLP (64, 128, 128).
+    pub transition_hidden: Vec<usize>,
+    /// Width of the GQN's latent-and-viewpoint layer (128).
+    pub gqn_hidden: usize,
+    /// Negative slope of the LeakyReLU activations.
+    pub leaky_slope: f64,
+}
+
+/// GECO (Rezende & Viola 2018): the reconstruction error is held under `tolerance` by a Lagrange
+/// multiplier λ on the constraint `SSE − tolerance`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GecoConfig {
+    /// Tolerated sum of squared errors per 3×120×120 image in `[0, 1]`.
+    pub tolerance: f64,
+    /// Initial multiplier.
+    pub lambda_init: f64,
+    /// Lower bound of the multiplier.
+    pub lambda_min: f64,
+    /// Upper bound of the multiplier.
+    pub lambda_max: f64,
+    /// Multiplicative update rate: `λ ← λ·exp(rate · C̄ / tolerance)` each step.
+    pub rate: f64,
+    /// Smoothing of the constraint's moving average C̄ (`C̄ ← s·C̄ + (1−s)·C`).
+    pub smoothing: f64,
+}
+
+/// Optimisation schedule and bookkeeping intervals.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScheduleConfig {
+    /// Adam learning rate.
+    pub learning_rate: f64,
+    /// Samples per step (VAEsp samples are pairs of instances).
+    pub batch_size: usize,
+    /// Total optimisation steps.
+    pub steps: u64,
+    /// Steps between checkpoints.
+    pub checkpoint_every: u64,
+    /// Steps between log lines and `metrics.jsonl` records.
+    pub log_every: u64,
+}
+
+/// The rendered training data.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataConfig {
+    /// Training instance ids `[first, end)` of the procedural generator.
+    pub train_instances: [u64; 2],
+    /// Test instance ids `[first, end)`, for the pictures and evaluation; must not overlap training.
+    pub test_instances: [u64; 2],
+    /// Azimuth range, degrees.
+    pub azimuth: [f32; 2],
+    /// Elevation range, degrees.
+    pub elevation: [f32; 2],
+    /// Camera distance range.
+    pub radius: [f32; 2],
+    /// MSAA samples of the training renders (1 or 4).
+    pub msaa: u32,
+    /// Batches rendered ahead of the optimiser.
+    pub prefetch: usize,
+}
+
+impl DataConfig {
+    /// The viewpoint ranges of this data.
+    pub fn viewpoint_ranges(&self) -> ViewpointRanges {
+        ViewpointRanges {
+            azimuth: self.azimuth,
+            elevation: self.elevation,
+            radius: self.radius,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// The built-in configuration of `category`: the paper's architecture and tolerance.
+    pub fn for_category(category: Category) -> Self {
+        let tolerance = match category {
+            Category::Bottle => 350.0,
+            Category::Bowl => 250.0,
+            Category::Can => 280.0,
+            Category::Mug => 520.0,
+        };
+        let ranges = ViewpointRanges::default();
+        Self {
+            category,
+            seed: 0,
+            model: ModelConfig {
+                latent_dim: 24,
+                shape_dim: 16,
+                pose_dim: 8,
+                encoder_channels: vec![4, 8, 16, 32, 64, 128],
+                transition_hidden: vec![64, 128, 128],
+                gqn_hidden: 128,
+                leaky_slope: 0.01,
+            },
+            geco: GecoConfig {
+                tolerance,
+                lambda_init: 1.0,
+                lambda_min: 1e-2,
+                lambda_max: 1e3,
+                rate: 1e-2,
+                smoothing: 0.99,
+            },
+            train: ScheduleConfig {
+                learning_rate: 1e-3,
+                batch_size: 32,
+                steps: 6000,
+                checkpoint_every: 250,
+                log_every: 10,
+            },
+            data: DataConfig {
+                train_instances: [0, 15],
+                test_instances: [1000, 1050],
+                azimuth: ranges.azimuth,
+                elevation: ranges.elevation,
+                radius: ranges.radius,
+                msaa: 1,
+                prefetch: 3,
+            },
+        }
+    }
+
+    /// Reads and validates a TOML file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::parse(&text, &path.display().to_string())
+    }
+
+    /// Parses and validates TOML text; `origin` names it in errors.
+    pub fn parse(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        let config: Self = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: origin.to_string(),
+            message: e.to_string().trim().replace('\n', " "),
+        })?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// This configuration as TOML (what a run folder and a shipped model keep).
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a TrainConfig always serialises")
+    }
+
+    /// Checks every value against its range.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let m = &self.model;
+        positive("model.latent_dim", m.latent_dim as f64)?;
+        positive("model.shape_dim", m.shape_dim as f64)?;
+        positive("model.pose_dim", m.pose_dim as f64)?;
+        if m.encoder_channels.len() != 6 || m.encoder_channels.contains(&0) {
+            return invalid(
+                "model.encoder_channels",
+                format!(
+                    "must list 6 positive channel counts (120→2 pixels in six stride-2 steps), got {:?}",
+                    m.encoder_channels
+                ),
+            );
+        }
+        if m.transition_hidden.is_empty() || m.transition_hidden.contains(&0) {
+            return invalid(
+                "model.transition_hidden",
+                format!(
+                    "must list at least one positive width, got {:?}",
+                    m.transition_hidden
+                ),
+            );
+        }
+        positive("model.gqn_hidden", m.gqn_hidden as f64)?;
+        within("model.leaky_slope", m.leaky_slope, 0.0, 1.0)?;
+
+        let g = &self.geco;
+        positive("geco.tolerance", g.tolerance)?;
+        positive("geco.lambda_min", g.lambda_min)?;
+        if !(g.lambda_max.is_finite() && g.lambda_max >= g.lambda_min) {
+            return invalid(
+                "geco.lambda_max",
+                format!(
+                    "must be finite and at least geco.lambda_min ({}), got {}",
+                    g.lambda_min, g.lambda_max
+                ),
+            );
+        }
+        within(
+            "geco.lambda_init",
+            g.lambda_init,
+            g.lambda_min,
+            g.lambda_max,
+        )?;
+        within("geco.rate", g.rate, 0.0, 1.0)?;
+        within("geco.smoothing", g.smoothing, 0.0, 0.9999)?;
+
+        let t = &self.train;
+        within("train.learning_rate", t.learning_rate, 1e-7, 1.0)?;
+        within("train.batch_size", t.batch_size as f64, 1.0, 512.0)?;
+        positive("train.steps", t.steps as f64)?;
+        positive("train.checkpoint_every", t.checkpoint_every as f64)?;
+        positive("train.log_every", t.log_every as f64)?;
+
+        let d = &self.data;
+        for (key, [lo, hi]) in [
+            ("data.train_instances", d.train_instances),
+            ("data.test_instances", d.test_instances),
+        ] {
+            if lo >= hi {
+                return invalid(
+                    key,
+                    format!("must be [first, end) with first < end, got [{lo}, {hi}]"),
+                );
+            }
+        }
+        let [a, b] = d.train_instances;
+        let [c, e] = d.test_instances;
+        if a < e && c < b {
+            return invalid(
+                "data.test_instances",
+                format!(
+                    "[{c}, {e}) overlaps data.train_instances [{a}, {b}): test instances must be unseen"
+                ),
+            );
+        }
+        let bounds = [
+            ("data.azimuth", d.azimuth, -360.0, 360.0),
+            (
+                "data.elevation",
+                d.elevation,
+                -MAX_ABS_ELEVATION_DEG,
+                MAX_ABS_ELEVATION_DEG,
+            ),
+            ("data.radius", d.radius, NEAR_PLANE + 0.5, MAX_RADIUS),
+        ];
+        for (key, [lo, hi], min, max) in bounds {
+            if !(lo.is_finite() && hi.is_finite() && min <= lo && lo <= hi && hi <= max) {
+                return invalid(
+                    key,
+                    format!(
+                        "must be [min, max] with {min} <= min <= max <= {max}, got [{lo}, {hi}]"
+                    ),
+                );
+            }
+        }
+        if !matches!(d.msaa, 1 | 4) {
+            return invalid("data.msaa", format!("must be 1 or 4, got {}", d.msaa));
+        }
+        within("data.prefetch", d.prefetch as f64, 1.0, 64.0)?;
+        Ok(())
+    }
+}
+
+fn invalid(key: &'static str, problem: String) -> Result<(), ConfigError> {
+    Err(ConfigError::Invalid { key, problem })
+}
+
+fn positive(key: &'static str, value: f64) -> Result<(), ConfigError> {
+    if value.is_finite() && value > 0.0 {
+        Ok(())
+    } else {
+        invalid(key, format!("must be a positive number, got {value}"))
+    }
+}
+
+fn within(key: &'static str, value: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
+    if value.is_finite() && (lo..=hi).contains(&value) {
+        Ok(())
+    } else {
+        invalid(key, format!("must be within [{lo}, {hi}], got {value}"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn default_toml() -> String {
+        TrainConfig::for_category(Category::Bottle).to_toml()
+    }
+
+    #[test]
+    fn built_in_config_round_trips_through_toml() {
+        for category in Category::ALL {
+            let config = TrainConfig::for_category(category);
+            let back = TrainConfig::parse(&config.to_toml(), "test").unwrap();
+            assert_eq!(back, config);
+        }
+    }
+
+    #[test]
+    fn unknown_key_is_named() {
+        let text = default_toml().replace("[geco]\n", "[geco]\ntolerence = 3.0\n");
+        let err = TrainConfig::parse(&text, "x.toml").unwrap_err().to_string();
+        assert!(err.contains("tolerence"), "{err}");
+    }
+
+    #[test]
+    fn out_of_range_values_name_their_key() {
+        let cases = [
+            ("tolerance = 350.0", "tolerance = -1.0", "geco.tolerance"),
+            ("batch_size = 32", "batch_size = 0", "train.batch_size"),
+            ("msaa = 1", "msaa = 2", "data.msaa"),
+            (
+                "elevation = [-15.0, 75.0]",
+                "elevation = [-15.0, 95.0]",
+                "data.elevation",
+            ),
+            (
+                "test_instances = [1000, 1050]",
+                "test_instances = [10, 20]",
+                "data.test_instances",
+            ),
+            (
+                "learning_rate = 0.001",
+                "learning_rate = nan",
+                "train.learning_rate",
+            ),
+        ];
+        for (from, to, key) in cases {
+            let text = default_toml();
+            assert!(text.contains(from), "{from} not in\n{text}");
+            let err = TrainConfig::parse(&text.replace(from, to), "x.toml").unwrap_err();
+            assert!(err.to_string().contains(key), "{to}: {err}");
+        }
+    }
+
+    #[test]
+    fn shipped_config_files_parse_and_match_the_paper_tolerances() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("config");
+        for category in Category::ALL {
+            let path = root.join(format!("{}.toml", category.name()));
+            let config = TrainConfig::load(&path).unwrap();
+            assert_eq!(config.category, category);
+            let built_in = TrainConfig::for_category(category);
+            assert_eq!(config.geco.tolerance, built_in.geco.tolerance, "{category}");
+        }
+    }
+}

@@ -1,0 +1,320 @@
+//! The building blocks the three models share: the convolutional encoder trunk, its mirrored
+//! decoder, Gaussian heads and beliefs, and the transition MLP.
+
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::{LeakyRelu, LeakyReluConfig, Linear, LinearConfig, PaddingConfig2d};
+use burn::prelude::*;
+use burn::tensor::activation::sigmoid;
+use burn::tensor::module::interpolate;
+use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
+
+use crate::render::IMAGE_SIZE;
+
+/// Log-variances are clamped to this range before use, so that one bad step cannot overflow
+/// `exp` (e^±10 spans any variance a unit-scale latent needs).
+pub const LOG_VAR_RANGE: (f32, f32) = (-10.0, 10.0);
+
+/// Spatial sizes after each stride-2 convolution of a `size`-pixel input (kernel 3, padding 1):
+/// 120 → 60, 30, 15, 8, 4, 2.
+pub fn encoder_sizes(size: usize, layers: usize) -> Vec<usize> {
+    let mut sizes = Vec::with_capacity(layers);
+    let mut s = size;
+    for _ in 0..layers {
+        s = (s - 1) / 2 + 1;
+        sizes.push(s);
+    }
+    sizes
+}
+
+/// A diagonal Gaussian belief over a latent, `[N, D]` means and log-variances.
+#[derive(Debug, Clone)]
+pub struct Gaussian {
+    /// Means, `[N, D]`.
+    pub mean: Tensor<2>,
+    /// Log-variances, `[N, D]`, clamped to [`LOG_VAR_RANGE`].
+    pub log_var: Tensor<2>,
+}
+
+impl Gaussian {
+    /// A reparameterised sample `mean + σ·eps` for standard-normal `eps` of the same shape.
+    pub fn sample(&self, eps: Tensor<2>) -> Tensor<2> {
+        self.mean.clone() + self.log_var.clone().mul_scalar(0.5).exp() * eps
+    }
+
+    /// KL divergence to the standard normal prior, summed over dimensions: `[N]`.
+    pub fn kl_to_standard_normal(&self) -> Tensor<1> {
+        let terms =
+            self.log_var.clone().exp() + self.mean.clone().square() - self.log_var.clone() - 1.0;
+        terms.sum_dim(1).squeeze_dim::<1>(1).mul_scalar(0.5)
+    }
+
+    /// KL divergence `KL(self ‖ other)`, summed over dimensions: `[N]`.
+    pub fn kl_to(&self, other: &Gaussian) -> Tensor<1> {
+        let var = self.log_var.clone().exp();
+        let other_var = other.log_var.clone().exp();
+        let diff = self.mean.clone() - other.mean.clone();
+        let terms =
+            other.log_var.clone() - self.log_var.clone() + (var + diff.square()) / other_var - 1.0;
+        terms.sum_dim(1).squeeze_dim::<1>(1).mul_scalar(0.5)
+    }
+
+    /// Rows `start..start + len` of the belief.
+    pub fn rows(&self, start: usize, len: usize) -> Gaussian {
+        Gaussian {
+            mean: self.mean.clone().narrow(0, start, len),
+            log_var: self.log_var.clone().narrow(0, start, len),
+        }
+    }
+}
+
+/// Two linear layers mapping features to a [`Gaussian`] (mean and log-variance).
+#[derive(Module, Debug)]
+pub struct GaussianHead {
+    pub(crate) mean: Linear,
+    pub(crate) log_var: Linear,
+}
+
+impl GaussianHead {
+    /// A head from `inputs` features to a `dim`-dimensional belief.
+    pub fn new(inputs: usize, dim: usize, device: &Device) -> Self {
+        Self {
+            mean: LinearConfig::new(inputs, dim).init(device),
+            log_var: LinearConfig::new(inputs, dim).init(device),
+        }
+    }
+
+    /// The belief for `features` `[N, inputs]`.
+    pub fn forward(&self, features: Tensor<2>) -> Gaussian {
+        let (lo, hi) = LOG_VAR_RANGE;
+        Gaussian {
+            mean: self.mean.forward(features.clone()),
+            log_var: self.log_var.forward(features).clamp(lo, hi),
+        }
+    }
+}
+
+/// The encoder trunk: six stride-2 3×3 convolutions with LeakyReLU, flattened (`[N, 512]` for the
+/// paper's channels).
+#[derive(Module, Debug)]
+pub struct ConvEncoder {
+    convs: Vec<Conv2d>,
+    activation: LeakyRelu,
+}
+
+impl ConvEncoder {
+    /// An encoder of RGB images with the given output channels per layer.
+    pub fn new(channels: &[usize], leaky_slope: f64, device: &Device) -> Self {
+        let mut inputs = 3;
+        let convs = channels
+            .iter()
+            .map(|&outputs| {
+                let conv = Conv2dConfig::new([inputs, outputs], [3, 3])
+                    .with_stride([2, 2])
+                    .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                    .init(device);
+                inputs = outputs;
+                conv
+            })
+            .collect();
+        Self {
+            convs,
+            activation: LeakyReluConfig::new()
+                .with_negative_slope(leaky_slope)
+                .init(),
+        }
+    }
+
+    /// Number of features of the flattened output.
+    pub fn feature_len(channels: &[usize]) -> usize {
+        let side = *encoder_sizes(IMAGE_SIZE as usize, channels.len())
+            .last()
+            .expect("at least one layer");
+        channels.last().expect("at least one layer") * side * side
+    }
+
+    /// Features `[N, feature_len]` of images `[N, 3, 120, 120]`.
+    pub fn forward(&self, images: Tensor<4>) -> Tensor<2> {
+        let mut x = images;
+        for conv in &self.convs {
+            x = self.activation.forward(conv.forward(x));
+        }
+        x.flatten(1, 3)
+    }
+}
+
+/// The decoder, a mirror of [`ConvEncoder`]: a linear layer to the encoder's last feature map,
+/// then six blocks of bilinear upsampling (to the encoder's sizes in reverse: 4, 8, 15, 30, 60,
+/// 120) and a stride-1 3×3 convolution, LeakyReLU between and a sigmoid at the end.
+#[derive(Module, Debug)]
+pub struct ConvDecoder {
+    input: Linear,
+    convs: Vec<Conv2d>,
+    activation: LeakyRelu,
+    sizes: Vec<usize>,
+    channels: usize,
+    side: usize,
+}
+
+impl ConvDecoder {
+    /// A decoder of `inputs`-dimensional codes, mirroring an encoder with `channels`.
+    pub fn new(inputs: usize, channels: &[usize], leaky_slope: f64, device: &Device) -> Self {
+        let mut sizes = encoder_sizes(IMAGE_SIZE as usize, channels.len());
+        let side = sizes.pop().expect("at least one layer");
+        sizes.reverse();
+        sizes.push(IMAGE_SIZE as usize);
+        let mut mirrored: Vec<usize> = channels.iter().rev().copied().collect();
+        mirrored.push(3);
+        let convs = mirrored
+            .windows(2)
+            .map(|pair| {
+                Conv2dConfig::new([pair[0], pair[1]], [3, 3])
+                    .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                    .init(device)
+            })
+            .collect();
+        let top = mirrored[0];
+        Self {
+            input: LinearConfig::new(inputs, top * side * side).init(device),
+            convs,
+            activation: LeakyReluConfig::new()
+                .with_negative_slope(leaky_slope)
+                .init(),
+            sizes,
+            channels: top,
+            side,
+        }
+    }
+
+    /// Images `[N, 3, 120, 120]` in `[0, 1]` from codes `[N, inputs]`.
+    pub fn forward(&self, codes: Tensor<2>) -> Tensor<4> {
+        let [n, _] = codes.dims();
+        let mut x = self.activation.forward(self.input.forward(codes)).reshape([
+            n,
+            self.channels,
+            self.side,
+            self.side,
+        ]);
+        let last = self.convs.len() - 1;
+        for (i, (conv, &size)) in self.convs.iter().zip(&self.sizes).enumerate() {
+            let options = InterpolateOptions::new(InterpolateMode::Bilinear)
+                .with_align_corners(false)
+                .with_output_size([size, size]);
+            x = conv.forward(interpolate(x, options));
+            if i < last {
+                x = self.activation.forward(x);
+            }
+        }
+        sigmoid(x)
+    }
+}
+
+/// The transition model: an MLP from a latent sample and a 7-D action to the belief over the next
+/// latent.
+#[derive(Module, Debug)]
+pub struct Transition {
+    layers: Vec<Linear>,
+    head: GaussianHead,
+    activation: LeakyRelu,
+}
+
+impl Transition {
+    /// A transition of `latent`-dimensional states under 7-D actions, with `hidden` widths.
+    pub fn new(latent: usize, hidden: &[usize], leaky_slope: f64, device: &Device) -> Self {
+        let mut inputs = latent + crate::camera::POSE_LEN;
+        let layers = hidden
+            .iter()
+            .map(|&width| {
+                let layer = LinearConfig::new(inputs, width).init(device);
+                inputs = width;
+                layer
+            })
+            .collect();
+        Self {
+            layers,
+            head: GaussianHead::new(inputs, latent, device),
+            activation: LeakyReluConfig::new()
+                .with_negative_slope(leaky_slope)
+                .init(),
+        }
+    }
+
+    /// The belief over the next latent given `state` `[N, latent]` and `action` `[N, 7]`.
+    pub fn forward(&self, state: Tensor<2>, action: Tensor<2>) -> Gaussian {
+        let mut x = Tensor::cat(vec![state, action], 1);
+        for layer in &self.layers {
+            x = self.activation.forward(layer.forward(x));
+        }
+        self.head.forward(x)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn device() -> Device {
+        Device::flex()
+    }
+
+    #[test]
+    fn encoder_sizes_match_the_paper() {
+        assert_eq!(encoder_sizes(120, 6), vec![60, 30, 15, 8, 4, 2]);
+    }
+
+    #[test]
+    fn encoder_and_decoder_shapes() {
+        let device = device();
+        let channels = [4, 8, 16, 32, 64, 128];
+        let encoder = ConvEncoder::new(&channels, 0.01, &device);
+        let features = encoder.forward(Tensor::zeros([2, 3, 120, 120], &device));
+        assert_eq!(features.dims(), [2, 512]);
+        assert_eq!(ConvEncoder::feature_len(&channels), 512);
+        let decoder = ConvDecoder::new(24, &channels, 0.01, &device);
+        let images = decoder.forward(Tensor::zeros([2, 24], &device));
+        assert_eq!(images.dims(), [2, 3, 120, 120]);
+        let values: Vec<f32> = images.into_data().try_into_vec().unwrap();
+        assert!(values.iter().all(|v| (0.0..=1.0).contains(v)));
+    }
+
+    #[test]
+    fn transition_shapes() {
+        let device = device();
+        let transition = Transition::new(8, &[64, 128, 128], 0.01, &device);
+        let belief = transition.forward(
+            Tensor::zeros([3, 8], &device),
+            Tensor::zeros([3, 7], &device),
+        );
+        assert_eq!(belief.mean.dims(), [3, 8]);
+        assert_eq!(belief.log_var.dims(), [3, 8]);
+    }
+
+    fn belief(mean: &[f32], log_var: &[f32]) -> Gaussian {
+        let device = device();
+        let n = mean.len();
+        Gaussian {
+            mean: Tensor::from_data(TensorData::new(mean.to_vec(), [1, n]), &device),
+            log_var: Tensor::from_data(TensorData::new(log_var.to_vec(), [1, n]), &device),
+        }
+    }
+
+    fn scalar(t: Tensor<1>) -> f32 {
+        t.into_data().try_into_vec::<f32>().unwrap()[0]
+    }
+
+    #[test]
+    fn kl_matches_closed_form() {
+        // KL(N(1, e^0.5) ‖ N(0, 1)) = 0.5 (e^0.5 + 1 − 1 − 0.5) per dimension.
+        let q = belief(&[1.0, 1.0], &[0.5, 0.5]);
+        let expected = 2.0 * 0.5 * (0.5f32.exp() + 1.0 - 1.0 - 0.5);
+        assert!((scalar(q.kl_to_standard_normal()) - expected).abs() < 1e-5);
+        // KL to itself is zero; to a standard normal it equals the prior form.
+        assert!(scalar(q.kl_to(&q)).abs() < 1e-6);
+        let prior = belief(&[0.0, 0.0], &[0.0, 0.0]);
+        assert!((scalar(q.kl_to(&prior)) - expected).abs() < 1e-5);
+        // KL(N(0,1) ‖ N(2, e^1)) = 0.5 (1 − 0 + (1 + 4)/e − 1).
+        let p = belief(&[0.0], &[0.0]);
+        let r = belief(&[2.0], &[1.0]);
+        let expected = 0.5 * (1.0 + 5.0 / std::f32::consts::E - 1.0);
+        assert!((scalar(p.kl_to(&r)) - expected).abs() < 1e-5);
+    }
+}

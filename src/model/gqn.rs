@@ -1,0 +1,85 @@
+//! The GQN-like baseline: the decoder is told the absolute pose of the view it must draw.
+
+use burn::nn::{LeakyRelu, LeakyReluConfig, Linear, LinearConfig};
+use burn::prelude::*;
+
+use super::blocks::{ConvDecoder, ConvEncoder, GaussianHead};
+use super::{GenerativeModel, ModelKind, Noise, Objective, Observations, image_sse};
+use crate::camera::POSE_LEN;
+use crate::config::ModelConfig;
+
+/// Encoder, 24-D Gaussian latent, and a decoder of the latent concatenated with a 7-D viewpoint
+/// through a 128-unit layer. No transition: the viewpoint says where the camera went.
+#[derive(Module, Debug)]
+pub struct Gqn {
+    encoder: ConvEncoder,
+    latent: GaussianHead,
+    viewpoint: Linear,
+    activation: LeakyRelu,
+    decoder: ConvDecoder,
+}
+
+impl Gqn {
+    fn decode(&self, latent: Tensor<2>, pose: Tensor<2>) -> Tensor<4> {
+        let code = self
+            .activation
+            .forward(self.viewpoint.forward(Tensor::cat(vec![latent, pose], 1)));
+        self.decoder.forward(code)
+    }
+}
+
+impl GenerativeModel for Gqn {
+    const KIND: ModelKind = ModelKind::Gqn;
+
+    fn init(config: &ModelConfig, device: &Device) -> Self {
+        let features = ConvEncoder::feature_len(&config.encoder_channels);
+        let slope = config.leaky_slope;
+        Self {
+            encoder: ConvEncoder::new(&config.encoder_channels, slope, device),
+            latent: GaussianHead::new(features, config.latent_dim, device),
+            viewpoint: LinearConfig::new(config.latent_dim + POSE_LEN, config.gqn_hidden)
+                .init(device),
+            activation: LeakyReluConfig::new().with_negative_slope(slope).init(),
+            decoder: ConvDecoder::new(config.gqn_hidden, &config.encoder_channels, slope, device),
+        }
+    }
+
+    fn objective(&self, batch: &Observations, noise: &mut Noise) -> Objective {
+        let b = batch.len();
+        let posterior = self
+            .latent
+            .forward(self.encoder.forward(batch.first.clone()));
+        let dim = posterior.mean.dims()[1];
+        let latent = posterior.sample(noise.standard_normal(b, dim));
+        // Decode the same latent at the current and at the next viewpoint in one pass.
+        let decoded = self.decode(
+            Tensor::cat(vec![latent.clone(), latent], 0),
+            Tensor::cat(vec![batch.first_pose.clone(), batch.next_pose.clone()], 0),
+        );
+        let device = posterior.mean.device();
+        Objective {
+            reconstruction_sse: image_sse(decoded.clone().narrow(0, 0, b), batch.first.clone()),
+            prediction_sse: image_sse(decoded.narrow(0, b, b), batch.next.clone()),
+            kl_prior: posterior.kl_to_standard_normal().mean(),
+            kl_transition: Tensor::zeros([1], &device),
+        }
+    }
+
+    fn reconstruct(&self, images: Tensor<4>, pose: Tensor<2>) -> Tensor<4> {
+        let posterior = self.latent.forward(self.encoder.forward(images));
+        self.decode(posterior.mean, pose)
+    }
+
+    fn predict(&self, images: Tensor<4>, _action: Tensor<2>, next_pose: Tensor<2>) -> Tensor<4> {
+        let posterior = self.latent.forward(self.encoder.forward(images));
+        self.decode(posterior.mean, next_pose)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn shapes() {
+        super::super::test_support::check_model_shapes::<super::Gqn>();
+    }
+}

@@ -1,0 +1,308 @@
+//! The paper's three generative models, written once against burn's tensor API so that the same
+//! code runs on the CPU (`flex`) and the wgpu device:
+//!
+//! - [`Vae`]: one 24-D latent, a decoder and a transition over the whole latent;
+//! - [`Gqn`]: one 24-D latent, decoded together with the absolute 7-D pose of the view to predict;
+//! - [`Vaesp`]: a 16-D shape and an 8-D pose latent; the transition moves only the pose, and during
+//!   training the shapes of two instances seen from the same viewpoint are swapped before decoding.
+//!
+//! Each model turns a batch of [`Observations`] into an [`Objective`] (reconstruction and
+//! prediction errors and KL terms) that the trainer weighs with GECO.
+
+mod blocks;
+mod gqn;
+mod vae;
+mod vaesp;
+
+use std::fmt;
+use std::str::FromStr;
+
+use burn::prelude::*;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+pub use blocks::{
+    ConvDecoder, ConvEncoder, Gaussian, GaussianHead, LOG_VAR_RANGE, Transition, encoder_sizes,
+};
+pub use gqn::Gqn;
+pub use vae::Vae;
+pub use vaesp::Vaesp;
+
+use crate::config::ModelConfig;
+
+/// Which of the three models.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ModelKind {
+    /// VAE with a transition over the whole latent.
+    Vae,
+    /// GQN-like model conditioned on the absolute viewpoint.
+    Gqn,
+    /// VAE with disentangled shape and pose latents.
+    Vaesp,
+}
+
+impl ModelKind {
+    /// All kinds, in the paper's order.
+    pub const ALL: [ModelKind; 3] = [ModelKind::Vae, ModelKind::Gqn, ModelKind::Vaesp];
+
+    /// The lowercase name used on the command line and in folder names.
+    pub fn name(self) -> &'static str {
+        match self {
+            ModelKind::Vae => "vae",
+            ModelKind::Gqn => "gqn",
+            ModelKind::Vaesp => "vaesp",
+        }
+    }
+
+    /// The trainable parameter count the paper reports for this model.
+    pub fn paper_parameter_count(self) -> usize {
+        match self {
+            ModelKind::Vae => 474_737,
+            ModelKind::Gqn => 361_281,
+            ModelKind::Vaesp => 464_449,
+        }
+    }
+
+    /// Whether a training sample carries a second instance seen from the same viewpoints.
+    pub fn needs_partner(self) -> bool {
+        self == ModelKind::Vaesp
+    }
+}
+
+impl fmt::Display for ModelKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// An unknown model name.
+#[derive(Debug, thiserror::Error)]
+#[error("unknown model `{0}`; expected one of vae, gqn, vaesp")]
+pub struct UnknownModel(pub String);
+
+impl FromStr for ModelKind {
+    type Err = UnknownModel;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        ModelKind::ALL
+            .into_iter()
+            .find(|k| k.name().eq_ignore_ascii_case(s.trim()))
+            .ok_or_else(|| UnknownModel(s.to_string()))
+    }
+}
+
+/// One training batch as tensors: `B` samples of an instance seen at a viewpoint and at a next
+/// viewpoint.
+#[derive(Debug, Clone)]
+pub struct Observations {
+    /// Views at the first viewpoint, `[B, 3, 120, 120]`.
+    pub first: Tensor<4>,
+    /// Views at the next viewpoint, `[B, 3, 120, 120]`.
+    pub next: Tensor<4>,
+    /// Absolute 7-D poses of the first viewpoints, `[B, 7]`.
+    pub first_pose: Tensor<2>,
+    /// Absolute 7-D poses of the next viewpoints, `[B, 7]`.
+    pub next_pose: Tensor<2>,
+    /// 7-D actions from the first to the next viewpoint, `[B, 7]`.
+    pub action: Tensor<2>,
+    /// For the VAEsp: a second instance seen at the same two viewpoints (`first`, `next`).
+    pub partner: Option<(Tensor<4>, Tensor<4>)>,
+}
+
+impl Observations {
+    /// Number of samples.
+    pub fn len(&self) -> usize {
+        self.first.dims()[0]
+    }
+
+    /// Whether the batch is empty.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// A model's objective terms on one batch, before GECO weighs them.
+#[derive(Debug, Clone)]
+pub struct Objective {
+    /// Sum of squared errors of each reconstructed image (the current view), `[M]`.
+    pub reconstruction_sse: Tensor<1>,
+    /// Sum of squared errors of each predicted image (the next view), `[M]`.
+    pub prediction_sse: Tensor<1>,
+    /// KL of the posteriors to the standard-normal prior, mean over samples, `[1]`.
+    pub kl_prior: Tensor<1>,
+    /// KL of the next observation's posterior to the transition's predicted belief, mean over
+    /// samples, `[1]` (zero for the GQN, which has no transition).
+    pub kl_transition: Tensor<1>,
+}
+
+/// Standard-normal noise for the reparameterisation trick, drawn on the host from a seeded
+/// ChaCha8 stream so that a step's noise depends only on the run's seed and the step (and a
+/// resumed run draws exactly what the uninterrupted one would have).
+#[derive(Debug, Clone)]
+pub struct Noise {
+    rng: ChaCha8Rng,
+    device: Device,
+}
+
+impl Noise {
+    /// The noise of `step` of a run seeded with `seed`, as tensors on `device`.
+    pub fn for_step(seed: u64, step: u64, device: &Device) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6E6F_6973_6500_0000);
+        rng.set_stream(step);
+        Self {
+            rng,
+            device: device.clone(),
+        }
+    }
+
+    /// A `[rows, cols]` tensor of independent standard-normal draws (Box–Muller).
+    pub fn standard_normal(&mut self, rows: usize, cols: usize) -> Tensor<2> {
+        let len = rows * cols;
+        let mut values = Vec::with_capacity(len + 1);
+        while values.len() < len {
+            let u1: f64 = 1.0 - self.rng.random::<f64>();
+            let u2: f64 = self.rng.random();
+            let r = (-2.0 * u1.ln()).sqrt();
+            let theta = std::f64::consts::TAU * u2;
+            values.push((r * theta.cos()) as f32);
+            values.push((r * theta.sin()) as f32);
+        }
+        values.truncate(len);
+        Tensor::from_data(TensorData::new(values, [rows, cols]), &self.device)
+    }
+}
+
+/// What the trainer, the pictures and the tests need from each of the three models.
+pub trait GenerativeModel: Module + Sized {
+    /// Which model this is.
+    const KIND: ModelKind;
+
+    /// A freshly initialised model (weights from the device's seeded RNG).
+    fn init(config: &ModelConfig, device: &Device) -> Self;
+
+    /// The objective terms on `batch`, sampling latents with `noise`.
+    fn objective(&self, batch: &Observations, noise: &mut Noise) -> Objective;
+
+    /// Reconstructions of `images` `[N, 3, 120, 120]`, seen from `pose` `[N, 7]`, from their
+    /// posterior means (only the GQN uses the pose).
+    fn reconstruct(&self, images: Tensor<4>, pose: Tensor<2>) -> Tensor<4>;
+
+    /// One-step predictions of the views after `action` `[N, 7]` (to absolute `next_pose`
+    /// `[N, 7]`) from `images`, through posterior and transition means.
+    fn predict(&self, images: Tensor<4>, action: Tensor<2>, next_pose: Tensor<2>) -> Tensor<4>;
+}
+
+/// Per-image sums of squared errors between `output` and `target`, `[N]`.
+pub fn image_sse(output: Tensor<4>, target: Tensor<4>) -> Tensor<1> {
+    let n = output.dims()[0];
+    (output - target)
+        .square()
+        .reshape([n as i32, -1])
+        .sum_dim(1)
+        .squeeze_dim::<1>(1)
+}
+
+/// The trainable parameter count of `kind` built from `config`.
+pub fn parameter_count(kind: ModelKind, config: &ModelConfig, device: &Device) -> usize {
+    match kind {
+        ModelKind::Vae => Vae::init(config, device).num_params(),
+        ModelKind::Gqn => Gqn::init(config, device).num_params(),
+        ModelKind::Vaesp => Vaesp::init(config, device).num_params(),
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod test_support {
+    use super::*;
+    use crate::config::TrainConfig;
+    use crate::mesh::procedural::Category;
+
+    /// The paper's model sizes.
+    pub fn paper_config() -> ModelConfig {
+        TrainConfig::for_category(Category::Can).model
+    }
+
+    /// A batch of `b` random observations on the CPU device (autodiff when asked).
+    pub fn random_batch(b: usize, partner: bool, device: &Device) -> Observations {
+        let mut noise = Noise::for_step(7, 0, device);
+        let image = |noise: &mut Noise| {
+            burn::tensor::activation::sigmoid(noise.standard_normal(b, 3 * 120 * 120))
+                .reshape([b, 3, 120, 120])
+        };
+        Observations {
+            first: image(&mut noise),
+            next: image(&mut noise),
+            first_pose: noise.standard_normal(b, 7),
+            next_pose: noise.standard_normal(b, 7),
+            action: noise.standard_normal(b, 7),
+            partner: partner.then(|| (image(&mut noise), image(&mut noise))),
+        }
+    }
+
+    /// Checks the shapes every model's outputs must have.
+    pub fn check_model_shapes<M: GenerativeModel>() {
+        let device = Device::flex();
+        let model = M::init(&paper_config(), &device);
+        let batch = random_batch(2, M::KIND.needs_partner(), &device);
+        let mut noise = Noise::for_step(0, 0, &device);
+        let objective = model.objective(&batch, &mut noise);
+        let m = if M::KIND.needs_partner() { 4 } else { 2 };
+        assert_eq!(objective.reconstruction_sse.dims(), [m]);
+        assert_eq!(objective.prediction_sse.dims(), [m]);
+        assert_eq!(objective.kl_prior.dims(), [1]);
+        assert_eq!(objective.kl_transition.dims(), [1]);
+        let reconstructed = model.reconstruct(batch.first.clone(), batch.first_pose.clone());
+        assert_eq!(reconstructed.dims(), [2, 3, 120, 120]);
+        let predicted = model.predict(batch.first, batch.action, batch.next_pose);
+        assert_eq!(predicted.dims(), [2, 3, 120, 120]);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::test_support::paper_config;
+    use super::*;
+
+    #[test]
+    fn parameter_counts_are_stable() {
+        // Pinned: a change here changes the architecture (see the README for the paper's counts).
+        let device = Device::flex();
+        let config = paper_config();
+        assert_eq!(parameter_count(ModelKind::Vae, &config, &device), 267_507);
+        assert_eq!(parameter_count(ModelKind::Gqn, &config, &device), 291_779);
+        assert_eq!(parameter_count(ModelKind::Vaesp, &config, &device), 262_355);
+    }
+
+    #[test]
+    fn noise_is_standard_normal_and_seeded() {
+        let device = Device::flex();
+        let draw = |seed, step| -> Vec<f32> {
+            Noise::for_step(seed, step, &device)
+                .standard_normal(100, 100)
+                .into_data()
+                .try_into_vec()
+                .unwrap()
+        };
+        let a = draw(1, 5);
+        assert_eq!(a, draw(1, 5));
+        assert_ne!(a, draw(1, 6));
+        assert_ne!(a, draw(2, 5));
+        let mean = a.iter().sum::<f32>() / a.len() as f32;
+        let var = a.iter().map(|v| (v - mean).powi(2)).sum::<f32>() / a.len() as f32;
+        assert!(
+            mean.abs() < 0.05 && (var - 1.0).abs() < 0.05,
+            "{mean} {var}"
+        );
+    }
+
+    #[test]
+    fn model_names_parse() {
+        for kind in ModelKind::ALL {
+            assert_eq!(kind.name().parse::<ModelKind>().unwrap(), kind);
+        }
+        let err = "vqvae".parse::<ModelKind>().unwrap_err().to_string();
+        assert!(err.contains("vqvae") && err.contains("vaesp"), "{err}");
+    }
+}

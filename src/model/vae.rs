@@ -1,0 +1,76 @@
+//! The VAE baseline: one latent for everything, a transition over the whole latent.
+
+use burn::prelude::*;
+
+use super::blocks::{ConvDecoder, ConvEncoder, GaussianHead, Transition};
+use super::{GenerativeModel, ModelKind, Noise, Objective, Observations, image_sse};
+use crate::config::ModelConfig;
+
+/// Encoder, 24-D Gaussian latent, mirrored decoder and transition MLP (latent + action → latent).
+#[derive(Module, Debug)]
+pub struct Vae {
+    encoder: ConvEncoder,
+    latent: GaussianHead,
+    decoder: ConvDecoder,
+    transition: Transition,
+}
+
+impl GenerativeModel for Vae {
+    const KIND: ModelKind = ModelKind::Vae;
+
+    fn init(config: &ModelConfig, device: &Device) -> Self {
+        let features = ConvEncoder::feature_len(&config.encoder_channels);
+        let slope = config.leaky_slope;
+        Self {
+            encoder: ConvEncoder::new(&config.encoder_channels, slope, device),
+            latent: GaussianHead::new(features, config.latent_dim, device),
+            decoder: ConvDecoder::new(config.latent_dim, &config.encoder_channels, slope, device),
+            transition: Transition::new(
+                config.latent_dim,
+                &config.transition_hidden,
+                slope,
+                device,
+            ),
+        }
+    }
+
+    fn objective(&self, batch: &Observations, noise: &mut Noise) -> Objective {
+        let b = batch.len();
+        // One encoder pass over both views.
+        let images = Tensor::cat(vec![batch.first.clone(), batch.next.clone()], 0);
+        let posterior = self.latent.forward(self.encoder.forward(images));
+        let (current, next) = (posterior.rows(0, b), posterior.rows(b, b));
+        let dim = current.mean.dims()[1];
+        let state = current.sample(noise.standard_normal(b, dim));
+        let predicted = self.transition.forward(state.clone(), batch.action.clone());
+        let next_state = predicted.sample(noise.standard_normal(b, dim));
+        let decoded = self
+            .decoder
+            .forward(Tensor::cat(vec![state, next_state], 0));
+        Objective {
+            reconstruction_sse: image_sse(decoded.clone().narrow(0, 0, b), batch.first.clone()),
+            prediction_sse: image_sse(decoded.narrow(0, b, b), batch.next.clone()),
+            kl_prior: current.kl_to_standard_normal().mean(),
+            kl_transition: next.kl_to(&predicted).mean(),
+        }
+    }
+
+    fn reconstruct(&self, images: Tensor<4>, _pose: Tensor<2>) -> Tensor<4> {
+        let posterior = self.latent.forward(self.encoder.forward(images));
+        self.decoder.forward(posterior.mean)
+    }
+
+    fn predict(&self, images: Tensor<4>, action: Tensor<2>, _next_pose: Tensor<2>) -> Tensor<4> {
+        let posterior = self.latent.forward(self.encoder.forward(images));
+        let predicted = self.transition.forward(posterior.mean, action);
+        self.decoder.forward(predicted.mean)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn shapes() {
+        super::super::test_support::check_model_shapes::<super::Vae>();
+    }
+}
