@@ -96,3 +96,145 @@ pub fn render(options: &RenderBenchOptions) -> Result<RenderBench> {
         results,
     })
 }
+
+/// What `shapepose bench train` measures.
+#[derive(Debug, Clone)]
+pub struct TrainBenchOptions {
+    /// The model.
+    pub model: crate::model::ModelKind,
+    /// Samples per step.
+    pub batch: usize,
+    /// Timed steps (after `warmup` untimed ones).
+    pub steps: usize,
+    /// Untimed warm-up steps (allocator, autotuning).
+    pub warmup: usize,
+    /// Where the tensors live.
+    pub device: crate::model::ComputeDevice,
+}
+
+/// Milliseconds of one phase of a step over the timed steps.
+#[derive(Debug, Clone, Copy)]
+pub struct PhaseTimes {
+    /// Median over the timed steps.
+    pub median_ms: f64,
+    /// Mean over the timed steps.
+    pub mean_ms: f64,
+}
+
+/// A finished training benchmark.
+#[derive(Debug, Clone)]
+pub struct TrainBench {
+    /// Trainable parameters.
+    pub parameters: usize,
+    /// Images through the encoder per step (2 or 4 per sample).
+    pub images_per_step: usize,
+    /// Forward pass: objective and loss, read back.
+    pub forward: PhaseTimes,
+    /// Backward pass.
+    pub backward: PhaseTimes,
+    /// Adam update.
+    pub optimizer: PhaseTimes,
+    /// The whole step.
+    pub step: PhaseTimes,
+    /// Rayon threads of the CPU backend.
+    pub threads: usize,
+}
+
+/// Times optimisation steps of a model on one fixed rendered batch (so the figure is the
+/// optimiser's alone; the trainer renders concurrently).
+pub fn train(options: &TrainBenchOptions) -> Result<TrainBench> {
+    use crate::model::{Gqn, ModelKind, Vae, Vaesp};
+    match options.model {
+        ModelKind::Vae => train_steps::<Vae>(options),
+        ModelKind::Gqn => train_steps::<Gqn>(options),
+        ModelKind::Vaesp => train_steps::<Vaesp>(options),
+    }
+}
+
+fn train_steps<M: crate::model::GenerativeModel>(
+    options: &TrainBenchOptions,
+) -> Result<TrainBench> {
+    use burn::optim::{AdamConfig, GradientsParams};
+
+    use crate::config::TrainConfig;
+    use crate::data::{BatchRenderer, DataSource, plan_batch};
+    use crate::model::Noise;
+    use crate::train::{Geco, geco_loss};
+
+    anyhow::ensure!(
+        options.batch > 0 && options.steps > 0,
+        "--batch and --steps must be at least 1"
+    );
+    let mut config = TrainConfig::for_category(Category::Can);
+    config.train.batch_size = options.batch;
+    let (device, gpu) = options.device.open(true)?;
+    device.seed(0);
+    let source = DataSource {
+        category: config.category,
+        instances: config.data.train_instances,
+        ranges: config.data.viewpoint_ranges(),
+        batch_size: options.batch,
+        with_partner: M::KIND.needs_partner(),
+        seed: 0,
+        msaa: config.data.msaa,
+    };
+    let batch = BatchRenderer::new(&source, gpu)?.render(0, plan_batch(&source, 0))?;
+    let mut model = M::init(&config.model, &device);
+    let parameters = model.num_params();
+    let mut optimizer = AdamConfig::new().with_epsilon(1e-8).init();
+    let geco = Geco::new(&config.geco);
+    let mut times = [Vec::new(), Vec::new(), Vec::new(), Vec::new()];
+    for i in 0..options.warmup + options.steps {
+        let start = Instant::now();
+        let observations = batch.to_observations(&device);
+        let mut noise = Noise::for_step(0, i as u64, &device);
+        let loss = geco_loss(&model.objective(&observations, &mut noise), &geco);
+        let value: Vec<f32> = loss
+            .clone()
+            .detach()
+            .into_data()
+            .try_into_vec()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        anyhow::ensure!(value[0].is_finite(), "the loss is {} at step {i}", value[0]);
+        let forward = start.elapsed();
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        let backward = start.elapsed();
+        model = optimizer.step(1e-3, model, grads);
+        // Make the update finish (asynchronous backends) before stopping the clock.
+        device.sync().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let total = start.elapsed();
+        if i >= options.warmup {
+            times[0].push(forward);
+            times[1].push(backward - forward);
+            times[2].push(total - backward);
+            times[3].push(total);
+        }
+    }
+    let [forward, backward, optimizer_times, step] = times.map(|t| phase(&t));
+    Ok(TrainBench {
+        parameters,
+        images_per_step: options.batch * if M::KIND.needs_partner() { 4 } else { 2 },
+        forward,
+        backward,
+        optimizer: optimizer_times,
+        step,
+        threads: rayon_threads(),
+    })
+}
+
+fn phase(times: &[Duration]) -> PhaseTimes {
+    let mut ms: Vec<f64> = times.iter().map(|d| d.as_secs_f64() * 1e3).collect();
+    ms.sort_by(f64::total_cmp);
+    PhaseTimes {
+        median_ms: ms[ms.len() / 2],
+        mean_ms: ms.iter().sum::<f64>() / ms.len() as f64,
+    }
+}
+
+/// Threads of the CPU backend's pool (rayon's global pool: `RAYON_NUM_THREADS` or one per core).
+fn rayon_threads() -> usize {
+    std::env::var("RAYON_NUM_THREADS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+}

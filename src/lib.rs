@@ -24,7 +24,10 @@
 pub mod bench;
 pub mod camera;
 pub mod config;
+pub mod data;
 pub mod jobs;
 pub mod mesh;
 pub mod model;
+pub mod plot;
 pub mod render;
+pub mod train;

@@ -5,14 +5,19 @@ use std::process::ExitCode;
 
 use anyhow::{Result, bail};
 use clap::{Args, Parser, Subcommand};
-use shapepose::bench::{self, RenderBenchOptions};
+use std::net::SocketAddr;
+
+use shapepose::bench::{self, RenderBenchOptions, TrainBenchOptions};
 use shapepose::camera::{DEFAULT_RADIUS, Viewpoint};
+use shapepose::config::TrainConfig;
 use shapepose::jobs::{self, MeshSource, ViewChoice};
 use shapepose::mesh::DEFAULT_TRIANGLE_BUDGET;
 use shapepose::mesh::obj::{ObjOptions, UpAxis};
 use shapepose::mesh::procedural::Category;
 use shapepose::mesh::shapenet;
+use shapepose::model::{ComputeDevice, ModelKind};
 use shapepose::render::{MAX_VIEWS_PER_CALL, RenderSettings};
+use shapepose::train::{Checkpoint, TrainOptions, files as train_files};
 
 /// Headless renderer, trainer and server for object-centric deep active inference models.
 #[derive(Parser)]
@@ -43,6 +48,13 @@ enum Command {
         /// Category (mug, bottle, bowl, can).
         #[arg(long)]
         category: String,
+    },
+    /// Train a model on views rendered on demand (flags override the config file).
+    Train(TrainArgs),
+    /// Print a run's (or shipped model's) category, model, step, parameters and last metrics.
+    Info {
+        /// Run folder (with checkpoint.ckpt or model.ckpt).
+        dir: PathBuf,
     },
     /// Measure performance.
     Bench {
@@ -98,6 +110,43 @@ struct RenderArgs {
     out: PathBuf,
 }
 
+#[derive(Args)]
+struct TrainArgs {
+    /// Configuration file, e.g. config/bottle.toml.
+    #[arg(long)]
+    config: PathBuf,
+    /// Which model: vaesp, vae or gqn.
+    #[arg(long)]
+    model: ModelKind,
+    /// Total optimisation steps (overrides train.steps).
+    #[arg(long)]
+    steps: Option<u64>,
+    /// Run folder [default: runs/<category>-<model>].
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Continue the run in --out from its checkpoint (starts fresh if there is none).
+    #[arg(long)]
+    resume: bool,
+    /// Steps between checkpoints (overrides train.checkpoint_every).
+    #[arg(long)]
+    checkpoint_every: Option<u64>,
+    /// Steps between log lines (overrides train.log_every).
+    #[arg(long)]
+    log_every: Option<u64>,
+    /// Samples per step (overrides train.batch_size).
+    #[arg(long)]
+    batch: Option<usize>,
+    /// cpu (burn flex) or wgpu.
+    #[arg(long, default_value = "cpu")]
+    device: ComputeDevice,
+    /// Serve Prometheus metrics on this address while training, e.g. 127.0.0.1:9100.
+    #[arg(long)]
+    metrics_addr: Option<SocketAddr>,
+    /// Seed (overrides seed).
+    #[arg(long)]
+    seed: Option<u64>,
+}
+
 #[derive(Subcommand)]
 enum BenchCommand {
     /// Views per second (render + read-back) for each batch size.
@@ -120,6 +169,24 @@ enum BenchCommand {
         /// At most tiles-per-side² views per render pass.
         #[arg(long, default_value_t = RenderSettings::default().tiles_per_side)]
         tiles_per_side: u32,
+    },
+    /// Milliseconds per optimisation step (forward, backward, Adam) and images per second.
+    Train {
+        /// Which model: vaesp, vae or gqn.
+        #[arg(long, default_value = "vaesp")]
+        model: ModelKind,
+        /// Samples per step.
+        #[arg(long, default_value_t = 32)]
+        batch: usize,
+        /// Timed steps.
+        #[arg(long, default_value_t = 20)]
+        steps: usize,
+        /// Untimed warm-up steps.
+        #[arg(long, default_value_t = 3)]
+        warmup: usize,
+        /// cpu (burn flex) or wgpu.
+        #[arg(long, default_value = "cpu")]
+        device: ComputeDevice,
     },
 }
 
@@ -180,6 +247,46 @@ fn run(cli: Cli) -> Result<()> {
                 println!("{id}");
             }
         }
+        Command::Train(args) => train(args)?,
+        Command::Info { dir } => info(&dir)?,
+        Command::Bench {
+            what:
+                BenchCommand::Train {
+                    model,
+                    batch,
+                    steps,
+                    warmup,
+                    device,
+                },
+        } => {
+            let report = bench::train(&TrainBenchOptions {
+                model,
+                batch,
+                steps,
+                warmup,
+                device,
+            })?;
+            println!(
+                "train {model} batch {batch} on {device:?} ({} threads, {} parameters, {} images/step):",
+                report.threads, report.parameters, report.images_per_step
+            );
+            for (name, t) in [
+                ("forward", report.forward),
+                ("backward", report.backward),
+                ("adam", report.optimizer),
+                ("step", report.step),
+            ] {
+                println!(
+                    "  {name:<8} {:>8.1} ms median  {:>8.1} ms mean",
+                    t.median_ms, t.mean_ms
+                );
+            }
+            println!(
+                "  {:.1} steps/s, {:.0} images/s (median step, {steps} timed steps)",
+                1e3 / report.step.median_ms,
+                report.images_per_step as f64 * 1e3 / report.step.median_ms
+            );
+        }
         Command::Bench {
             what:
                 BenchCommand::Render {
@@ -219,6 +326,80 @@ fn run(cli: Cli) -> Result<()> {
                 );
             }
         }
+    }
+    Ok(())
+}
+
+fn train(args: TrainArgs) -> Result<()> {
+    let mut config = TrainConfig::load(&args.config)?;
+    if let Some(steps) = args.steps {
+        config.train.steps = steps;
+    }
+    if let Some(every) = args.checkpoint_every {
+        config.train.checkpoint_every = every;
+    }
+    if let Some(every) = args.log_every {
+        config.train.log_every = every;
+    }
+    if let Some(batch) = args.batch {
+        config.train.batch_size = batch;
+    }
+    if let Some(seed) = args.seed {
+        config.seed = seed;
+    }
+    config.validate()?;
+    let out = args
+        .out
+        .unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}", config.category, args.model)));
+    let summary = shapepose::train::train(&TrainOptions {
+        config,
+        model: args.model,
+        out,
+        resume: args.resume,
+        device: args.device,
+        metrics_addr: args.metrics_addr,
+        stop_after: None,
+    })?;
+    println!(
+        "{} steps; run folder {}",
+        summary.step,
+        summary.out.display()
+    );
+    Ok(())
+}
+
+fn info(dir: &std::path::Path) -> Result<()> {
+    let path = [train_files::CHECKPOINT, train_files::MODEL]
+        .iter()
+        .map(|name| dir.join(name))
+        .find(|p| p.exists())
+        .ok_or_else(|| {
+            anyhow::anyhow!(
+                "{} holds no {} or {}; expected a run folder or a shipped model folder",
+                dir.display(),
+                train_files::CHECKPOINT,
+                train_files::MODEL
+            )
+        })?;
+    let meta = Checkpoint::load(&path)?.meta;
+    let paper = meta.model.paper_parameter_count();
+    println!("run:        {}", dir.display());
+    println!("category:   {}", meta.config.category);
+    println!("model:      {}", meta.model);
+    println!("step:       {} of {}", meta.step, meta.config.train.steps);
+    println!(
+        "parameters: {} (paper: {paper}, {:.1}%)",
+        meta.parameters,
+        100.0 * meta.parameters as f64 / paper as f64
+    );
+    println!(
+        "trained:    {}",
+        shapepose::train::format_duration(meta.train_seconds)
+    );
+    println!("lambda:     {:.4}", meta.geco.lambda);
+    match meta.last_metrics {
+        Some(metrics) => println!("last:       {metrics}"),
+        None => println!("last:       no metrics logged yet"),
     }
     Ok(())
 }

@@ -31,6 +31,56 @@ pub use vaesp::Vaesp;
 
 use crate::config::ModelConfig;
 
+/// Where tensors live: burn's CPU backend (`flex`) or its wgpu backend.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum ComputeDevice {
+    /// burn's `flex` backend on all CPU cores (the fastest CPU backend of burn 0.22 measured here).
+    #[default]
+    Cpu,
+    /// burn's wgpu backend on the preferred adapter; the renderer then shares its wgpu device.
+    Wgpu,
+}
+
+impl ComputeDevice {
+    /// Opens the device (with autodiff when `train`), and for wgpu the wgpu context the renderer
+    /// can share.
+    pub fn open(
+        self,
+        train: bool,
+    ) -> Result<(Device, Option<crate::render::GpuContext>), crate::render::RenderError> {
+        let (device, gpu) = match self {
+            ComputeDevice::Cpu => (Device::flex(), None),
+            ComputeDevice::Wgpu => {
+                let (device, setup) = Device::wgpu_options().init_with_setup().map_err(|e| {
+                    crate::render::RenderError::Gpu(format!(
+                        "burn could not open a wgpu device: {e:?}"
+                    ))
+                })?;
+                let gpu = crate::render::GpuContext {
+                    info: setup.adapter.get_info(),
+                    device: setup.device.clone(),
+                    queue: setup.queue.clone(),
+                };
+                (device, Some(gpu))
+            }
+        };
+        Ok((if train { device.autodiff() } else { device }, gpu))
+    }
+}
+
+impl FromStr for ComputeDevice {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "cpu" => Ok(ComputeDevice::Cpu),
+            "wgpu" | "gpu" => Ok(ComputeDevice::Wgpu),
+            other => Err(format!("unknown device `{other}`; expected cpu or wgpu")),
+        }
+    }
+}
+
 /// Which of the three models.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]

@@ -7,7 +7,8 @@ use super::RenderError;
 /// `SHAPEPOSE_ADAPTER=llvmpipe` to force the software rasteriser on a machine with a GPU.
 pub const ADAPTER_ENV: &str = "SHAPEPOSE_ADAPTER";
 
-/// An open wgpu device with the adapter it came from.
+/// An open wgpu device with the adapter it came from (cloning shares the same device).
+#[derive(Clone)]
 pub struct GpuContext {
     /// The device that owns every buffer, texture and pipeline.
     pub device: wgpu::Device,

@@ -1,0 +1,225 @@
+//! Checkpoints: model weights, optimiser state, GECO state, step, RNG state and the resolved config
+//! in one file, written atomically (a temporary file, flushed to disk, then renamed over the old
+//! one), so the latest checkpoint is never half written whenever the process dies.
+//!
+//! Layout: the magic line `SHAPEPOSE-CHECKPOINT 1\n`, then three sections, each a little-endian
+//! `u64` length and its bytes: metadata (JSON), model record (burnpack), optimiser record
+//! (burnpack; empty in shipped weights, which carry no optimiser state).
+
+use std::fs::{self, File};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use super::geco::Geco;
+use crate::config::TrainConfig;
+use crate::model::ModelKind;
+
+const MAGIC: &[u8] = b"SHAPEPOSE-CHECKPOINT 1\n";
+
+/// A checkpoint that cannot be read or written.
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    /// File system error.
+    #[error("checkpoint {path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// Not a checkpoint, or truncated or corrupt.
+    #[error("checkpoint {path} is not a valid shapepose checkpoint: {problem}")]
+    Format {
+        /// The file.
+        path: String,
+        /// What is wrong.
+        problem: String,
+    },
+}
+
+/// Everything in a checkpoint besides the tensors.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointMeta {
+    /// Which model the weights belong to.
+    pub model: ModelKind,
+    /// Optimisation steps completed.
+    pub step: u64,
+    /// The resolved configuration of the run.
+    pub config: TrainConfig,
+    /// The GECO multiplier's state.
+    pub geco: Geco,
+    /// The RNG state: every random draw of step `s` comes from streams seeded by
+    /// (`config.seed`, `s`), so the seed and the next step are the whole state.
+    pub rng: RngState,
+    /// Trainable parameters.
+    pub parameters: usize,
+    /// Seconds of training so far, over all resumptions.
+    pub train_seconds: f64,
+    /// The last logged metrics, if any.
+    pub last_metrics: Option<serde_json::Value>,
+}
+
+/// The random state of a run at a step boundary.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RngState {
+    /// The run's seed.
+    pub seed: u64,
+    /// The step whose batch and noise are drawn next.
+    pub next_step: u64,
+}
+
+/// A checkpoint in memory.
+#[derive(Debug, Clone)]
+pub struct Checkpoint {
+    /// Metadata.
+    pub meta: CheckpointMeta,
+    /// The model record, burnpack bytes.
+    pub model: Vec<u8>,
+    /// The optimiser record, burnpack bytes (empty when not kept).
+    pub optimizer: Vec<u8>,
+}
+
+impl Checkpoint {
+    /// Writes the checkpoint to `path` atomically.
+    pub fn save(&self, path: &Path) -> Result<(), CheckpointError> {
+        let meta = serde_json::to_vec(&self.meta).expect("checkpoint metadata serialises");
+        let mut bytes = Vec::with_capacity(
+            MAGIC.len() + 24 + meta.len() + self.model.len() + self.optimizer.len(),
+        );
+        bytes.extend_from_slice(MAGIC);
+        for section in [&meta[..], &self.model, &self.optimizer] {
+            bytes.extend_from_slice(&(section.len() as u64).to_le_bytes());
+            bytes.extend_from_slice(section);
+        }
+        write_atomically(path, &bytes)
+    }
+
+    /// Reads a checkpoint, checking its structure.
+    pub fn load(path: &Path) -> Result<Self, CheckpointError> {
+        let bytes = fs::read(path).map_err(|source| io_error(path, source))?;
+        let format = |problem: &str| CheckpointError::Format {
+            path: path.display().to_string(),
+            problem: problem.to_string(),
+        };
+        let mut rest = bytes
+            .strip_prefix(MAGIC)
+            .ok_or_else(|| format("missing the SHAPEPOSE-CHECKPOINT header"))?;
+        let mut sections = Vec::with_capacity(3);
+        for name in ["metadata", "model", "optimiser"] {
+            if rest.len() < 8 {
+                return Err(format(&format!("truncated before the {name} section")));
+            }
+            let (len, tail) = rest.split_at(8);
+            let len = u64::from_le_bytes(len.try_into().expect("8 bytes")) as usize;
+            if tail.len() < len {
+                return Err(format(&format!("the {name} section is truncated")));
+            }
+            let (section, tail) = tail.split_at(len);
+            sections.push(section.to_vec());
+            rest = tail;
+        }
+        if !rest.is_empty() {
+            return Err(format("trailing bytes after the last section"));
+        }
+        let optimizer = sections.pop().expect("three sections");
+        let model = sections.pop().expect("three sections");
+        let meta =
+            serde_json::from_slice(&sections[0]).map_err(|e| format(&format!("metadata: {e}")))?;
+        Ok(Self {
+            meta,
+            model,
+            optimizer,
+        })
+    }
+}
+
+fn io_error(path: &Path, source: std::io::Error) -> CheckpointError {
+    CheckpointError::Io {
+        path: path.display().to_string(),
+        source,
+    }
+}
+
+/// Writes `bytes` to `path` through a temporary file in the same folder: flushed to disk, then
+/// renamed over `path` (atomic on POSIX file systems), then the folder entry flushed.
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
+    let tmp = temporary_path(path);
+    let result = (|| {
+        let mut file = File::create(&tmp)?;
+        file.write_all(bytes)?;
+        file.sync_all()?;
+        drop(file);
+        fs::rename(&tmp, path)?;
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            // Persist the rename itself; not every platform can open a directory, which is fine.
+            if let Ok(dir) = File::open(dir) {
+                let _ = dir.sync_all();
+            }
+        }
+        Ok(())
+    })();
+    result.map_err(|source| {
+        let _ = fs::remove_file(&tmp);
+        io_error(path, source)
+    })
+}
+
+fn temporary_path(path: &Path) -> PathBuf {
+    let mut name = path.file_name().unwrap_or_default().to_os_string();
+    name.push(".tmp");
+    path.with_file_name(name)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mesh::procedural::Category;
+
+    fn checkpoint() -> Checkpoint {
+        let config = TrainConfig::for_category(Category::Bowl);
+        Checkpoint {
+            meta: CheckpointMeta {
+                model: ModelKind::Vaesp,
+                step: 42,
+                geco: Geco::new(&config.geco),
+                rng: RngState {
+                    seed: 3,
+                    next_step: 42,
+                },
+                config,
+                parameters: 10,
+                train_seconds: 1.5,
+                last_metrics: None,
+            },
+            model: vec![1, 2, 3],
+            optimizer: vec![4, 5],
+        }
+    }
+
+    #[test]
+    fn round_trip_and_no_temporary_left() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("checkpoint.ckpt");
+        checkpoint().save(&path).unwrap();
+        let back = Checkpoint::load(&path).unwrap();
+        assert_eq!(back.meta, checkpoint().meta);
+        assert_eq!((back.model, back.optimizer), (vec![1, 2, 3], vec![4, 5]));
+        assert_eq!(fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn truncated_or_foreign_files_are_refused_with_a_reason() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.ckpt");
+        checkpoint().save(&path).unwrap();
+        let bytes = fs::read(&path).unwrap();
+        fs::write(&path, &bytes[..bytes.len() - 1]).unwrap();
+        let err = Checkpoint::load(&path).unwrap_err().to_string();
+        assert!(err.contains("truncated"), "{err}");
+        fs::write(&path, b"PK\x03\x04 a zip file").unwrap();
+        let err = Checkpoint::load(&path).unwrap_err().to_string();
+        assert!(err.contains("header"), "{err}");
+    }
+}

@@ -1,0 +1,535 @@
+//! The trainer stage: optimises one of the three models on views rendered on demand, with the
+//! GECO-constrained free-energy loss, checkpoints, resume, live metrics and pictures.
+//!
+//! A run lives in a folder: `checkpoint.ckpt` (latest, atomic), `config.toml` (resolved),
+//! `metrics.jsonl`, and at the end `model.ckpt` (weights only), `recon.png` and `curves.png`.
+
+mod checkpoint;
+mod geco;
+mod metrics;
+mod pictures;
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::prelude::*;
+use burn::store::ModuleRecord;
+use burn::tensor::Bytes;
+
+pub use checkpoint::{Checkpoint, CheckpointError, CheckpointMeta, RngState, write_atomically};
+pub use geco::Geco;
+pub use metrics::{LiveMetrics, MetricsLog, MetricsServer, StepMetrics, read_metrics};
+pub use pictures::{curves_chart, reconstruction_sheet};
+
+use crate::config::TrainConfig;
+use crate::data::{DataSource, Prefetcher};
+use crate::model::{ComputeDevice, GenerativeModel, Gqn, ModelKind, Noise, Objective, Vae, Vaesp};
+use crate::render::VIEW_LEN;
+
+/// File names inside a run folder.
+pub mod files {
+    /// The latest checkpoint (model, optimiser, GECO, step, RNG, config).
+    pub const CHECKPOINT: &str = "checkpoint.ckpt";
+    /// Final weights without optimiser state: what `models/` ships.
+    pub const MODEL: &str = "model.ckpt";
+    /// The resolved configuration.
+    pub const CONFIG: &str = "config.toml";
+    /// One JSON object per logged step.
+    pub const METRICS: &str = "metrics.jsonl";
+    /// The final metrics and run summary.
+    pub const SUMMARY: &str = "summary.json";
+    /// Inputs, reconstructions and one-step predictions on test instances.
+    pub const RECON: &str = "recon.png";
+    /// Loss terms and multiplier over steps.
+    pub const CURVES: &str = "curves.png";
+}
+
+/// How to run a training job.
+#[derive(Debug, Clone)]
+pub struct TrainOptions {
+    /// The configuration (already with command-line overrides applied).
+    pub config: TrainConfig,
+    /// Which model.
+    pub model: ModelKind,
+    /// The run folder.
+    pub out: PathBuf,
+    /// Continue from the run folder's checkpoint if there is one.
+    pub resume: bool,
+    /// Where the tensors live.
+    pub device: ComputeDevice,
+    /// Serve Prometheus metrics here while training.
+    pub metrics_addr: Option<SocketAddr>,
+    /// Stop after this many steps of this process (tests and benchmarks), then checkpoint.
+    pub stop_after: Option<u64>,
+}
+
+/// What a finished (or stopped) run reports.
+#[derive(Debug, Clone)]
+pub struct TrainSummary {
+    /// Steps completed.
+    pub step: u64,
+    /// Whether the run reached its configured number of steps.
+    pub finished: bool,
+    /// The last logged metrics.
+    pub last: Option<StepMetrics>,
+    /// The run folder.
+    pub out: PathBuf,
+}
+
+/// Runs a training job to its configured number of steps (or `stop_after`).
+pub fn train(options: &TrainOptions) -> Result<TrainSummary> {
+    match options.model {
+        ModelKind::Vae => run::<Vae>(options),
+        ModelKind::Gqn => run::<Gqn>(options),
+        ModelKind::Vaesp => run::<Vaesp>(options),
+    }
+}
+
+/// The state a run carries from step to step.
+struct RunState {
+    step: u64,
+    geco: Geco,
+    train_seconds: f64,
+    last: Option<StepMetrics>,
+}
+
+/// Running sums over the steps since the last log record.
+#[derive(Default)]
+struct Window {
+    steps: u64,
+    loss: f64,
+    recon_sse: f64,
+    pred_sse: f64,
+    kl_prior: f64,
+    kl_transition: f64,
+    constraint: f64,
+    wait: Duration,
+    elapsed: Duration,
+}
+
+fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
+    let out = &options.out;
+    std::fs::create_dir_all(out)
+        .with_context(|| format!("cannot create run folder {}", out.display()))?;
+    let checkpoint_path = out.join(files::CHECKPOINT);
+    let resumed = if checkpoint_path.exists() {
+        if !options.resume {
+            bail!(
+                "{} already holds a checkpoint; pass --resume to continue that run or choose another --out",
+                out.display()
+            );
+        }
+        let checkpoint = Checkpoint::load(&checkpoint_path)?;
+        if checkpoint.meta.model != M::KIND {
+            bail!(
+                "{} holds a {} run, not {}; choose another --out",
+                out.display(),
+                checkpoint.meta.model,
+                M::KIND
+            );
+        }
+        Some(checkpoint)
+    } else {
+        None
+    };
+    let config = match &resumed {
+        // The resumed run keeps its own configuration; only its length and intervals may change.
+        Some(c) => TrainConfig {
+            train: crate::config::ScheduleConfig {
+                steps: options.config.train.steps,
+                checkpoint_every: options.config.train.checkpoint_every,
+                log_every: options.config.train.log_every,
+                ..c.meta.config.train.clone()
+            },
+            ..c.meta.config.clone()
+        },
+        None => options.config.clone(),
+    };
+    config.validate()?;
+    write_atomically(&out.join(files::CONFIG), config.to_toml().as_bytes())?;
+
+    let (device, gpu) = options.device.open(true)?;
+    device.seed(config.seed);
+    let mut model = M::init(&config.model, &device);
+    let parameters = model.num_params();
+    let mut optimizer = AdamConfig::new().with_epsilon(1e-8).init();
+    let mut state = RunState {
+        step: 0,
+        geco: Geco::new(&config.geco),
+        train_seconds: 0.0,
+        last: None,
+    };
+    if let Some(checkpoint) = resumed {
+        model = model
+            .try_load_record(ModuleRecord::from_bytes(Bytes::from_bytes_vec(
+                checkpoint.model,
+            ))?)
+            .context("checkpoint weights do not fit this model")?;
+        optimizer = optimizer.from_bytes(Bytes::from_bytes_vec(checkpoint.optimizer))?;
+        state = RunState {
+            step: checkpoint.meta.step,
+            geco: checkpoint.meta.geco,
+            train_seconds: checkpoint.meta.train_seconds,
+            last: checkpoint
+                .meta
+                .last_metrics
+                .and_then(|m| serde_json::from_value(m).ok()),
+        };
+        tracing::info!(
+            step = state.step,
+            "resuming {} from {}",
+            M::KIND,
+            checkpoint_path.display()
+        );
+    }
+    let mut log = MetricsLog::open(
+        &out.join(files::METRICS),
+        Some(state.step).filter(|&s| s > 0),
+    )?;
+
+    let labels = format!("category=\"{}\",model=\"{}\"", config.category, M::KIND);
+    let live = Arc::new(Mutex::new(LiveMetrics {
+        labels,
+        target_steps: config.train.steps,
+        latest: state.last.clone(),
+        ..LiveMetrics::default()
+    }));
+    if let Some(addr) = options.metrics_addr {
+        let server = MetricsServer::start(addr, live.clone())
+            .with_context(|| format!("cannot serve metrics on {addr}"))?;
+        tracing::info!("metrics on http://{}/metrics", server.address());
+    }
+    tracing::info!(
+        "training {} on {} ({parameters} parameters) for steps {}..{} at batch {}, run folder {}",
+        M::KIND,
+        config.category,
+        state.step,
+        config.train.steps,
+        config.train.batch_size,
+        out.display()
+    );
+
+    let source = DataSource {
+        category: config.category,
+        instances: config.data.train_instances,
+        ranges: config.data.viewpoint_ranges(),
+        batch_size: config.train.batch_size,
+        with_partner: M::KIND.needs_partner(),
+        seed: config.seed,
+        msaa: config.data.msaa,
+    };
+    let images_per_batch = (if source.with_partner { 4 } else { 2 }) * config.train.batch_size;
+    let mut prefetcher = Prefetcher::start(source, gpu.clone(), state.step, config.data.prefetch);
+    let stop_at = options.stop_after.map_or(config.train.steps, |n| {
+        (state.step + n).min(config.train.steps)
+    });
+    let mut window = Window::default();
+    let progress = Progress::new(state.step, config.train.steps);
+    let learning_rate = config.train.learning_rate;
+
+    while state.step < stop_at {
+        let started = Instant::now();
+        let (batch, waited) = prefetcher.next()?;
+        debug_assert_eq!(batch.step, state.step);
+        let observations = batch.to_observations(&device);
+        let mut noise = Noise::for_step(config.seed, state.step, &device);
+        let objective = model.objective(&observations, &mut noise);
+        let terms = ObjectiveValues::read(&objective)?;
+        let constraint = state.geco.constraint(terms.mean_sse());
+        let loss = geco_loss(&objective, &state.geco);
+        let loss_value = terms.kl() + state.geco.lambda * constraint;
+        if !loss_value.is_finite() {
+            bail!(
+                "the loss became {loss_value} at step {} (reconstruction SSE {}, KL {}); the last checkpoint in {} is intact",
+                state.step,
+                terms.mean_sse(),
+                terms.kl(),
+                out.display()
+            );
+        }
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        model = optimizer.step(learning_rate, model, grads);
+        state.geco.update(constraint);
+        state.step += 1;
+
+        let elapsed = started.elapsed();
+        state.train_seconds += elapsed.as_secs_f64();
+        window.add(&terms, loss_value, constraint, waited, elapsed);
+        {
+            let mut live = live.lock().expect("metrics lock");
+            live.steps_total += 1;
+            live.rendered_images_total += images_per_batch as u64;
+            live.data_wait_seconds_total += waited.as_secs_f64();
+        }
+        let at_end = state.step == stop_at;
+        if state.step % config.train.log_every == 0 || at_end {
+            let record = window.record(state.step, state.geco.lambda, state.train_seconds);
+            log.append(&record)
+                .with_context(|| format!("cannot append to {}", log.path().display()))?;
+            progress.report(&record);
+            live.lock().expect("metrics lock").latest = Some(record.clone());
+            state.last = Some(record);
+            window = Window::default();
+        }
+        if state.step % config.train.checkpoint_every == 0 || at_end {
+            save_checkpoint(
+                &checkpoint_path,
+                &model,
+                Some(&optimizer),
+                &config,
+                &state,
+                parameters,
+            )?;
+            live.lock().expect("metrics lock").checkpoints_total += 1;
+        }
+    }
+    drop(prefetcher);
+
+    let finished = state.step >= config.train.steps;
+    if finished {
+        save_checkpoint(
+            &out.join(files::MODEL),
+            &model,
+            None,
+            &config,
+            &state,
+            parameters,
+        )?;
+        finish_pictures(&model, &config, out, &device, gpu)?;
+        let summary = serde_json::json!({
+            "category": config.category,
+            "model": M::KIND,
+            "step": state.step,
+            "parameters": parameters,
+            "train_seconds": state.train_seconds,
+            "last_metrics": state.last,
+        });
+        write_atomically(
+            &out.join(files::SUMMARY),
+            serde_json::to_string_pretty(&summary)?.as_bytes(),
+        )?;
+        tracing::info!(
+            "finished {} steps in {:.0} s; wrote {}",
+            state.step,
+            state.train_seconds,
+            out.display()
+        );
+    }
+    Ok(TrainSummary {
+        step: state.step,
+        finished,
+        last: state.last,
+        out: out.clone(),
+    })
+}
+
+/// The GECO loss `KL + λ·(SSE − tolerance)` of an objective, with the SSE the mean per-image sum of
+/// squared errors over the reconstructions and the predictions, and λ held constant.
+pub fn geco_loss(objective: &Objective, geco: &Geco) -> Tensor<1> {
+    let kl = objective.kl_prior.clone() + objective.kl_transition.clone();
+    let sse = (objective.reconstruction_sse.clone().mean()
+        + objective.prediction_sse.clone().mean())
+    .mul_scalar(0.5);
+    kl + (sse - geco.tolerance()).mul_scalar(geco.lambda)
+}
+
+/// The objective's scalar values, read back to the host once per step.
+struct ObjectiveValues {
+    recon_sse: f64,
+    pred_sse: f64,
+    kl_prior: f64,
+    kl_transition: f64,
+}
+
+impl ObjectiveValues {
+    fn read(objective: &Objective) -> Result<Self> {
+        let mean = |t: &Tensor<1>| -> Result<f64> {
+            let values: Vec<f32> = t
+                .clone()
+                .detach()
+                .into_data()
+                .try_into_vec()
+                .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            Ok(values.iter().map(|&v| v as f64).sum::<f64>() / values.len().max(1) as f64)
+        };
+        Ok(Self {
+            recon_sse: mean(&objective.reconstruction_sse)?,
+            pred_sse: mean(&objective.prediction_sse)?,
+            kl_prior: mean(&objective.kl_prior)?,
+            kl_transition: mean(&objective.kl_transition)?,
+        })
+    }
+
+    fn mean_sse(&self) -> f64 {
+        0.5 * (self.recon_sse + self.pred_sse)
+    }
+
+    fn kl(&self) -> f64 {
+        self.kl_prior + self.kl_transition
+    }
+}
+
+impl Window {
+    fn add(
+        &mut self,
+        terms: &ObjectiveValues,
+        loss: f64,
+        constraint: f64,
+        wait: Duration,
+        elapsed: Duration,
+    ) {
+        self.steps += 1;
+        self.loss += loss;
+        self.recon_sse += terms.recon_sse;
+        self.pred_sse += terms.pred_sse;
+        self.kl_prior += terms.kl_prior;
+        self.kl_transition += terms.kl_transition;
+        self.constraint += constraint;
+        self.wait += wait;
+        self.elapsed += elapsed;
+    }
+
+    fn record(&self, step: u64, lambda: f64, elapsed_seconds: f64) -> StepMetrics {
+        let n = self.steps.max(1) as f64;
+        let seconds = self.elapsed.as_secs_f64().max(1e-9);
+        StepMetrics {
+            step,
+            loss: self.loss / n,
+            recon_mse: self.recon_sse / n / VIEW_LEN as f64,
+            pred_mse: self.pred_sse / n / VIEW_LEN as f64,
+            kl: (self.kl_prior + self.kl_transition) / n,
+            kl_prior: self.kl_prior / n,
+            kl_transition: self.kl_transition / n,
+            lambda,
+            constraint: self.constraint / n,
+            steps_per_second: self.steps as f64 / seconds,
+            data_wait: self.wait.as_secs_f64() / seconds,
+            elapsed_seconds,
+        }
+    }
+}
+
+/// Log lines with rate and ETA.
+struct Progress {
+    first_step: u64,
+    target: u64,
+    started: Instant,
+}
+
+impl Progress {
+    fn new(first_step: u64, target: u64) -> Self {
+        Self {
+            first_step,
+            target,
+            started: Instant::now(),
+        }
+    }
+
+    fn report(&self, m: &StepMetrics) {
+        let done = (m.step - self.first_step) as f64;
+        let rate = done / self.started.elapsed().as_secs_f64().max(1e-9);
+        let eta = (self.target.saturating_sub(m.step)) as f64 / rate.max(1e-9);
+        tracing::info!(
+            "step {}/{} loss {:.1} recon_mse {:.5} pred_mse {:.5} kl {:.2} (prior {:.2}, transition {:.2}) lambda {:.3} | {:.2} steps/s, data wait {:.1}%, ETA {}",
+            m.step,
+            self.target,
+            m.loss,
+            m.recon_mse,
+            m.pred_mse,
+            m.kl,
+            m.kl_prior,
+            m.kl_transition,
+            m.lambda,
+            rate,
+            100.0 * m.data_wait,
+            format_duration(eta)
+        );
+    }
+}
+
+/// `1h02m03s`-style durations for ETAs.
+pub fn format_duration(seconds: f64) -> String {
+    if !seconds.is_finite() {
+        return "?".into();
+    }
+    let s = seconds.round() as u64;
+    match (s / 3600, s / 60 % 60, s % 60) {
+        (0, 0, s) => format!("{s}s"),
+        (0, m, s) => format!("{m}m{s:02}s"),
+        (h, m, s) => format!("{h}h{m:02}m{s:02}s"),
+    }
+}
+
+fn save_checkpoint<M: GenerativeModel>(
+    path: &Path,
+    model: &M,
+    optimizer: Option<&burn::optim::ModuleOptimizer>,
+    config: &TrainConfig,
+    state: &RunState,
+    parameters: usize,
+) -> Result<()> {
+    let model_bytes = model.clone().into_record().into_bytes()?.to_vec();
+    let optimizer_bytes = match optimizer {
+        Some(o) => o.into_bytes()?.to_vec(),
+        None => Vec::new(),
+    };
+    let checkpoint = Checkpoint {
+        meta: CheckpointMeta {
+            model: M::KIND,
+            step: state.step,
+            config: config.clone(),
+            geco: state.geco.clone(),
+            rng: RngState {
+                seed: config.seed,
+                next_step: state.step,
+            },
+            parameters,
+            train_seconds: state.train_seconds,
+            last_metrics: state
+                .last
+                .as_ref()
+                .map(|m| serde_json::to_value(m).expect("metrics serialise")),
+        },
+        model: model_bytes,
+        optimizer: optimizer_bytes,
+    };
+    checkpoint.save(path)?;
+    Ok(())
+}
+
+/// Loads a model from a checkpoint file (`checkpoint.ckpt` or `model.ckpt`) onto `device`.
+pub fn load_model<M: GenerativeModel>(path: &Path, device: &Device) -> Result<(M, CheckpointMeta)> {
+    let checkpoint = Checkpoint::load(path)?;
+    if checkpoint.meta.model != M::KIND {
+        bail!(
+            "{} holds a {} model, not {}",
+            path.display(),
+            checkpoint.meta.model,
+            M::KIND
+        );
+    }
+    let model = M::init(&checkpoint.meta.config.model, device)
+        .try_load_record(ModuleRecord::from_bytes(Bytes::from_bytes_vec(
+            checkpoint.model,
+        ))?)
+        .with_context(|| format!("the weights in {} do not fit the model", path.display()))?;
+    Ok((model, checkpoint.meta))
+}
+
+fn finish_pictures<M: GenerativeModel>(
+    model: &M,
+    config: &TrainConfig,
+    out: &Path,
+    device: &Device,
+    gpu: Option<crate::render::GpuContext>,
+) -> Result<()> {
+    let sheet = reconstruction_sheet(&model.valid(), config, &device.clone().inner(), gpu, 8)?;
+    crate::render::save_png(&sheet, &out.join(files::RECON))?;
+    let records = read_metrics(&out.join(files::METRICS))?;
+    crate::render::save_png(&curves_chart(&records), &out.join(files::CURVES))?;
+    Ok(())
+}
