@@ -238,3 +238,122 @@ fn rayon_threads() -> usize {
         .and_then(|v| v.parse().ok())
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
 }
+
+/// The time of one layer of the step, forward and backward, measured alone at the step's shapes.
+#[derive(Debug, Clone)]
+pub struct LayerTime {
+    /// What the layer is, with its shapes.
+    pub name: String,
+    /// Forward milliseconds (median).
+    pub forward_ms: f64,
+    /// Backward milliseconds (median): gradients of the input and of the weights.
+    pub backward_ms: f64,
+}
+
+/// Times each convolution, upsampling and activation of the encoder and decoder alone, at the
+/// shapes a step of `model` at `batch` runs them (`images` rows), so the largest share can be
+/// found and attacked.
+pub fn profile_layers(
+    images: usize,
+    device: crate::model::ComputeDevice,
+    repeats: usize,
+) -> Result<Vec<LayerTime>> {
+    use burn::nn::conv::Conv2dConfig;
+    use burn::nn::{LeakyReluConfig, PaddingConfig2d};
+    use burn::prelude::*;
+    use burn::tensor::Distribution;
+    use burn::tensor::module::interpolate;
+    use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
+
+    use crate::model::encoder_sizes;
+
+    let (device, _) = device.open(true)?;
+    let channels = [3usize, 4, 8, 16, 32, 64, 128];
+    let sizes = encoder_sizes(120, 6);
+    let activation = LeakyReluConfig::new().init();
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let time = |name: String,
+                shape: [usize; 4],
+                layer: &dyn Fn(Tensor<4>) -> Tensor<4>|
+     -> Result<LayerTime> {
+        let mut forward = Vec::new();
+        let mut backward = Vec::new();
+        for i in 0..repeats + 1 {
+            let x = Tensor::<4>::random(shape, Distribution::Default, &device).require_grad();
+            device.sync().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            let start = Instant::now();
+            let y = layer(x.clone());
+            device.sync().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            let mid = Instant::now();
+            let grads = y.sum().backward();
+            let _ = x.grad(&grads);
+            device.sync().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            if i > 0 {
+                forward.push((mid - start).as_secs_f64() * 1e3);
+                backward.push(mid.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+        Ok(LayerTime {
+            name,
+            forward_ms: median(forward),
+            backward_ms: median(backward),
+        })
+    };
+    let mut out = Vec::new();
+    let mut side = 120;
+    for k in 0..6 {
+        let conv = Conv2dConfig::new([channels[k], channels[k + 1]], [3, 3])
+            .with_stride([2, 2])
+            .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+            .init(&device);
+        let name = format!(
+            "encoder conv {}: {}→{} @ {side}→{}",
+            k + 1,
+            channels[k],
+            channels[k + 1],
+            sizes[k]
+        );
+        out.push(time(name, [images, channels[k], side, side], &|x| {
+            conv.forward(x)
+        })?);
+        side = sizes[k];
+    }
+    let mut up: Vec<usize> = sizes.iter().rev().skip(1).copied().collect();
+    up.push(120);
+    let mut side = 2;
+    for (k, &to) in up.iter().enumerate() {
+        let (cin, cout) = (
+            channels[6 - k],
+            channels[5 - k].max(if k == 5 { 3 } else { 0 }),
+        );
+        let cout = if k == 5 { 3 } else { cout };
+        let options = InterpolateOptions::new(InterpolateMode::Bilinear)
+            .with_align_corners(false)
+            .with_output_size([to, to]);
+        out.push(time(
+            format!("decoder upsample {}: {cin} ch {side}→{to}", k + 1),
+            [images, cin, side, side],
+            &|x| interpolate(x, options.clone()),
+        )?);
+        let conv = Conv2dConfig::new([cin, cout], [3, 3])
+            .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+            .init(&device);
+        out.push(time(
+            format!("decoder conv {}: {cin}→{cout} @ {to}", k + 1),
+            [images, cin, to, to],
+            &|x| conv.forward(x),
+        )?);
+        if k < 5 {
+            out.push(time(
+                format!("decoder leaky relu {}: {cout} ch @ {to}", k + 1),
+                [images, cout, to, to],
+                &|x| activation.forward(x),
+            )?);
+        }
+        side = to;
+    }
+    Ok(out)
+}

@@ -172,8 +172,8 @@ impl TrainConfig {
                 tolerance,
                 lambda_init: 1.0,
                 lambda_min: 1e-2,
-                lambda_max: 1e3,
-                rate: 1e-2,
+                lambda_max: 1e2,
+                rate: 5e-3,
                 smoothing: 0.99,
             },
             train: ScheduleConfig {

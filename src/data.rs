@@ -249,7 +249,7 @@ impl Prefetcher {
     }
 
     /// The next batch, and how long the caller waited for it.
-    pub fn next(&mut self) -> Result<(HostBatch, Duration), RenderError> {
+    pub fn next_batch(&mut self) -> Result<(HostBatch, Duration), RenderError> {
         let start = Instant::now();
         let batch = self
             .receiver

@@ -187,6 +187,9 @@ enum BenchCommand {
         /// cpu (burn flex) or wgpu.
         #[arg(long, default_value = "cpu")]
         device: ComputeDevice,
+        /// Also time every encoder and decoder layer alone, forward and backward.
+        #[arg(long)]
+        profile: bool,
     },
 }
 
@@ -257,6 +260,7 @@ fn run(cli: Cli) -> Result<()> {
                     steps,
                     warmup,
                     device,
+                    profile,
                 },
         } => {
             let report = bench::train(&TrainBenchOptions {
@@ -286,6 +290,23 @@ fn run(cli: Cli) -> Result<()> {
                 1e3 / report.step.median_ms,
                 report.images_per_step as f64 * 1e3 / report.step.median_ms
             );
+            if profile {
+                println!(
+                    "per layer at {} images (median of 5; forward / backward ms):",
+                    report.images_per_step
+                );
+                let layers = bench::profile_layers(report.images_per_step, device, 5)?;
+                let total: f64 = layers.iter().map(|l| l.forward_ms + l.backward_ms).sum();
+                for l in &layers {
+                    println!(
+                        "  {:<40} {:>7.1} / {:>7.1}  ({:>4.1}%)",
+                        l.name,
+                        l.forward_ms,
+                        l.backward_ms,
+                        100.0 * (l.forward_ms + l.backward_ms) / total
+                    );
+                }
+            }
         }
         Command::Bench {
             what:

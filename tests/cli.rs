@@ -1,51 +1,10 @@
 //! End-to-end tests of the `shapepose` command line: the real binary, the real renderer.
 
+mod common;
+
 use std::path::Path;
-use std::process::{Command, Output};
 
-fn shapepose(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_shapepose"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .output()
-        .expect("the shapepose binary runs")
-}
-
-/// Runs a command that must succeed and returns its output.
-fn succeed(args: &[&str]) -> Output {
-    let out = shapepose(args);
-    assert!(
-        out.status.success(),
-        "{args:?} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    out
-}
-
-/// Runs a command that must fail and returns its error line, checking that it is one line that
-/// says `error:` and no panic or backtrace.
-fn failure(args: &[&str]) -> String {
-    let out = shapepose(args);
-    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
-    assert!(
-        !out.status.success(),
-        "{args:?} should fail; stderr: {stderr}"
-    );
-    assert!(
-        !stderr.contains("panicked") && !stderr.contains("backtrace"),
-        "{args:?} panicked: {stderr}"
-    );
-    let errors: Vec<&str> = stderr
-        .lines()
-        .filter(|l| l.starts_with("error: ") && !l.contains("XDG_RUNTIME_DIR"))
-        .collect();
-    assert_eq!(
-        errors.len(),
-        1,
-        "{args:?}: expected one error line in {stderr}"
-    );
-    errors[0].to_string()
-}
+use common::{failure, succeed};
 
 fn png_size(path: &Path) -> (u32, u32) {
     image::open(path)

@@ -233,7 +233,7 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
 
     while state.step < stop_at {
         let started = Instant::now();
-        let (batch, waited) = prefetcher.next()?;
+        let (batch, waited) = prefetcher.next_batch()?;
         debug_assert_eq!(batch.step, state.step);
         let observations = batch.to_observations(&device);
         let mut noise = Noise::for_step(config.seed, state.step, &device);
@@ -266,7 +266,7 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
             live.data_wait_seconds_total += waited.as_secs_f64();
         }
         let at_end = state.step == stop_at;
-        if state.step % config.train.log_every == 0 || at_end {
+        if state.step.is_multiple_of(config.train.log_every) || at_end {
             let record = window.record(state.step, state.geco.lambda, state.train_seconds);
             log.append(&record)
                 .with_context(|| format!("cannot append to {}", log.path().display()))?;
@@ -275,7 +275,7 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
             state.last = Some(record);
             window = Window::default();
         }
-        if state.step % config.train.checkpoint_every == 0 || at_end {
+        if state.step.is_multiple_of(config.train.checkpoint_every) || at_end {
             save_checkpoint(
                 &checkpoint_path,
                 &model,
@@ -532,4 +532,95 @@ fn finish_pictures<M: GenerativeModel>(
     let records = read_metrics(&out.join(files::METRICS))?;
     crate::render::save_png(&curves_chart(&records), &out.join(files::CURVES))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mesh::procedural::Category;
+    use crate::model::test_support::random_batch;
+
+    fn values(t: Tensor<4>) -> Vec<f32> {
+        t.into_data().try_into_vec().unwrap()
+    }
+
+    #[test]
+    fn checkpoint_round_trip_gives_bit_identical_outputs_and_updates() {
+        let device = Device::flex().autodiff();
+        let config = TrainConfig::for_category(Category::Mug);
+        device.seed(1);
+        let mut model = Vaesp::init(&config.model, &device);
+        let mut optimizer = AdamConfig::new().with_epsilon(1e-8).init();
+        let geco = Geco::new(&config.geco);
+        let batch = random_batch(2, true, &device);
+        let step = |model: Vaesp, optimizer: &mut burn::optim::ModuleOptimizer, i: u64| {
+            let loss = geco_loss(
+                &model.objective(&batch, &mut Noise::for_step(0, i, &device)),
+                &geco,
+            );
+            let grads = GradientsParams::from_grads(loss.backward(), &model);
+            optimizer.step(1e-3, model, grads)
+        };
+        model = step(model, &mut optimizer, 0);
+        let state = RunState {
+            step: 1,
+            geco: geco.clone(),
+            train_seconds: 0.5,
+            last: None,
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(files::CHECKPOINT);
+        save_checkpoint(
+            &path,
+            &model,
+            Some(&optimizer),
+            &config,
+            &state,
+            model.num_params(),
+        )
+        .unwrap();
+
+        let (loaded, meta) = load_model::<Vaesp>(&path, &device).unwrap();
+        assert_eq!(
+            (meta.step, meta.model, meta.config),
+            (1, ModelKind::Vaesp, config.clone())
+        );
+        let outputs = |m: &Vaesp| {
+            let r = m.reconstruct(batch.first.clone(), batch.first_pose.clone());
+            let p = m.predict(
+                batch.first.clone(),
+                batch.action.clone(),
+                batch.next_pose.clone(),
+            );
+            (values(r), values(p))
+        };
+        assert_eq!(outputs(&model), outputs(&loaded));
+
+        // The optimiser state comes back too: one more step from the saved state equals one more
+        // step of the original.
+        let checkpoint = Checkpoint::load(&path).unwrap();
+        let mut restored_optimizer = AdamConfig::new()
+            .with_epsilon(1e-8)
+            .init()
+            .from_bytes(Bytes::from_bytes_vec(checkpoint.optimizer))
+            .unwrap();
+        let continued = step(model, &mut optimizer, 1);
+        let resumed = step(loaded, &mut restored_optimizer, 1);
+        assert_eq!(outputs(&continued), outputs(&resumed));
+
+        assert!(
+            load_model::<Vae>(&path, &device)
+                .unwrap_err()
+                .to_string()
+                .contains("vaesp")
+        );
+    }
+
+    #[test]
+    fn durations_read_well() {
+        assert_eq!(format_duration(59.4), "59s");
+        assert_eq!(format_duration(61.0), "1m01s");
+        assert_eq!(format_duration(3723.0), "1h02m03s");
+        assert_eq!(format_duration(f64::INFINITY), "?");
+    }
 }

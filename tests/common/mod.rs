@@ -3,6 +3,7 @@
 
 #![allow(dead_code)] // each test binary uses its own subset
 
+use std::process::{Command, Output};
 use std::sync::OnceLock;
 
 use shapepose::render::{ImageBatch, RenderSettings, Renderer};
@@ -36,4 +37,49 @@ pub fn mse(a: &ImageBatch, i: usize, b: &ImageBatch, j: usize) -> f32 {
 pub fn coverage(batch: &ImageBatch, i: usize) -> f32 {
     let plane = batch.view(i).len() / 3;
     batch.view(i)[..plane].iter().sum()
+}
+
+/// Runs the `shapepose` binary with `args` (warnings only in its log).
+pub fn shapepose(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_shapepose"))
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("the shapepose binary runs")
+}
+
+/// Runs a command that must succeed and returns its output.
+pub fn succeed(args: &[&str]) -> Output {
+    let out = shapepose(args);
+    assert!(
+        out.status.success(),
+        "{args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+/// Runs a command that must fail and returns its error line, checking that it is one line that
+/// says `error:` and no panic or backtrace.
+pub fn failure(args: &[&str]) -> String {
+    let out = shapepose(args);
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(
+        !out.status.success(),
+        "{args:?} should fail; stderr: {stderr}"
+    );
+    assert!(
+        !stderr.contains("panicked") && !stderr.contains("backtrace"),
+        "{args:?} panicked: {stderr}"
+    );
+    let errors: Vec<&str> = stderr
+        .lines()
+        .filter(|l| l.starts_with("error: ") && !l.contains("XDG_RUNTIME_DIR"))
+        .collect();
+    assert_eq!(
+        errors.len(),
+        1,
+        "{args:?}: expected one error line in {stderr}"
+    );
+    errors[0].to_string()
 }

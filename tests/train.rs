@@ -1,0 +1,259 @@
+//! End-to-end tests of training: the real binary, the real renderer feeding burn's CPU backend,
+//! checkpoints on disk, a kill in the middle of a run, and the live metrics endpoint.
+
+mod common;
+
+use std::io::{Read, Write};
+use std::net::{TcpListener, TcpStream};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use common::{failure, shapepose, succeed};
+use shapepose::train::{StepMetrics, read_metrics};
+
+fn config() -> String {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("config/can.toml")
+        .display()
+        .to_string()
+}
+
+/// Arguments of a small, fast training run of `model` into `out`.
+fn small_run(model: &str, out: &Path, steps: u64) -> Vec<String> {
+    let config = config();
+    let steps = steps.to_string();
+    let out = out.display().to_string();
+    [
+        "train",
+        "--config",
+        &config,
+        "--model",
+        model,
+        "--batch",
+        "4",
+        "--steps",
+        &steps,
+        "--log-every",
+        "5",
+        "--checkpoint-every",
+        "10",
+        "--out",
+        &out,
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect()
+}
+
+fn run(args: &[String]) -> std::process::Output {
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    succeed(&refs)
+}
+
+fn metrics(dir: &Path) -> Vec<StepMetrics> {
+    read_metrics(&dir.join("metrics.jsonl")).expect("metrics.jsonl is readable")
+}
+
+#[test]
+fn a_short_run_lowers_the_reconstruction_error_and_leaves_its_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    run(&small_run("vae", &out, 40));
+    let records = metrics(&out);
+    let steps: Vec<u64> = records.iter().map(|m| m.step).collect();
+    assert_eq!(steps, (1..=8).map(|i| i * 5).collect::<Vec<_>>());
+    let first = records[0].recon_mse;
+    let last = records[records.len() - 1].recon_mse;
+    assert!(
+        last < 0.8 * first,
+        "reconstruction MSE went from {first} to {last}"
+    );
+    for m in &records {
+        assert!(m.loss.is_finite() && m.lambda > 0.0 && (0.0..=1.0).contains(&m.data_wait));
+    }
+    for file in [
+        "checkpoint.ckpt",
+        "model.ckpt",
+        "config.toml",
+        "summary.json",
+        "recon.png",
+        "curves.png",
+    ] {
+        assert!(out.join(file).is_file(), "{file} missing");
+    }
+    let recon = image::open(out.join("recon.png")).unwrap();
+    // Eight test samples in columns; input, reconstruction, true next view, prediction in rows
+    // (tiles of 120 pixels with 2-pixel gutters).
+    assert_eq!((recon.width(), recon.height()), (8 * 122 + 2, 4 * 122 + 2));
+
+    let info = run(&["info".into(), out.display().to_string()]);
+    let text = String::from_utf8_lossy(&info.stdout);
+    for expected in [
+        "category:   can",
+        "model:      vae",
+        "step:       40 of 40",
+        "parameters: 267507",
+    ] {
+        assert!(text.contains(expected), "{expected} not in\n{text}");
+    }
+}
+
+fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn scrape(port: u16) -> Option<String> {
+    let mut stream = TcpStream::connect(("127.0.0.1", port)).ok()?;
+    write!(stream, "GET /metrics HTTP/1.1\r\nHost: localhost\r\n\r\n").ok()?;
+    let mut response = String::new();
+    stream.read_to_string(&mut response).ok()?;
+    Some(response)
+}
+
+fn scraped_step(response: &str) -> Option<u64> {
+    response
+        .lines()
+        .find(|l| l.starts_with("shapepose_train_step{"))
+        .and_then(|l| l.rsplit(' ').next())
+        .and_then(|v| v.parse::<f64>().ok())
+        .map(|v| v as u64)
+}
+
+#[test]
+fn a_killed_run_resumes_where_its_checkpoint_left_it_with_the_same_curve() {
+    let dir = tempfile::tempdir().unwrap();
+    let reference = dir.path().join("reference");
+    run(&small_run("vaesp", &reference, 30));
+
+    let killed = dir.path().join("killed");
+    let port = free_port();
+    let mut args = small_run("vaesp", &killed, 30);
+    args.extend(["--metrics-addr".to_string(), format!("127.0.0.1:{port}")]);
+    let mut child = Command::new(env!("CARGO_BIN_EXE_shapepose"))
+        .args(&args)
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // Watch the run through its Prometheus endpoint, as a dashboard would, and kill it (SIGKILL)
+    // once it is past its second checkpoint (step 20) but before it ends.
+    let deadline = Instant::now() + Duration::from_secs(300);
+    let mut seen = None;
+    while Instant::now() < deadline {
+        if let Some(step) = scrape(port).as_deref().and_then(scraped_step) {
+            seen = Some(step);
+            if step >= 20 {
+                break;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let seen = seen.expect("the metrics endpoint answered while training");
+    assert!(seen >= 20, "killed at step {seen}");
+
+    let before: Vec<u64> = metrics(&killed).iter().map(|m| m.step).collect();
+    assert!(before.len() >= 4, "{before:?}");
+    let mut resume = small_run("vaesp", &killed, 30);
+    resume.push("--resume".into());
+    run(&resume);
+
+    let (a, b) = (metrics(&reference), metrics(&killed));
+    let steps = |r: &[StepMetrics]| r.iter().map(|m| m.step).collect::<Vec<_>>();
+    assert_eq!(
+        steps(&b),
+        vec![5, 10, 15, 20, 25, 30],
+        "no gaps, no duplicates"
+    );
+    assert_eq!(steps(&a), steps(&b));
+    for (x, y) in a.iter().zip(&b) {
+        // Same batches, same noise, same optimiser and GECO state: the same curve.
+        let close = |p: f64, q: f64| (p - q).abs() <= 1e-3 * p.abs().max(q.abs()).max(1e-6);
+        assert!(
+            close(x.loss, y.loss) && close(x.recon_mse, y.recon_mse) && close(x.lambda, y.lambda),
+            "step {}: {x:?} vs {y:?}",
+            x.step
+        );
+    }
+    let info = run(&["info".into(), killed.display().to_string()]);
+    assert!(String::from_utf8_lossy(&info.stdout).contains("step:       30 of 30"));
+}
+
+#[test]
+fn training_refuses_bad_configs_and_runs_it_would_overwrite() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(config()).unwrap();
+    let bad: PathBuf = dir.path().join("bad.toml");
+    std::fs::write(&bad, text.replace("tolerance = 280.0", "tolerance = -5.0")).unwrap();
+    let bad = bad.display().to_string();
+    let out = dir.path().join("out").display().to_string();
+    let error = failure(&["train", "--config", &bad, "--model", "vae", "--out", &out]);
+    assert!(error.contains("geco.tolerance"), "{error}");
+
+    let typo = dir.path().join("typo.toml");
+    std::fs::write(
+        &typo,
+        text.replace("[train]\n", "[train]\nlearning_rat = 0.1\n"),
+    )
+    .unwrap();
+    let error = failure(&[
+        "train",
+        "--config",
+        &typo.display().to_string(),
+        "--model",
+        "vae",
+        "--out",
+        &out,
+    ]);
+    assert!(error.contains("learning_rat"), "{error}");
+
+    let config = config();
+    let missing = failure(&[
+        "train",
+        "--config",
+        "no/such.toml",
+        "--model",
+        "vae",
+        "--out",
+        &out,
+    ]);
+    assert!(missing.contains("no/such.toml"), "{missing}");
+    let unknown = shapepose(&[
+        "train", "--config", &config, "--model", "vqvae", "--out", &out,
+    ]);
+    assert!(String::from_utf8_lossy(&unknown.stderr).contains("vqvae"));
+
+    let run_dir = dir.path().join("run");
+    run(&small_run("gqn", &run_dir, 5));
+    let args = small_run("gqn", &run_dir, 5);
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    let error = failure(&refs);
+    assert!(error.contains("--resume"), "{error}");
+    let error = failure(&["info", &dir.path().display().to_string()]);
+    assert!(error.contains("checkpoint.ckpt"), "{error}");
+}
+
+#[test]
+fn bench_train_prints_step_phases_and_images_per_second() {
+    let out = succeed(&[
+        "bench", "train", "--model", "gqn", "--batch", "2", "--steps", "2", "--warmup", "0",
+    ]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    for expected in [
+        "forward",
+        "backward",
+        "adam",
+        "step",
+        "images/s",
+        "291779 parameters",
+    ] {
+        assert!(text.contains(expected), "{expected} not in\n{text}");
+    }
+}
