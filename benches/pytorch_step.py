@@ -55,7 +55,7 @@ class Decoder(nn.Module):
             x = conv(F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False))
             if i < len(self.convs) - 1:
                 x = F.leaky_relu(x, SLOPE)
-        return torch.sigmoid(x)
+        return x
 
 
 class Transition(nn.Module):

@@ -197,9 +197,10 @@ const SHEET_INSTANCES: usize = 4;
 const SHEET_VIEWS: usize = 6;
 
 /// The main job on the built-in default: for every category, renders training instances from
-/// several seeded viewpoints into `out/<category>.png` (instances in rows, views in columns).
-/// Later stages (train → evaluate → serve) grow from here.
-pub fn pipeline(out: &Path, seed: u64) -> Result<Vec<PathBuf>> {
+/// several seeded viewpoints into `out/<category>.png` (instances in rows, views in columns); then,
+/// for every shipped model under `models`, draws its reconstructions and one-step predictions of
+/// unseen test instances into `out/<category>-<model>-recon.png` (mesh → renderer → model).
+pub fn pipeline(out: &Path, seed: u64, models: &Path) -> Result<Vec<PathBuf>> {
     let renderer = Renderer::new(RenderSettings::default())?;
     tracing::info!(adapter = %describe(renderer.adapter_info()), "pipeline: rendering contact sheets");
     // Every instance is shown from the same viewpoints, so columns compare like with like.
@@ -230,6 +231,47 @@ pub fn pipeline(out: &Path, seed: u64) -> Result<Vec<PathBuf>> {
             seconds = format!("{:.2}", started.elapsed().as_secs_f64()),
             path = %path.display(),
             "wrote contact sheet"
+        );
+        written.push(path);
+    }
+    written.extend(pretrained_pictures(out, models)?);
+    Ok(written)
+}
+
+/// For every shipped model under `models` (`<category>-<model>/model.ckpt`), one-step predictions
+/// on unseen test instances: `<category>-<model>-recon.png` in `out`.
+fn pretrained_pictures(out: &Path, models: &Path) -> Result<Vec<PathBuf>> {
+    let mut folders: Vec<PathBuf> = match std::fs::read_dir(models) {
+        Ok(entries) => entries
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.join(crate::train::files::MODEL).is_file())
+            .collect(),
+        Err(_) => {
+            tracing::warn!(
+                "no {} folder: skipping the pretrained models' predictions",
+                models.display()
+            );
+            return Ok(Vec::new());
+        }
+    };
+    folders.sort();
+    let mut written = Vec::new();
+    for folder in folders {
+        let started = Instant::now();
+        let checkpoint = folder.join(crate::train::files::MODEL);
+        let sheet = crate::train::checkpoint_sheet(&checkpoint, 8)?;
+        let name = folder
+            .file_name()
+            .unwrap_or_default()
+            .to_string_lossy()
+            .to_string();
+        let path = out.join(format!("{name}-recon.png"));
+        save_png(&sheet, &path)?;
+        tracing::info!(
+            model = %name,
+            seconds = format!("{:.2}", started.elapsed().as_secs_f64()),
+            path = %path.display(),
+            "wrote test inputs, reconstructions, next views and one-step predictions"
         );
         written.push(path);
     }

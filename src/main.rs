@@ -29,7 +29,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// The main job on the built-in procedural meshes: a contact sheet of every category.
+    /// The main job on the built-in procedural meshes: a contact sheet of every category, and the
+    /// shipped models' one-step predictions on unseen test instances.
     Pipeline {
         /// Output folder.
         #[arg(long, default_value = "out/pipeline")]
@@ -37,6 +38,9 @@ enum Command {
         /// Seed of the viewpoints.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Folder of shipped models whose one-step predictions are drawn too.
+        #[arg(long, default_value = "models")]
+        models: PathBuf,
     },
     /// Render views of one mesh to PNG files, poses.json and sheet.png.
     Render(RenderArgs),
@@ -232,8 +236,8 @@ fn ensure_runtime_dir() {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Pipeline { out, seed } => {
-            for path in jobs::pipeline(&out, seed)? {
+        Command::Pipeline { out, seed, models } => {
+            for path in jobs::pipeline(&out, seed, &models)? {
                 println!("wrote {}", path.display());
             }
         }

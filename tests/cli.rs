@@ -323,12 +323,32 @@ fn bad_input_exits_non_zero_with_one_line_that_says_what_was_wrong() {
 }
 
 #[test]
-fn pipeline_writes_a_contact_sheet_per_category() {
+fn pipeline_writes_a_contact_sheet_per_category_and_each_shipped_models_predictions() {
     let dir = tempfile::tempdir().unwrap();
-    succeed(&["pipeline", "--out", dir.path().to_str().unwrap()]);
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+    succeed(&[
+        "pipeline",
+        "--out",
+        dir.path().to_str().unwrap(),
+        "--models",
+        models.to_str().unwrap(),
+    ]);
     for category in ["bottle", "bowl", "can", "mug"] {
         let (w, h) = png_size(&dir.path().join(format!("{category}.png")));
         assert!(w >= 6 * 120 && h >= 4 * 120, "{category}: {w}×{h}");
+    }
+    let shipped: Vec<String> = std::fs::read_dir(&models)
+        .map(|entries| {
+            entries
+                .filter_map(|e| e.ok())
+                .filter(|e| e.path().join("model.ckpt").is_file())
+                .map(|e| e.file_name().to_string_lossy().to_string())
+                .collect()
+        })
+        .unwrap_or_default();
+    for name in &shipped {
+        let (w, h) = png_size(&dir.path().join(format!("{name}-recon.png")));
+        assert_eq!((w, h), (8 * 122 + 2, 4 * 122 + 2), "{name}");
     }
 }
 

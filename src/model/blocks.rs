@@ -4,7 +4,6 @@
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{LeakyRelu, LeakyReluConfig, Linear, LinearConfig, PaddingConfig2d};
 use burn::prelude::*;
-use burn::tensor::activation::sigmoid;
 use burn::tensor::module::interpolate;
 use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 
@@ -144,7 +143,10 @@ impl ConvEncoder {
 
 /// The decoder, a mirror of [`ConvEncoder`]: a linear layer to the encoder's last feature map,
 /// then six blocks of bilinear upsampling (to the encoder's sizes in reverse: 4, 8, 15, 30, 60,
-/// 120) and a stride-1 3×3 convolution, LeakyReLU between and a sigmoid at the end.
+/// 120) and a stride-1 3×3 convolution, LeakyReLU between. The output is the mean of the Gaussian
+/// image likelihood, unbounded: a sigmoid there saturates on the black background within the first
+/// hundred steps and the decoder never recovers (measured: the pixel MSE stalls at the all-black
+/// image's 0.07), so images for people are clamped with [`to_image`] instead.
 #[derive(Module, Debug)]
 pub struct ConvDecoder {
     input: Linear,
@@ -185,7 +187,7 @@ impl ConvDecoder {
         }
     }
 
-    /// Images `[N, 3, 120, 120]` in `[0, 1]` from codes `[N, inputs]`.
+    /// Image means `[N, 3, 120, 120]` from codes `[N, inputs]` (not clamped; see [`to_image`]).
     pub fn forward(&self, codes: Tensor<2>) -> Tensor<4> {
         let [n, _] = codes.dims();
         let mut x = self.activation.forward(self.input.forward(codes)).reshape([
@@ -204,8 +206,13 @@ impl ConvDecoder {
                 x = self.activation.forward(x);
             }
         }
-        sigmoid(x)
+        x
     }
+}
+
+/// Decoder output as an image: clamped to `[0, 1]`.
+pub fn to_image(decoded: Tensor<4>) -> Tensor<4> {
+    decoded.clamp(0.0, 1.0)
 }
 
 /// The transition model: an MLP from a latent sample and a 7-D action to the belief over the next
@@ -270,7 +277,7 @@ mod tests {
         assert_eq!(features.dims(), [2, 512]);
         assert_eq!(ConvEncoder::feature_len(&channels), 512);
         let decoder = ConvDecoder::new(24, &channels, 0.01, &device);
-        let images = decoder.forward(Tensor::zeros([2, 24], &device));
+        let images = to_image(decoder.forward(Tensor::zeros([2, 24], &device)));
         assert_eq!(images.dims(), [2, 3, 120, 120]);
         let values: Vec<f32> = images.into_data().try_into_vec().unwrap();
         assert!(values.iter().all(|v| (0.0..=1.0).contains(v)));

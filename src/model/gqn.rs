@@ -3,7 +3,7 @@
 use burn::nn::{LeakyRelu, LeakyReluConfig, Linear, LinearConfig};
 use burn::prelude::*;
 
-use super::blocks::{ConvDecoder, ConvEncoder, GaussianHead};
+use super::blocks::{ConvDecoder, ConvEncoder, GaussianHead, to_image};
 use super::{GenerativeModel, ModelKind, Noise, Objective, Observations, image_sse};
 use crate::camera::POSE_LEN;
 use crate::config::ModelConfig;
@@ -67,12 +67,12 @@ impl GenerativeModel for Gqn {
 
     fn reconstruct(&self, images: Tensor<4>, pose: Tensor<2>) -> Tensor<4> {
         let posterior = self.latent.forward(self.encoder.forward(images));
-        self.decode(posterior.mean, pose)
+        to_image(self.decode(posterior.mean, pose))
     }
 
     fn predict(&self, images: Tensor<4>, _action: Tensor<2>, next_pose: Tensor<2>) -> Tensor<4> {
         let posterior = self.latent.forward(self.encoder.forward(images));
-        self.decode(posterior.mean, next_pose)
+        to_image(self.decode(posterior.mean, next_pose))
     }
 }
 

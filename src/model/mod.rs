@@ -24,6 +24,7 @@ use serde::{Deserialize, Serialize};
 
 pub use blocks::{
     ConvDecoder, ConvEncoder, Gaussian, GaussianHead, LOG_VAR_RANGE, Transition, encoder_sizes,
+    to_image,
 };
 pub use gqn::Gqn;
 pub use vae::Vae;
@@ -236,11 +237,11 @@ pub trait GenerativeModel: Module + Sized {
     fn objective(&self, batch: &Observations, noise: &mut Noise) -> Objective;
 
     /// Reconstructions of `images` `[N, 3, 120, 120]`, seen from `pose` `[N, 7]`, from their
-    /// posterior means (only the GQN uses the pose).
+    /// posterior means (only the GQN uses the pose), as images in `[0, 1]`.
     fn reconstruct(&self, images: Tensor<4>, pose: Tensor<2>) -> Tensor<4>;
 
     /// One-step predictions of the views after `action` `[N, 7]` (to absolute `next_pose`
-    /// `[N, 7]`) from `images`, through posterior and transition means.
+    /// `[N, 7]`) from `images`, through posterior and transition means, as images in `[0, 1]`.
     fn predict(&self, images: Tensor<4>, action: Tensor<2>, next_pose: Tensor<2>) -> Tensor<4>;
 }
 

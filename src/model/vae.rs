@@ -2,7 +2,7 @@
 
 use burn::prelude::*;
 
-use super::blocks::{ConvDecoder, ConvEncoder, GaussianHead, Transition};
+use super::blocks::{ConvDecoder, ConvEncoder, GaussianHead, Transition, to_image};
 use super::{GenerativeModel, ModelKind, Noise, Objective, Observations, image_sse};
 use crate::config::ModelConfig;
 
@@ -57,13 +57,13 @@ impl GenerativeModel for Vae {
 
     fn reconstruct(&self, images: Tensor<4>, _pose: Tensor<2>) -> Tensor<4> {
         let posterior = self.latent.forward(self.encoder.forward(images));
-        self.decoder.forward(posterior.mean)
+        to_image(self.decoder.forward(posterior.mean))
     }
 
     fn predict(&self, images: Tensor<4>, action: Tensor<2>, _next_pose: Tensor<2>) -> Tensor<4> {
         let posterior = self.latent.forward(self.encoder.forward(images));
         let predicted = self.transition.forward(posterior.mean, action);
-        self.decoder.forward(predicted.mean)
+        to_image(self.decoder.forward(predicted.mean))
     }
 }
 

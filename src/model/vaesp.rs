@@ -2,7 +2,7 @@
 
 use burn::prelude::*;
 
-use super::blocks::{ConvDecoder, ConvEncoder, Gaussian, GaussianHead, Transition};
+use super::blocks::{ConvDecoder, ConvEncoder, Gaussian, GaussianHead, Transition, to_image};
 use super::{GenerativeModel, ModelKind, Noise, Objective, Observations, image_sse};
 use crate::config::ModelConfig;
 
@@ -36,7 +36,7 @@ impl Vaesp {
         }
     }
 
-    /// Images from shape `[N, 16]` and pose `[N, 8]` latents.
+    /// Image means (unclamped) from shape `[N, 16]` and pose `[N, 8]` latents.
     pub fn decode(&self, shape: Tensor<2>, pose: Tensor<2>) -> Tensor<4> {
         self.decoder.forward(Tensor::cat(vec![shape, pose], 1))
     }
@@ -130,13 +130,13 @@ impl GenerativeModel for Vaesp {
 
     fn reconstruct(&self, images: Tensor<4>, _pose: Tensor<2>) -> Tensor<4> {
         let beliefs = self.encode(images);
-        self.decode(beliefs.shape.mean, beliefs.pose.mean)
+        to_image(self.decode(beliefs.shape.mean, beliefs.pose.mean))
     }
 
     fn predict(&self, images: Tensor<4>, action: Tensor<2>, _next_pose: Tensor<2>) -> Tensor<4> {
         let beliefs = self.encode(images);
         let predicted = self.transition.forward(beliefs.pose.mean, action);
-        self.decode(beliefs.shape.mean, predicted.mean)
+        to_image(self.decode(beliefs.shape.mean, predicted.mean))
     }
 }
 

@@ -520,6 +520,21 @@ pub fn load_model<M: GenerativeModel>(path: &Path, device: &Device) -> Result<(M
     Ok((model, checkpoint.meta))
 }
 
+/// The `recon.png` sheet of the model in a checkpoint file, on `count` test samples of its
+/// category, computed on the CPU.
+pub fn checkpoint_sheet(path: &Path, count: usize) -> Result<image::RgbImage> {
+    fn sheet<M: GenerativeModel>(path: &Path, count: usize) -> Result<image::RgbImage> {
+        let device = Device::flex();
+        let (model, meta) = load_model::<M>(path, &device)?;
+        reconstruction_sheet(&model, &meta.config, &device, None, count)
+    }
+    match Checkpoint::load(path)?.meta.model {
+        ModelKind::Vae => sheet::<Vae>(path, count),
+        ModelKind::Gqn => sheet::<Gqn>(path, count),
+        ModelKind::Vaesp => sheet::<Vaesp>(path, count),
+    }
+}
+
 fn finish_pictures<M: GenerativeModel>(
     model: &M,
     config: &TrainConfig,
