@@ -262,10 +262,8 @@ pub fn profile_layers(
     use burn::nn::{LeakyReluConfig, PaddingConfig2d};
     use burn::prelude::*;
     use burn::tensor::Distribution;
-    use burn::tensor::module::interpolate;
-    use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 
-    use crate::model::encoder_sizes;
+    use crate::model::{bilinear_resize, encoder_sizes};
 
     let (device, _) = device.open(true)?;
     let channels = [3usize, 4, 8, 16, 32, 64, 128];
@@ -325,18 +323,12 @@ pub fn profile_layers(
     up.push(120);
     let mut side = 2;
     for (k, &to) in up.iter().enumerate() {
-        let (cin, cout) = (
-            channels[6 - k],
-            channels[5 - k].max(if k == 5 { 3 } else { 0 }),
-        );
-        let cout = if k == 5 { 3 } else { cout };
-        let options = InterpolateOptions::new(InterpolateMode::Bilinear)
-            .with_align_corners(false)
-            .with_output_size([to, to]);
+        // The decoder mirrors the encoder's channels and ends on three (RGB).
+        let (cin, cout) = (channels[6 - k], if k == 5 { 3 } else { channels[5 - k] });
         out.push(time(
             format!("decoder upsample {}: {cin} ch {side}→{to}", k + 1),
             [images, cin, side, side],
-            &|x| interpolate(x, options.clone()),
+            &|x| bilinear_resize(x, [to, to]),
         )?);
         let conv = Conv2dConfig::new([cin, cout], [3, 3])
             .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
