@@ -121,6 +121,15 @@ impl ConvEncoder {
         }
     }
 
+    /// The encoder a model configuration describes, with the length of its features.
+    pub fn from_config(config: &crate::config::ModelConfig, device: &Device) -> (Self, usize) {
+        let channels = &config.encoder_channels;
+        (
+            Self::new(channels, config.leaky_slope, device),
+            Self::feature_len(channels),
+        )
+    }
+
     /// Number of features of the flattened output.
     pub fn feature_len(channels: &[usize]) -> usize {
         let side = *encoder_sizes(IMAGE_SIZE as usize, channels.len())

@@ -32,10 +32,10 @@ impl GenerativeModel for Gqn {
     const KIND: ModelKind = ModelKind::Gqn;
 
     fn init(config: &ModelConfig, device: &Device) -> Self {
-        let features = ConvEncoder::feature_len(&config.encoder_channels);
+        let (encoder, features) = ConvEncoder::from_config(config, device);
         let slope = config.leaky_slope;
         Self {
-            encoder: ConvEncoder::new(&config.encoder_channels, slope, device),
+            encoder,
             latent: GaussianHead::new(features, config.latent_dim, device),
             viewpoint: LinearConfig::new(config.latent_dim + POSE_LEN, config.gqn_hidden)
                 .init(device),

@@ -19,10 +19,10 @@ impl GenerativeModel for Vae {
     const KIND: ModelKind = ModelKind::Vae;
 
     fn init(config: &ModelConfig, device: &Device) -> Self {
-        let features = ConvEncoder::feature_len(&config.encoder_channels);
+        let (encoder, features) = ConvEncoder::from_config(config, device);
         let slope = config.leaky_slope;
         Self {
-            encoder: ConvEncoder::new(&config.encoder_channels, slope, device),
+            encoder,
             latent: GaussianHead::new(features, config.latent_dim, device),
             decoder: ConvDecoder::new(config.latent_dim, &config.encoder_channels, slope, device),
             transition: Transition::new(

@@ -112,11 +112,11 @@ impl GenerativeModel for Vaesp {
     const KIND: ModelKind = ModelKind::Vaesp;
 
     fn init(config: &ModelConfig, device: &Device) -> Self {
-        let features = ConvEncoder::feature_len(&config.encoder_channels);
+        let (encoder, features) = ConvEncoder::from_config(config, device);
         let slope = config.leaky_slope;
         let latent = config.shape_dim + config.pose_dim;
         Self {
-            encoder: ConvEncoder::new(&config.encoder_channels, slope, device),
+            encoder,
             shape: GaussianHead::new(features, config.shape_dim, device),
             pose: GaussianHead::new(features, config.pose_dim, device),
             decoder: ConvDecoder::new(latent, &config.encoder_channels, slope, device),

@@ -503,7 +503,14 @@ fn save_checkpoint<M: GenerativeModel>(
 
 /// Loads a model from a checkpoint file (`checkpoint.ckpt` or `model.ckpt`) onto `device`.
 pub fn load_model<M: GenerativeModel>(path: &Path, device: &Device) -> Result<(M, CheckpointMeta)> {
-    let checkpoint = Checkpoint::load(path)?;
+    model_from_checkpoint(Checkpoint::load(path)?, path, device)
+}
+
+fn model_from_checkpoint<M: GenerativeModel>(
+    checkpoint: Checkpoint,
+    path: &Path,
+    device: &Device,
+) -> Result<(M, CheckpointMeta)> {
     if checkpoint.meta.model != M::KIND {
         bail!(
             "{} holds a {} model, not {}",
@@ -523,15 +530,20 @@ pub fn load_model<M: GenerativeModel>(path: &Path, device: &Device) -> Result<(M
 /// The `recon.png` sheet of the model in a checkpoint file, on `count` test samples of its
 /// category, computed on the CPU.
 pub fn checkpoint_sheet(path: &Path, count: usize) -> Result<image::RgbImage> {
-    fn sheet<M: GenerativeModel>(path: &Path, count: usize) -> Result<image::RgbImage> {
+    fn sheet<M: GenerativeModel>(
+        checkpoint: Checkpoint,
+        path: &Path,
+        count: usize,
+    ) -> Result<image::RgbImage> {
         let device = Device::flex();
-        let (model, meta) = load_model::<M>(path, &device)?;
+        let (model, meta) = model_from_checkpoint::<M>(checkpoint, path, &device)?;
         reconstruction_sheet(&model, &meta.config, &device, None, count)
     }
-    match Checkpoint::load(path)?.meta.model {
-        ModelKind::Vae => sheet::<Vae>(path, count),
-        ModelKind::Gqn => sheet::<Gqn>(path, count),
-        ModelKind::Vaesp => sheet::<Vaesp>(path, count),
+    let checkpoint = Checkpoint::load(path)?;
+    match checkpoint.meta.model {
+        ModelKind::Vae => sheet::<Vae>(checkpoint, path, count),
+        ModelKind::Gqn => sheet::<Gqn>(checkpoint, path, count),
+        ModelKind::Vaesp => sheet::<Vaesp>(checkpoint, path, count),
     }
 }
 
