@@ -169,15 +169,7 @@ fn train_steps<M: crate::model::GenerativeModel>(
     config.train.batch_size = options.batch;
     let (device, gpu) = options.device.open(true)?;
     device.seed(0);
-    let source = DataSource {
-        category: config.category,
-        instances: config.data.train_instances,
-        ranges: config.data.viewpoint_ranges(),
-        batch_size: options.batch,
-        with_partner: M::KIND.needs_partner(),
-        seed: 0,
-        msaa: config.data.msaa,
-    };
+    let source = DataSource::for_run(&config, M::KIND);
     let batch = BatchRenderer::new(&source, gpu)?.render(0, plan_batch(&source, 0))?;
     let mut model = M::init(&config.model, &device);
     let parameters = model.num_params();
@@ -213,7 +205,7 @@ fn train_steps<M: crate::model::GenerativeModel>(
     let [forward, backward, optimizer_times, step] = times.map(|t| phase(&t));
     Ok(TrainBench {
         parameters,
-        images_per_step: options.batch * if M::KIND.needs_partner() { 4 } else { 2 },
+        images_per_step: options.batch * M::KIND.images_per_sample(),
         forward,
         backward,
         optimizer: optimizer_times,

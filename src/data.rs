@@ -18,7 +18,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::camera::{POSE_LEN, Pose, Viewpoint, ViewpointRanges, ViewpointSampler};
 use crate::mesh::procedural::{Category, instance};
-use crate::model::Observations;
+use crate::model::{ModelKind, Observations};
 use crate::render::{
     GpuContext, GpuMesh, ImageBatch, RenderError, RenderSettings, Renderer, VIEW_LEN, View,
 };
@@ -53,6 +53,35 @@ pub struct DataSource {
     pub seed: u64,
     /// MSAA samples of the renders.
     pub msaa: u32,
+}
+
+impl DataSource {
+    /// The training data of a run of `kind` with `config`: its category, training instances,
+    /// viewpoint ranges, batch size, seed and MSAA.
+    pub fn for_run(config: &crate::config::TrainConfig, kind: ModelKind) -> Self {
+        Self {
+            category: config.category,
+            instances: config.data.train_instances,
+            ranges: config.data.viewpoint_ranges(),
+            batch_size: config.train.batch_size,
+            with_partner: kind.needs_partner(),
+            seed: config.seed,
+            msaa: config.data.msaa,
+        }
+    }
+}
+
+/// A renderer with `msaa` samples per pixel, on `gpu` (a device shared with burn) if given, else on
+/// the preferred adapter.
+pub fn open_renderer(msaa: u32, gpu: Option<GpuContext>) -> Result<Renderer, RenderError> {
+    let settings = RenderSettings {
+        msaa_samples: msaa,
+        ..RenderSettings::default()
+    };
+    match gpu {
+        Some(gpu) => Renderer::with_context(gpu, settings),
+        None => Renderer::new(settings),
+    }
 }
 
 /// The samples of batch `step`: a pure function of the source (seed included) and the step.
@@ -154,14 +183,7 @@ impl BatchRenderer {
     /// Opens a renderer (on `gpu` if given, else the preferred adapter) and uploads the source's
     /// instances.
     pub fn new(source: &DataSource, gpu: Option<GpuContext>) -> Result<Self, RenderError> {
-        let settings = RenderSettings {
-            msaa_samples: source.msaa,
-            ..RenderSettings::default()
-        };
-        let renderer = match gpu {
-            Some(gpu) => Renderer::with_context(gpu, settings)?,
-            None => Renderer::new(settings)?,
-        };
+        let renderer = open_renderer(source.msaa, gpu)?;
         let [lo, hi] = source.instances;
         let meshes = (lo..hi)
             .map(|id| renderer.upload(&instance(source.category, id)))
@@ -288,8 +310,7 @@ fn produce(
 impl Drop for Prefetcher {
     fn drop(&mut self) {
         self.stop.store(true, Ordering::Relaxed);
-        // Unblock a producer waiting on a full queue, then wait for it.
-        while self.receiver.try_recv().is_ok() {}
+        // Keep draining the queue so a producer blocked on it sees the stop flag, until it ends.
         if let Some(worker) = self.worker.take() {
             while !worker.is_finished() {
                 while self.receiver.try_recv().is_ok() {}

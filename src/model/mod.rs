@@ -120,6 +120,11 @@ impl ModelKind {
     pub fn needs_partner(self) -> bool {
         self == ModelKind::Vaesp
     }
+
+    /// Images a training sample renders and encodes: two views, of two instances for the VAEsp.
+    pub fn images_per_sample(self) -> usize {
+        if self.needs_partner() { 4 } else { 2 }
+    }
 }
 
 impl fmt::Display for ModelKind {

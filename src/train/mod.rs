@@ -213,16 +213,8 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
         out.display()
     );
 
-    let source = DataSource {
-        category: config.category,
-        instances: config.data.train_instances,
-        ranges: config.data.viewpoint_ranges(),
-        batch_size: config.train.batch_size,
-        with_partner: M::KIND.needs_partner(),
-        seed: config.seed,
-        msaa: config.data.msaa,
-    };
-    let images_per_batch = (if source.with_partner { 4 } else { 2 }) * config.train.batch_size;
+    let source = DataSource::for_run(&config, M::KIND);
+    let images_per_batch = M::KIND.images_per_sample() * config.train.batch_size;
     let mut prefetcher = Prefetcher::start(source, gpu.clone(), state.step, config.data.prefetch);
     let stop_at = options.stop_after.map_or(config.train.steps, |n| {
         (state.step + n).min(config.train.steps)

@@ -8,10 +8,11 @@ use image::RgbImage;
 use super::StepMetrics;
 use crate::camera::{POSE_LEN, Viewpoint, ViewpointSampler};
 use crate::config::TrainConfig;
+use crate::data::open_renderer;
 use crate::mesh::procedural::instance;
 use crate::model::GenerativeModel;
 use crate::plot::{Chart, PALETTE, Series, chart_grid};
-use crate::render::{GpuContext, ImageBatch, RenderSettings, Renderer, View, contact_sheet};
+use crate::render::{GpuContext, ImageBatch, View, contact_sheet};
 
 /// A sheet of `count` test samples, one per column: the input view, its reconstruction, the true
 /// next view and the one-step prediction of it, row by row.
@@ -22,14 +23,7 @@ pub fn reconstruction_sheet<M: GenerativeModel>(
     gpu: Option<GpuContext>,
     count: usize,
 ) -> Result<RgbImage> {
-    let settings = RenderSettings {
-        msaa_samples: config.data.msaa,
-        ..RenderSettings::default()
-    };
-    let renderer = match gpu {
-        Some(gpu) => Renderer::with_context(gpu, settings)?,
-        None => Renderer::new(settings)?,
-    };
+    let renderer = open_renderer(config.data.msaa, gpu)?;
     let [lo, hi] = config.data.test_instances;
     let ids: Vec<u64> = (0..count as u64).map(|i| lo + i % (hi - lo)).collect();
     let meshes = ids
