@@ -255,7 +255,8 @@ pub fn profile_layers(
     use burn::prelude::*;
     use burn::tensor::Distribution;
 
-    use crate::model::{bilinear_resize, encoder_sizes};
+    use crate::model::encoder_sizes;
+    use crate::model::kernels::{conv3x3, resize_bilinear};
 
     let (device, _) = device.open(true)?;
     let channels = [3usize, 4, 8, 16, 32, 64, 128];
@@ -307,7 +308,7 @@ pub fn profile_layers(
             sizes[k]
         );
         out.push(time(name, [images, channels[k], side, side], &|x| {
-            conv.forward(x)
+            conv3x3(&conv, x)
         })?);
         side = sizes[k];
     }
@@ -320,7 +321,7 @@ pub fn profile_layers(
         out.push(time(
             format!("decoder upsample {}: {cin} ch {side}→{to}", k + 1),
             [images, cin, side, side],
-            &|x| bilinear_resize(x, [to, to]),
+            &|x| resize_bilinear(x, [to, to]),
         )?);
         let conv = Conv2dConfig::new([cin, cout], [3, 3])
             .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
@@ -328,7 +329,7 @@ pub fn profile_layers(
         out.push(time(
             format!("decoder conv {}: {cin}→{cout} @ {to}", k + 1),
             [images, cin, to, to],
-            &|x| conv.forward(x),
+            &|x| conv3x3(&conv, x),
         )?);
         if k < 5 {
             out.push(time(

@@ -199,6 +199,7 @@ enum BenchCommand {
 
 fn main() -> ExitCode {
     ensure_runtime_dir();
+    retain_freed_memory();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
@@ -211,6 +212,24 @@ fn main() -> ExitCode {
         Err(e) => {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE
+        }
+    }
+}
+
+/// A training step allocates and frees a few hundred MB of activations and gradients (tensors of
+/// up to 30 MB). glibc serves blocks above 128 KiB with fresh `mmap`s, and trims the heap top
+/// back, so every step page-faulted all of it in again: about 14% of a VAEsp step on the CPU
+/// (measured with `bench train`, 415 → 358 ms). Raising both thresholds keeps freed blocks for
+/// reuse; the process's resident size stays at its peak, about what one step needs.
+fn retain_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        const MMAP_THRESHOLD: libc::c_int = 32 << 20; // glibc's upper bound on 64-bit targets.
+        const TRIM_THRESHOLD: libc::c_int = 1 << 30;
+        // SAFETY: `mallopt` only sets allocator parameters; it is called before any thread starts.
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD);
+            libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD);
         }
     }
 }

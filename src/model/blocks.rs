@@ -5,6 +5,7 @@ use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{LeakyRelu, LeakyReluConfig, Linear, LinearConfig, PaddingConfig2d};
 use burn::prelude::*;
 
+use super::kernels;
 use crate::render::IMAGE_SIZE;
 
 /// Log-variances are clamped to this range before use, so that one bad step cannot overflow
@@ -142,7 +143,7 @@ impl ConvEncoder {
     pub fn forward(&self, images: Tensor<4>) -> Tensor<2> {
         let mut x = images;
         for conv in &self.convs {
-            x = self.activation.forward(conv.forward(x));
+            x = self.activation.forward(kernels::conv3x3(conv, x));
         }
         x.flatten(1, 3)
     }
@@ -205,52 +206,13 @@ impl ConvDecoder {
         ]);
         let last = self.convs.len() - 1;
         for (i, (conv, &size)) in self.convs.iter().zip(&self.sizes).enumerate() {
-            x = conv.forward(bilinear_resize(x, [size, size]));
+            x = kernels::conv3x3(conv, kernels::resize_bilinear(x, [size, size]));
             if i < last {
                 x = self.activation.forward(x);
             }
         }
         x
     }
-}
-
-/// The `[to, from]` matrix of 1-D linear interpolation from `from` to `to` samples with half-pixel
-/// centres (PyTorch's `align_corners = false`, edge samples repeated).
-pub fn interpolation_matrix(from: usize, to: usize) -> Vec<f32> {
-    let mut matrix = vec![0.0; to * from];
-    let scale = from as f64 / to as f64;
-    for i in 0..to {
-        let source = ((i as f64 + 0.5) * scale - 0.5).max(0.0);
-        let lower = (source.floor() as usize).min(from - 1);
-        let upper = (lower + 1).min(from - 1);
-        let weight = (source - lower as f64) as f32;
-        matrix[i * from + lower] += 1.0 - weight;
-        matrix[i * from + upper] += weight;
-    }
-    matrix
-}
-
-/// Bilinear resizing of `[N, C, H, W]` to `[N, C, size[0], size[1]]` (half-pixel centres), as two
-/// matrix products with fixed interpolation matrices.
-///
-/// Equal to burn's `interpolate` in bilinear mode without corner alignment, but built from matrix
-/// products, whose backward pass every backend has: burn 0.22's wgpu backend has no bilinear
-/// interpolation backward (it fails at run time), and on the CPU the products take about the time
-/// `interpolate` takes.
-pub fn bilinear_resize(x: Tensor<4>, size: [usize; 2]) -> Tensor<4> {
-    let [_, _, h, w] = x.dims();
-    let device = x.device();
-    let rows = Tensor::<2>::from_data(
-        TensorData::new(interpolation_matrix(h, size[0]), [size[0], h]),
-        &device,
-    );
-    let columns = Tensor::<2>::from_data(
-        TensorData::new(interpolation_matrix(w, size[1]), [size[1], w]),
-        &device,
-    );
-    // [N, C, H, W] · [W, W'] → [N, C, H, W'], then [H', H] · that → [N, C, H', W'].
-    let widened = x.matmul(columns.transpose().unsqueeze::<4>());
-    rows.unsqueeze::<4>().matmul(widened)
 }
 
 /// Decoder output as an image: clamped to `[0, 1]`.
@@ -324,39 +286,6 @@ mod tests {
         assert_eq!(images.dims(), [2, 3, 120, 120]);
         let values: Vec<f32> = images.into_data().try_into_vec().unwrap();
         assert!(values.iter().all(|v| (0.0..=1.0).contains(v)));
-    }
-
-    #[test]
-    fn bilinear_resize_matches_burns_interpolate() {
-        use burn::tensor::module::interpolate;
-        use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
-        let device = device();
-        for (from, to) in [(2, 4), (8, 15), (30, 60), (60, 120), (5, 3)] {
-            let x = Tensor::<4>::random(
-                [2, 3, from, from + 1],
-                burn::tensor::Distribution::Default,
-                &device,
-            );
-            let ours: Vec<f32> = bilinear_resize(x.clone(), [to, to + 2])
-                .into_data()
-                .try_into_vec()
-                .unwrap();
-            let options = InterpolateOptions::new(InterpolateMode::Bilinear)
-                .with_align_corners(false)
-                .with_output_size([to, to + 2]);
-            let burns: Vec<f32> = interpolate(x, options).into_data().try_into_vec().unwrap();
-            let worst = ours
-                .iter()
-                .zip(&burns)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0, f32::max);
-            assert!(worst < 1e-5, "{from}→{to}: {worst}");
-        }
-        // Rows of the matrix are convex weights.
-        let m = interpolation_matrix(15, 30);
-        for row in m.chunks(15) {
-            assert!((row.iter().sum::<f32>() - 1.0).abs() < 1e-6 && row.iter().all(|&v| v >= 0.0));
-        }
     }
 
     #[test]

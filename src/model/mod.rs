@@ -11,6 +11,7 @@
 
 mod blocks;
 mod gqn;
+pub mod kernels;
 mod vae;
 mod vaesp;
 
@@ -23,8 +24,8 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 pub use blocks::{
-    ConvDecoder, ConvEncoder, Gaussian, GaussianHead, LOG_VAR_RANGE, Transition, bilinear_resize,
-    encoder_sizes, interpolation_matrix, to_image,
+    ConvDecoder, ConvEncoder, Gaussian, GaussianHead, LOG_VAR_RANGE, Transition, encoder_sizes,
+    to_image,
 };
 pub use gqn::Gqn;
 pub use vae::Vae;

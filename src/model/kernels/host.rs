@@ -1,0 +1,964 @@
+//! The CPU kernels behind [`super`], on plain contiguous `f32` slices in NCHW order: 3×3
+//! convolution with padding 1 (stride 1 or 2) as im2col + GEMM, forward and backward, and bilinear
+//! resizing with half-pixel centres, forward and backward.
+//!
+//! Work is split over groups of whole images (convolution) or whole planes (resizing) on rayon's
+//! pool; each group's matrix products run single-threaded in the `gemm` crate, which picks the
+//! widest SIMD the CPU has at run time.
+
+use rayon::prelude::*;
+
+/// Below this many output positions per matrix product, images are grouped so that one product
+/// covers several of them (deep layers have 2×2 or 4×4 outputs; a product per image would spend
+/// its time packing the weight matrix).
+const TARGET_COLUMNS: usize = 1024;
+
+/// Stride-1 layers with at most this many (input, output) channel pairs run as direct
+/// convolutions instead of im2col + GEMM: with few channels a product is too thin to pay for
+/// writing and reading the nine-times-larger im2col matrix (the decoder's last three layers:
+/// 16→8, 8→4 and 4→3 channels on 30², 60² and 120² images).
+const DIRECT_MAX_CHANNEL_PAIRS: usize = 32;
+
+/// Defines `fn $name(args)` that runs `$kernel(args)` compiled for AVX2 and FMA when the CPU has
+/// them, and as compiled for the target otherwise. `$kernel` must be `#[inline(always)]`: it is
+/// then inlined into the AVX2 copy and its loops are auto-vectorised with 8-lane registers there,
+/// while the binary still runs on any x86-64 (the check is a cached flag read).
+macro_rules! multiversion {
+    ($(#[$meta:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) => $kernel:ident) => {
+        $(#[$meta])*
+        fn $name($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx2,fma")]
+                fn wide($($arg: $ty),*) {
+                    $kernel($($arg),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+                {
+                    // SAFETY: the features `wide` is compiled for were just detected on this CPU.
+                    return unsafe { wide($($arg),*) };
+                }
+            }
+            $kernel($($arg),*)
+        }
+    };
+}
+
+/// The shape of one 3×3, padding-1 convolution of a batch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ConvGeometry {
+    /// Images in the batch.
+    pub batch: usize,
+    /// Input channels.
+    pub in_channels: usize,
+    /// Input height.
+    pub height: usize,
+    /// Input width.
+    pub width: usize,
+    /// Output channels.
+    pub out_channels: usize,
+    /// Stride, the same along both axes (1 or 2 in the models).
+    pub stride: usize,
+}
+
+impl ConvGeometry {
+    /// Output height: `(height + 2·1 − 3) / stride + 1`.
+    pub fn out_height(&self) -> usize {
+        (self.height - 1) / self.stride + 1
+    }
+
+    /// Output width.
+    pub fn out_width(&self) -> usize {
+        (self.width - 1) / self.stride + 1
+    }
+
+    /// Rows of the im2col matrix: one per input channel and kernel tap.
+    fn taps(&self) -> usize {
+        self.in_channels * 9
+    }
+
+    /// Output positions per image.
+    fn positions(&self) -> usize {
+        self.out_height() * self.out_width()
+    }
+
+    /// Values of one input image.
+    fn input_len(&self) -> usize {
+        self.in_channels * self.height * self.width
+    }
+
+    /// Values of one output image.
+    fn output_len(&self) -> usize {
+        self.out_channels * self.positions()
+    }
+
+    /// Whether the layer runs as a direct convolution (see [`DIRECT_MAX_CHANNEL_PAIRS`]).
+    fn direct(&self) -> bool {
+        self.stride == 1 && self.in_channels * self.out_channels <= DIRECT_MAX_CHANNEL_PAIRS
+    }
+
+    /// The geometry of this layer's input gradient as a convolution: for stride 1 it is the
+    /// convolution of the output gradient with the flipped, transposed kernel.
+    fn transposed(&self) -> ConvGeometry {
+        ConvGeometry {
+            in_channels: self.out_channels,
+            out_channels: self.in_channels,
+            ..*self
+        }
+    }
+
+    /// Images per unit of work: enough that a product has about [`TARGET_COLUMNS`] columns, few
+    /// enough that every thread of the pool gets a group.
+    fn images_per_group(&self) -> usize {
+        let wanted = TARGET_COLUMNS.div_ceil(self.positions());
+        let fair_share = self.batch.div_ceil(rayon::current_num_threads().max(1));
+        wanted.clamp(1, fair_share.max(1))
+    }
+}
+
+/// Gradients of a convolution's loss with respect to its three inputs.
+#[derive(Debug, Clone)]
+pub struct ConvGradients {
+    /// Of the input images, `[batch, in, H, W]`, when asked for.
+    pub input: Option<Vec<f32>>,
+    /// Of the weights, `[out, in, 3, 3]`.
+    pub weight: Vec<f32>,
+    /// Of the bias, `[out]`.
+    pub bias: Vec<f32>,
+}
+
+/// `dst[m×n] = lhs[m×k] · rhs[k×n]`, `dst` row-major and contiguous, `lhs` and `rhs` given by
+/// their row and column strides (a transposed operand is just swapped strides).
+#[allow(clippy::too_many_arguments)]
+fn matmul(
+    dst: &mut [f32],
+    (m, n, k): (usize, usize, usize),
+    lhs: &[f32],
+    (lhs_rs, lhs_cs): (usize, usize),
+    rhs: &[f32],
+    (rhs_rs, rhs_cs): (usize, usize),
+) {
+    assert!(dst.len() >= m * n, "matmul: destination too small");
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        dst[..m * n].fill(0.0);
+        return;
+    }
+    let last = |rows: usize, cols: usize, rs: usize, cs: usize| (rows - 1) * rs + (cols - 1) * cs;
+    assert!(
+        last(m, k, lhs_rs, lhs_cs) < lhs.len(),
+        "matmul: lhs out of bounds"
+    );
+    assert!(
+        last(k, n, rhs_rs, rhs_cs) < rhs.len(),
+        "matmul: rhs out of bounds"
+    );
+    // SAFETY: the asserts above keep every element the strides address inside the three slices,
+    // and `dst` is borrowed mutably, so it aliases neither operand.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            lhs.as_ptr(),
+            lhs_cs as isize,
+            lhs_rs as isize,
+            rhs.as_ptr(),
+            rhs_cs as isize,
+            rhs_rs as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+/// Output indices `lo..hi` whose input index `o·stride + tap − 1` lies inside `0..size`.
+fn valid_outputs(tap: usize, size: usize, outputs: usize, stride: usize) -> (usize, usize) {
+    let lo = if tap == 0 { 1 } else { 0 };
+    let hi = (size + 1 - tap).div_ceil(stride).min(outputs);
+    (lo.min(hi), hi)
+}
+
+/// Writes the im2col matrix of `images` consecutive images into `col`, `[taps, images·positions]`:
+/// row `c·9 + ky·3 + kx`, column `g·positions + oy·OW + ox` holds input `(g, c, oy·s+ky−1,
+/// ox·s+kx−1)`, zero outside the image.
+fn im2col(x: &[f32], geometry: &ConvGeometry, images: usize, col: &mut [f32]) {
+    let (h, w, s) = (geometry.height, geometry.width, geometry.stride);
+    let (oh, ow) = (geometry.out_height(), geometry.out_width());
+    let positions = geometry.positions();
+    let columns = images * positions;
+    for g in 0..images {
+        let image = &x[g * geometry.input_len()..][..geometry.input_len()];
+        for c in 0..geometry.in_channels {
+            let plane = &image[c * h * w..][..h * w];
+            for ky in 0..3 {
+                for kx in 0..3 {
+                    let row =
+                        &mut col[(c * 9 + ky * 3 + kx) * columns + g * positions..][..positions];
+                    let (lo, hi) = valid_outputs(kx, w, ow, s);
+                    for oy in 0..oh {
+                        let out = &mut row[oy * ow..][..ow];
+                        let iy = oy * s + ky;
+                        if iy == 0 || iy > h {
+                            out.fill(0.0);
+                            continue;
+                        }
+                        let source = &plane[(iy - 1) * w..][..w];
+                        out[..lo].fill(0.0);
+                        out[hi..].fill(0.0);
+                        if s == 1 {
+                            out[lo..hi].copy_from_slice(&source[lo + kx - 1..hi + kx - 1]);
+                        } else {
+                            for (ox, value) in out[lo..hi].iter_mut().enumerate() {
+                                *value = source[(lo + ox) * s + kx - 1];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The adjoint of [`im2col`]: adds each column entry back onto the input position it was read
+/// from (`dx` must start at zero).
+fn col2im(col: &[f32], geometry: &ConvGeometry, images: usize, dx: &mut [f32]) {
+    let (h, w, s) = (geometry.height, geometry.width, geometry.stride);
+    let (oh, ow) = (geometry.out_height(), geometry.out_width());
+    let positions = geometry.positions();
+    let columns = images * positions;
+    for g in 0..images {
+        let image = &mut dx[g * geometry.input_len()..][..geometry.input_len()];
+        for c in 0..geometry.in_channels {
+            let plane = &mut image[c * h * w..][..h * w];
+            for ky in 0..3 {
+                for kx in 0..3 {
+                    let row = &col[(c * 9 + ky * 3 + kx) * columns + g * positions..][..positions];
+                    let (lo, hi) = valid_outputs(kx, w, ow, s);
+                    for oy in 0..oh {
+                        let iy = oy * s + ky;
+                        if iy == 0 || iy > h {
+                            continue;
+                        }
+                        let target = &mut plane[(iy - 1) * w..][..w];
+                        let values = &row[oy * ow + lo..oy * ow + hi];
+                        if s == 1 {
+                            for (t, v) in target[lo + kx - 1..hi + kx - 1].iter_mut().zip(values) {
+                                *t += v;
+                            }
+                        } else {
+                            for (ox, v) in values.iter().enumerate() {
+                                target[(lo + ox) * s + kx - 1] += v;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Rearranges `images` output images `[g, channels, positions]` into one `[channels,
+/// g·positions]` matrix, the layout the products use.
+fn images_to_matrix(images: &[f32], channels: usize, positions: usize, matrix: &mut [f32]) {
+    let count = images.len() / (channels * positions);
+    for g in 0..count {
+        for c in 0..channels {
+            matrix[(c * count + g) * positions..][..positions]
+                .copy_from_slice(&images[(g * channels + c) * positions..][..positions]);
+        }
+    }
+}
+
+/// 3×3 convolution with padding 1: `x` `[batch, in, H, W]`, `weight` `[out, in, 3, 3]`, `bias`
+/// `[out]`; returns `[batch, out, OH, OW]`.
+pub fn conv3x3_forward(
+    x: &[f32],
+    weight: &[f32],
+    bias: &[f32],
+    geometry: ConvGeometry,
+) -> Vec<f32> {
+    if geometry.direct() {
+        direct_forward(x, weight, Some(bias), geometry)
+    } else {
+        gemm_forward(x, weight, bias, geometry)
+    }
+}
+
+/// Gradients of [`conv3x3_forward`] given the loss gradient `grad` `[batch, out, OH, OW]`; the
+/// input's only when `input_gradient` (an encoder's first layer reads images, which need none).
+pub fn conv3x3_backward(
+    x: &[f32],
+    weight: &[f32],
+    grad: &[f32],
+    geometry: ConvGeometry,
+    input_gradient: bool,
+) -> ConvGradients {
+    if geometry.direct() {
+        direct_backward(x, weight, grad, geometry, input_gradient)
+    } else {
+        gemm_backward(x, weight, grad, geometry, input_gradient)
+    }
+}
+
+/// [`conv3x3_forward`] as im2col + one GEMM per group of images.
+fn gemm_forward(x: &[f32], weight: &[f32], bias: &[f32], geometry: ConvGeometry) -> Vec<f32> {
+    let (input_len, output_len) = (geometry.input_len(), geometry.output_len());
+    let (co, taps, positions) = (geometry.out_channels, geometry.taps(), geometry.positions());
+    let group = geometry.images_per_group();
+    let mut out = vec![0.0; geometry.batch * output_len];
+    out.par_chunks_mut(group * output_len)
+        .zip(x.par_chunks(group * input_len))
+        .for_each_init(
+            || (Vec::new(), Vec::new()),
+            |(col, product), (out, x)| {
+                let images = x.len() / input_len;
+                let columns = images * positions;
+                col.resize(taps * columns, 0.0);
+                im2col(x, &geometry, images, col);
+                if images == 1 {
+                    matmul(
+                        out,
+                        (co, columns, taps),
+                        weight,
+                        (taps, 1),
+                        col,
+                        (columns, 1),
+                    );
+                } else {
+                    product.resize(co * columns, 0.0);
+                    matmul(
+                        product,
+                        (co, columns, taps),
+                        weight,
+                        (taps, 1),
+                        col,
+                        (columns, 1),
+                    );
+                    for g in 0..images {
+                        for c in 0..co {
+                            out[(g * co + c) * positions..][..positions].copy_from_slice(
+                                &product[(c * images + g) * positions..][..positions],
+                            );
+                        }
+                    }
+                }
+                for (plane, b) in out.chunks_mut(positions).zip(bias.iter().cycle()) {
+                    plane.iter_mut().for_each(|v| *v += b);
+                }
+            },
+        );
+    out
+}
+
+/// [`conv3x3_backward`] as im2col + GEMMs per group of images.
+fn gemm_backward(
+    x: &[f32],
+    weight: &[f32],
+    grad: &[f32],
+    geometry: ConvGeometry,
+    input_gradient: bool,
+) -> ConvGradients {
+    let (input_len, output_len) = (geometry.input_len(), geometry.output_len());
+    let (co, taps, positions) = (geometry.out_channels, geometry.taps(), geometry.positions());
+    let group = geometry.images_per_group();
+    // Untouched pages of a zeroed allocation cost nothing, so the unused case is free.
+    let mut dx = vec![0.0; geometry.batch * input_len];
+    let (weight_grad, bias_grad) = x
+        .par_chunks(group * input_len)
+        .zip(grad.par_chunks(group * output_len))
+        .zip(dx.par_chunks_mut(group * input_len))
+        .map_init(
+            || (Vec::new(), Vec::new()),
+            |(col, gathered), ((x, grad), dx)| {
+                let images = x.len() / input_len;
+                let columns = images * positions;
+                let grad_matrix: &[f32] = if images == 1 {
+                    grad
+                } else {
+                    gathered.resize(co * columns, 0.0);
+                    images_to_matrix(grad, co, positions, gathered);
+                    gathered
+                };
+                let bias_grad: Vec<f32> = grad_matrix
+                    .chunks(columns)
+                    .map(|row| row.iter().sum())
+                    .collect();
+                col.resize(taps * columns, 0.0);
+                im2col(x, &geometry, images, col);
+                let mut weight_grad = vec![0.0; co * taps];
+                // dW[co, taps] = G[co, columns] · colᵀ[columns, taps].
+                matmul(
+                    &mut weight_grad,
+                    (co, taps, columns),
+                    grad_matrix,
+                    (columns, 1),
+                    col,
+                    (1, columns),
+                );
+                if input_gradient {
+                    // dcol[taps, columns] = Wᵀ[taps, co] · G[co, columns], then back to pixels.
+                    matmul(
+                        col,
+                        (taps, columns, co),
+                        weight,
+                        (1, taps),
+                        grad_matrix,
+                        (columns, 1),
+                    );
+                    col2im(col, &geometry, images, dx);
+                }
+                (weight_grad, bias_grad)
+            },
+        )
+        .reduce(|| (vec![0.0; co * taps], vec![0.0; co]), add_gradients);
+    ConvGradients {
+        input: input_gradient.then_some(dx),
+        weight: weight_grad,
+        bias: bias_grad,
+    }
+}
+
+/// Adds the three horizontal taps `k` of one kernel row to an output row: `row[x] += k0·src[x−1]
+/// + k1·src[x] + k2·src[x+1]`, zero outside `src` (padding 1).
+#[inline(always)]
+fn add_row_taps(row: &mut [f32], src: &[f32], k: &[f32]) {
+    let w = row.len();
+    if w == 1 {
+        row[0] += k[1] * src[0];
+        return;
+    }
+    row[0] += k[1] * src[0] + k[2] * src[1];
+    row[w - 1] += k[0] * src[w - 2] + k[1] * src[w - 1];
+    let interior = row[1..w - 1].iter_mut();
+    for (((r, a), b), c) in interior
+        .zip(&src[..w - 2])
+        .zip(&src[1..w - 1])
+        .zip(&src[2..])
+    {
+        *r += k[0] * a + k[1] * b + k[2] * c;
+    }
+}
+
+/// The dot product of two equally long slices, in eight independent lanes so that it vectorises
+/// (a single running sum would force one addition after another).
+#[inline(always)]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut lanes = [0.0f32; 8];
+    let (a_chunks, b_chunks) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = a_chunks
+        .remainder()
+        .iter()
+        .zip(b_chunks.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in a_chunks.zip(b_chunks) {
+        for lane in 0..8 {
+            lanes[lane] += x[lane] * y[lane];
+        }
+    }
+    lanes.iter().sum::<f32>() + tail
+}
+
+multiversion! {
+    /// One image of a stride-1 direct convolution: `out` `[out, H, W]` from `x` `[in, H, W]`.
+    fn direct_image(
+        x: &[f32],
+        weight: &[f32],
+        bias: Option<&[f32]>,
+        g: &ConvGeometry,
+        out: &mut [f32],
+    ) => direct_image_kernel
+}
+
+#[inline(always)]
+fn direct_image_kernel(
+    x: &[f32],
+    weight: &[f32],
+    bias: Option<&[f32]>,
+    g: &ConvGeometry,
+    out: &mut [f32],
+) {
+    let (h, w, ci) = (g.height, g.width, g.in_channels);
+    for (o, plane) in out.chunks_mut(h * w).enumerate() {
+        for (y, row) in plane.chunks_mut(w).enumerate() {
+            row.fill(bias.map_or(0.0, |b| b[o]));
+            for c in 0..ci {
+                for ky in 0..3 {
+                    let iy = y + ky;
+                    if iy == 0 || iy > h {
+                        continue;
+                    }
+                    let src = &x[(c * h + iy - 1) * w..][..w];
+                    add_row_taps(row, src, &weight[((o * ci + c) * 3 + ky) * 3..][..3]);
+                }
+            }
+        }
+    }
+}
+
+multiversion! {
+    /// Adds one image's weight gradient of a stride-1 convolution to `dw` `[out, in, 3, 3]`.
+    fn direct_weight_grad(x: &[f32], grad: &[f32], g: &ConvGeometry, dw: &mut [f32]) => direct_weight_grad_kernel
+}
+
+#[inline(always)]
+fn direct_weight_grad_kernel(x: &[f32], grad: &[f32], g: &ConvGeometry, dw: &mut [f32]) {
+    let (h, w, ci) = (g.height, g.width, g.in_channels);
+    for (o, grad_plane) in grad.chunks(h * w).enumerate() {
+        for c in 0..ci {
+            let x_plane = &x[c * h * w..][..h * w];
+            let taps = &mut dw[(o * ci + c) * 9..][..9];
+            for (y, g_row) in grad_plane.chunks(w).enumerate() {
+                for ky in 0..3 {
+                    let iy = y + ky;
+                    if iy == 0 || iy > h {
+                        continue;
+                    }
+                    let x_row = &x_plane[(iy - 1) * w..][..w];
+                    // Output x reads input x + kx − 1.
+                    taps[ky * 3] += dot(&g_row[1..], &x_row[..w - 1]);
+                    taps[ky * 3 + 1] += dot(g_row, x_row);
+                    taps[ky * 3 + 2] += dot(&g_row[..w - 1], &x_row[1..]);
+                }
+            }
+        }
+    }
+}
+
+/// The kernel of a stride-1 convolution's input gradient: `[in, out, 3, 3]`, each 3×3 kernel
+/// rotated by half a turn.
+fn flipped_transpose(weight: &[f32], g: &ConvGeometry) -> Vec<f32> {
+    let (ci, co) = (g.in_channels, g.out_channels);
+    let mut flipped = vec![0.0; weight.len()];
+    for o in 0..co {
+        for c in 0..ci {
+            for tap in 0..9 {
+                flipped[(c * co + o) * 9 + 8 - tap] = weight[(o * ci + c) * 9 + tap];
+            }
+        }
+    }
+    flipped
+}
+
+/// [`conv3x3_forward`] as a direct convolution, one image per task.
+fn direct_forward(x: &[f32], weight: &[f32], bias: Option<&[f32]>, g: ConvGeometry) -> Vec<f32> {
+    let mut out = vec![0.0; g.batch * g.output_len()];
+    out.par_chunks_mut(g.output_len())
+        .zip(x.par_chunks(g.input_len()))
+        .for_each(|(out, x)| direct_image(x, weight, bias, &g, out));
+    out
+}
+
+/// [`conv3x3_backward`] as direct convolutions: the input gradient is the forward kernel on the
+/// output gradient with [`flipped_transpose`]d weights.
+fn direct_backward(
+    x: &[f32],
+    weight: &[f32],
+    grad: &[f32],
+    g: ConvGeometry,
+    input_gradient: bool,
+) -> ConvGradients {
+    let (co, taps, positions) = (g.out_channels, g.taps(), g.positions());
+    let input = input_gradient
+        .then(|| direct_forward(grad, &flipped_transpose(weight, &g), None, g.transposed()));
+    let (weight_grad, bias_grad) = x
+        .par_chunks(g.input_len())
+        .zip(grad.par_chunks(g.output_len()))
+        .fold(
+            || (vec![0.0; co * taps], vec![0.0; co]),
+            |(mut dw, mut db), (x, grad)| {
+                direct_weight_grad(x, grad, &g, &mut dw);
+                for (b, plane) in db.iter_mut().zip(grad.chunks(positions)) {
+                    *b += plane.iter().sum::<f32>();
+                }
+                (dw, db)
+            },
+        )
+        .reduce(|| (vec![0.0; co * taps], vec![0.0; co]), add_gradients);
+    ConvGradients {
+        input,
+        weight: weight_grad,
+        bias: bias_grad,
+    }
+}
+
+/// Sums two partial (weight, bias) gradients.
+fn add_gradients(
+    (mut dw, mut db): (Vec<f32>, Vec<f32>),
+    (w, b): (Vec<f32>, Vec<f32>),
+) -> (Vec<f32>, Vec<f32>) {
+    dw.iter_mut().zip(&w).for_each(|(a, v)| *a += v);
+    db.iter_mut().zip(&b).for_each(|(a, v)| *a += v);
+    (dw, db)
+}
+
+/// One output sample of 1-D linear interpolation: the two input samples it blends and the weight
+/// of the upper one.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Tap {
+    /// Index of the lower input sample.
+    pub lower: usize,
+    /// Index of the upper input sample (equal to `lower` at the far edge).
+    pub upper: usize,
+    /// Weight of `upper`; `lower` gets `1 − weight`.
+    pub weight: f32,
+}
+
+/// The taps of resizing `from` samples to `to` with half-pixel centres (PyTorch's
+/// `align_corners = false`, edge samples repeated).
+pub fn linear_taps(from: usize, to: usize) -> Vec<Tap> {
+    let scale = from as f64 / to as f64;
+    (0..to)
+        .map(|i| {
+            let source = ((i as f64 + 0.5) * scale - 0.5).max(0.0);
+            let lower = (source.floor() as usize).min(from - 1);
+            Tap {
+                lower,
+                upper: (lower + 1).min(from - 1),
+                weight: (source - lower as f64) as f32,
+            }
+        })
+        .collect()
+}
+
+/// Planes per rayon task when resizing: small planes are batched so a task is worth its cost.
+fn planes_per_task(plane_len: usize) -> usize {
+    TARGET_COLUMNS.div_ceil(plane_len).max(1)
+}
+
+multiversion! {
+    /// One plane of [`resize_forward`]: `x` `[H, W]` → `widened` `[H, W']` → `out` `[H', W']`.
+    fn resize_plane(x: &[f32], widened: &mut [f32], out: &mut [f32], rows: &[Tap], columns: &[Tap]) => resize_plane_kernel
+}
+
+#[inline(always)]
+fn resize_plane_kernel(
+    x: &[f32],
+    widened: &mut [f32],
+    out: &mut [f32],
+    rows: &[Tap],
+    columns: &[Tap],
+) {
+    let (w, ow) = (x.len() / rows_of(widened, columns), columns.len());
+    for (source, target) in x.chunks(w).zip(widened.chunks_mut(ow)) {
+        for (t, tap) in target.iter_mut().zip(columns) {
+            *t = source[tap.lower] + tap.weight * (source[tap.upper] - source[tap.lower]);
+        }
+    }
+    for (target, tap) in out.chunks_mut(ow).zip(rows) {
+        let lower = &widened[tap.lower * ow..][..ow];
+        let upper = &widened[tap.upper * ow..][..ow];
+        for ((t, a), b) in target.iter_mut().zip(lower).zip(upper) {
+            *t = a + tap.weight * (b - a);
+        }
+    }
+}
+
+multiversion! {
+    /// One plane of [`resize_backward`]: `grad` `[H', W']` → `widened` `[H, W']` (zeroed) →
+    /// added onto `dx` `[H, W]`.
+    fn resize_plane_adjoint(grad: &[f32], widened: &mut [f32], dx: &mut [f32], rows: &[Tap], columns: &[Tap]) => resize_plane_adjoint_kernel
+}
+
+#[inline(always)]
+fn resize_plane_adjoint_kernel(
+    grad: &[f32],
+    widened: &mut [f32],
+    dx: &mut [f32],
+    rows: &[Tap],
+    columns: &[Tap],
+) {
+    let (w, ow) = (dx.len() / rows_of(widened, columns), columns.len());
+    for (source, tap) in grad.chunks(ow).zip(rows) {
+        let lower_weight = 1.0 - tap.weight;
+        for (t, g) in widened[tap.lower * ow..][..ow].iter_mut().zip(source) {
+            *t += lower_weight * g;
+        }
+        for (t, g) in widened[tap.upper * ow..][..ow].iter_mut().zip(source) {
+            *t += tap.weight * g;
+        }
+    }
+    for (source, target) in widened.chunks(ow).zip(dx.chunks_mut(w)) {
+        for (g, tap) in source.iter().zip(columns) {
+            target[tap.lower] += (1.0 - tap.weight) * g;
+            target[tap.upper] += tap.weight * g;
+        }
+    }
+}
+
+/// Input rows of a `[H, W']` buffer whose rows have one entry per column tap.
+#[inline(always)]
+fn rows_of(widened: &[f32], columns: &[Tap]) -> usize {
+    widened.len() / columns.len()
+}
+
+/// Bilinear resizing of `planes` planes of `from` `[H, W]` to `to` `[H', W']`: rows first
+/// (into a `[H, W']` buffer), then columns.
+pub fn resize_forward(x: &[f32], from: [usize; 2], to: [usize; 2]) -> Vec<f32> {
+    let ([h, w], [oh, ow]) = (from, to);
+    let (rows, columns) = (linear_taps(h, oh), linear_taps(w, ow));
+    let mut out = vec![0.0; x.len() / (h * w) * oh * ow];
+    out.par_chunks_mut(oh * ow)
+        .zip(x.par_chunks(h * w))
+        .with_min_len(planes_per_task(oh * ow))
+        .for_each_init(Vec::new, |widened: &mut Vec<f32>, (out, x)| {
+            widened.resize(h * ow, 0.0);
+            resize_plane(x, widened, out, &rows, &columns);
+        });
+    out
+}
+
+/// The adjoint of [`resize_forward`]: the gradient `[planes, H, W]` of its input given the
+/// gradient `grad` `[planes, H', W']` of its output.
+pub fn resize_backward(grad: &[f32], from: [usize; 2], to: [usize; 2]) -> Vec<f32> {
+    let ([h, w], [oh, ow]) = (from, to);
+    let (rows, columns) = (linear_taps(h, oh), linear_taps(w, ow));
+    let mut dx = vec![0.0; grad.len() / (oh * ow) * h * w];
+    dx.par_chunks_mut(h * w)
+        .zip(grad.par_chunks(oh * ow))
+        .with_min_len(planes_per_task(oh * ow))
+        .for_each_init(Vec::new, |widened: &mut Vec<f32>, (dx, grad)| {
+            widened.clear();
+            widened.resize(h * ow, 0.0);
+            resize_plane_adjoint(grad, widened, dx, &rows, &columns);
+        });
+    dx
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Direct six-loop convolution, the definition the fast kernel must agree with.
+    fn reference_conv(x: &[f32], weight: &[f32], bias: &[f32], g: &ConvGeometry) -> Vec<f32> {
+        let (oh, ow) = (g.out_height(), g.out_width());
+        let mut out = vec![0.0; g.batch * g.out_channels * oh * ow];
+        for n in 0..g.batch {
+            for o in 0..g.out_channels {
+                for oy in 0..oh {
+                    for ox in 0..ow {
+                        let mut sum = bias[o] as f64;
+                        for c in 0..g.in_channels {
+                            for ky in 0..3 {
+                                for kx in 0..3 {
+                                    let (iy, ix) = (oy * g.stride + ky, ox * g.stride + kx);
+                                    if iy == 0 || ix == 0 || iy > g.height || ix > g.width {
+                                        continue;
+                                    }
+                                    let xi = ((n * g.in_channels + c) * g.height + iy - 1)
+                                        * g.width
+                                        + ix
+                                        - 1;
+                                    let wi = ((o * g.in_channels + c) * 3 + ky) * 3 + kx;
+                                    sum += x[xi] as f64 * weight[wi] as f64;
+                                }
+                            }
+                        }
+                        out[((n * g.out_channels + o) * oh + oy) * ow + ox] = sum as f32;
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    fn values(len: usize, seed: u32) -> Vec<f32> {
+        (0..len)
+            .map(|i| {
+                let v = (i as u32)
+                    .wrapping_mul(2_654_435_761)
+                    .wrapping_add(seed * 97)
+                    >> 8;
+                (v % 2001) as f32 / 1000.0 - 1.0
+            })
+            .collect()
+    }
+
+    fn geometries() -> Vec<ConvGeometry> {
+        let g = |batch, in_channels, height, width, out_channels, stride| ConvGeometry {
+            batch,
+            in_channels,
+            height,
+            width,
+            out_channels,
+            stride,
+        };
+        vec![
+            g(3, 3, 12, 12, 4, 2),
+            g(2, 4, 15, 15, 3, 1),
+            g(5, 8, 15, 15, 16, 2),
+            g(4, 16, 4, 4, 8, 1),
+            g(1, 2, 7, 5, 3, 2),
+            g(9, 6, 2, 2, 5, 2),
+            g(2, 16, 6, 6, 12, 1),
+            g(3, 2, 1, 4, 3, 1),
+        ]
+    }
+
+    fn assert_close(ours: &[f32], expected: &[f32], what: &str) {
+        assert_eq!(ours.len(), expected.len(), "{what}: length");
+        let scale = expected.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+        for (i, (a, b)) in ours.iter().zip(expected).enumerate() {
+            assert!((a - b).abs() <= 1e-4 * scale, "{what}[{i}]: {a} vs {b}");
+        }
+    }
+
+    type Forward = fn(&[f32], &[f32], &[f32], ConvGeometry) -> Vec<f32>;
+    type BackwardFn = fn(&[f32], &[f32], &[f32], ConvGeometry, bool) -> ConvGradients;
+
+    /// Both implementations of every geometry they cover (direct convolution: stride 1 only).
+    fn implementations() -> Vec<(ConvGeometry, &'static str, Forward, BackwardFn)> {
+        let mut cases = Vec::new();
+        for g in geometries() {
+            cases.push((
+                g,
+                "gemm",
+                gemm_forward as Forward,
+                gemm_backward as BackwardFn,
+            ));
+            if g.stride == 1 {
+                let forward: Forward = |x, w, b, g| direct_forward(x, w, Some(b), g);
+                cases.push((g, "direct", forward, direct_backward as BackwardFn));
+            }
+        }
+        cases
+    }
+
+    #[test]
+    fn convolution_matches_the_direct_definition() {
+        for (g, name, forward, _) in implementations() {
+            let x = values(g.batch * g.input_len(), 1);
+            let w = values(g.out_channels * g.taps(), 2);
+            let b = values(g.out_channels, 3);
+            let ours = forward(&x, &w, &b, g);
+            assert_close(
+                &ours,
+                &reference_conv(&x, &w, &b, &g),
+                &format!("{name} {g:?}"),
+            );
+        }
+        // The public entry picks one of them for each layer shape.
+        let layer = |in_channels, out_channels| ConvGeometry {
+            batch: 1,
+            in_channels,
+            height: 8,
+            width: 8,
+            out_channels,
+            stride: 1,
+        };
+        assert!(layer(4, 3).direct() && layer(8, 4).direct() && !layer(16, 8).direct());
+    }
+
+    /// The backward pass is checked as an adjoint: for random `r`, `⟨r, conv(x)⟩` is linear in
+    /// `x`, `w` and the bias, so each gradient must equal the change of that product along a basis
+    /// direction, which the direct convolution computes exactly.
+    #[test]
+    fn convolution_gradients_are_the_adjoint_of_the_forward_pass() {
+        for (g, name, _, backward) in implementations() {
+            let x = values(g.batch * g.input_len(), 4);
+            let w = values(g.out_channels * g.taps(), 5);
+            let r = values(g.batch * g.output_len(), 7);
+            let grads = backward(&x, &w, &r, g, true);
+            let g_name = format!("{name} {g:?}");
+            let dot = |y: &[f32]| {
+                y.iter()
+                    .zip(&r)
+                    .map(|(a, b)| *a as f64 * *b as f64)
+                    .sum::<f64>()
+            };
+            let zero_bias = vec![0.0; g.out_channels];
+            // d⟨r, conv⟩/dw[i] = ⟨r, conv(x; e_i, 0)⟩, and likewise for x and b.
+            let weight: Vec<f32> = (0..w.len())
+                .map(|i| {
+                    let mut e = vec![0.0; w.len()];
+                    e[i] = 1.0;
+                    dot(&reference_conv(&x, &e, &zero_bias, &g)) as f32
+                })
+                .collect();
+            assert_close(&grads.weight, &weight, &format!("weight {g_name}"));
+            let input: Vec<f32> = (0..x.len())
+                .map(|i| {
+                    let mut e = vec![0.0; x.len()];
+                    e[i] = 1.0;
+                    dot(&reference_conv(&e, &w, &zero_bias, &g)) as f32
+                })
+                .collect();
+            assert_close(
+                grads.input.as_deref().unwrap(),
+                &input,
+                &format!("input {g_name}"),
+            );
+            let positions = g.positions();
+            let bias: Vec<f32> = (0..g.out_channels)
+                .map(|o| {
+                    (0..g.batch)
+                        .flat_map(|n| r[(n * g.out_channels + o) * positions..][..positions].iter())
+                        .sum()
+                })
+                .collect();
+            assert_close(&grads.bias, &bias, &format!("bias {g_name}"));
+            assert!(backward(&x, &w, &r, g, false).input.is_none());
+        }
+    }
+
+    #[test]
+    fn taps_blend_neighbours_with_convex_weights() {
+        // 2 → 4 with half-pixel centres: sources −0.25 (clamped to 0), 0.25, 0.75, 1.25 (upper
+        // clamped to the last sample).
+        let taps = linear_taps(2, 4);
+        let expected = [(0, 1, 0.0), (0, 1, 0.25), (0, 1, 0.75), (1, 1, 0.25)];
+        for (tap, (lower, upper, weight)) in taps.iter().zip(expected) {
+            assert_eq!((tap.lower, tap.upper), (lower, upper));
+            assert!((tap.weight - weight).abs() < 1e-6);
+        }
+        assert!(
+            linear_taps(15, 30)
+                .iter()
+                .all(|t| (0.0..1.0).contains(&t.weight))
+        );
+    }
+
+    #[test]
+    fn resizing_backward_is_the_adjoint_of_forward() {
+        for (from, to) in [
+            ([2, 2], [4, 4]),
+            ([8, 8], [15, 15]),
+            ([5, 3], [3, 7]),
+            ([30, 30], [60, 60]),
+        ] {
+            let planes = 3;
+            let x = values(planes * from[0] * from[1], 8);
+            let r = values(planes * to[0] * to[1], 9);
+            let dot = |a: &[f32], b: &[f32]| {
+                a.iter()
+                    .zip(b)
+                    .map(|(a, b)| *a as f64 * *b as f64)
+                    .sum::<f64>()
+            };
+            // ⟨r, resize(x)⟩ = ⟨resizeᵀ(r), x⟩ for a linear map and its adjoint.
+            let lhs = dot(&r, &resize_forward(&x, from, to));
+            let rhs = dot(&resize_backward(&r, from, to), &x);
+            assert!(
+                (lhs - rhs).abs() < 1e-3 * lhs.abs().max(1.0),
+                "{from:?}→{to:?}: {lhs} vs {rhs}"
+            );
+        }
+        // A constant plane stays constant, and its gradient sums the output's.
+        let ones = resize_forward(&[1.0; 4 * 6], [4, 6], [9, 5]);
+        assert!(ones.iter().all(|v| (v - 1.0).abs() < 1e-6));
+        let back = resize_backward(&[1.0; 9 * 5], [4, 6], [9, 5]);
+        assert!((back.iter().sum::<f32>() - 45.0).abs() < 1e-4);
+    }
+}

@@ -1,0 +1,421 @@
+//! Fast CPU paths for the two operations that dominate a training step: the 3×3 convolutions of
+//! the encoder and decoder, and the decoder's bilinear upsampling.
+//!
+//! burn 0.22's Flex backend runs a convolution's weight gradient as a convolution whose kernel is
+//! the whole image (a single-threaded im2col tile), its input gradient through the generic
+//! transposed convolution, and upsampling by matrix products here (see [`resize_bilinear`]); those
+//! three made up over half of a VAEsp step (`shapepose bench train --profile`). The functions
+//! below look at where their tensors live: on the Flex CPU device, with or without autodiff, they
+//! run the im2col + GEMM and separable-blend kernels of [`host`] and record their own backward
+//! step in burn's autograph; anywhere else (the wgpu device) they run burn's own operations, so
+//! model code calls them unconditionally and the same model runs on every device.
+
+pub mod host;
+
+use burn::nn::PaddingConfig2d;
+use burn::nn::conv::Conv2d;
+use burn::prelude::*;
+use burn_autodiff::Autodiff;
+use burn_autodiff::NodeId;
+use burn_autodiff::checkpoint::base::Checkpointer;
+use burn_autodiff::checkpoint::strategy::{
+    BalancedCheckpointing, CheckpointStrategy, NoCheckpointing,
+};
+use burn_autodiff::grads::Gradients;
+use burn_autodiff::ops::{Backward, Ops, OpsKind};
+use burn_backend::tensor::FloatTensor;
+use burn_backend::{DType, TensorMetadata};
+use burn_dispatch::{DispatchKindConversion, DispatchTensor};
+use burn_flex::{Flex, FlexTensor};
+use std::borrow::Cow;
+
+use host::ConvGeometry;
+
+/// `conv.forward(x)` for a 3×3, padding-1, bias-carrying, ungrouped convolution (every layer of
+/// the three models), through the fast kernels on the CPU; any other convolution, or another
+/// device, goes through burn's `Conv2d::forward`.
+pub fn conv3x3(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    let fast_shape = conv.kernel_size == [3, 3]
+        && conv.dilation == [1, 1]
+        && conv.groups == 1
+        && conv.stride[0] == conv.stride[1]
+        && conv.padding == PaddingConfig2d::Explicit(1, 1, 1, 1)
+        && x.dtype() == DType::F32;
+    let (Some(bias), true) = (&conv.bias, fast_shape) else {
+        return conv.forward(x);
+    };
+    let (weight, bias) = (conv.weight.val(), bias.val());
+    let [_, in_channels, _, _] = x.dims();
+    let [out_channels, weight_in, _, _] = weight.dims();
+    if weight_in != in_channels || bias.dims() != [out_channels] {
+        return conv.forward(x);
+    }
+    let stride = conv.stride[0];
+    conv_tracked::<NoCheckpointing>(&x, &weight, &bias, stride)
+        .or_else(|| conv_tracked::<BalancedCheckpointing>(&x, &weight, &bias, stride))
+        .or_else(|| {
+            let (x, weight, bias) = (
+                on::<Flex, 4>(&x)?,
+                on::<Flex, 4>(&weight)?,
+                on::<Flex, 1>(&bias)?,
+            );
+            let output = conv_forward(&x, &weight, &bias, stride);
+            Some(Tensor::from_primitive::<Flex>(output))
+        })
+        .unwrap_or_else(|| conv.forward(x))
+}
+
+/// Bilinear resizing of `[N, C, H, W]` to `[N, C, size[0], size[1]]` with half-pixel centres
+/// (burn's `interpolate` in bilinear mode without corner alignment, PyTorch's
+/// `align_corners = false`).
+///
+/// On the CPU it blends neighbours directly (forward and backward); elsewhere it is two matrix
+/// products with fixed interpolation matrices, because burn 0.22's wgpu backend has no bilinear
+/// interpolation backward (it fails at run time) while every backend differentiates a product.
+pub fn resize_bilinear(x: Tensor<4>, size: [usize; 2]) -> Tensor<4> {
+    if x.dtype() == DType::F32 {
+        let fast = resize_tracked::<NoCheckpointing>(&x, size)
+            .or_else(|| resize_tracked::<BalancedCheckpointing>(&x, size))
+            .or_else(|| {
+                let output = resize_forward(&on::<Flex, 4>(&x)?, size);
+                Some(Tensor::from_primitive::<Flex>(output))
+            });
+        if let Some(resized) = fast {
+            return resized;
+        }
+    }
+    resize_by_products(x, size)
+}
+
+/// The `[to, from]` matrix of 1-D linear interpolation from `from` to `to` samples with half-pixel
+/// centres (the matrix form of [`host::linear_taps`]).
+pub fn interpolation_matrix(from: usize, to: usize) -> Vec<f32> {
+    let mut matrix = vec![0.0; to * from];
+    for (row, tap) in matrix.chunks_mut(from).zip(host::linear_taps(from, to)) {
+        row[tap.lower] += 1.0 - tap.weight;
+        row[tap.upper] += tap.weight;
+    }
+    matrix
+}
+
+/// [`resize_bilinear`] as two matrix products, the path for devices without the CPU kernels.
+fn resize_by_products(x: Tensor<4>, size: [usize; 2]) -> Tensor<4> {
+    let [_, _, h, w] = x.dims();
+    let device = x.device();
+    let rows = Tensor::<2>::from_data(
+        TensorData::new(interpolation_matrix(h, size[0]), [size[0], h]),
+        &device,
+    );
+    let columns = Tensor::<2>::from_data(
+        TensorData::new(interpolation_matrix(w, size[1]), [size[1], w]),
+        &device,
+    );
+    // [N, C, H, W] · [W, W'] → [N, C, H, W'], then [H', H] · that → [N, C, H', W'].
+    let widened = x.matmul(columns.transpose().unsqueeze::<4>());
+    rows.unsqueeze::<4>().matmul(widened)
+}
+
+/// `t`'s primitive on backend `B`, or `None` when it lives elsewhere (`t` itself is untouched).
+fn on<B: burn_backend::Backend, const D: usize>(t: &Tensor<D>) -> Option<FloatTensor<B>>
+where
+    DispatchTensor: DispatchKindConversion<B>,
+{
+    t.clone().try_into_primitive::<B>().ok()
+}
+
+/// A Flex tensor's values as one contiguous slice (borrowed when already laid out so).
+fn values(t: &FlexTensor) -> Cow<'_, [f32]> {
+    match t.as_slice::<f32>() {
+        Some(values) => Cow::Borrowed(values),
+        None => Cow::Owned(
+            t.to_contiguous()
+                .as_slice::<f32>()
+                .expect("a contiguous f32 tensor")
+                .to_vec(),
+        ),
+    }
+}
+
+/// A contiguous Flex tensor of `shape` holding `values`.
+fn flex_tensor(values: Vec<f32>, shape: impl Into<burn_backend::Shape>) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(values, shape.into()))
+}
+
+fn geometry(x: &FlexTensor, weight: &FlexTensor, stride: usize) -> ConvGeometry {
+    let [batch, in_channels, height, width] = x.shape().dims::<4>();
+    ConvGeometry {
+        batch,
+        in_channels,
+        height,
+        width,
+        out_channels: weight.shape().dims::<4>()[0],
+        stride,
+    }
+}
+
+fn conv_forward(
+    x: &FlexTensor,
+    weight: &FlexTensor,
+    bias: &FlexTensor,
+    stride: usize,
+) -> FlexTensor {
+    let geometry = geometry(x, weight, stride);
+    let output = host::conv3x3_forward(&values(x), &values(weight), &values(bias), geometry);
+    let shape = [
+        geometry.batch,
+        geometry.out_channels,
+        geometry.out_height(),
+        geometry.out_width(),
+    ];
+    flex_tensor(output, shape)
+}
+
+fn resize_forward(x: &FlexTensor, size: [usize; 2]) -> FlexTensor {
+    let [n, c, h, w] = x.shape().dims::<4>();
+    flex_tensor(
+        host::resize_forward(&values(x), [h, w], size),
+        [n, c, size[0], size[1]],
+    )
+}
+
+/// The backward step of [`conv3x3`] on the autodiff Flex device: parents are input, weight and
+/// bias; the state holds the checkpointed input and weight and the stride.
+#[derive(Debug)]
+struct Conv3x3Backward;
+
+impl Backward<Flex, 3> for Conv3x3Backward {
+    type State = (NodeId, NodeId, usize);
+
+    fn backward(
+        self,
+        ops: Ops<Self::State, 3>,
+        grads: &mut Gradients,
+        checkpointer: &mut Checkpointer,
+    ) {
+        let [input_node, weight_node, bias_node] = ops.parents;
+        let grad = grads.consume::<Flex>(&ops.node);
+        let (input_id, weight_id, stride) = ops.state;
+        let x: FlexTensor = checkpointer.retrieve_node_output(input_id);
+        let weight: FlexTensor = checkpointer.retrieve_node_output(weight_id);
+        let geometry = geometry(&x, &weight, stride);
+        let gradients = host::conv3x3_backward(
+            &values(&x),
+            &values(&weight),
+            &values(&grad),
+            geometry,
+            input_node.is_some(),
+        );
+        if let (Some(node), Some(input)) = (input_node, gradients.input) {
+            grads.register::<Flex>(node.id, flex_tensor(input, x.shape()));
+        }
+        if let Some(node) = weight_node {
+            grads.register::<Flex>(node.id, flex_tensor(gradients.weight, weight.shape()));
+        }
+        if let Some(node) = bias_node {
+            grads.register::<Flex>(
+                node.id,
+                flex_tensor(gradients.bias, [geometry.out_channels]),
+            );
+        }
+    }
+}
+
+/// The backward step of [`resize_bilinear`] on the autodiff Flex device; the state is the input's
+/// spatial size.
+#[derive(Debug)]
+struct ResizeBackward;
+
+impl Backward<Flex, 1> for ResizeBackward {
+    type State = [usize; 2];
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let [input_node] = ops.parents;
+        let grad = grads.consume::<Flex>(&ops.node);
+        if let Some(node) = input_node {
+            let [n, c, oh, ow] = grad.shape().dims::<4>();
+            let from = ops.state;
+            let input = host::resize_backward(&values(&grad), from, [oh, ow]);
+            grads.register::<Flex>(node.id, flex_tensor(input, [n, c, from[0], from[1]]));
+        }
+    }
+}
+
+/// [`conv3x3`] on the autodiff Flex device with checkpointing strategy `C`, or `None` when the
+/// tensors are not there.
+fn conv_tracked<C: CheckpointStrategy>(
+    x: &Tensor<4>,
+    weight: &Tensor<4>,
+    bias: &Tensor<1>,
+    stride: usize,
+) -> Option<Tensor<4>>
+where
+    DispatchTensor: DispatchKindConversion<Autodiff<Flex, C>>,
+{
+    let x = on::<Autodiff<Flex, C>, 4>(x)?;
+    let weight = on::<Autodiff<Flex, C>, 4>(weight)?;
+    let bias = on::<Autodiff<Flex, C>, 1>(bias)?;
+    let output = match Conv3x3Backward
+        .prepare::<C>([x.node(), weight.node(), bias.node()])
+        .compute_bound()
+        .stateful()
+    {
+        OpsKind::Tracked(mut prep) => {
+            let state = (prep.checkpoint(&x), prep.checkpoint(&weight), stride);
+            let output = conv_forward(x.primitive(), weight.primitive(), bias.primitive(), stride);
+            prep.finish(state, output)
+        }
+        OpsKind::UnTracked(prep) => prep.finish(conv_forward(
+            x.primitive(),
+            weight.primitive(),
+            bias.primitive(),
+            stride,
+        )),
+    };
+    Some(Tensor::from_primitive::<Autodiff<Flex, C>>(output))
+}
+
+/// [`resize_bilinear`] on the autodiff Flex device with checkpointing strategy `C`, or `None`
+/// when the tensor is not there.
+fn resize_tracked<C: CheckpointStrategy>(x: &Tensor<4>, size: [usize; 2]) -> Option<Tensor<4>>
+where
+    DispatchTensor: DispatchKindConversion<Autodiff<Flex, C>>,
+{
+    let x = on::<Autodiff<Flex, C>, 4>(x)?;
+    let [_, _, h, w] = x.primitive().shape().dims::<4>();
+    let output = match ResizeBackward
+        .prepare::<C>([x.node()])
+        .compute_bound()
+        .stateful()
+    {
+        OpsKind::Tracked(prep) => prep.finish([h, w], resize_forward(x.primitive(), size)),
+        OpsKind::UnTracked(prep) => prep.finish(resize_forward(x.primitive(), size)),
+    };
+    Some(Tensor::from_primitive::<Autodiff<Flex, C>>(output))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::nn::conv::Conv2dConfig;
+    use burn::tensor::Distribution;
+    use burn::tensor::module::interpolate;
+    use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
+
+    fn host_values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+        t.into_data().try_into_vec().expect("f32 values")
+    }
+
+    fn assert_close(ours: Vec<f32>, expected: Vec<f32>, what: &str) {
+        assert_eq!(ours.len(), expected.len(), "{what}: length");
+        let scale = expected.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+        let worst = ours
+            .iter()
+            .zip(&expected)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max);
+        assert!(
+            worst <= 2e-5 * scale,
+            "{what}: worst difference {worst} (scale {scale})"
+        );
+    }
+
+    fn conv(channels: [usize; 2], stride: usize, device: &Device) -> Conv2d {
+        Conv2dConfig::new(channels, [3, 3])
+            .with_stride([stride, stride])
+            .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+            .init(device)
+    }
+
+    #[test]
+    fn convolution_matches_burn_on_the_cpu() {
+        let device = Device::flex();
+        for (channels, stride, side) in [([3, 4], 2, 120), ([8, 16], 2, 15), ([4, 3], 1, 30)] {
+            let layer = conv(channels, stride, &device);
+            let x =
+                Tensor::<4>::random([3, channels[0], side, side], Distribution::Default, &device);
+            let ours = conv3x3(&layer, x.clone());
+            assert_close(
+                host_values(ours),
+                host_values(layer.forward(x)),
+                &format!("{channels:?}"),
+            );
+        }
+    }
+
+    /// The recorded backward step must give burn's gradients for the input, the weights and the
+    /// bias, through a loss that weights every output differently.
+    #[test]
+    fn convolution_gradients_match_burn() {
+        let device = Device::flex().autodiff();
+        for (channels, stride, side) in [([3, 4], 2, 24), ([16, 8], 1, 8), ([4, 3], 1, 15)] {
+            let layer = conv(channels, stride, &device);
+            let x =
+                Tensor::<4>::random([2, channels[0], side, side], Distribution::Default, &device)
+                    .require_grad();
+            let out_side = (side - 1) / stride + 1;
+            let weights = Tensor::<4>::random(
+                [2, channels[1], out_side, out_side],
+                Distribution::Default,
+                &device,
+            );
+            let gradients = |output: Tensor<4>| {
+                let grads = (output * weights.clone()).sum().backward();
+                let bias = layer.bias.as_ref().expect("bias").val();
+                [
+                    host_values(x.grad(&grads).expect("input gradient")),
+                    host_values(layer.weight.val().grad(&grads).expect("weight gradient")),
+                    host_values(bias.grad(&grads).expect("bias gradient")),
+                ]
+            };
+            let ours = gradients(conv3x3(&layer, x.clone()));
+            let burns = gradients(layer.forward(x.clone()));
+            for ((ours, burns), what) in
+                ours.into_iter().zip(burns).zip(["input", "weight", "bias"])
+            {
+                assert_close(ours, burns, &format!("{what} of {channels:?}"));
+            }
+        }
+    }
+
+    #[test]
+    fn resizing_matches_burns_interpolate_and_the_matrix_form() {
+        let device = Device::flex();
+        for (from, to) in [(2, 4), (8, 15), (30, 60), (60, 120), (5, 3)] {
+            let x = Tensor::<4>::random([2, 3, from, from + 1], Distribution::Default, &device);
+            let options = InterpolateOptions::new(InterpolateMode::Bilinear)
+                .with_align_corners(false)
+                .with_output_size([to, to + 2]);
+            let burns = host_values(interpolate(x.clone(), options));
+            let ours = resize_bilinear(x.clone(), [to, to + 2]);
+            assert_close(host_values(ours), burns.clone(), &format!("{from}→{to}"));
+            let products = resize_by_products(x, [to, to + 2]);
+            assert_close(
+                host_values(products),
+                burns,
+                &format!("products {from}→{to}"),
+            );
+        }
+        // Rows of the matrix are convex weights.
+        let m = interpolation_matrix(15, 30);
+        for row in m.chunks(15) {
+            assert!((row.iter().sum::<f32>() - 1.0).abs() < 1e-6 && row.iter().all(|&v| v >= 0.0));
+        }
+    }
+
+    #[test]
+    fn resizing_gradient_matches_the_matrix_form() {
+        let device = Device::flex().autodiff();
+        for (from, to) in [(4, 8), (8, 15), (60, 120)] {
+            let x = Tensor::<4>::random([2, 3, from, from], Distribution::Default, &device)
+                .require_grad();
+            let weights = Tensor::<4>::random([2, 3, to, to], Distribution::Default, &device);
+            let gradient = |output: Tensor<4>| {
+                let grads = (output * weights.clone()).sum().backward();
+                host_values(x.grad(&grads).expect("input gradient"))
+            };
+            let ours = gradient(resize_bilinear(x.clone(), [to, to]));
+            let products = gradient(resize_by_products(x.clone(), [to, to]));
+            assert_close(ours, products, &format!("{from}→{to}"));
+        }
+    }
+}
