@@ -7,6 +7,7 @@
 //! widest SIMD the CPU has at run time.
 
 use rayon::prelude::*;
+use std::ops::Range;
 
 /// Below this many output positions per matrix product, images are grouped so that one product
 /// covers several of them (deep layers have 2×2 or 4×4 outputs; a product per image would spend
@@ -190,10 +191,78 @@ fn valid_outputs(tap: usize, size: usize, outputs: usize, stride: usize) -> (usi
     (lo.min(hi), hi)
 }
 
+/// Where the outputs `lo..hi` of kernel column `kx` read in one input row, when the row is laid
+/// out for stride `s`: as it is for stride 1, split into its even then its odd samples for
+/// stride 2 (see [`deinterleave`]), so that both are one contiguous copy. `None` for larger
+/// strides, which gather sample by sample.
+fn tap_range(kx: usize, (lo, hi): (usize, usize), s: usize, w: usize) -> Option<Range<usize>> {
+    match s {
+        1 => Some(lo + kx - 1..hi + kx - 1),
+        2 => {
+            // Output x reads input 2x + kx − 1: odd sample x − 1, even sample x, odd sample x.
+            let odd = w.div_ceil(2);
+            Some(match kx {
+                0 => odd + lo - 1..odd + hi - 1,
+                1 => lo..hi,
+                _ => odd + lo..odd + hi,
+            })
+        }
+        _ => None,
+    }
+}
+
+multiversion! {
+    /// Splits each `w`-sample row of `plane` into its even samples followed by its odd ones.
+    fn deinterleave(plane: &[f32], w: usize, out: &mut [f32]) => deinterleave_kernel
+}
+
+#[inline(always)]
+fn deinterleave_kernel(plane: &[f32], w: usize, out: &mut [f32]) {
+    for (source, target) in plane.chunks(w).zip(out.chunks_mut(w)) {
+        let (even, odd) = target.split_at_mut(w.div_ceil(2));
+        for ((e, o), pair) in even
+            .iter_mut()
+            .zip(odd.iter_mut())
+            .zip(source.chunks_exact(2))
+        {
+            *e = pair[0];
+            *o = pair[1];
+        }
+        if w % 2 == 1 {
+            even[w / 2] = source[w - 1];
+        }
+    }
+}
+
+multiversion! {
+    /// The adjoint of [`deinterleave`]: adds rows laid out even-then-odd back onto `plane`.
+    fn interleave_add(split: &[f32], w: usize, plane: &mut [f32]) => interleave_add_kernel
+}
+
+#[inline(always)]
+fn interleave_add_kernel(split: &[f32], w: usize, plane: &mut [f32]) {
+    for (source, target) in split.chunks(w).zip(plane.chunks_mut(w)) {
+        let (even, odd) = source.split_at(w.div_ceil(2));
+        for ((e, o), pair) in even.iter().zip(odd).zip(target.chunks_exact_mut(2)) {
+            pair[0] += e;
+            pair[1] += o;
+        }
+        if w % 2 == 1 {
+            target[w - 1] += even[w / 2];
+        }
+    }
+}
+
 /// Writes the im2col matrix of `images` consecutive images into `col`, `[taps, images·positions]`:
 /// row `c·9 + ky·3 + kx`, column `g·positions + oy·OW + ox` holds input `(g, c, oy·s+ky−1,
-/// ox·s+kx−1)`, zero outside the image.
-fn im2col(x: &[f32], geometry: &ConvGeometry, images: usize, col: &mut [f32]) {
+/// ox·s+kx−1)`, zero outside the image. `split` is scratch space for stride-2 planes.
+fn im2col(
+    x: &[f32],
+    geometry: &ConvGeometry,
+    images: usize,
+    col: &mut [f32],
+    split: &mut Vec<f32>,
+) {
     let (h, w, s) = (geometry.height, geometry.width, geometry.stride);
     let (oh, ow) = (geometry.out_height(), geometry.out_width());
     let positions = geometry.positions();
@@ -201,12 +270,18 @@ fn im2col(x: &[f32], geometry: &ConvGeometry, images: usize, col: &mut [f32]) {
     for g in 0..images {
         let image = &x[g * geometry.input_len()..][..geometry.input_len()];
         for c in 0..geometry.in_channels {
-            let plane = &image[c * h * w..][..h * w];
+            let mut plane = &image[c * h * w..][..h * w];
+            if s == 2 {
+                split.resize(h * w, 0.0);
+                deinterleave(plane, w, split);
+                plane = split;
+            }
             for ky in 0..3 {
                 for kx in 0..3 {
                     let row =
                         &mut col[(c * 9 + ky * 3 + kx) * columns + g * positions..][..positions];
                     let (lo, hi) = valid_outputs(kx, w, ow, s);
+                    let range = tap_range(kx, (lo, hi), s, w);
                     for oy in 0..oh {
                         let out = &mut row[oy * ow..][..ow];
                         let iy = oy * s + ky;
@@ -217,11 +292,12 @@ fn im2col(x: &[f32], geometry: &ConvGeometry, images: usize, col: &mut [f32]) {
                         let source = &plane[(iy - 1) * w..][..w];
                         out[..lo].fill(0.0);
                         out[hi..].fill(0.0);
-                        if s == 1 {
-                            out[lo..hi].copy_from_slice(&source[lo + kx - 1..hi + kx - 1]);
-                        } else {
-                            for (ox, value) in out[lo..hi].iter_mut().enumerate() {
-                                *value = source[(lo + ox) * s + kx - 1];
+                        match &range {
+                            Some(range) => out[lo..hi].copy_from_slice(&source[range.clone()]),
+                            None => {
+                                for (ox, value) in out[lo..hi].iter_mut().enumerate() {
+                                    *value = source[(lo + ox) * s + kx - 1];
+                                }
                             }
                         }
                     }
@@ -232,8 +308,14 @@ fn im2col(x: &[f32], geometry: &ConvGeometry, images: usize, col: &mut [f32]) {
 }
 
 /// The adjoint of [`im2col`]: adds each column entry back onto the input position it was read
-/// from (`dx` must start at zero).
-fn col2im(col: &[f32], geometry: &ConvGeometry, images: usize, dx: &mut [f32]) {
+/// from (`dx` must start at zero). `split` is scratch space for stride-2 planes.
+fn col2im(
+    col: &[f32],
+    geometry: &ConvGeometry,
+    images: usize,
+    dx: &mut [f32],
+    split: &mut Vec<f32>,
+) {
     let (h, w, s) = (geometry.height, geometry.width, geometry.stride);
     let (oh, ow) = (geometry.out_height(), geometry.out_width());
     let positions = geometry.positions();
@@ -242,28 +324,42 @@ fn col2im(col: &[f32], geometry: &ConvGeometry, images: usize, dx: &mut [f32]) {
         let image = &mut dx[g * geometry.input_len()..][..geometry.input_len()];
         for c in 0..geometry.in_channels {
             let plane = &mut image[c * h * w..][..h * w];
+            let target_plane: &mut [f32] = if s == 2 {
+                split.clear();
+                split.resize(h * w, 0.0);
+                split
+            } else {
+                plane
+            };
             for ky in 0..3 {
                 for kx in 0..3 {
                     let row = &col[(c * 9 + ky * 3 + kx) * columns + g * positions..][..positions];
                     let (lo, hi) = valid_outputs(kx, w, ow, s);
+                    let range = tap_range(kx, (lo, hi), s, w);
                     for oy in 0..oh {
                         let iy = oy * s + ky;
                         if iy == 0 || iy > h {
                             continue;
                         }
-                        let target = &mut plane[(iy - 1) * w..][..w];
+                        let target = &mut target_plane[(iy - 1) * w..][..w];
                         let values = &row[oy * ow + lo..oy * ow + hi];
-                        if s == 1 {
-                            for (t, v) in target[lo + kx - 1..hi + kx - 1].iter_mut().zip(values) {
-                                *t += v;
+                        match &range {
+                            Some(range) => {
+                                for (t, v) in target[range.clone()].iter_mut().zip(values) {
+                                    *t += v;
+                                }
                             }
-                        } else {
-                            for (ox, v) in values.iter().enumerate() {
-                                target[(lo + ox) * s + kx - 1] += v;
+                            None => {
+                                for (ox, v) in values.iter().enumerate() {
+                                    target[(lo + ox) * s + kx - 1] += v;
+                                }
                             }
                         }
                     }
                 }
+            }
+            if s == 2 {
+                interleave_add(split, w, &mut image[c * h * w..][..h * w]);
             }
         }
     }
@@ -321,12 +417,12 @@ fn gemm_forward(x: &[f32], weight: &[f32], bias: &[f32], geometry: ConvGeometry)
     out.par_chunks_mut(group * output_len)
         .zip(x.par_chunks(group * input_len))
         .for_each_init(
-            || (Vec::new(), Vec::new()),
-            |(col, product), (out, x)| {
+            || (Vec::new(), Vec::new(), Vec::new()),
+            |(col, product, split), (out, x)| {
                 let images = x.len() / input_len;
                 let columns = images * positions;
                 col.resize(taps * columns, 0.0);
-                im2col(x, &geometry, images, col);
+                im2col(x, &geometry, images, col, split);
                 if images == 1 {
                     matmul(
                         out,
@@ -380,8 +476,8 @@ fn gemm_backward(
         .zip(grad.par_chunks(group * output_len))
         .zip(dx.par_chunks_mut(group * input_len))
         .map_init(
-            || (Vec::new(), Vec::new()),
-            |(col, gathered), ((x, grad), dx)| {
+            || (Vec::new(), Vec::new(), Vec::new()),
+            |(col, gathered, split), ((x, grad), dx)| {
                 let images = x.len() / input_len;
                 let columns = images * positions;
                 let grad_matrix: &[f32] = if images == 1 {
@@ -396,7 +492,7 @@ fn gemm_backward(
                     .map(|row| row.iter().sum())
                     .collect();
                 col.resize(taps * columns, 0.0);
-                im2col(x, &geometry, images, col);
+                im2col(x, &geometry, images, col, split);
                 let mut weight_grad = vec![0.0; co * taps];
                 // dW[co, taps] = G[co, columns] · colᵀ[columns, taps].
                 matmul(
@@ -417,7 +513,7 @@ fn gemm_backward(
                         grad_matrix,
                         (columns, 1),
                     );
-                    col2im(col, &geometry, images, dx);
+                    col2im(col, &geometry, images, dx, split);
                 }
                 (weight_grad, bias_grad)
             },
