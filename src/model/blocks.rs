@@ -143,7 +143,7 @@ impl ConvEncoder {
     pub fn forward(&self, images: Tensor<4>) -> Tensor<2> {
         let mut x = images;
         for conv in &self.convs {
-            x = self.activation.forward(kernels::conv3x3(conv, x));
+            x = kernels::conv3x3_leaky_relu(conv, x, &self.activation);
         }
         x.flatten(1, 3)
     }
@@ -206,10 +206,12 @@ impl ConvDecoder {
         ]);
         let last = self.convs.len() - 1;
         for (i, (conv, &size)) in self.convs.iter().zip(&self.sizes).enumerate() {
-            x = kernels::conv3x3(conv, kernels::resize_bilinear(x, [size, size]));
-            if i < last {
-                x = self.activation.forward(x);
-            }
+            let upsampled = kernels::resize_bilinear(x, [size, size]);
+            x = if i < last {
+                kernels::conv3x3_leaky_relu(conv, upsampled, &self.activation)
+            } else {
+                kernels::conv3x3(conv, upsampled)
+            };
         }
         x
     }

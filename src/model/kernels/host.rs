@@ -12,7 +12,7 @@ use std::ops::Range;
 /// Below this many output positions per matrix product, images are grouped so that one product
 /// covers several of them (deep layers have 2×2 or 4×4 outputs; a product per image would spend
 /// its time packing the weight matrix).
-const TARGET_COLUMNS: usize = 1024;
+const TARGET_COLUMNS: usize = 256;
 
 /// Stride-1 layers with at most this many (input, output) channel pairs run as direct
 /// convolutions instead of im2col + GEMM: with few channels a product is too thin to pay for
@@ -25,9 +25,9 @@ const DIRECT_MAX_CHANNEL_PAIRS: usize = 32;
 /// then inlined into the AVX2 copy and its loops are auto-vectorised with 8-lane registers there,
 /// while the binary still runs on any x86-64 (the check is a cached flag read).
 macro_rules! multiversion {
-    ($(#[$meta:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) => $kernel:ident) => {
+    ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) => $kernel:ident) => {
         $(#[$meta])*
-        fn $name($($arg: $ty),*) {
+        $vis fn $name($($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx2,fma")]
@@ -698,6 +698,31 @@ fn add_gradients(
     dw.iter_mut().zip(&w).for_each(|(a, v)| *a += v);
     db.iter_mut().zip(&b).for_each(|(a, v)| *a += v);
     (dw, db)
+}
+
+multiversion! {
+    /// LeakyReLU in place: negative values scaled by `slope`.
+    pub fn leaky_relu(values: &mut [f32], slope: f32) => leaky_relu_kernel
+}
+
+#[inline(always)]
+fn leaky_relu_kernel(values: &mut [f32], slope: f32) {
+    for v in values {
+        *v = if *v > 0.0 { *v } else { *v * slope };
+    }
+}
+
+multiversion! {
+    /// The LeakyReLU's derivative applied to a gradient in place, read off the activation's
+    /// `output` (positive exactly where its input was, for a positive slope).
+    pub fn leaky_relu_backward(grad: &mut [f32], output: &[f32], slope: f32) => leaky_relu_backward_kernel
+}
+
+#[inline(always)]
+fn leaky_relu_backward_kernel(grad: &mut [f32], output: &[f32], slope: f32) {
+    for (g, y) in grad.iter_mut().zip(output) {
+        *g = if *y > 0.0 { *g } else { *g * slope };
+    }
 }
 
 /// One output sample of 1-D linear interpolation: the two input samples it blends and the weight

@@ -12,8 +12,8 @@
 
 pub mod host;
 
-use burn::nn::PaddingConfig2d;
 use burn::nn::conv::Conv2d;
+use burn::nn::{LeakyRelu, PaddingConfig2d};
 use burn::prelude::*;
 use burn_autodiff::Autodiff;
 use burn_autodiff::NodeId;
@@ -35,6 +35,21 @@ use host::ConvGeometry;
 /// the three models), through the fast kernels on the CPU; any other convolution, or another
 /// device, goes through burn's `Conv2d::forward`.
 pub fn conv3x3(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    fused_conv3x3(conv, x, None).unwrap_or_else(|x| conv.forward(x))
+}
+
+/// `activation.forward(conv3x3(conv, x))` in one step: on the CPU the LeakyReLU is applied to
+/// the convolution's output as it is written, and its derivative to the incoming gradient
+/// inside the convolution's backward step, instead of burn's separate mask-and-select passes
+/// over the whole activation.
+pub fn conv3x3_leaky_relu(conv: &Conv2d, x: Tensor<4>, activation: &LeakyRelu) -> Tensor<4> {
+    let slope = activation.negative_slope as f32;
+    fused_conv3x3(conv, x, Some(slope)).unwrap_or_else(|x| activation.forward(conv.forward(x)))
+}
+
+/// The convolution of `conv` on `x`, followed by a LeakyReLU of negative slope `slope` if given,
+/// on the CPU kernels; `Err(x)` when they do not apply (layer shape or device).
+fn fused_conv3x3(conv: &Conv2d, x: Tensor<4>, slope: Option<f32>) -> Result<Tensor<4>, Tensor<4>> {
     let fast_shape = conv.kernel_size == [3, 3]
         && conv.dilation == [1, 1]
         && conv.groups == 1
@@ -42,27 +57,39 @@ pub fn conv3x3(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
         && conv.padding == PaddingConfig2d::Explicit(1, 1, 1, 1)
         && x.dtype() == DType::F32;
     let (Some(bias), true) = (&conv.bias, fast_shape) else {
-        return conv.forward(x);
+        return Err(x);
     };
     let (weight, bias) = (conv.weight.val(), bias.val());
     let [_, in_channels, _, _] = x.dims();
     let [out_channels, weight_in, _, _] = weight.dims();
     if weight_in != in_channels || bias.dims() != [out_channels] {
-        return conv.forward(x);
+        return Err(x);
     }
-    let stride = conv.stride[0];
-    conv_tracked::<NoCheckpointing>(&x, &weight, &bias, stride)
-        .or_else(|| conv_tracked::<BalancedCheckpointing>(&x, &weight, &bias, stride))
+    let layer = Layer {
+        stride: conv.stride[0],
+        slope,
+    };
+    conv_tracked::<NoCheckpointing>(&x, &weight, &bias, layer)
+        .or_else(|| conv_tracked::<BalancedCheckpointing>(&x, &weight, &bias, layer))
         .or_else(|| {
             let (x, weight, bias) = (
                 on::<Flex, 4>(&x)?,
                 on::<Flex, 4>(&weight)?,
                 on::<Flex, 1>(&bias)?,
             );
-            let output = conv_forward(&x, &weight, &bias, stride);
-            Some(Tensor::from_primitive::<Flex>(output))
+            Some(Tensor::from_primitive::<Flex>(conv_forward(
+                &x, &weight, &bias, layer,
+            )))
         })
-        .unwrap_or_else(|| conv.forward(x))
+        .ok_or(x)
+}
+
+/// What a fused convolution step does besides the tensors: its stride and, if it ends in a
+/// LeakyReLU, that activation's negative slope.
+#[derive(Debug, Clone, Copy)]
+struct Layer {
+    stride: usize,
+    slope: Option<f32>,
 }
 
 /// Bilinear resizing of `[N, C, H, W]` to `[N, C, size[0], size[1]]` with half-pixel centres
@@ -157,10 +184,13 @@ fn conv_forward(
     x: &FlexTensor,
     weight: &FlexTensor,
     bias: &FlexTensor,
-    stride: usize,
+    layer: Layer,
 ) -> FlexTensor {
-    let geometry = geometry(x, weight, stride);
-    let output = host::conv3x3_forward(&values(x), &values(weight), &values(bias), geometry);
+    let geometry = geometry(x, weight, layer.stride);
+    let mut output = host::conv3x3_forward(&values(x), &values(weight), &values(bias), geometry);
+    if let Some(slope) = layer.slope {
+        host::leaky_relu(&mut output, slope);
+    }
     let shape = [
         geometry.batch,
         geometry.out_channels,
@@ -178,13 +208,15 @@ fn resize_forward(x: &FlexTensor, size: [usize; 2]) -> FlexTensor {
     )
 }
 
-/// The backward step of [`conv3x3`] on the autodiff Flex device: parents are input, weight and
-/// bias; the state holds the checkpointed input and weight and the stride.
+/// The backward step of [`conv3x3`] and [`conv3x3_leaky_relu`] on the autodiff Flex device:
+/// parents are input, weight and bias; the state holds the checkpointed input and weight, the
+/// layer and, for a fused activation, the step's output (whose sign gives the activation's
+/// derivative).
 #[derive(Debug)]
 struct Conv3x3Backward;
 
 impl Backward<Flex, 3> for Conv3x3Backward {
-    type State = (NodeId, NodeId, usize);
+    type State = (NodeId, NodeId, Layer, Option<FlexTensor>);
 
     fn backward(
         self,
@@ -194,14 +226,18 @@ impl Backward<Flex, 3> for Conv3x3Backward {
     ) {
         let [input_node, weight_node, bias_node] = ops.parents;
         let grad = grads.consume::<Flex>(&ops.node);
-        let (input_id, weight_id, stride) = ops.state;
+        let (input_id, weight_id, layer, output) = ops.state;
         let x: FlexTensor = checkpointer.retrieve_node_output(input_id);
         let weight: FlexTensor = checkpointer.retrieve_node_output(weight_id);
-        let geometry = geometry(&x, &weight, stride);
+        let geometry = geometry(&x, &weight, layer.stride);
+        let mut grad = values(&grad);
+        if let (Some(slope), Some(output)) = (layer.slope, &output) {
+            host::leaky_relu_backward(grad.to_mut(), &values(output), slope);
+        }
         let gradients = host::conv3x3_backward(
             &values(&x),
             &values(&weight),
-            &values(&grad),
+            &grad,
             geometry,
             input_node.is_some(),
         );
@@ -246,7 +282,7 @@ fn conv_tracked<C: CheckpointStrategy>(
     x: &Tensor<4>,
     weight: &Tensor<4>,
     bias: &Tensor<1>,
-    stride: usize,
+    layer: Layer,
 ) -> Option<Tensor<4>>
 where
     DispatchTensor: DispatchKindConversion<Autodiff<Flex, C>>,
@@ -254,22 +290,19 @@ where
     let x = on::<Autodiff<Flex, C>, 4>(x)?;
     let weight = on::<Autodiff<Flex, C>, 4>(weight)?;
     let bias = on::<Autodiff<Flex, C>, 1>(bias)?;
+    let forward = || conv_forward(x.primitive(), weight.primitive(), bias.primitive(), layer);
     let output = match Conv3x3Backward
         .prepare::<C>([x.node(), weight.node(), bias.node()])
         .compute_bound()
         .stateful()
     {
         OpsKind::Tracked(mut prep) => {
-            let state = (prep.checkpoint(&x), prep.checkpoint(&weight), stride);
-            let output = conv_forward(x.primitive(), weight.primitive(), bias.primitive(), stride);
-            prep.finish(state, output)
+            let (input_id, weight_id) = (prep.checkpoint(&x), prep.checkpoint(&weight));
+            let output = forward();
+            let activated = layer.slope.map(|_| output.clone());
+            prep.finish((input_id, weight_id, layer, activated), output)
         }
-        OpsKind::UnTracked(prep) => prep.finish(conv_forward(
-            x.primitive(),
-            weight.primitive(),
-            bias.primitive(),
-            stride,
-        )),
+        OpsKind::UnTracked(prep) => prep.finish(forward()),
     };
     Some(Tensor::from_primitive::<Autodiff<Flex, C>>(output))
 }
@@ -296,6 +329,7 @@ where
 #[cfg(test)]
 mod tests {
     use super::*;
+    use burn::nn::LeakyReluConfig;
     use burn::nn::conv::Conv2dConfig;
     use burn::tensor::Distribution;
     use burn::tensor::module::interpolate;
@@ -326,31 +360,56 @@ mod tests {
             .init(device)
     }
 
+    /// The fused step with its activation, or burn's layers, for a comparison.
+    fn fused(layer: &Conv2d, x: Tensor<4>, activation: Option<&LeakyRelu>) -> Tensor<4> {
+        let slope = activation.map(|a| a.negative_slope as f32);
+        fused_conv3x3(layer, x, slope).expect("the CPU kernels take Flex tensors")
+    }
+
+    fn burns(layer: &Conv2d, x: Tensor<4>, activation: Option<&LeakyRelu>) -> Tensor<4> {
+        let y = layer.forward(x);
+        activation.map_or(y.clone(), |a| a.forward(y))
+    }
+
     #[test]
     fn convolution_matches_burn_on_the_cpu() {
         let device = Device::flex();
+        let relu = LeakyReluConfig::new().with_negative_slope(0.1).init();
         for (channels, stride, side) in [([3, 4], 2, 120), ([8, 16], 2, 15), ([4, 3], 1, 30)] {
             let layer = conv(channels, stride, &device);
             let x =
-                Tensor::<4>::random([3, channels[0], side, side], Distribution::Default, &device);
-            let ours = conv3x3(&layer, x.clone());
-            assert_close(
-                host_values(ours),
-                host_values(layer.forward(x)),
-                &format!("{channels:?}"),
-            );
+                Tensor::<4>::random([3, channels[0], side, side], Distribution::Default, &device)
+                    .sub_scalar(0.5);
+            for activation in [None, Some(&relu)] {
+                assert_close(
+                    host_values(fused(&layer, x.clone(), activation)),
+                    host_values(burns(&layer, x.clone(), activation)),
+                    &format!("{channels:?} {activation:?}"),
+                );
+            }
         }
+        // The public functions agree with the fused step.
+        let layer = conv([4, 3], 1, &device);
+        let x = Tensor::<4>::random([2, 4, 9, 9], Distribution::Default, &device);
+        assert_close(
+            host_values(conv3x3_leaky_relu(&layer, x.clone(), &relu)),
+            host_values(burns(&layer, x, Some(&relu))),
+            "conv3x3_leaky_relu",
+        );
     }
 
     /// The recorded backward step must give burn's gradients for the input, the weights and the
-    /// bias, through a loss that weights every output differently.
+    /// bias, through a loss that weights every output differently, with and without the fused
+    /// activation.
     #[test]
     fn convolution_gradients_match_burn() {
         let device = Device::flex().autodiff();
+        let relu = LeakyReluConfig::new().with_negative_slope(0.1).init();
         for (channels, stride, side) in [([3, 4], 2, 24), ([16, 8], 1, 8), ([4, 3], 1, 15)] {
             let layer = conv(channels, stride, &device);
             let x =
                 Tensor::<4>::random([2, channels[0], side, side], Distribution::Default, &device)
+                    .sub_scalar(0.5)
                     .require_grad();
             let out_side = (side - 1) / stride + 1;
             let weights = Tensor::<4>::random(
@@ -367,14 +426,37 @@ mod tests {
                     host_values(bias.grad(&grads).expect("bias gradient")),
                 ]
             };
-            let ours = gradients(conv3x3(&layer, x.clone()));
-            let burns = gradients(layer.forward(x.clone()));
-            for ((ours, burns), what) in
-                ours.into_iter().zip(burns).zip(["input", "weight", "bias"])
-            {
-                assert_close(ours, burns, &format!("{what} of {channels:?}"));
+            for activation in [None, Some(&relu)] {
+                let ours = gradients(fused(&layer, x.clone(), activation));
+                let burns = gradients(burns(&layer, x.clone(), activation));
+                for ((ours, burns), what) in
+                    ours.into_iter().zip(burns).zip(["input", "weight", "bias"])
+                {
+                    assert_close(
+                        ours,
+                        burns,
+                        &format!("{what} of {channels:?} {activation:?}"),
+                    );
+                }
             }
         }
+    }
+
+    #[test]
+    fn other_layers_and_devices_take_burns_path() {
+        let device = Device::flex();
+        let x = Tensor::<4>::random([1, 2, 6, 6], Distribution::Default, &device);
+        let five = Conv2dConfig::new([2, 3], [5, 5])
+            .with_padding(PaddingConfig2d::Explicit(2, 2, 2, 2))
+            .init(&device);
+        assert!(fused_conv3x3(&five, x.clone(), None).is_err());
+        let unbiased = Conv2dConfig::new([2, 3], [3, 3])
+            .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+            .with_bias(false)
+            .init(&device);
+        assert!(fused_conv3x3(&unbiased, x.clone(), None).is_err());
+        // The public entry still computes such a layer (through burn).
+        assert_eq!(conv3x3(&five, x).dims(), [1, 3, 6, 6]);
     }
 
     #[test]
@@ -413,7 +495,8 @@ mod tests {
                 let grads = (output * weights.clone()).sum().backward();
                 host_values(x.grad(&grads).expect("input gradient"))
             };
-            let ours = gradient(resize_bilinear(x.clone(), [to, to]));
+            let fast = resize_tracked::<NoCheckpointing>(&x, [to, to]).expect("CPU kernel");
+            let ours = gradient(fast);
             let products = gradient(resize_by_products(x.clone(), [to, to]));
             assert_close(ours, products, &format!("{from}→{to}"));
         }
