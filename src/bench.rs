@@ -256,7 +256,7 @@ pub fn profile_layers(
     use burn::tensor::Distribution;
 
     use crate::model::encoder_sizes;
-    use crate::model::kernels::{conv3x3, resize_bilinear};
+    use crate::model::kernels::{conv3x3, conv3x3_leaky_relu, resize_bilinear};
 
     let (device, _) = device.open(true)?;
     let channels = [3usize, 4, 8, 16, 32, 64, 128];
@@ -308,7 +308,7 @@ pub fn profile_layers(
             sizes[k]
         );
         out.push(time(name, [images, channels[k], side, side], &|x| {
-            conv3x3(&conv, x)
+            conv3x3_leaky_relu(&conv, x, &activation)
         })?);
         side = sizes[k];
     }
@@ -326,18 +326,15 @@ pub fn profile_layers(
         let conv = Conv2dConfig::new([cin, cout], [3, 3])
             .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
             .init(&device);
-        out.push(time(
-            format!("decoder conv {}: {cin}→{cout} @ {to}", k + 1),
-            [images, cin, to, to],
-            &|x| conv3x3(&conv, x),
-        )?);
-        if k < 5 {
-            out.push(time(
-                format!("decoder leaky relu {}: {cout} ch @ {to}", k + 1),
-                [images, cout, to, to],
-                &|x| activation.forward(x),
-            )?);
-        }
+        // All but the last convolution carry the LeakyReLU, fused as in the model.
+        let name = format!("decoder conv {}: {cin}→{cout} @ {to}", k + 1);
+        out.push(time(name, [images, cin, to, to], &|x| {
+            if k < 5 {
+                conv3x3_leaky_relu(&conv, x, &activation)
+            } else {
+                conv3x3(&conv, x)
+            }
+        })?);
         side = to;
     }
     Ok(out)

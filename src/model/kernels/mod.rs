@@ -35,7 +35,7 @@ use host::ConvGeometry;
 /// the three models), through the fast kernels on the CPU; any other convolution, or another
 /// device, goes through burn's `Conv2d::forward`.
 pub fn conv3x3(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
-    fused_conv3x3(conv, x, None).unwrap_or_else(|x| conv.forward(x))
+    fused_conv3x3(conv, &x, None).unwrap_or_else(|| conv.forward(x))
 }
 
 /// `activation.forward(conv3x3(conv, x))` in one step: on the CPU the LeakyReLU is applied to
@@ -44,12 +44,12 @@ pub fn conv3x3(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
 /// over the whole activation.
 pub fn conv3x3_leaky_relu(conv: &Conv2d, x: Tensor<4>, activation: &LeakyRelu) -> Tensor<4> {
     let slope = activation.negative_slope as f32;
-    fused_conv3x3(conv, x, Some(slope)).unwrap_or_else(|x| activation.forward(conv.forward(x)))
+    fused_conv3x3(conv, &x, Some(slope)).unwrap_or_else(|| activation.forward(conv.forward(x)))
 }
 
 /// The convolution of `conv` on `x`, followed by a LeakyReLU of negative slope `slope` if given,
-/// on the CPU kernels; `Err(x)` when they do not apply (layer shape or device).
-fn fused_conv3x3(conv: &Conv2d, x: Tensor<4>, slope: Option<f32>) -> Result<Tensor<4>, Tensor<4>> {
+/// on the CPU kernels; `None` when they do not apply (layer shape or device).
+fn fused_conv3x3(conv: &Conv2d, x: &Tensor<4>, slope: Option<f32>) -> Option<Tensor<4>> {
     let fast_shape = conv.kernel_size == [3, 3]
         && conv.dilation == [1, 1]
         && conv.groups == 1
@@ -57,23 +57,23 @@ fn fused_conv3x3(conv: &Conv2d, x: Tensor<4>, slope: Option<f32>) -> Result<Tens
         && conv.padding == PaddingConfig2d::Explicit(1, 1, 1, 1)
         && x.dtype() == DType::F32;
     let (Some(bias), true) = (&conv.bias, fast_shape) else {
-        return Err(x);
+        return None;
     };
     let (weight, bias) = (conv.weight.val(), bias.val());
     let [_, in_channels, _, _] = x.dims();
     let [out_channels, weight_in, _, _] = weight.dims();
     if weight_in != in_channels || bias.dims() != [out_channels] {
-        return Err(x);
+        return None;
     }
     let layer = Layer {
         stride: conv.stride[0],
         slope,
     };
-    conv_tracked::<NoCheckpointing>(&x, &weight, &bias, layer)
-        .or_else(|| conv_tracked::<BalancedCheckpointing>(&x, &weight, &bias, layer))
+    conv_tracked::<NoCheckpointing>(x, &weight, &bias, layer)
+        .or_else(|| conv_tracked::<BalancedCheckpointing>(x, &weight, &bias, layer))
         .or_else(|| {
             let (x, weight, bias) = (
-                on::<Flex, 4>(&x)?,
+                on::<Flex, 4>(x)?,
                 on::<Flex, 4>(&weight)?,
                 on::<Flex, 1>(&bias)?,
             );
@@ -81,7 +81,6 @@ fn fused_conv3x3(conv: &Conv2d, x: Tensor<4>, slope: Option<f32>) -> Result<Tens
                 &x, &weight, &bias, layer,
             )))
         })
-        .ok_or(x)
 }
 
 /// What a fused convolution step does besides the tensors: its stride and, if it ends in a
@@ -363,7 +362,7 @@ mod tests {
     /// The fused step with its activation, or burn's layers, for a comparison.
     fn fused(layer: &Conv2d, x: Tensor<4>, activation: Option<&LeakyRelu>) -> Tensor<4> {
         let slope = activation.map(|a| a.negative_slope as f32);
-        fused_conv3x3(layer, x, slope).expect("the CPU kernels take Flex tensors")
+        fused_conv3x3(layer, &x, slope).expect("the CPU kernels take Flex tensors")
     }
 
     fn burns(layer: &Conv2d, x: Tensor<4>, activation: Option<&LeakyRelu>) -> Tensor<4> {
@@ -449,12 +448,12 @@ mod tests {
         let five = Conv2dConfig::new([2, 3], [5, 5])
             .with_padding(PaddingConfig2d::Explicit(2, 2, 2, 2))
             .init(&device);
-        assert!(fused_conv3x3(&five, x.clone(), None).is_err());
+        assert!(fused_conv3x3(&five, &x, None).is_none());
         let unbiased = Conv2dConfig::new([2, 3], [3, 3])
             .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
             .with_bias(false)
             .init(&device);
-        assert!(fused_conv3x3(&unbiased, x.clone(), None).is_err());
+        assert!(fused_conv3x3(&unbiased, &x, None).is_none());
         // The public entry still computes such a layer (through burn).
         assert_eq!(conv3x3(&five, x).dims(), [1, 3, 6, 6]);
     }
