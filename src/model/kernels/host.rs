@@ -1,10 +1,12 @@
 //! The CPU kernels behind [`super`], on plain contiguous `f32` slices in NCHW order: 3×3
-//! convolution with padding 1 (stride 1 or 2) as im2col + GEMM, forward and backward, and bilinear
-//! resizing with half-pixel centres, forward and backward.
+//! convolution with padding 1, forward and backward, as im2col + GEMM or, for stride-1 layers with
+//! few channels, as a direct convolution; bilinear resizing with half-pixel centres, forward and
+//! adjoint; LeakyReLU and its derivative in place.
 //!
 //! Work is split over groups of whole images (convolution) or whole planes (resizing) on rayon's
-//! pool; each group's matrix products run single-threaded in the `gemm` crate, which picks the
-//! widest SIMD the CPU has at run time.
+//! pool. Each group's matrix products run single-threaded in the `gemm` crate, which picks the
+//! widest SIMD the CPU has at run time; the other loops are written to auto-vectorise and compiled
+//! a second time for AVX2 + FMA (`multiversion!`), picked at run time the same way.
 
 use rayon::prelude::*;
 use std::ops::Range;
@@ -16,8 +18,8 @@ const TARGET_COLUMNS: usize = 256;
 
 /// Stride-1 layers with at most this many (input, output) channel pairs run as direct
 /// convolutions instead of im2col + GEMM: with few channels a product is too thin to pay for
-/// writing and reading the nine-times-larger im2col matrix (the decoder's last three layers:
-/// 16→8, 8→4 and 4→3 channels on 30², 60² and 120² images).
+/// writing and reading the nine-times-larger im2col matrix. In the models that is the decoder's
+/// last two layers (8→4 channels on 60², 4→3 on 120²); its 16→8 layer measured faster on GEMM.
 const DIRECT_MAX_CHANNEL_PAIRS: usize = 32;
 
 /// Defines `fn $name(args)` that runs `$kernel(args)` compiled for AVX2 and FMA when the CPU has
@@ -253,6 +255,47 @@ fn interleave_add_kernel(split: &[f32], w: usize, plane: &mut [f32]) {
     }
 }
 
+/// One kernel tap's share of an im2col row: outputs `lo..hi` of each output row read input
+/// samples (the rest lie in the padding), at `range` of the input row when [`tap_range`] gives
+/// one.
+struct TapRun {
+    kx: usize,
+    lo: usize,
+    hi: usize,
+    range: Option<Range<usize>>,
+}
+
+/// Visits the runs of image `g`, channel `c` in an im2col matrix of `columns` columns, one per
+/// kernel tap and output row: `visit(start, input_row, tap)` with the run's `OW` entries at
+/// `col[start..]` and the offset of the input row they read in the channel's plane (`None` when
+/// that row lies in the padding). The one traversal [`im2col`] and [`col2im`] share.
+fn for_each_run(
+    geometry: &ConvGeometry,
+    columns: usize,
+    (g, c): (usize, usize),
+    mut visit: impl FnMut(usize, Option<usize>, &TapRun),
+) {
+    let (h, w, s) = (geometry.height, geometry.width, geometry.stride);
+    let (oh, ow) = (geometry.out_height(), geometry.out_width());
+    for ky in 0..3 {
+        for kx in 0..3 {
+            let (lo, hi) = valid_outputs(kx, w, ow, s);
+            let tap = TapRun {
+                kx,
+                lo,
+                hi,
+                range: tap_range(kx, (lo, hi), s, w),
+            };
+            let row_start = (c * 9 + ky * 3 + kx) * columns + g * geometry.positions();
+            for oy in 0..oh {
+                let iy = oy * s + ky;
+                let input_row = (iy != 0 && iy <= h).then(|| (iy - 1) * w);
+                visit(row_start + oy * ow, input_row, &tap);
+            }
+        }
+    }
+}
+
 /// Writes the im2col matrix of `images` consecutive images into `col`, `[taps, images·positions]`:
 /// row `c·9 + ky·3 + kx`, column `g·positions + oy·OW + ox` holds input `(g, c, oy·s+ky−1,
 /// ox·s+kx−1)`, zero outside the image. `split` is scratch space for stride-2 planes.
@@ -263,10 +306,13 @@ fn im2col(
     col: &mut [f32],
     split: &mut Vec<f32>,
 ) {
-    let (h, w, s) = (geometry.height, geometry.width, geometry.stride);
-    let (oh, ow) = (geometry.out_height(), geometry.out_width());
-    let positions = geometry.positions();
-    let columns = images * positions;
+    let (h, w, s, ow) = (
+        geometry.height,
+        geometry.width,
+        geometry.stride,
+        geometry.out_width(),
+    );
+    let columns = images * geometry.positions();
     for g in 0..images {
         let image = &x[g * geometry.input_len()..][..geometry.input_len()];
         for c in 0..geometry.in_channels {
@@ -276,33 +322,24 @@ fn im2col(
                 deinterleave(plane, w, split);
                 plane = split;
             }
-            for ky in 0..3 {
-                for kx in 0..3 {
-                    let row =
-                        &mut col[(c * 9 + ky * 3 + kx) * columns + g * positions..][..positions];
-                    let (lo, hi) = valid_outputs(kx, w, ow, s);
-                    let range = tap_range(kx, (lo, hi), s, w);
-                    for oy in 0..oh {
-                        let out = &mut row[oy * ow..][..ow];
-                        let iy = oy * s + ky;
-                        if iy == 0 || iy > h {
-                            out.fill(0.0);
-                            continue;
-                        }
-                        let source = &plane[(iy - 1) * w..][..w];
-                        out[..lo].fill(0.0);
-                        out[hi..].fill(0.0);
-                        match &range {
-                            Some(range) => out[lo..hi].copy_from_slice(&source[range.clone()]),
-                            None => {
-                                for (ox, value) in out[lo..hi].iter_mut().enumerate() {
-                                    *value = source[(lo + ox) * s + kx - 1];
-                                }
-                            }
+            for_each_run(geometry, columns, (g, c), |start, input_row, tap| {
+                let out = &mut col[start..][..ow];
+                let Some(row) = input_row else {
+                    out.fill(0.0);
+                    return;
+                };
+                let source = &plane[row..][..w];
+                out[..tap.lo].fill(0.0);
+                out[tap.hi..].fill(0.0);
+                match &tap.range {
+                    Some(range) => out[tap.lo..tap.hi].copy_from_slice(&source[range.clone()]),
+                    None => {
+                        for (ox, value) in out[tap.lo..tap.hi].iter_mut().enumerate() {
+                            *value = source[(tap.lo + ox) * s + tap.kx - 1];
                         }
                     }
                 }
-            }
+            });
         }
     }
 }
@@ -317,9 +354,7 @@ fn col2im(
     split: &mut Vec<f32>,
 ) {
     let (h, w, s) = (geometry.height, geometry.width, geometry.stride);
-    let (oh, ow) = (geometry.out_height(), geometry.out_width());
-    let positions = geometry.positions();
-    let columns = images * positions;
+    let columns = images * geometry.positions();
     for g in 0..images {
         let image = &mut dx[g * geometry.input_len()..][..geometry.input_len()];
         for c in 0..geometry.in_channels {
@@ -331,33 +366,25 @@ fn col2im(
             } else {
                 plane
             };
-            for ky in 0..3 {
-                for kx in 0..3 {
-                    let row = &col[(c * 9 + ky * 3 + kx) * columns + g * positions..][..positions];
-                    let (lo, hi) = valid_outputs(kx, w, ow, s);
-                    let range = tap_range(kx, (lo, hi), s, w);
-                    for oy in 0..oh {
-                        let iy = oy * s + ky;
-                        if iy == 0 || iy > h {
-                            continue;
+            for_each_run(geometry, columns, (g, c), |start, input_row, tap| {
+                let Some(row) = input_row else {
+                    return;
+                };
+                let values = &col[start + tap.lo..start + tap.hi];
+                let target = &mut target_plane[row..][..w];
+                match &tap.range {
+                    Some(range) => {
+                        for (t, v) in target[range.clone()].iter_mut().zip(values) {
+                            *t += v;
                         }
-                        let target = &mut target_plane[(iy - 1) * w..][..w];
-                        let values = &row[oy * ow + lo..oy * ow + hi];
-                        match &range {
-                            Some(range) => {
-                                for (t, v) in target[range.clone()].iter_mut().zip(values) {
-                                    *t += v;
-                                }
-                            }
-                            None => {
-                                for (ox, v) in values.iter().enumerate() {
-                                    target[(lo + ox) * s + kx - 1] += v;
-                                }
-                            }
+                    }
+                    None => {
+                        for (ox, v) in values.iter().enumerate() {
+                            target[(tap.lo + ox) * s + tap.kx - 1] += v;
                         }
                     }
                 }
-            }
+            });
             if s == 2 {
                 interleave_add(split, w, &mut image[c * h * w..][..h * w]);
             }
@@ -761,18 +788,19 @@ fn planes_per_task(plane_len: usize) -> usize {
 
 multiversion! {
     /// One plane of [`resize_forward`]: `x` `[H, W]` → `widened` `[H, W']` → `out` `[H', W']`.
-    fn resize_plane(x: &[f32], widened: &mut [f32], out: &mut [f32], rows: &[Tap], columns: &[Tap]) => resize_plane_kernel
+    fn resize_plane(x: &[f32], w: usize, widened: &mut [f32], out: &mut [f32], rows: &[Tap], columns: &[Tap]) => resize_plane_kernel
 }
 
 #[inline(always)]
 fn resize_plane_kernel(
     x: &[f32],
+    w: usize,
     widened: &mut [f32],
     out: &mut [f32],
     rows: &[Tap],
     columns: &[Tap],
 ) {
-    let (w, ow) = (x.len() / rows_of(widened, columns), columns.len());
+    let ow = columns.len();
     for (source, target) in x.chunks(w).zip(widened.chunks_mut(ow)) {
         for (t, tap) in target.iter_mut().zip(columns) {
             *t = source[tap.lower] + tap.weight * (source[tap.upper] - source[tap.lower]);
@@ -790,7 +818,7 @@ fn resize_plane_kernel(
 multiversion! {
     /// One plane of [`resize_backward`]: `grad` `[H', W']` → `widened` `[H, W']` (zeroed) →
     /// added onto `dx` `[H, W]`.
-    fn resize_plane_adjoint(grad: &[f32], widened: &mut [f32], dx: &mut [f32], rows: &[Tap], columns: &[Tap]) => resize_plane_adjoint_kernel
+    fn resize_plane_adjoint(grad: &[f32], widened: &mut [f32], dx: &mut [f32], w: usize, rows: &[Tap], columns: &[Tap]) => resize_plane_adjoint_kernel
 }
 
 #[inline(always)]
@@ -798,10 +826,11 @@ fn resize_plane_adjoint_kernel(
     grad: &[f32],
     widened: &mut [f32],
     dx: &mut [f32],
+    w: usize,
     rows: &[Tap],
     columns: &[Tap],
 ) {
-    let (w, ow) = (dx.len() / rows_of(widened, columns), columns.len());
+    let ow = columns.len();
     for (source, tap) in grad.chunks(ow).zip(rows) {
         let lower_weight = 1.0 - tap.weight;
         for (t, g) in widened[tap.lower * ow..][..ow].iter_mut().zip(source) {
@@ -819,12 +848,6 @@ fn resize_plane_adjoint_kernel(
     }
 }
 
-/// Input rows of a `[H, W']` buffer whose rows have one entry per column tap.
-#[inline(always)]
-fn rows_of(widened: &[f32], columns: &[Tap]) -> usize {
-    widened.len() / columns.len()
-}
-
 /// Bilinear resizing of `planes` planes of `from` `[H, W]` to `to` `[H', W']`: rows first
 /// (into a `[H, W']` buffer), then columns.
 pub fn resize_forward(x: &[f32], from: [usize; 2], to: [usize; 2]) -> Vec<f32> {
@@ -836,7 +859,7 @@ pub fn resize_forward(x: &[f32], from: [usize; 2], to: [usize; 2]) -> Vec<f32> {
         .with_min_len(planes_per_task(oh * ow))
         .for_each_init(Vec::new, |widened: &mut Vec<f32>, (out, x)| {
             widened.resize(h * ow, 0.0);
-            resize_plane(x, widened, out, &rows, &columns);
+            resize_plane(x, w, widened, out, &rows, &columns);
         });
     out
 }
@@ -853,7 +876,7 @@ pub fn resize_backward(grad: &[f32], from: [usize; 2], to: [usize; 2]) -> Vec<f3
         .for_each_init(Vec::new, |widened: &mut Vec<f32>, (dx, grad)| {
             widened.clear();
             widened.resize(h * ow, 0.0);
-            resize_plane_adjoint(grad, widened, dx, &rows, &columns);
+            resize_plane_adjoint(grad, widened, dx, w, &rows, &columns);
         });
     dx
 }
