@@ -402,7 +402,17 @@ mod tests {
     /// activation.
     #[test]
     fn convolution_gradients_match_burn() {
-        let device = Device::flex().autodiff();
+        // Both gradient-checkpointing strategies of the autodiff device take the kernels.
+        for device in [
+            Device::flex().autodiff(),
+            Device::flex().autodiff().gradient_checkpointing(),
+        ] {
+            convolution_gradients_match_burn_on(&device);
+        }
+    }
+
+    fn convolution_gradients_match_burn_on(device: &Device) {
+        let device = device.clone();
         let relu = LeakyReluConfig::new().with_negative_slope(0.1).init();
         for (channels, stride, side) in [([3, 4], 2, 24), ([16, 8], 1, 8), ([4, 3], 1, 15)] {
             let layer = conv(channels, stride, &device);
