@@ -171,22 +171,17 @@ mod tests {
         );
         assert_eq!(values(swapped.prediction_sse), values(plain.prediction_sse));
 
-        // Decoding B's shape with A's pose is what the swapped reconstruction of row 0 is.
-        let beliefs = model.encode(Tensor::cat(
-            vec![batch.first.clone(), batch.partner.clone().unwrap().0],
-            0,
-        ));
-        let a_pose_b_shape = model.decode(
-            beliefs.shape.mean.clone().narrow(0, 2, 2),
-            beliefs.pose.mean.clone().narrow(0, 0, 2),
-        );
-        let own = model.decode(
-            beliefs.shape.mean.narrow(0, 0, 2),
-            beliefs.pose.mean.narrow(0, 0, 2),
-        );
-        let diff: f32 = values((a_pose_b_shape - own).abs().sum()).pop().unwrap();
+        // The decoder draws the shape it is given: two clearly different shape codes in the same
+        // pose give different images. (The encoder's means of two random images at
+        // initialisation are too close to each other to show it reliably.)
+        let beliefs = model.encode(batch.first.clone());
+        let pose = beliefs.pose.mean;
+        let shape_dim = beliefs.shape.mean.dims()[1];
+        let draw =
+            |value: f32| model.decode(Tensor::full([2, shape_dim], value, &device), pose.clone());
+        let diff: f32 = values((draw(2.0) - draw(-2.0)).abs().sum()).pop().unwrap();
         assert!(
-            diff > 1e-3,
+            diff > 1.0,
             "decoding another shape in the same pose changed nothing ({diff})"
         );
     }

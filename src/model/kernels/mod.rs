@@ -1,14 +1,14 @@
-//! Fast CPU paths for the two operations that dominate a training step: the 3×3 convolutions of
-//! the encoder and decoder, and the decoder's bilinear upsampling.
+//! Fast CPU paths for the operations that dominate a training step: the 3×3 convolutions of the
+//! encoder and decoder, the LeakyReLU after them, and the decoder's bilinear upsampling.
 //!
 //! burn 0.22's Flex backend runs a convolution's weight gradient as a convolution whose kernel is
-//! the whole image (a single-threaded im2col tile), its input gradient through the generic
-//! transposed convolution, and upsampling by matrix products here (see [`resize_bilinear`]); those
-//! three made up over half of a VAEsp step (`shapepose bench train --profile`). The functions
-//! below look at where their tensors live: on the Flex CPU device, with or without autodiff, they
-//! run the im2col + GEMM and separable-blend kernels of [`host`] and record their own backward
-//! step in burn's autograph; anywhere else (the wgpu device) they run burn's own operations, so
-//! model code calls them unconditionally and the same model runs on every device.
+//! the whole image (a single-threaded im2col tile) and its input gradient through the generic
+//! transposed convolution, and this crate upsampled by matrix products (see
+//! [`resize_bilinear`]); together they made up most of a VAEsp step (`shapepose bench train
+//! --profile`). The functions below look at where their tensors live: on the Flex CPU device, with
+//! or without autodiff, they run the kernels of [`host`] on the tensors' memory and record their
+//! own backward step in burn's autograph; anywhere else (the wgpu device) they run burn's own
+//! operations, so model code calls them unconditionally and the same model runs on every device.
 
 pub mod host;
 
