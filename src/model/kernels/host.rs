@@ -392,14 +392,14 @@ fn col2im(
     }
 }
 
-/// Rearranges `images` output images `[g, channels, positions]` into one `[channels,
-/// g·positions]` matrix, the layout the products use.
-fn images_to_matrix(images: &[f32], channels: usize, positions: usize, matrix: &mut [f32]) {
-    let count = images.len() / (channels * positions);
-    for g in 0..count {
-        for c in 0..channels {
-            matrix[(c * count + g) * positions..][..positions]
-                .copy_from_slice(&images[(g * channels + c) * positions..][..positions]);
+/// Swaps the two outer axes of `src`, `[outer, inner, block]` → `dst` `[inner, outer, block]`:
+/// output images `[g, channels, positions]` to the `[channels, g·positions]` matrix the products
+/// use, and back.
+fn swap_outer_axes(src: &[f32], (outer, inner): (usize, usize), block: usize, dst: &mut [f32]) {
+    for o in 0..outer {
+        for i in 0..inner {
+            dst[(i * outer + o) * block..][..block]
+                .copy_from_slice(&src[(o * inner + i) * block..][..block]);
         }
     }
 }
@@ -450,32 +450,23 @@ fn gemm_forward(x: &[f32], weight: &[f32], bias: &[f32], geometry: ConvGeometry)
                 let columns = images * positions;
                 col.resize(taps * columns, 0.0);
                 im2col(x, &geometry, images, col, split);
-                if images == 1 {
+                // out[co, columns] = W[co, taps] · col[taps, columns].
+                let project = |dst: &mut [f32]| {
                     matmul(
-                        out,
+                        dst,
                         (co, columns, taps),
                         weight,
                         (taps, 1),
                         col,
                         (columns, 1),
-                    );
+                    )
+                };
+                if images == 1 {
+                    project(out);
                 } else {
                     product.resize(co * columns, 0.0);
-                    matmul(
-                        product,
-                        (co, columns, taps),
-                        weight,
-                        (taps, 1),
-                        col,
-                        (columns, 1),
-                    );
-                    for g in 0..images {
-                        for c in 0..co {
-                            out[(g * co + c) * positions..][..positions].copy_from_slice(
-                                &product[(c * images + g) * positions..][..positions],
-                            );
-                        }
-                    }
+                    project(product);
+                    swap_outer_axes(product, (co, images), positions, out);
                 }
                 for (plane, b) in out.chunks_mut(positions).zip(bias.iter().cycle()) {
                     plane.iter_mut().for_each(|v| *v += b);
@@ -511,7 +502,7 @@ fn gemm_backward(
                     grad
                 } else {
                     gathered.resize(co * columns, 0.0);
-                    images_to_matrix(grad, co, positions, gathered);
+                    swap_outer_axes(grad, (images, co), positions, gathered);
                     gathered
                 };
                 let bias_grad: Vec<f32> = grad_matrix
