@@ -135,9 +135,10 @@ class Vaesp(nn.Module):
         poses = sample(pm[:2 * b], plv[:2 * b])
         tm, tlv = self.transition(poses, torch.cat([action, action]))
         next_poses = sample(tm, tlv)
+        # B's shape in A's pose draws B's view (same viewpoint), A's shape in B's pose A's view.
         swapped = torch.cat([shapes[b:], shapes[:b]])
         decoded = self.decoder(torch.cat([torch.cat([swapped, shapes]), torch.cat([poses, next_poses])], 1))
-        return (sse(decoded[:2 * b], torch.cat([first, pf])), sse(decoded[2 * b:], torch.cat([nxt, pn])),
+        return (sse(decoded[:2 * b], torch.cat([pf, first])), sse(decoded[2 * b:], torch.cat([nxt, pn])),
                 (kl_standard(sm[:2 * b], slv[:2 * b]) + kl_standard(pm[:2 * b], plv[:2 * b])).mean(),
                 kl(pm[2 * b:], plv[2 * b:], tm, tlv).mean())
 

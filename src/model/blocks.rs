@@ -56,6 +56,41 @@ impl Gaussian {
         terms.sum_dim(1).squeeze_dim::<1>(1).mul_scalar(0.5)
     }
 
+    /// The negative log density of each row of `points` `[K, D]` under this belief, summed over
+    /// dimensions: `[K]`. A one-row belief scores every point; otherwise row `k` of the belief
+    /// scores point `k`.
+    pub fn neg_log_density(&self, points: Tensor<2>) -> Tensor<1> {
+        let [k, _] = points.dims();
+        let (mean, log_var) = if self.mean.dims()[0] == 1 && k != 1 {
+            (
+                self.mean.clone().repeat_dim(0, k),
+                self.log_var.clone().repeat_dim(0, k),
+            )
+        } else {
+            (self.mean.clone(), self.log_var.clone())
+        };
+        let ln_2pi = (2.0 * std::f64::consts::PI).ln();
+        let terms = log_var.clone() + (points - mean).square() / log_var.exp() + ln_2pi;
+        terms.sum_dim(1).squeeze_dim::<1>(1).mul_scalar(0.5)
+    }
+
+    /// Columns `start..start + len` of the belief (a part of the latent, e.g. the VAEsp's pose).
+    pub fn columns(&self, start: usize, len: usize) -> Gaussian {
+        Gaussian {
+            mean: self.mean.clone().narrow(1, start, len),
+            log_var: self.log_var.clone().narrow(1, start, len),
+        }
+    }
+
+    /// The beliefs side by side: `[N, D1 + D2 + …]` (independent parts of one latent).
+    pub fn concat(parts: Vec<Gaussian>) -> Gaussian {
+        let (means, log_vars) = parts.into_iter().map(|g| (g.mean, g.log_var)).unzip();
+        Gaussian {
+            mean: Tensor::cat(means, 1),
+            log_var: Tensor::cat(log_vars, 1),
+        }
+    }
+
     /// Rows `start..start + len` of the belief.
     pub fn rows(&self, start: usize, len: usize) -> Gaussian {
         Gaussian {
@@ -313,6 +348,26 @@ mod tests {
 
     fn scalar(t: Tensor<1>) -> f32 {
         t.into_data().try_into_vec::<f32>().unwrap()[0]
+    }
+
+    #[test]
+    fn negative_log_density_matches_closed_form_and_broadcasts() {
+        // −ln N(x; μ, σ²) = ½ (ln 2π + ln σ² + (x − μ)²/σ²), summed over dimensions.
+        let q = belief(&[1.0, -2.0], &[0.0, 2.0f32.ln()]);
+        let points = Tensor::from_data(
+            TensorData::new(vec![1.0, -2.0, 3.0, 0.0], [2, 2]),
+            &device(),
+        );
+        let values: Vec<f32> = q
+            .neg_log_density(points)
+            .into_data()
+            .try_into_vec()
+            .unwrap();
+        let ln_2pi = (2.0 * std::f32::consts::PI).ln();
+        let at_mean = 0.5 * (2.0 * ln_2pi + 2.0f32.ln());
+        let away = at_mean + 0.5 * (4.0 + 4.0 / 2.0);
+        assert!((values[0] - at_mean).abs() < 1e-5, "{values:?}");
+        assert!((values[1] - away).abs() < 1e-5, "{values:?}");
     }
 
     #[test]

@@ -3,7 +3,7 @@
 use burn::nn::{LeakyRelu, LeakyReluConfig, Linear, LinearConfig};
 use burn::prelude::*;
 
-use super::blocks::{ConvDecoder, ConvEncoder, GaussianHead, to_image};
+use super::blocks::{ConvDecoder, ConvEncoder, Gaussian, GaussianHead};
 use super::{GenerativeModel, ModelKind, Noise, Objective, Observations, image_sse};
 use crate::camera::POSE_LEN;
 use crate::config::ModelConfig;
@@ -65,14 +65,16 @@ impl GenerativeModel for Gqn {
         }
     }
 
-    fn reconstruct(&self, images: Tensor<4>, pose: Tensor<2>) -> Tensor<4> {
-        let posterior = self.latent.forward(self.encoder.forward(images));
-        to_image(self.decode(posterior.mean, pose))
+    fn posterior(&self, images: Tensor<4>) -> Gaussian {
+        self.latent.forward(self.encoder.forward(images))
     }
 
-    fn predict(&self, images: Tensor<4>, _action: Tensor<2>, next_pose: Tensor<2>) -> Tensor<4> {
-        let posterior = self.latent.forward(self.encoder.forward(images));
-        to_image(self.decode(posterior.mean, next_pose))
+    fn predict_belief(&self, _current: &Gaussian, _action: Tensor<2>) -> Option<Gaussian> {
+        None
+    }
+
+    fn decode_latent(&self, latent: Tensor<2>, pose: Tensor<2>) -> Tensor<4> {
+        self.decode(latent, pose)
     }
 }
 

@@ -29,6 +29,7 @@ pub use blocks::{
 };
 pub use gqn::Gqn;
 pub use vae::Vae;
+pub use vaesp::ShapePose;
 pub use vaesp::Vaesp;
 
 use crate::config::ModelConfig;
@@ -242,13 +243,94 @@ pub trait GenerativeModel: Module + Sized {
     /// The objective terms on `batch`, sampling latents with `noise`.
     fn objective(&self, batch: &Observations, noise: &mut Noise) -> Objective;
 
+    /// The posterior over the whole latent of `images` `[N, 3, 120, 120]`: `[N, D]` (for the VAEsp
+    /// the shape columns, then the pose columns; see [`LatentLayout`]).
+    fn posterior(&self, images: Tensor<4>) -> Gaussian;
+
+    /// The belief over the next latent after `action` `[N, 7]` from the posterior `current`,
+    /// through the transition's input at the posterior mean; `None` for a model without a
+    /// transition (the GQN, whose latent does not depend on the viewpoint).
+    fn predict_belief(&self, current: &Gaussian, action: Tensor<2>) -> Option<Gaussian>;
+
+    /// Image means (unclamped, see [`to_image`]) of latents `[N, D]` seen from the absolute
+    /// `pose` `[N, 7]` (only the GQN's decoder uses the pose).
+    fn decode_latent(&self, latent: Tensor<2>, pose: Tensor<2>) -> Tensor<4>;
+
     /// Reconstructions of `images` `[N, 3, 120, 120]`, seen from `pose` `[N, 7]`, from their
     /// posterior means (only the GQN uses the pose), as images in `[0, 1]`.
-    fn reconstruct(&self, images: Tensor<4>, pose: Tensor<2>) -> Tensor<4>;
+    fn reconstruct(&self, images: Tensor<4>, pose: Tensor<2>) -> Tensor<4> {
+        to_image(self.decode_latent(self.posterior(images).mean, pose))
+    }
 
     /// One-step predictions of the views after `action` `[N, 7]` (to absolute `next_pose`
     /// `[N, 7]`) from `images`, through posterior and transition means, as images in `[0, 1]`.
-    fn predict(&self, images: Tensor<4>, action: Tensor<2>, next_pose: Tensor<2>) -> Tensor<4>;
+    fn predict(&self, images: Tensor<4>, action: Tensor<2>, next_pose: Tensor<2>) -> Tensor<4> {
+        let current = self.posterior(images);
+        let latent = match self.predict_belief(&current, action) {
+            Some(next) => next.mean,
+            None => current.mean,
+        };
+        to_image(self.decode_latent(latent, next_pose))
+    }
+}
+
+/// What the dimensions of a model's latent mean.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "kind")]
+pub enum LatentLayout {
+    /// One latent for everything (VAE, GQN).
+    Single {
+        /// Latent dimensions.
+        dim: usize,
+    },
+    /// The VAEsp's shape columns `0..shape` followed by its pose columns `shape..shape + pose`.
+    ShapePose {
+        /// Shape latent dimensions.
+        shape: usize,
+        /// Pose latent dimensions.
+        pose: usize,
+    },
+}
+
+impl LatentLayout {
+    /// The layout of `kind` built from `config`.
+    pub fn of(kind: ModelKind, config: &ModelConfig) -> Self {
+        match kind {
+            ModelKind::Vae | ModelKind::Gqn => LatentLayout::Single {
+                dim: config.latent_dim,
+            },
+            ModelKind::Vaesp => LatentLayout::ShapePose {
+                shape: config.shape_dim,
+                pose: config.pose_dim,
+            },
+        }
+    }
+
+    /// Total latent dimensions.
+    pub fn dim(self) -> usize {
+        match self {
+            LatentLayout::Single { dim } => dim,
+            LatentLayout::ShapePose { shape, pose } => shape + pose,
+        }
+    }
+
+    /// The columns that describe the viewpoint, which planning compares with the preferred
+    /// observation's: the pose part of a VAEsp (the preferred image may show another instance),
+    /// the whole latent otherwise.
+    pub fn pose_columns(self) -> std::ops::Range<usize> {
+        match self {
+            LatentLayout::Single { dim } => 0..dim,
+            LatentLayout::ShapePose { shape, pose } => shape..shape + pose,
+        }
+    }
+
+    /// The shape columns of a VAEsp (`None` for a single latent).
+    pub fn shape_columns(self) -> Option<std::ops::Range<usize>> {
+        match self {
+            LatentLayout::Single { .. } => None,
+            LatentLayout::ShapePose { shape, .. } => Some(0..shape),
+        }
+    }
 }
 
 /// Per-image sums of squared errors between `output` and `target`, `[N]`.

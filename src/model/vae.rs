@@ -2,7 +2,7 @@
 
 use burn::prelude::*;
 
-use super::blocks::{ConvDecoder, ConvEncoder, GaussianHead, Transition, to_image};
+use super::blocks::{ConvDecoder, ConvEncoder, Gaussian, GaussianHead, Transition};
 use super::{GenerativeModel, ModelKind, Noise, Objective, Observations, image_sse};
 use crate::config::ModelConfig;
 
@@ -55,15 +55,16 @@ impl GenerativeModel for Vae {
         }
     }
 
-    fn reconstruct(&self, images: Tensor<4>, _pose: Tensor<2>) -> Tensor<4> {
-        let posterior = self.latent.forward(self.encoder.forward(images));
-        to_image(self.decoder.forward(posterior.mean))
+    fn posterior(&self, images: Tensor<4>) -> Gaussian {
+        self.latent.forward(self.encoder.forward(images))
     }
 
-    fn predict(&self, images: Tensor<4>, action: Tensor<2>, _next_pose: Tensor<2>) -> Tensor<4> {
-        let posterior = self.latent.forward(self.encoder.forward(images));
-        let predicted = self.transition.forward(posterior.mean, action);
-        to_image(self.decoder.forward(predicted.mean))
+    fn predict_belief(&self, current: &Gaussian, action: Tensor<2>) -> Option<Gaussian> {
+        Some(self.transition.forward(current.mean.clone(), action))
+    }
+
+    fn decode_latent(&self, latent: Tensor<2>, _pose: Tensor<2>) -> Tensor<4> {
+        self.decoder.forward(latent)
     }
 }
 

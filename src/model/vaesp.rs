@@ -2,7 +2,7 @@
 
 use burn::prelude::*;
 
-use super::blocks::{ConvDecoder, ConvEncoder, Gaussian, GaussianHead, Transition, to_image};
+use super::blocks::{ConvDecoder, ConvEncoder, Gaussian, GaussianHead, Transition};
 use super::{GenerativeModel, ModelKind, Noise, Objective, Observations, image_sse};
 use crate::config::ModelConfig;
 
@@ -80,22 +80,30 @@ impl Vaesp {
         let next_poses = predicted.sample(noise.standard_normal(2 * b, pose_dim));
 
         // Rows 0..b are instance A, b..2b instance B, both at the first viewpoint. Swapping the
-        // shapes asks the decoder to draw B's shape in A's pose (= B's view, since both were seen
-        // from the same viewpoint) and A's shape in B's pose.
+        // shapes asks the decoder to draw B's shape in A's pose, which must be B's view (both were
+        // seen from the same viewpoint, so A's pose latent describes B's pose too), and A's shape
+        // in B's pose, which must be A's view. Each swapped row is therefore scored against the
+        // image of the instance whose *shape* it carries: the pose slot can only lower the loss by
+        // carrying the viewpoint, and the shape slot by carrying the object.
         let (shape_a, shape_b) = (
             shapes.clone().narrow(0, 0, b),
             shapes.clone().narrow(0, b, b),
         );
-        let reconstruction_shapes = if swap {
-            Tensor::cat(vec![shape_b, shape_a], 0)
+        let (reconstruction_shapes, first_targets) = if swap {
+            (
+                Tensor::cat(vec![shape_b, shape_a], 0),
+                Tensor::cat(vec![partner_first, batch.first.clone()], 0),
+            )
         } else {
-            shapes.clone()
+            (
+                shapes.clone(),
+                Tensor::cat(vec![batch.first.clone(), partner_first], 0),
+            )
         };
         let decoded = self.decode(
             Tensor::cat(vec![reconstruction_shapes, shapes], 0),
             Tensor::cat(vec![poses, next_poses], 0),
         );
-        let first_targets = Tensor::cat(vec![batch.first.clone(), partner_first], 0);
         let next_targets = Tensor::cat(vec![batch.next.clone(), partner_next], 0);
         Objective {
             reconstruction_sse: image_sse(decoded.clone().narrow(0, 0, 2 * b), first_targets),
@@ -128,15 +136,23 @@ impl GenerativeModel for Vaesp {
         self.objective_with_swap(batch, noise, true)
     }
 
-    fn reconstruct(&self, images: Tensor<4>, _pose: Tensor<2>) -> Tensor<4> {
+    fn posterior(&self, images: Tensor<4>) -> Gaussian {
         let beliefs = self.encode(images);
-        to_image(self.decode(beliefs.shape.mean, beliefs.pose.mean))
+        Gaussian::concat(vec![beliefs.shape, beliefs.pose])
     }
 
-    fn predict(&self, images: Tensor<4>, action: Tensor<2>, _next_pose: Tensor<2>) -> Tensor<4> {
-        let beliefs = self.encode(images);
-        let predicted = self.transition.forward(beliefs.pose.mean, action);
-        to_image(self.decode(beliefs.shape.mean, predicted.mean))
+    fn predict_belief(&self, current: &Gaussian, action: Tensor<2>) -> Option<Gaussian> {
+        // The shape does not change when the camera moves: only the pose columns transition.
+        let shape_dim = self.shape.mean.weight.val().dims()[1];
+        let pose_dim = current.mean.dims()[1] - shape_dim;
+        let pose = self
+            .transition
+            .forward(current.columns(shape_dim, pose_dim).mean, action);
+        Some(Gaussian::concat(vec![current.columns(0, shape_dim), pose]))
+    }
+
+    fn decode_latent(&self, latent: Tensor<2>, _pose: Tensor<2>) -> Tensor<4> {
+        self.decoder.forward(latent)
     }
 }
 
@@ -186,8 +202,90 @@ mod tests {
         );
     }
 
+    /// A batch whose instance A is seen as all-black views and instance B as all-white ones.
+    fn black_and_white_batch(b: usize, device: &Device) -> Observations {
+        let mut batch = random_batch(b, true, device);
+        let zeros = Tensor::zeros([b, 3, 120, 120], device);
+        let ones = Tensor::ones([b, 3, 120, 120], device);
+        batch.first = zeros.clone();
+        batch.next = zeros;
+        batch.partner = Some((ones.clone(), ones));
+        batch
+    }
+
+    /// The shape and pose samples `[2B, ·]` (A's rows, then B's) that the objective draws for the
+    /// first views with the noise of step 0 of `seed`: the first two draws of its stream.
+    fn first_view_samples(
+        model: &Vaesp,
+        batch: &Observations,
+        seed: u64,
+    ) -> (Tensor<2>, Tensor<2>) {
+        let b = batch.len();
+        let device = batch.first.device();
+        let (partner_first, _) = batch.partner.clone().unwrap();
+        let beliefs = model.encode(Tensor::cat(vec![batch.first.clone(), partner_first], 0));
+        let mut noise = Noise::for_step(seed, 0, &device);
+        let shapes = beliefs.shape.sample(noise.standard_normal(2 * b, 16));
+        let poses = beliefs.pose.sample(noise.standard_normal(2 * b, 8));
+        (shapes, poses)
+    }
+
     #[test]
-    fn swapped_reconstruction_takes_the_partner_shape_and_trains_both_heads() {
+    fn swapped_rows_are_scored_against_the_image_of_the_shape_they_carry() {
+        // With the swap, the row that decodes B's shape in A's pose must be scored against B's
+        // image (both were seen from the same viewpoint), and A's shape in B's pose against A's.
+        // Recompute the decodes from the same noise and check which image each row was scored
+        // against: A is black and B white, so a mix-up of the rows or targets is unmissable.
+        let device = Device::flex();
+        let model = Vaesp::init(&paper_config(), &device);
+        let b = 2;
+        let batch = black_and_white_batch(b, &device);
+        let reconstruction_sse = |swap| {
+            let mut noise = Noise::for_step(5, 0, &device);
+            values(
+                model
+                    .objective_with_swap(&batch, &mut noise, swap)
+                    .reconstruction_sse,
+            )
+        };
+        let (shapes, poses) = first_view_samples(&model, &batch, 5);
+        let rows = |t: &Tensor<2>, instance: usize| t.clone().narrow(0, instance * b, b);
+        let black = Tensor::zeros([b, 3, 120, 120], &device);
+        let white = Tensor::ones([b, 3, 120, 120], &device);
+        // SSE of decoding the shape of instance `shape` in the pose of instance `pose` (0 = A,
+        // 1 = B) against `target`.
+        let scored = |shape: usize, pose: usize, target: &Tensor<4>| {
+            let decoded = model.decode(rows(&shapes, shape), rows(&poses, pose));
+            values(image_sse(decoded, target.clone()))
+        };
+        let close = |x: &[f32], y: &[f32]| {
+            x.iter()
+                .zip(y)
+                .all(|(p, q)| (p - q).abs() <= 1e-3 * q.abs().max(1.0))
+        };
+
+        let swapped = reconstruction_sse(true);
+        let (b_in_a_white, b_in_a_black) = (scored(1, 0, &white), scored(1, 0, &black));
+        assert!(
+            close(&swapped[..b], &b_in_a_white) && !close(&swapped[..b], &b_in_a_black),
+            "B's shape in A's pose must be scored against B's (white) view: {:?}, against white {b_in_a_white:?}, against black {b_in_a_black:?}",
+            &swapped[..b]
+        );
+        let (a_in_b_black, a_in_b_white) = (scored(0, 1, &black), scored(0, 1, &white));
+        assert!(
+            close(&swapped[b..], &a_in_b_black) && !close(&swapped[b..], &a_in_b_white),
+            "A's shape in B's pose must be scored against A's (black) view: {:?}, against black {a_in_b_black:?}, against white {a_in_b_white:?}",
+            &swapped[b..]
+        );
+
+        // Without the swap each row draws its own instance and is scored against its own view.
+        let plain = reconstruction_sse(false);
+        assert!(close(&plain[..b], &scored(0, 0, &black)), "{plain:?}");
+        assert!(close(&plain[b..], &scored(1, 1, &white)), "{plain:?}");
+    }
+
+    #[test]
+    fn swapped_reconstruction_reaches_both_instances_and_trains_both_heads() {
         let device = Device::flex().autodiff();
         let model = Vaesp::init(&paper_config(), &device);
         let mut batch = random_batch(2, true, &device);
