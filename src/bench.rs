@@ -339,3 +339,61 @@ pub fn profile_layers(
     }
     Ok(out)
 }
+
+/// What one `bench plan` measured: seconds per plan step.
+#[derive(Debug, Clone)]
+pub struct PlanBench {
+    /// Median seconds of one plan (encode both images, score every candidate, imagine the
+    /// chosen view).
+    pub median_seconds: f64,
+    /// Fastest plan, seconds.
+    pub min_seconds: f64,
+    /// Candidates scored per second at the median.
+    pub candidates_per_second: f64,
+    /// Threads of the CPU pool.
+    pub threads: usize,
+}
+
+/// Times `repeats` plans of an untrained `model` over `candidates` viewpoints (weights do not
+/// change the cost), after one untimed plan.
+pub fn plan(
+    model: crate::model::ModelKind,
+    candidates: usize,
+    repeats: usize,
+    device: crate::model::ComputeDevice,
+) -> Result<PlanBench> {
+    anyhow::ensure!(repeats >= 1, "--repeats must be at least 1");
+    let (device, _) = device.open(false)?;
+    let config = crate::config::TrainConfig::for_category(Category::Can);
+    let agent = crate::agent::Agent::untrained(model, config, 0, &device);
+    let renderer = Renderer::new(RenderSettings::default())?;
+    let mesh = renderer.upload(&procedural::instance(Category::Can, 1000))?;
+    let mut sampler = ViewpointSampler::new(ViewpointRanges::default(), 1)?;
+    let (start, goal) = (sampler.sample().pose(), sampler.sample().pose());
+    let observation = renderer.render_poses(&mesh, &[start])?;
+    let preferred = renderer.render_poses(&mesh, &[goal])?;
+    let options = crate::agent::PlanOptions {
+        candidates,
+        ..Default::default()
+    };
+    agent.plan(&observation, &start, &preferred, &options)?;
+    let mut times: Vec<f64> = (0..repeats)
+        .map(|i| {
+            let options = crate::agent::PlanOptions {
+                seed: i as u64,
+                ..options
+            };
+            agent
+                .plan(&observation, &start, &preferred, &options)
+                .map(|p| p.seconds)
+        })
+        .collect::<Result<_>>()?;
+    times.sort_by(f64::total_cmp);
+    let median = times[times.len() / 2];
+    Ok(PlanBench {
+        median_seconds: median,
+        min_seconds: times[0],
+        candidates_per_second: candidates as f64 / median,
+        threads: rayon::current_num_threads(),
+    })
+}

@@ -301,6 +301,16 @@ pub struct Action {
 }
 
 impl Action {
+    /// Reads an action from its 7-D layout `[x, y, z, qx, qy, qz, qw]`, with the checks of
+    /// [`Pose::from_array`]; the rotation is normalised and made sign-canonical.
+    pub fn from_array(values: [f32; 7]) -> Result<Self, CameraError> {
+        let as_pose = Pose::from_array(values)?;
+        Ok(Self {
+            translation: as_pose.position,
+            rotation: as_pose.rotation,
+        })
+    }
+
     /// The 7-D layout `[x, y, z, qx, qy, qz, qw]` the transition models take.
     pub fn to_array(&self) -> [f32; 7] {
         let t = self.translation;

@@ -238,6 +238,100 @@ pub fn pipeline(out: &Path, seed: u64, models: &Path) -> Result<Vec<PathBuf>> {
     Ok(written)
 }
 
+/// What the main job trains and evaluates after its pictures: short runs of the three models on
+/// one category, then the paper's experiments on them and on the shipped models, at a reduced
+/// protocol that finishes in minutes on two CPU cores.
+#[derive(Debug, Clone, Copy)]
+pub struct PipelineTraining {
+    /// The category trained and evaluated.
+    pub category: Category,
+    /// Optimisation steps of each short run.
+    pub steps: u64,
+    /// Samples per step.
+    pub batch: usize,
+    /// The evaluation protocol.
+    pub protocol: crate::eval::Protocol,
+}
+
+impl Default for PipelineTraining {
+    fn default() -> Self {
+        Self {
+            category: Category::Can,
+            steps: 150,
+            batch: 16,
+            protocol: crate::eval::Protocol {
+                observations: 100,
+                meshes: 10,
+                candidates: 2_000,
+                reach_steps: 3,
+                reach_step_candidates: 500,
+                latent_views: 30,
+                seed: 0,
+            },
+        }
+    }
+}
+
+/// The rest of the main job: trains the three models briefly into `out/runs/` (resuming, so a
+/// second run of the job reuses them), evaluates them into `out/report-trained/` and the shipped
+/// models under `models` into `out/report-shipped/`, and returns the reports written.
+pub fn pipeline_train_and_evaluate(
+    out: &Path,
+    models: &Path,
+    plan: &PipelineTraining,
+) -> Result<Vec<PathBuf>> {
+    let runs = out.join("runs");
+    for model in crate::model::ModelKind::ALL {
+        let mut config = crate::config::TrainConfig::for_category(plan.category);
+        config.train.steps = plan.steps;
+        config.train.batch_size = plan.batch;
+        config.train.checkpoint_every = plan.steps.div_ceil(2).max(1);
+        config.train.log_every = (plan.steps / 10).max(1);
+        let summary = crate::train::train(&crate::train::TrainOptions {
+            config,
+            model,
+            out: runs.join(format!("{}-{model}", plan.category)),
+            resume: true,
+            device: crate::model::ComputeDevice::Cpu,
+            metrics_addr: None,
+            stop_after: None,
+        })?;
+        tracing::info!(
+            "pipeline: {model} trained to step {} in {}",
+            summary.step,
+            summary.out.display()
+        );
+    }
+    let mut reports = Vec::new();
+    let sources = [
+        (runs, "report-trained"),
+        (models.to_path_buf(), "report-shipped"),
+    ];
+    for (runs, name) in sources {
+        let has_models =
+            crate::eval::find_models(&runs, plan.category).is_ok_and(|m| !m.is_empty());
+        if name == "report-shipped" && !has_models {
+            tracing::warn!(
+                "no shipped {} models under {}: skipping their evaluation",
+                plan.category,
+                runs.display()
+            );
+            continue;
+        }
+        let report = out.join(name);
+        crate::eval::evaluate(&crate::eval::EvalOptions {
+            runs,
+            out: report.clone(),
+            categories: vec![plan.category],
+            protocol: plan.protocol,
+            test_objects: crate::eval::TestObjects::Procedural,
+            device: crate::model::ComputeDevice::Cpu,
+        })?;
+        reports.push(report.join("report.md"));
+    }
+    Ok(reports)
+}
+
 /// For every shipped model under `models` (`<category>-<model>/model.ckpt`), one-step predictions
 /// on unseen test instances: `<category>-<model>-recon.png` in `out`.
 fn pretrained_pictures(out: &Path, models: &Path) -> Result<Vec<PathBuf>> {
@@ -276,4 +370,198 @@ fn pretrained_pictures(out: &Path, models: &Path) -> Result<Vec<PathBuf>> {
         written.push(path);
     }
     Ok(written)
+}
+
+/// The preferred observation of a reach: a render of an object at a viewpoint, or an image file.
+#[derive(Debug, Clone)]
+pub enum Preferred {
+    /// A render at `viewpoint` of `object` (`None`: the agent's own object).
+    View {
+        /// The preferred viewpoint.
+        viewpoint: Viewpoint,
+        /// The object shown (another instance or mesh), if not the agent's own.
+        object: Option<MeshSource>,
+    },
+    /// A PNG or JPEG file (any size; cropped and resized to 120×120).
+    Image(PathBuf),
+}
+
+/// What `shapepose reach` does.
+#[derive(Debug, Clone)]
+pub struct ReachJob {
+    /// Run folder or checkpoint of the model.
+    pub run: PathBuf,
+    /// The agent's object (the environment).
+    pub object: MeshSource,
+    /// Where the camera starts.
+    pub start: Viewpoint,
+    /// What the agent prefers to see.
+    pub preferred: Preferred,
+    /// Closed-loop steps.
+    pub steps: usize,
+    /// Candidates per plan.
+    pub candidates: usize,
+    /// Seed of the candidates.
+    pub seed: u64,
+    /// Folder for the rendered and imagined views and a strip of the trajectory.
+    pub out: Option<PathBuf>,
+    /// Where the model runs.
+    pub device: crate::model::ComputeDevice,
+}
+
+/// One step of a reach as the command prints it.
+#[derive(Debug, Clone, Serialize)]
+pub struct ReachStepReport {
+    /// The executed action (7-D).
+    pub action: [f32; 7],
+    /// The viewpoint reached.
+    pub viewpoint: Viewpoint,
+    /// The chosen candidate's expected free energy.
+    pub efe: f32,
+    /// MSE between the reached view and the agent's own object at the preferred viewpoint
+    /// (`None` for a preferred image, whose viewpoint is unknown).
+    pub mse: Option<f64>,
+    /// Angle between the reached and the preferred camera directions, degrees (`None` likewise).
+    pub angular_error: Option<f64>,
+}
+
+/// Runs one closed-loop reach in the renderer and reports every step.
+pub fn reach(job: &ReachJob) -> Result<Vec<ReachStepReport>> {
+    anyhow::ensure!(
+        (1..=1000).contains(&job.steps),
+        "--steps must be from 1 to 1000, got {}",
+        job.steps
+    );
+    let (device, _) = job.device.open(false)?;
+    let agent = crate::agent::Agent::load(&job.run, &device)?;
+    let renderer = Renderer::new(RenderSettings {
+        msaa_samples: agent.config().data.msaa,
+        ..RenderSettings::default()
+    })?;
+    let own = renderer.upload(&job.object.load()?)?;
+    let (preferred, target, preferred_viewpoint) = match &job.preferred {
+        Preferred::View { viewpoint, object } => {
+            let other = object.as_ref().map(|o| o.load()).transpose()?;
+            let other = other.as_ref().map(|m| renderer.upload(m)).transpose()?;
+            let target = renderer.render_poses(&own, &[viewpoint.pose()])?;
+            let preferred = match &other {
+                Some(mesh) => renderer.render_poses(mesh, &[viewpoint.pose()])?,
+                None => target.clone(),
+            };
+            (preferred, Some(target), Some(*viewpoint))
+        }
+        Preferred::Image(path) => (
+            crate::agent::observation::load_observation(path)?,
+            None,
+            None,
+        ),
+    };
+    let scene = crate::agent::Scene {
+        renderer: &renderer,
+        mesh: &own,
+    };
+    let options = crate::agent::PlanOptions {
+        candidates: job.candidates,
+        seed: job.seed,
+        ..Default::default()
+    };
+    let trajectory = agent.reach(&scene, job.start, &preferred, job.steps, &options)?;
+    let reports = trajectory
+        .iter()
+        .map(|step| ReachStepReport {
+            action: step.action.to_array(),
+            viewpoint: step.viewpoint,
+            efe: step.efe,
+            mse: target
+                .as_ref()
+                .map(|t| crate::eval::metrics::mse(step.observation.view(0), t.view(0))),
+            angular_error: preferred_viewpoint
+                .map(|p| crate::eval::angular_error(&step.viewpoint, &p)),
+        })
+        .collect();
+    if let Some(out) = &job.out {
+        std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+        let start = scene.observe(&[job.start.pose()])?;
+        save_png(&preferred.to_image(0), &out.join("preferred.png"))?;
+        save_png(&start.to_image(0), &out.join("start.png"))?;
+        // The strip: top row preferred, start, then each reached view; bottom row what the
+        // model imagined for each step (under the reached view).
+        let mut top = vec![preferred.to_image(0), start.to_image(0)];
+        let mut bottom = vec![blank(), blank()];
+        for (i, step) in trajectory.iter().enumerate() {
+            save_png(
+                &step.observation.to_image(0),
+                &out.join(format!("step_{i:03}_reached.png")),
+            )?;
+            save_png(
+                &step.imagined.to_image(0),
+                &out.join(format!("step_{i:03}_imagined.png")),
+            )?;
+            top.push(step.observation.to_image(0));
+            bottom.push(step.imagined.to_image(0));
+        }
+        let columns = top.len();
+        top.extend(bottom);
+        save_png(&contact_sheet(&top, columns), &out.join("trajectory.png"))?;
+    }
+    Ok(reports)
+}
+
+fn blank() -> image::RgbImage {
+    image::RgbImage::new(crate::render::IMAGE_SIZE, crate::render::IMAGE_SIZE)
+}
+
+/// What `shapepose predict` prints: the predicted belief over the next latent.
+#[derive(Debug, Clone, Serialize)]
+pub struct PredictReport {
+    /// Which model predicted.
+    pub model: crate::model::ModelKind,
+    /// What the latent's columns mean.
+    pub layout: crate::model::LatentLayout,
+    /// The action applied (7-D).
+    pub action: [f32; 7],
+    /// The predicted belief over the next latent.
+    pub belief: crate::agent::Belief,
+}
+
+/// Predicts the belief after `action` from the view in `image` (taken at `current`), and writes
+/// the imagined next view to `out` if given.
+pub fn predict(
+    run: &Path,
+    image: &Path,
+    current: &crate::camera::Pose,
+    action: &crate::camera::Action,
+    out: Option<&Path>,
+    device: crate::model::ComputeDevice,
+) -> Result<PredictReport> {
+    let (device, _) = device.open(false)?;
+    let agent = crate::agent::Agent::load(run, &device)?;
+    let observation = crate::agent::observation::load_observation(image)?;
+    let prediction = agent.predict(&observation, current, action)?;
+    if let Some(out) = out {
+        if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+            std::fs::create_dir_all(parent)
+                .with_context(|| format!("cannot create {}", parent.display()))?;
+        }
+        save_png(&prediction.image.to_image(0), out)?;
+    }
+    Ok(PredictReport {
+        model: agent.kind(),
+        layout: agent.layout(),
+        action: action.to_array(),
+        belief: prediction.belief,
+    })
+}
+
+/// The MSE and SSIM (DESIGN.md's definition) of two image files, after the models' preparation
+/// (centre crop, 120×120, black background).
+pub fn compare(a: &Path, b: &Path) -> Result<(f64, f64)> {
+    let (a, b) = (
+        crate::agent::observation::load_observation(a)?,
+        crate::agent::observation::load_observation(b)?,
+    );
+    Ok((
+        crate::eval::metrics::mse(a.view(0), b.view(0)),
+        crate::eval::metrics::ssim(a.view(0), b.view(0)),
+    ))
 }

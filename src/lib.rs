@@ -3,7 +3,7 @@
 //! Pose for Object-Centric Deep Active Inference Models".
 //!
 //! The stages follow DESIGN.md, data flowing one way:
-//! [`mesh`] → [`render`] (with the conventions of [`camera`]) → trainer → agent → service.
+//! [`mesh`] → [`render`] (with the conventions of [`camera`]) → [`train`] → [`agent`] → service.
 //! [`jobs`] holds the command-line jobs built on them and [`bench`](mod@bench) their benchmarks.
 //!
 //! ```no_run
@@ -21,10 +21,12 @@
 //! ```
 #![deny(missing_docs)]
 
+pub mod agent;
 pub mod bench;
 pub mod camera;
 pub mod config;
 pub mod data;
+pub mod eval;
 pub mod jobs;
 pub mod mesh;
 pub mod model;

@@ -10,7 +10,8 @@ use std::net::SocketAddr;
 use shapepose::bench::{self, RenderBenchOptions, TrainBenchOptions};
 use shapepose::camera::{DEFAULT_RADIUS, Viewpoint};
 use shapepose::config::TrainConfig;
-use shapepose::jobs::{self, MeshSource, ViewChoice};
+use shapepose::eval::{EvalOptions, Protocol, TestObjects};
+use shapepose::jobs::{self, MeshSource, Preferred, ReachJob, ViewChoice};
 use shapepose::mesh::DEFAULT_TRIANGLE_BUDGET;
 use shapepose::mesh::obj::{ObjOptions, UpAxis};
 use shapepose::mesh::procedural::Category;
@@ -29,8 +30,9 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// The main job on the built-in procedural meshes: a contact sheet of every category, and the
-    /// shipped models' one-step predictions on unseen test instances.
+    /// The main job on the built-in procedural meshes: a contact sheet of every category, the
+    /// shipped models' one-step predictions on unseen test instances, short training runs of the
+    /// three models, and the paper's experiments on them and on the shipped models.
     Pipeline {
         /// Output folder.
         #[arg(long, default_value = "out/pipeline")]
@@ -38,9 +40,12 @@ enum Command {
         /// Seed of the viewpoints.
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// Folder of shipped models whose one-step predictions are drawn too.
+        /// Folder of shipped models whose one-step predictions are drawn and evaluated too.
         #[arg(long, default_value = "models")]
         models: PathBuf,
+        /// Optimisation steps of the short training runs the job makes and evaluates.
+        #[arg(long, default_value_t = jobs::PipelineTraining::default().steps)]
+        train_steps: u64,
     },
     /// Render views of one mesh to PNG files, poses.json and sheet.png.
     Render(RenderArgs),
@@ -59,6 +64,19 @@ enum Command {
     Info {
         /// Run folder (with checkpoint.ckpt or model.ckpt).
         dir: PathBuf,
+    },
+    /// The paper's experiments on test instances: writes report.md, results.json and figures.
+    Eval(EvalArgs),
+    /// One closed-loop reach toward a preferred view, in the renderer; prints the steps as JSON.
+    Reach(ReachArgs),
+    /// The predicted next latent belief (JSON) and imagined next view of one image and action.
+    Predict(PredictArgs),
+    /// The MSE and SSIM of two images (JSON).
+    Compare {
+        /// First image (PNG or JPEG).
+        a: PathBuf,
+        /// Second image.
+        b: PathBuf,
     },
     /// Measure performance.
     Bench {
@@ -151,8 +169,176 @@ struct TrainArgs {
     seed: Option<u64>,
 }
 
+#[derive(Args)]
+#[command(group(clap::ArgGroup::new("which").required(true).args(["category", "all"])))]
+struct EvalArgs {
+    /// Category to evaluate (mug, bottle, bowl, can).
+    #[arg(long)]
+    category: Option<Category>,
+    /// Evaluate all four categories and write a summary.
+    #[arg(long)]
+    all: bool,
+    /// Folder of run folders (`<category>-<model>/`), e.g. the shipped models/.
+    #[arg(long, default_value = "models")]
+    runs: PathBuf,
+    /// Output folder (with --all, one sub-folder per category and summary.md).
+    #[arg(long)]
+    out: PathBuf,
+    /// Test observations of the one-step prediction experiment.
+    #[arg(long, default_value_t = Protocol::default().observations)]
+    observations: usize,
+    /// Test meshes (tasks) of the reaching experiment.
+    #[arg(long, default_value_t = Protocol::default().meshes)]
+    meshes: usize,
+    /// Candidate viewpoints per plan.
+    #[arg(long, default_value_t = Protocol::default().candidates)]
+    candidates: usize,
+    /// Steps of the multi-step reach (0 skips it).
+    #[arg(long, default_value_t = Protocol::default().reach_steps)]
+    reach_steps: usize,
+    /// Candidates per plan of the multi-step reach.
+    #[arg(long, default_value_t = Protocol::default().reach_step_candidates)]
+    reach_step_candidates: usize,
+    /// Views per set of the disentanglement experiment.
+    #[arg(long, default_value_t = Protocol::default().latent_views)]
+    latent_views: usize,
+    /// Seed of every draw.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Test objects from a folder of OBJ models (one per sub-folder) instead of the procedural
+    /// test instances.
+    #[arg(long)]
+    test_meshes: Option<PathBuf>,
+    /// Up axis of the test meshes: y (default) or z.
+    #[arg(long, requires = "test_meshes")]
+    up: Option<String>,
+    /// cpu (burn flex) or wgpu.
+    #[arg(long, default_value = "cpu")]
+    device: ComputeDevice,
+}
+
+#[derive(Args)]
+#[command(group(clap::ArgGroup::new("goal").required(true).args(["preferred", "preferred_image"])))]
+struct ReachArgs {
+    /// Run folder (or checkpoint file) of the model.
+    #[arg(long)]
+    run: PathBuf,
+    /// Procedural category of the agent's object [default: the model's].
+    #[arg(long, conflicts_with = "mesh")]
+    category: Option<Category>,
+    /// Procedural instance id of the agent's object [default: the first test instance].
+    #[arg(long, conflicts_with = "mesh")]
+    instance: Option<u64>,
+    /// The agent's object from an .obj file or folder.
+    #[arg(long)]
+    mesh: Option<PathBuf>,
+    /// Up axis of --mesh: y (default) or z.
+    #[arg(long, requires = "mesh")]
+    up: Option<String>,
+    /// Start viewpoint AZ,EL[,R] (degrees, world units).
+    #[arg(long, value_parser = parse_viewpoint, allow_hyphen_values = true)]
+    start: Viewpoint,
+    /// Preferred viewpoint AZ,EL[,R]; the preferred image is a render of it.
+    #[arg(long, value_parser = parse_viewpoint, allow_hyphen_values = true)]
+    preferred: Option<Viewpoint>,
+    /// The preferred image shows this procedural instance instead of the agent's own object.
+    #[arg(long, requires = "preferred", conflicts_with = "preferred_mesh")]
+    preferred_instance: Option<u64>,
+    /// The preferred image shows this mesh instead of the agent's own object.
+    #[arg(long, requires = "preferred")]
+    preferred_mesh: Option<PathBuf>,
+    /// Up axis of --preferred-mesh.
+    #[arg(long, requires = "preferred_mesh")]
+    preferred_up: Option<String>,
+    /// A preferred image file (PNG or JPEG, any size) instead of a rendered view.
+    #[arg(long, conflicts_with_all = ["preferred_instance", "preferred_mesh"])]
+    preferred_image: Option<PathBuf>,
+    /// Closed-loop steps (plan, move, observe).
+    #[arg(long, default_value_t = 1)]
+    steps: usize,
+    /// Candidate viewpoints per plan.
+    #[arg(long, default_value_t = shapepose::agent::DEFAULT_CANDIDATES)]
+    candidates: usize,
+    /// Seed of the candidates.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Write the rendered and imagined views and a strip of the trajectory here.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// cpu (burn flex) or wgpu.
+    #[arg(long, default_value = "cpu")]
+    device: ComputeDevice,
+}
+
+#[derive(Args)]
+#[command(group(clap::ArgGroup::new("motion").required(true).args(["action", "to"])))]
+struct PredictArgs {
+    /// Run folder (or checkpoint file) of the model.
+    #[arg(long)]
+    run: PathBuf,
+    /// The current view (PNG or JPEG, any size).
+    #[arg(long)]
+    image: PathBuf,
+    /// The 7-D action a1,…,a7 (next camera position in the current camera's frame, then the
+    /// relative rotation quaternion x, y, z, w).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        allow_hyphen_values = true,
+        conflicts_with = "to"
+    )]
+    action: Option<Vec<f32>>,
+    /// The current viewpoint AZ,EL[,R] [default: 0,0,1.6]; the GQN draws absolute poses.
+    #[arg(long, value_parser = parse_viewpoint, allow_hyphen_values = true)]
+    from: Option<Viewpoint>,
+    /// The next viewpoint AZ,EL[,R]: the action is the move from --from to it.
+    #[arg(long, value_parser = parse_viewpoint, allow_hyphen_values = true)]
+    to: Option<Viewpoint>,
+    /// Write the imagined next view to this PNG.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// cpu (burn flex) or wgpu.
+    #[arg(long, default_value = "cpu")]
+    device: ComputeDevice,
+}
+
+/// Parses `AZ,EL` or `AZ,EL,R` (degrees, world units) into a checked viewpoint.
+fn parse_viewpoint(text: &str) -> Result<Viewpoint, String> {
+    let values: Vec<f32> = text
+        .split(',')
+        .map(|v| v.trim().parse::<f32>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| format!("`{text}` is not AZ,EL or AZ,EL,R in numbers"))?;
+    let (azimuth, elevation, radius) = match values[..] {
+        [a, e] => (a, e, DEFAULT_RADIUS),
+        [a, e, r] => (a, e, r),
+        _ => {
+            return Err(format!(
+                "`{text}` has {} numbers; expected AZ,EL or AZ,EL,R",
+                values.len()
+            ));
+        }
+    };
+    Viewpoint::new(azimuth, elevation, radius).map_err(|e| e.to_string())
+}
+
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// Milliseconds per planning step over K candidate viewpoints (untrained weights).
+    Plan {
+        /// Which model: vaesp, vae or gqn.
+        #[arg(long, default_value = "vaesp")]
+        model: ModelKind,
+        /// Candidate viewpoints per plan.
+        #[arg(long, default_value_t = shapepose::agent::DEFAULT_CANDIDATES)]
+        candidates: usize,
+        /// Timed plans.
+        #[arg(long, default_value_t = 20)]
+        repeats: usize,
+        /// cpu (burn flex) or wgpu.
+        #[arg(long, default_value = "cpu")]
+        device: ComputeDevice,
+    },
     /// Views per second (render + read-back) for each batch size.
     Render {
         /// Batch sizes, comma-separated.
@@ -255,9 +441,21 @@ fn ensure_runtime_dir() {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Pipeline { out, seed, models } => {
+        Command::Pipeline {
+            out,
+            seed,
+            models,
+            train_steps,
+        } => {
             for path in jobs::pipeline(&out, seed, &models)? {
                 println!("wrote {}", path.display());
+            }
+            let plan = jobs::PipelineTraining {
+                steps: train_steps,
+                ..Default::default()
+            };
+            for report in jobs::pipeline_train_and_evaluate(&out, &models, &plan)? {
+                println!("report: {}", report.display());
             }
         }
         Command::Render(args) => render(args)?,
@@ -274,6 +472,31 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
         Command::Train(args) => train(args)?,
+        Command::Eval(args) => eval(args)?,
+        Command::Reach(args) => reach(args)?,
+        Command::Predict(args) => predict(args)?,
+        Command::Compare { a, b } => {
+            let (mse, ssim) = jobs::compare(&a, &b)?;
+            println!("{}", serde_json::json!({ "mse": mse, "ssim": ssim }));
+        }
+        Command::Bench {
+            what:
+                BenchCommand::Plan {
+                    model,
+                    candidates,
+                    repeats,
+                    device,
+                },
+        } => {
+            let report = bench::plan(model, candidates, repeats, device)?;
+            println!(
+                "plan {model} over {candidates} candidates on {device:?} ({} threads): {:.2} ms median, {:.2} ms min, {:.0} candidates/s ({repeats} timed plans)",
+                report.threads,
+                report.median_seconds * 1e3,
+                report.min_seconds * 1e3,
+                report.candidates_per_second
+            );
+        }
         Command::Info { dir } => info(&dir)?,
         Command::Bench {
             what:
@@ -409,6 +632,126 @@ fn train(args: TrainArgs) -> Result<()> {
         summary.step,
         summary.out.display()
     );
+    Ok(())
+}
+
+fn eval(args: EvalArgs) -> Result<()> {
+    let test_objects = match args.test_meshes {
+        Some(path) => TestObjects::Folder {
+            path,
+            options: ObjOptions {
+                up: args.up.as_deref().unwrap_or("y").parse::<UpAxis>()?,
+                triangle_budget: DEFAULT_TRIANGLE_BUDGET,
+            },
+        },
+        None => TestObjects::Procedural,
+    };
+    let categories = match args.category {
+        Some(c) => vec![c],
+        None => Category::ALL.to_vec(),
+    };
+    let results = shapepose::eval::evaluate(&EvalOptions {
+        runs: args.runs,
+        out: args.out.clone(),
+        categories,
+        protocol: Protocol {
+            observations: args.observations,
+            meshes: args.meshes,
+            candidates: args.candidates,
+            reach_steps: args.reach_steps,
+            reach_step_candidates: args.reach_step_candidates,
+            latent_views: args.latent_views,
+            seed: args.seed,
+        },
+        test_objects,
+        device: args.device,
+    })?;
+    let seconds: f64 = results.iter().map(|r| r.seconds).sum();
+    println!(
+        "{}",
+        serde_json::json!({ "report": args.out, "categories": results.len(), "seconds": seconds })
+    );
+    Ok(())
+}
+
+fn mesh_source(path: PathBuf, up: Option<&str>) -> Result<MeshSource> {
+    Ok(MeshSource::Obj {
+        path,
+        options: ObjOptions {
+            up: up.unwrap_or("y").parse::<UpAxis>()?,
+            triangle_budget: DEFAULT_TRIANGLE_BUDGET,
+        },
+    })
+}
+
+fn reach(args: ReachArgs) -> Result<()> {
+    let checkpoint = shapepose::agent::checkpoint_file(&args.run)?;
+    let meta = Checkpoint::load(&checkpoint)?.meta;
+    let category = args.category.unwrap_or(meta.config.category);
+    let object = match args.mesh {
+        Some(path) => mesh_source(path, args.up.as_deref())?,
+        None => MeshSource::Procedural {
+            category,
+            instance: args.instance.unwrap_or(meta.config.data.test_instances[0]),
+        },
+    };
+    let preferred = match (args.preferred, args.preferred_image) {
+        (Some(viewpoint), None) => Preferred::View {
+            viewpoint,
+            object: match (args.preferred_instance, args.preferred_mesh) {
+                (Some(instance), _) => Some(MeshSource::Procedural { category, instance }),
+                (None, Some(path)) => Some(mesh_source(path, args.preferred_up.as_deref())?),
+                (None, None) => None,
+            },
+        },
+        (None, Some(path)) => Preferred::Image(path),
+        _ => bail!("give either --preferred AZ,EL or --preferred-image PNG"),
+    };
+    let steps = jobs::reach(&ReachJob {
+        run: checkpoint,
+        object,
+        start: args.start,
+        preferred,
+        steps: args.steps,
+        candidates: args.candidates,
+        seed: args.seed,
+        out: args.out,
+        device: args.device,
+    })?;
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&serde_json::json!({ "steps": steps }))?
+    );
+    Ok(())
+}
+
+fn predict(args: PredictArgs) -> Result<()> {
+    let from = args
+        .from
+        .unwrap_or(Viewpoint::new(0.0, 0.0, DEFAULT_RADIUS)?);
+    let current = from.pose();
+    let action = match (args.action, args.to) {
+        (Some(values), None) => {
+            let values: [f32; 7] = values.as_slice().try_into().map_err(|_| {
+                anyhow::anyhow!(
+                    "--action has {} numbers; expected 7 (x, y, z, qx, qy, qz, qw)",
+                    values.len()
+                )
+            })?;
+            shapepose::camera::Action::from_array(values)?
+        }
+        (None, Some(to)) => current.action_to(&to.pose()),
+        _ => bail!("give either --action a1,…,a7 or --to AZ,EL[,R]"),
+    };
+    let report = jobs::predict(
+        &args.run,
+        &args.image,
+        &current,
+        &action,
+        args.out.as_deref(),
+        args.device,
+    )?;
+    println!("{}", serde_json::to_string_pretty(&report)?);
     Ok(())
 }
 

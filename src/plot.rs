@@ -1,4 +1,5 @@
-//! Small raster plots for people: line charts of training curves, with a built-in 3×5 pixel font
+//! Small raster plots for people: line charts of training curves and violin plots of latent
+//! distributions, with a built-in 3×5 pixel font
 //! for titles and axis values, written as PNG (no plotting or font dependency).
 
 use image::{Rgb, RgbImage};
@@ -187,6 +188,116 @@ fn draw_line(canvas: &mut RgbImage, (x0, y0): (f64, f64), (x1, y1): (f64, f64), 
     }
 }
 
+/// Split violin plots: for each latent dimension, the distribution of two samples side by side
+/// (left half the first set, right half the second), e.g. a fixed shape seen from many poses
+/// against many shapes seen from a fixed pose.
+#[derive(Debug, Clone)]
+pub struct ViolinChart {
+    /// Title drawn above the plot area.
+    pub title: String,
+    /// The two sets' legend labels and colours.
+    pub sets: [(String, [u8; 3]); 2],
+    /// Per dimension, the values of the two sets.
+    pub dims: Vec<[Vec<f64>; 2]>,
+}
+
+/// Draws a [`ViolinChart`]: 28 pixels per dimension, densities by a Gaussian kernel with
+/// Silverman's bandwidth, each half scaled to its own peak.
+pub fn violin_chart(chart: &ViolinChart) -> RgbImage {
+    const COLUMN: u32 = 28;
+    const PLOT_HEIGHT: u32 = 200;
+    let width = MARGIN_LEFT + MARGIN_RIGHT + COLUMN * chart.dims.len().max(1) as u32;
+    let height = MARGIN_TOP + PLOT_HEIGHT + 2 * MARGIN_BOTTOM;
+    let mut canvas = RgbImage::from_pixel(width, height, Rgb([255, 255, 255]));
+    draw_text(&mut canvas, &chart.title, MARGIN_LEFT, 6, [0, 0, 0]);
+    let values = chart
+        .dims
+        .iter()
+        .flatten()
+        .flatten()
+        .copied()
+        .filter(|v| v.is_finite());
+    let (lo, hi) = values.fold((f64::MAX, f64::MIN), |(lo, hi), v| (lo.min(v), hi.max(v)));
+    let (lo, hi) = if lo < hi {
+        (lo, hi)
+    } else {
+        (lo - 1.0, lo + 1.0)
+    };
+    let top = MARGIN_TOP;
+    let grey = [190, 190, 190];
+    for x in MARGIN_LEFT..width - MARGIN_RIGHT {
+        put(&mut canvas, x, top, grey);
+        put(&mut canvas, x, top + PLOT_HEIGHT, grey);
+    }
+    draw_text(&mut canvas, &format_value(hi), 2, top, [80, 80, 80]);
+    draw_text(
+        &mut canvas,
+        &format_value(lo),
+        2,
+        top + PLOT_HEIGHT - 10,
+        [80, 80, 80],
+    );
+    for (d, sets) in chart.dims.iter().enumerate() {
+        let centre = MARGIN_LEFT + d as u32 * COLUMN + COLUMN / 2;
+        for (side, (samples, (_, color))) in sets.iter().zip(&chart.sets).enumerate() {
+            let density = kernel_density(samples, lo, hi, PLOT_HEIGHT as usize);
+            let peak = density.iter().copied().fold(0.0, f64::max);
+            if peak <= 0.0 {
+                continue;
+            }
+            for (row, value) in density.iter().enumerate() {
+                let half = (value / peak * (COLUMN / 2 - 2) as f64).round() as u32;
+                let y = top + PLOT_HEIGHT - row as u32;
+                for k in 0..half {
+                    let x = if side == 0 {
+                        centre - 1 - k
+                    } else {
+                        centre + k
+                    };
+                    put(&mut canvas, x, y, *color);
+                }
+            }
+        }
+        let label = d.to_string();
+        let x = centre.saturating_sub(text_width(&label) / 2);
+        draw_text(&mut canvas, &label, x, top + PLOT_HEIGHT + 6, [0, 0, 0]);
+    }
+    let mut x = MARGIN_LEFT;
+    for (label, color) in &chart.sets {
+        let y = top + PLOT_HEIGHT + MARGIN_BOTTOM + 4;
+        for dx in 0..10 {
+            for dy in 0..8 {
+                put(&mut canvas, x + dx, y + dy, *color);
+            }
+        }
+        draw_text(&mut canvas, label, x + 14, y, [0, 0, 0]);
+        x += 14 + text_width(label) + 16;
+    }
+    canvas
+}
+
+/// Gaussian kernel density of `samples` at `rows` levels spanning `[lo, hi]` (bottom first).
+fn kernel_density(samples: &[f64], lo: f64, hi: f64, rows: usize) -> Vec<f64> {
+    let finite: Vec<f64> = samples.iter().copied().filter(|v| v.is_finite()).collect();
+    if finite.is_empty() {
+        return vec![0.0; rows];
+    }
+    let n = finite.len() as f64;
+    let mean = finite.iter().sum::<f64>() / n;
+    let sd = (finite.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n).sqrt();
+    // Silverman's rule, floored at one row so that a constant sample still shows as a line.
+    let bandwidth = (1.06 * sd * n.powf(-0.2)).max((hi - lo) / rows as f64);
+    (0..rows)
+        .map(|row| {
+            let level = lo + (row as f64 + 0.5) / rows as f64 * (hi - lo);
+            finite
+                .iter()
+                .map(|v| (-0.5 * ((level - v) / bandwidth).powi(2)).exp())
+                .sum::<f64>()
+        })
+        .collect()
+}
+
 /// Width in pixels of `text` in the built-in font.
 pub fn text_width(text: &str) -> u32 {
     text.chars().count() as u32 * 4 * SCALE
@@ -308,5 +419,42 @@ mod tests {
             let count = image.pixels().filter(|p| p.0 == color).count();
             assert!(count > 100, "{color:?}: {count}");
         }
+    }
+
+    #[test]
+    fn violins_are_as_tall_as_their_spread() {
+        // Set 0 is nearly constant, set 1 spans the whole range: set 1's violin must be far
+        // taller, and each half stays on its own side of the column's centre.
+        let (blue, orange) = ([31, 119, 180], [255, 127, 14]);
+        let chart = ViolinChart {
+            title: "t".into(),
+            sets: [("pose".into(), blue), ("shape".into(), orange)],
+            dims: vec![[
+                (0..50).map(|i| 1.0 + 1e-3 * f64::from(i)).collect(),
+                (0..50).map(|i| -3.0 + 0.12 * f64::from(i)).collect(),
+            ]],
+        };
+        let image = violin_chart(&chart);
+        let extent = |color: [u8; 3]| {
+            let ys: Vec<u32> = image
+                .enumerate_pixels()
+                .filter(|(_, y, p)| p.0 == color && *y < MARGIN_TOP + 201)
+                .map(|(_, y, _)| y)
+                .collect();
+            let xs: Vec<u32> = image
+                .enumerate_pixels()
+                .filter(|(_, y, p)| p.0 == color && *y < MARGIN_TOP + 201)
+                .map(|(x, _, _)| x)
+                .collect();
+            (
+                ys.iter().max().unwrap() - ys.iter().min().unwrap(),
+                *xs.iter().min().unwrap(),
+                *xs.iter().max().unwrap(),
+            )
+        };
+        let (narrow, _, blue_right) = extent(blue);
+        let (wide, orange_left, _) = extent(orange);
+        assert!(wide > 4 * narrow.max(1), "{wide} vs {narrow}");
+        assert!(blue_right < orange_left, "{blue_right} {orange_left}");
     }
 }

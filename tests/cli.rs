@@ -323,16 +323,38 @@ fn bad_input_exits_non_zero_with_one_line_that_says_what_was_wrong() {
 }
 
 #[test]
-fn pipeline_writes_a_contact_sheet_per_category_and_each_shipped_models_predictions() {
+fn pipeline_renders_trains_and_evaluates_end_to_end() {
     let dir = tempfile::tempdir().unwrap();
     let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
-    succeed(&[
+    let out = succeed(&[
         "pipeline",
         "--out",
         dir.path().to_str().unwrap(),
         "--models",
         models.to_str().unwrap(),
+        "--train-steps",
+        "12",
     ]);
+    // It trains the three models briefly, evaluates them and the shipped ones, and says where the
+    // reports are.
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    for report in ["report-trained", "report-shipped"] {
+        let path = dir.path().join(report).join("report.md");
+        assert!(
+            stdout.contains(&format!("report: {}", path.display())),
+            "{stdout}"
+        );
+        let results =
+            std::fs::read_to_string(dir.path().join(report).join("results.json")).unwrap();
+        let json: serde_json::Value = serde_json::from_str(&results).unwrap();
+        assert_eq!(json["prediction"].as_array().unwrap().len(), 5, "{report}");
+    }
+    for model in ["vae", "gqn", "vaesp"] {
+        let summary = dir.path().join(format!("runs/can-{model}/summary.json"));
+        let json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(summary).unwrap()).unwrap();
+        assert_eq!(json["step"], 12);
+    }
     for category in ["bottle", "bowl", "can", "mug"] {
         let (w, h) = png_size(&dir.path().join(format!("{category}.png")));
         assert!(w >= 6 * 120 && h >= 4 * 120, "{category}: {w}×{h}");

@@ -498,7 +498,7 @@ pub fn load_model<M: GenerativeModel>(path: &Path, device: &Device) -> Result<(M
     model_from_checkpoint(Checkpoint::load(path)?, path, device)
 }
 
-fn model_from_checkpoint<M: GenerativeModel>(
+pub(crate) fn model_from_checkpoint<M: GenerativeModel>(
     checkpoint: Checkpoint,
     path: &Path,
     device: &Device,

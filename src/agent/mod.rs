@@ -1,0 +1,678 @@
+//! The agent stage: active inference on a trained model (DESIGN.md, "Agent").
+//!
+//! An [`Agent`] holds one of the three models with its training configuration and can
+//! - [`encode`](Agent::encode) images into posterior beliefs (for the VAEsp, shape and pose parts,
+//!   see [`LatentLayout`]);
+//! - [`predict`](Agent::predict) the belief over the next latent after a camera action, and the
+//!   imagined next image;
+//! - [`plan`](Agent::plan) one action toward a preferred image by expected free energy over many
+//!   candidate viewpoints, scored as batches;
+//! - [`reach`](Agent::reach) a preferred view in a [`Scene`], the renderer acting as the
+//!   environment: plan, move the camera, observe, repeat.
+//!
+//! **Expected free energy.** As in the paper, a candidate's EFE is the negative log probability of
+//! the latent the model predicts for it under the preferred observation's posterior (a diagonal
+//! Gaussian): `½ Σ_d [ln 2π + ln σ²_d + (μ̂_d − μ_d)² / σ²_d]`, with `μ̂` the mean of the predicted
+//! belief after the candidate's action and `μ, σ²` the preferred image's posterior. For the VAEsp
+//! only the pose columns count, since the preferred image may show another instance. The GQN's
+//! latent does not depend on the viewpoint, so its candidates are scored in image space: the
+//! negative log likelihood of the preferred image under the view decoded at the candidate pose,
+//! with unit variance per value (`½ SSE + ½ N ln 2π`, N = 3·120·120).
+
+pub mod observation;
+
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail, ensure};
+use burn::prelude::*;
+use serde::Serialize;
+
+use crate::camera::{Action, POSE_LEN, Pose, Viewpoint, ViewpointRanges, ViewpointSampler};
+use crate::config::TrainConfig;
+use crate::model::{
+    Gaussian, GenerativeModel, Gqn, LatentLayout, ModelKind, Vae, Vaesp, image_sse, to_image,
+};
+use crate::render::{GpuMesh, IMAGE_SIZE, ImageBatch, Renderer, VIEW_LEN, View};
+use crate::train::{Checkpoint, CheckpointMeta, files};
+
+/// Default number of candidate viewpoints a plan scores (the paper's 10,000).
+pub const DEFAULT_CANDIDATES: usize = 10_000;
+
+/// The most candidates one plan may score (memory and time stay bounded).
+pub const MAX_CANDIDATES: usize = 1_000_000;
+
+/// Candidates the GQN decodes per batch when it plans in image space.
+const GQN_PLAN_CHUNK: usize = 64;
+
+/// Images encoded or decoded per batch by the batch methods.
+const IMAGE_CHUNK: usize = 128;
+
+/// One of the three trained models.
+#[derive(Debug)]
+enum LoadedModel {
+    Vae(Box<Vae>),
+    Gqn(Box<Gqn>),
+    Vaesp(Box<Vaesp>),
+}
+
+/// Runs `$body` with `$m` bound to the agent's model, whatever its kind.
+macro_rules! with_model {
+    ($agent:expr, $m:ident => $body:expr) => {
+        match &$agent.model {
+            LoadedModel::Vae($m) => $body,
+            LoadedModel::Gqn($m) => $body,
+            LoadedModel::Vaesp($m) => $body,
+        }
+    };
+}
+
+/// A trained model ready to perceive and act, with the configuration it was trained with.
+#[derive(Debug)]
+pub struct Agent {
+    model: LoadedModel,
+    meta: CheckpointMeta,
+    device: Device,
+}
+
+/// A diagonal Gaussian belief over one latent, on the host.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Belief {
+    /// Means, one per latent dimension.
+    pub mean: Vec<f32>,
+    /// Log-variances, one per latent dimension.
+    #[serde(rename = "logVar")]
+    pub log_var: Vec<f32>,
+}
+
+impl Belief {
+    /// Columns `range` of the belief (e.g. the VAEsp's pose part).
+    pub fn part(&self, range: std::ops::Range<usize>) -> Belief {
+        Belief {
+            mean: self.mean[range.clone()].to_vec(),
+            log_var: self.log_var[range].to_vec(),
+        }
+    }
+}
+
+/// A one-step prediction: the belief over the next latent and the imagined next view.
+#[derive(Debug, Clone)]
+pub struct Prediction {
+    /// The predicted belief over the next latent (for the GQN, which has no transition, the
+    /// current posterior: its latent does not move with the camera).
+    pub belief: Belief,
+    /// The imagined next view, decoded from the predicted mean at the next pose.
+    pub image: ImageBatch,
+}
+
+/// How a plan draws its candidates.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PlanOptions {
+    /// Number of candidate next viewpoints.
+    pub candidates: usize,
+    /// Seed of the candidates.
+    pub seed: u64,
+    /// Where candidates are drawn from (`None`: the model's training viewpoint ranges).
+    pub ranges: Option<ViewpointRanges>,
+    /// How many of the best candidates the plan reports.
+    pub keep_best: usize,
+}
+
+impl Default for PlanOptions {
+    fn default() -> Self {
+        Self {
+            candidates: DEFAULT_CANDIDATES,
+            seed: 0,
+            ranges: None,
+            keep_best: 5,
+        }
+    }
+}
+
+/// A scored candidate: where it leads, the action that gets there, and its EFE.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Candidate {
+    /// Index in the plan's candidate list.
+    pub index: usize,
+    /// The next viewpoint.
+    pub viewpoint: Viewpoint,
+    /// The action from the current pose to it.
+    pub action: Action,
+    /// Expected free energy (lower is preferred).
+    pub efe: f32,
+}
+
+/// The outcome of planning one step.
+#[derive(Debug, Clone)]
+pub struct Plan {
+    /// The candidate with the lowest expected free energy.
+    pub chosen: Candidate,
+    /// The best candidates, lowest EFE first (the chosen one included).
+    pub best: Vec<Candidate>,
+    /// The view the model imagines after the chosen action.
+    pub imagined: ImageBatch,
+    /// The EFE of every candidate, in candidate order.
+    pub efe: Vec<f32>,
+    /// Seconds the plan took (encoding, scoring and imagining).
+    pub seconds: f64,
+}
+
+/// The environment of a reach: a mesh on the GPU, observed through the renderer.
+pub struct Scene<'a> {
+    /// The renderer that draws the observations.
+    pub renderer: &'a Renderer,
+    /// The object.
+    pub mesh: &'a GpuMesh,
+}
+
+impl Scene<'_> {
+    /// The views of the object from `poses`.
+    pub fn observe(&self, poses: &[Pose]) -> Result<ImageBatch> {
+        let views: Vec<View<'_>> = poses
+            .iter()
+            .map(|&pose| View {
+                mesh: self.mesh,
+                pose,
+            })
+            .collect();
+        Ok(self.renderer.render(&views)?)
+    }
+}
+
+/// One step of a closed-loop reach.
+#[derive(Debug, Clone)]
+pub struct ReachStep {
+    /// The action the agent chose and executed.
+    pub action: Action,
+    /// The viewpoint the action led to.
+    pub viewpoint: Viewpoint,
+    /// The chosen candidate's expected free energy.
+    pub efe: f32,
+    /// The view rendered after the action.
+    pub observation: ImageBatch,
+    /// The view the model imagined for the action.
+    pub imagined: ImageBatch,
+}
+
+impl Agent {
+    /// Loads a model from a checkpoint file, or from a run folder (its `model.ckpt`, else its
+    /// latest `checkpoint.ckpt`), onto `device`. The kind, sizes and training ranges come from the
+    /// checkpoint's own metadata.
+    pub fn load(path: &Path, device: &Device) -> Result<Self> {
+        let file = checkpoint_file(path)?;
+        let checkpoint = Checkpoint::load(&file)?;
+        Self::from_checkpoint(checkpoint, &file, device)
+    }
+
+    /// The model held by `checkpoint` (read from `origin`, named in errors) on `device`.
+    pub fn from_checkpoint(checkpoint: Checkpoint, origin: &Path, device: &Device) -> Result<Self> {
+        let kind = checkpoint.meta.model;
+        let (model, meta) = match kind {
+            ModelKind::Vae => {
+                let (m, meta) = crate::train::model_from_checkpoint(checkpoint, origin, device)?;
+                (LoadedModel::Vae(Box::new(m)), meta)
+            }
+            ModelKind::Gqn => {
+                let (m, meta) = crate::train::model_from_checkpoint(checkpoint, origin, device)?;
+                (LoadedModel::Gqn(Box::new(m)), meta)
+            }
+            ModelKind::Vaesp => {
+                let (m, meta) = crate::train::model_from_checkpoint(checkpoint, origin, device)?;
+                (LoadedModel::Vaesp(Box::new(m)), meta)
+            }
+        };
+        Ok(Self {
+            model,
+            meta,
+            device: device.clone(),
+        })
+    }
+
+    /// A freshly initialised model of `kind` with `config` (weights from `seed`): for timing and
+    /// tests, where trained weights do not matter.
+    pub fn untrained(kind: ModelKind, config: TrainConfig, seed: u64, device: &Device) -> Self {
+        device.seed(seed);
+        let model = match kind {
+            ModelKind::Vae => LoadedModel::Vae(Box::new(Vae::init(&config.model, device))),
+            ModelKind::Gqn => LoadedModel::Gqn(Box::new(Gqn::init(&config.model, device))),
+            ModelKind::Vaesp => LoadedModel::Vaesp(Box::new(Vaesp::init(&config.model, device))),
+        };
+        let parameters = crate::model::parameter_count(kind, &config.model, device);
+        let meta = CheckpointMeta {
+            model: kind,
+            step: 0,
+            geco: crate::train::Geco::new(&config.geco),
+            rng: crate::train::RngState { seed, next_step: 0 },
+            parameters,
+            train_seconds: 0.0,
+            last_metrics: None,
+            config,
+        };
+        Self {
+            model,
+            meta,
+            device: device.clone(),
+        }
+    }
+
+    /// Which model this is.
+    pub fn kind(&self) -> ModelKind {
+        self.meta.model
+    }
+
+    /// The configuration the model was trained with (category, sizes, viewpoint ranges, splits).
+    pub fn config(&self) -> &TrainConfig {
+        &self.meta.config
+    }
+
+    /// The checkpoint's metadata (training step, parameters, last metrics).
+    pub fn meta(&self) -> &CheckpointMeta {
+        &self.meta
+    }
+
+    /// What the latent's dimensions mean.
+    pub fn layout(&self) -> LatentLayout {
+        LatentLayout::of(self.kind(), &self.meta.config.model)
+    }
+
+    /// The device the model runs on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    fn images(&self, batch: &ImageBatch) -> Tensor<4> {
+        let n = batch.len();
+        let size = IMAGE_SIZE as usize;
+        Tensor::from_data(
+            TensorData::new(batch.as_slice().to_vec(), [n, 3, size, size]),
+            &self.device,
+        )
+    }
+
+    fn rows7(&self, rows: &[[f32; POSE_LEN]]) -> Tensor<2> {
+        let values: Vec<f32> = rows.iter().flatten().copied().collect();
+        Tensor::from_data(
+            TensorData::new(values, [rows.len(), POSE_LEN]),
+            &self.device,
+        )
+    }
+
+    fn posterior(&self, images: Tensor<4>) -> Gaussian {
+        with_model!(self, m => m.posterior(images))
+    }
+
+    /// The posterior beliefs of every view in `images`.
+    pub fn encode(&self, images: &ImageBatch) -> Result<Vec<Belief>> {
+        let mut beliefs = Vec::with_capacity(images.len());
+        for chunk in chunks(images) {
+            let posterior = self.posterior(self.images(&chunk));
+            let dim = posterior.mean.dims()[1];
+            let means = host(posterior.mean)?;
+            let log_vars = host(posterior.log_var)?;
+            for (mean, log_var) in means.chunks(dim).zip(log_vars.chunks(dim)) {
+                beliefs.push(Belief {
+                    mean: mean.to_vec(),
+                    log_var: log_var.to_vec(),
+                });
+            }
+        }
+        check_finite_beliefs(&beliefs)?;
+        Ok(beliefs)
+    }
+
+    /// The belief over the next latent after `action` from the view `image` taken at `current`,
+    /// and the imagined next view.
+    pub fn predict(
+        &self,
+        image: &ImageBatch,
+        current: &Pose,
+        action: &Action,
+    ) -> Result<Prediction> {
+        one_view(image, "the observation")?;
+        let next_pose = current.apply(action);
+        let posterior = self.posterior(self.images(image));
+        let belief =
+            with_model!(self, m => m.predict_belief(&posterior, self.rows7(&[action.to_array()])))
+                .unwrap_or(posterior);
+        let decoded = with_model!(self, m => m.decode_latent(belief.mean.clone(), self.rows7(&[next_pose.to_array()])));
+        let belief = Belief {
+            mean: host(belief.mean)?,
+            log_var: host(belief.log_var)?,
+        };
+        check_finite_beliefs(std::slice::from_ref(&belief))?;
+        Ok(Prediction {
+            belief,
+            image: ImageBatch::from_planar(host(to_image(decoded))?)?,
+        })
+    }
+
+    /// One-step predictions for many samples at once: the view after `actions[i]` (reaching the
+    /// absolute `next_poses[i]`) from view `i` of `images`.
+    pub fn predict_views(
+        &self,
+        images: &ImageBatch,
+        actions: &[Action],
+        next_poses: &[Pose],
+    ) -> Result<ImageBatch> {
+        ensure!(
+            actions.len() == images.len() && next_poses.len() == images.len(),
+            "{} images, {} actions and {} poses; expected one action and pose per image",
+            images.len(),
+            actions.len(),
+            next_poses.len()
+        );
+        let mut out = Vec::with_capacity(images.len() * VIEW_LEN);
+        for (i, chunk) in chunks(images).into_iter().enumerate() {
+            let range = i * IMAGE_CHUNK..i * IMAGE_CHUNK + chunk.len();
+            let actions: Vec<_> = actions[range.clone()]
+                .iter()
+                .map(Action::to_array)
+                .collect();
+            let poses: Vec<_> = next_poses[range].iter().map(Pose::to_array).collect();
+            let predicted = with_model!(self, m => m.predict(self.images(&chunk), self.rows7(&actions), self.rows7(&poses)));
+            out.extend(host(predicted)?);
+        }
+        Ok(ImageBatch::from_planar(out)?)
+    }
+
+    /// Reconstructions of the views in `images` (seen from `poses`, which only the GQN uses).
+    pub fn reconstruct_views(&self, images: &ImageBatch, poses: &[Pose]) -> Result<ImageBatch> {
+        ensure!(poses.len() == images.len(), "expected one pose per image");
+        let mut out = Vec::with_capacity(images.len() * VIEW_LEN);
+        for (i, chunk) in chunks(images).into_iter().enumerate() {
+            let poses: Vec<_> = poses[i * IMAGE_CHUNK..i * IMAGE_CHUNK + chunk.len()]
+                .iter()
+                .map(Pose::to_array)
+                .collect();
+            let decoded =
+                with_model!(self, m => m.reconstruct(self.images(&chunk), self.rows7(&poses)));
+            out.extend(host(decoded)?);
+        }
+        Ok(ImageBatch::from_planar(out)?)
+    }
+
+    /// Images decoded from latents (rows of `latents`, each of the layout's length) seen from
+    /// `poses` (only the GQN uses them): e.g. one instance's shape with another view's pose.
+    pub fn decode(&self, latents: &[Vec<f32>], poses: &[Pose]) -> Result<ImageBatch> {
+        let dim = self.layout().dim();
+        ensure!(latents.len() == poses.len(), "expected one pose per latent");
+        if let Some(bad) = latents.iter().find(|l| l.len() != dim) {
+            bail!(
+                "a latent has {} values; this {} expects {dim}",
+                bad.len(),
+                self.kind()
+            );
+        }
+        let mut out = Vec::with_capacity(latents.len() * VIEW_LEN);
+        for (rows, poses) in latents.chunks(IMAGE_CHUNK).zip(poses.chunks(IMAGE_CHUNK)) {
+            let values: Vec<f32> = rows.iter().flatten().copied().collect();
+            let latent =
+                Tensor::from_data(TensorData::new(values, [rows.len(), dim]), &self.device);
+            let poses: Vec<_> = poses.iter().map(Pose::to_array).collect();
+            let decoded = with_model!(self, m => m.decode_latent(latent, self.rows7(&poses)));
+            out.extend(host(to_image(decoded))?);
+        }
+        Ok(ImageBatch::from_planar(out)?)
+    }
+
+    /// Plans one action from the view `observation` taken at `current` toward the view
+    /// `preferred`: `options.candidates` seeded candidate viewpoints, each turned into the action
+    /// that reaches it, scored by expected free energy as batches; the lowest wins.
+    pub fn plan(
+        &self,
+        observation: &ImageBatch,
+        current: &Pose,
+        preferred: &ImageBatch,
+        options: &PlanOptions,
+    ) -> Result<Plan> {
+        ensure!(
+            (1..=MAX_CANDIDATES).contains(&options.candidates),
+            "candidates must be between 1 and {MAX_CANDIDATES}, got {}",
+            options.candidates
+        );
+        let ranges = options
+            .ranges
+            .unwrap_or_else(|| self.meta.config.data.viewpoint_ranges());
+        let candidates =
+            ViewpointSampler::new(ranges, options.seed)?.sample_many(options.candidates);
+        self.plan_over(
+            observation,
+            current,
+            preferred,
+            &candidates,
+            options.keep_best,
+        )
+    }
+
+    /// Plans over the given candidate viewpoints (see [`plan`](Agent::plan)).
+    pub fn plan_over(
+        &self,
+        observation: &ImageBatch,
+        current: &Pose,
+        preferred: &ImageBatch,
+        candidates: &[Viewpoint],
+        keep_best: usize,
+    ) -> Result<Plan> {
+        let started = Instant::now();
+        one_view(observation, "the observation")?;
+        one_view(preferred, "the preferred image")?;
+        ensure!(
+            !candidates.is_empty(),
+            "a plan needs at least one candidate"
+        );
+        let actions: Vec<Action> = candidates
+            .iter()
+            .map(|v| current.action_to(&v.pose()))
+            .collect();
+        let both =
+            ImageBatch::from_planar([observation.as_slice(), preferred.as_slice()].concat())?;
+        let posterior = self.posterior(self.images(&both));
+        let (now, goal) = (posterior.rows(0, 1), posterior.rows(1, 1));
+        let efe = match self.kind() {
+            ModelKind::Gqn => self.image_space_efe(&now, preferred, candidates)?,
+            _ => self.latent_efe(&now, &goal, &actions)?,
+        };
+        if efe.iter().all(|e| e.is_nan()) {
+            bail!(
+                "every candidate's expected free energy is NaN: the model's outputs are not finite"
+            );
+        }
+        let mut order: Vec<usize> = (0..efe.len()).collect();
+        let key = |i: usize| {
+            if efe[i].is_nan() {
+                f32::INFINITY
+            } else {
+                efe[i]
+            }
+        };
+        order.sort_by(|&a, &b| key(a).total_cmp(&key(b)).then(a.cmp(&b)));
+        let best: Vec<Candidate> = order
+            .iter()
+            .take(keep_best.max(1))
+            .map(|&index| Candidate {
+                index,
+                viewpoint: candidates[index],
+                action: actions[index],
+                efe: efe[index],
+            })
+            .collect();
+        let chosen = best[0];
+        let imagined = self.imagine(&now, &chosen)?;
+        Ok(Plan {
+            chosen,
+            best,
+            imagined,
+            efe,
+            seconds: started.elapsed().as_secs_f64(),
+        })
+    }
+
+    /// EFE of each action in latent space: the negative log density of the predicted latent mean
+    /// under the preferred posterior, over the pose columns.
+    fn latent_efe(&self, now: &Gaussian, goal: &Gaussian, actions: &[Action]) -> Result<Vec<f32>> {
+        let k = actions.len();
+        let repeated = Gaussian {
+            mean: now.mean.clone().repeat_dim(0, k),
+            log_var: now.log_var.clone().repeat_dim(0, k),
+        };
+        let rows: Vec<_> = actions.iter().map(Action::to_array).collect();
+        let predicted = with_model!(self, m => m.predict_belief(&repeated, self.rows7(&rows)))
+            .context("this model has no transition to plan with")?;
+        latent_efe_of(goal, &predicted.mean, self.layout())
+    }
+
+    /// EFE of each candidate in image space (GQN): the negative log likelihood of the preferred
+    /// image under the view decoded at the candidate's pose (as an image, in `[0, 1]`), unit
+    /// variance per value.
+    fn image_space_efe(
+        &self,
+        now: &Gaussian,
+        preferred: &ImageBatch,
+        candidates: &[Viewpoint],
+    ) -> Result<Vec<f32>> {
+        let constant = 0.5 * VIEW_LEN as f32 * (2.0 * std::f32::consts::PI).ln();
+        let target = self.images(preferred);
+        let mut efe = Vec::with_capacity(candidates.len());
+        for chunk in candidates.chunks(GQN_PLAN_CHUNK) {
+            let n = chunk.len();
+            let poses: Vec<_> = chunk.iter().map(|v| v.pose().to_array()).collect();
+            let decoded = with_model!(self, m => m.decode_latent(now.mean.clone().repeat_dim(0, n), self.rows7(&poses)));
+            let sse = host(image_sse(
+                to_image(decoded),
+                target.clone().repeat_dim(0, n),
+            ))?;
+            efe.extend(sse.into_iter().map(|s| 0.5 * s + constant));
+        }
+        Ok(efe)
+    }
+
+    /// The view the model imagines after the candidate's action from the posterior `now`.
+    fn imagine(&self, now: &Gaussian, candidate: &Candidate) -> Result<ImageBatch> {
+        let action = self.rows7(&[candidate.action.to_array()]);
+        let latent = with_model!(self, m => m.predict_belief(now, action))
+            .map_or_else(|| now.mean.clone(), |belief| belief.mean);
+        let pose = self.rows7(&[candidate.viewpoint.pose().to_array()]);
+        let decoded = with_model!(self, m => m.decode_latent(latent, pose));
+        Ok(ImageBatch::from_planar(host(to_image(decoded))?)?)
+    }
+
+    /// A closed-loop reach in `scene`: from `start`, `steps` times plan toward `preferred`, move
+    /// the camera by the chosen action, and observe. Step `i` draws its candidates with seed
+    /// `options.seed + i`.
+    pub fn reach(
+        &self,
+        scene: &Scene<'_>,
+        start: Viewpoint,
+        preferred: &ImageBatch,
+        steps: usize,
+        options: &PlanOptions,
+    ) -> Result<Vec<ReachStep>> {
+        ensure!(steps >= 1, "a reach needs at least one step");
+        let mut pose = start.pose();
+        let mut observation = scene.observe(&[pose])?;
+        let mut trajectory = Vec::with_capacity(steps);
+        for step in 0..steps {
+            let plan = self.plan(
+                &observation,
+                &pose,
+                preferred,
+                &PlanOptions {
+                    seed: options.seed.wrapping_add(step as u64),
+                    ..*options
+                },
+            )?;
+            pose = pose.apply(&plan.chosen.action);
+            observation = scene.observe(&[pose])?;
+            trajectory.push(ReachStep {
+                action: plan.chosen.action,
+                viewpoint: plan.chosen.viewpoint,
+                efe: plan.chosen.efe,
+                observation: observation.clone(),
+                imagined: plan.imagined,
+            });
+        }
+        Ok(trajectory)
+    }
+}
+
+/// The checkpoint file of `path`: the file itself, or a run folder's `model.ckpt` (finished
+/// runs and shipped models), else its `checkpoint.ckpt` (a run still training).
+pub fn checkpoint_file(path: &Path) -> Result<std::path::PathBuf> {
+    if path.is_file() {
+        return Ok(path.to_path_buf());
+    }
+    if !path.exists() {
+        bail!(
+            "{} does not exist; expected a run folder or a checkpoint file",
+            path.display()
+        );
+    }
+    [files::MODEL, files::CHECKPOINT]
+        .iter()
+        .map(|name| path.join(name))
+        .find(|p| p.is_file())
+        .with_context(|| {
+            format!(
+                "{} holds no {} or {}; expected a run folder written by `shapepose train`",
+                path.display(),
+                files::MODEL,
+                files::CHECKPOINT
+            )
+        })
+}
+
+/// The latent-space expected free energy of predicted latent means `[K, D]` under the preferred
+/// posterior `goal` (one row): the negative log density over the layout's pose columns, `[K]`.
+pub fn latent_efe_of(
+    goal: &Gaussian,
+    predicted: &Tensor<2>,
+    layout: LatentLayout,
+) -> Result<Vec<f32>> {
+    let columns = layout.pose_columns();
+    let (start, len) = (columns.start, columns.len());
+    host(
+        goal.columns(start, len)
+            .neg_log_density(predicted.clone().narrow(1, start, len)),
+    )
+}
+
+/// Fails unless `batch` holds exactly one view.
+fn one_view(batch: &ImageBatch, what: &str) -> Result<()> {
+    ensure!(
+        batch.len() == 1,
+        "{what} holds {} views; expected one",
+        batch.len()
+    );
+    Ok(())
+}
+
+fn check_finite_beliefs(beliefs: &[Belief]) -> Result<()> {
+    let finite = |v: &[f32]| v.iter().all(|x| x.is_finite());
+    ensure!(
+        beliefs
+            .iter()
+            .all(|b| finite(&b.mean) && finite(&b.log_var)),
+        "the model's belief is not finite (NaN or infinite weights?)"
+    );
+    Ok(())
+}
+
+/// `images` split into batches of at most [`IMAGE_CHUNK`] views.
+fn chunks(images: &ImageBatch) -> Vec<ImageBatch> {
+    images
+        .as_slice()
+        .chunks(IMAGE_CHUNK * VIEW_LEN)
+        .map(|c| ImageBatch::from_planar(c.to_vec()).expect("slices of a valid batch are valid"))
+        .collect()
+}
+
+/// A tensor's values on the host.
+fn host<const D: usize>(tensor: Tensor<D>) -> Result<Vec<f32>> {
+    tensor
+        .into_data()
+        .try_into_vec::<f32>()
+        .map_err(|e| anyhow::anyhow!("cannot read a tensor back: {e:?}"))
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,181 @@
+use super::*;
+use crate::mesh::procedural::Category;
+use crate::model::Noise;
+
+fn random_views(n: usize, seed: u64, device: &Device) -> ImageBatch {
+    let values = burn::tensor::activation::sigmoid(
+        Noise::for_step(seed, 0, device).standard_normal(n, VIEW_LEN),
+    );
+    ImageBatch::from_planar(host(values).unwrap()).unwrap()
+}
+
+fn agent(kind: ModelKind) -> Agent {
+    Agent::untrained(
+        kind,
+        TrainConfig::for_category(Category::Can),
+        3,
+        &Device::flex(),
+    )
+}
+
+fn gaussian(mean: Vec<f32>, log_var: Vec<f32>, rows: usize) -> Gaussian {
+    let device = Device::flex();
+    let dim = mean.len() / rows;
+    Gaussian {
+        mean: Tensor::from_data(TensorData::new(mean, [rows, dim]), &device),
+        log_var: Tensor::from_data(TensorData::new(log_var, [rows, dim]), &device),
+    }
+}
+
+#[test]
+fn the_candidate_whose_predicted_pose_is_the_preferred_one_has_the_lowest_efe() {
+    // A hand-built VAEsp case (2 shape + 2 pose columns): the preferred pose is (1, −1). Candidate
+    // 0 lands on it with a wrong shape; candidate 1 has the right shape but a pose one standard
+    // deviation off; candidate 2 is off in both. Only the pose columns count, so 0 wins.
+    let layout = LatentLayout::ShapePose { shape: 2, pose: 2 };
+    let goal = gaussian(vec![0.5, 0.5, 1.0, -1.0], vec![0.0; 4], 1);
+    let predicted = gaussian(
+        vec![
+            9.0, -9.0, 1.0, -1.0, //
+            0.5, 0.5, 2.0, -1.0, //
+            3.0, 3.0, 0.0, 0.0,
+        ],
+        vec![0.0; 12],
+        3,
+    );
+    let efe = latent_efe_of(&goal, &predicted.mean, layout).unwrap();
+    let floor = (2.0 * std::f32::consts::PI).ln(); // ½·2·ln 2π at the mean, unit variance
+    assert!((efe[0] - floor).abs() < 1e-5, "{efe:?}");
+    assert!((efe[1] - (floor + 0.5)).abs() < 1e-5, "{efe:?}");
+    assert!(efe[2] > efe[1], "{efe:?}");
+    // Over a single latent (VAE), the shape columns count too: candidate 1 then wins.
+    let single = latent_efe_of(&goal, &predicted.mean, LatentLayout::Single { dim: 4 }).unwrap();
+    assert!(single[1] < single[0], "{single:?}");
+}
+
+#[test]
+fn planning_over_ten_thousand_candidates_scores_every_one_and_picks_the_lowest() {
+    for kind in [ModelKind::Vae, ModelKind::Vaesp] {
+        let agent = agent(kind);
+        let device = agent.device().clone();
+        let views = random_views(2, 11, &device);
+        let (observation, preferred) = (
+            ImageBatch::from_planar(views.view(0).to_vec()).unwrap(),
+            ImageBatch::from_planar(views.view(1).to_vec()).unwrap(),
+        );
+        let current = Viewpoint::new(30.0, 10.0, 1.6).unwrap().pose();
+        let options = PlanOptions {
+            candidates: 10_000,
+            seed: 5,
+            ..PlanOptions::default()
+        };
+        let plan = agent
+            .plan(&observation, &current, &preferred, &options)
+            .unwrap();
+        assert_eq!(plan.efe.len(), 10_000);
+        assert!(plan.efe.iter().all(|e| e.is_finite()));
+        let (argmin, min) = plan
+            .efe
+            .iter()
+            .enumerate()
+            .min_by(|a, b| a.1.total_cmp(b.1))
+            .unwrap();
+        assert_eq!(plan.chosen.index, argmin, "{kind}");
+        assert_eq!(plan.chosen.efe, *min);
+        assert!(plan.best.windows(2).all(|w| w[0].efe <= w[1].efe));
+        // Each batched score equals the candidate scored alone, the last one included, and the
+        // action leads to the candidate's viewpoint.
+        let candidates = ViewpointSampler::new(agent.config().data.viewpoint_ranges(), 5)
+            .unwrap()
+            .sample_many(10_000);
+        for index in [0, 4_321, 9_999] {
+            let alone = agent
+                .plan_over(
+                    &observation,
+                    &current,
+                    &preferred,
+                    &candidates[index..=index],
+                    1,
+                )
+                .unwrap();
+            let (batched, single) = (plan.efe[index], alone.chosen.efe);
+            assert!(
+                (batched - single).abs() <= 1e-4 * single.abs().max(1.0),
+                "{kind} candidate {index}: {batched} batched, {single} alone"
+            );
+        }
+        let reached = current.apply(&plan.chosen.action);
+        assert!(reached.approx_eq(&plan.chosen.viewpoint.pose(), 1e-4));
+        assert_eq!(plan.imagined.len(), 1);
+    }
+}
+
+#[test]
+fn the_gqn_plans_in_image_space_over_every_candidate() {
+    // The shipped GQN: an untrained decoder draws the same black image at every pose.
+    let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/can-gqn");
+    let agent = Agent::load(&shipped, &Device::flex()).unwrap();
+    let device = agent.device().clone();
+    let views = random_views(2, 12, &device);
+    let observation = ImageBatch::from_planar(views.view(0).to_vec()).unwrap();
+    let current = Viewpoint::new(0.0, 20.0, 1.6).unwrap().pose();
+    let candidates = ViewpointSampler::new(ViewpointRanges::default(), 1)
+        .unwrap()
+        .sample_many(130);
+    // The preferred image is the GQN's own decoded view at candidate 97: that candidate's
+    // image-space EFE is the constant alone, below every other.
+    let latent = agent.encode(&observation).unwrap()[0].mean.clone();
+    let preferred = agent.decode(&[latent], &[candidates[97].pose()]).unwrap();
+    let plan = agent
+        .plan_over(&observation, &current, &preferred, &candidates, 3)
+        .unwrap();
+    assert_eq!(plan.efe.len(), 130);
+    assert_eq!(plan.chosen.index, 97, "{:?}", &plan.best);
+    let constant = 0.5 * VIEW_LEN as f32 * (2.0 * std::f32::consts::PI).ln();
+    assert!(
+        (plan.chosen.efe - constant).abs() < 0.5,
+        "{} vs {constant}",
+        plan.chosen.efe
+    );
+    assert!(plan.best[1].efe > plan.chosen.efe);
+}
+
+#[test]
+fn bad_plans_are_errors() {
+    let agent = agent(ModelKind::Vae);
+    let device = agent.device().clone();
+    let two = random_views(2, 13, &device);
+    let one = ImageBatch::from_planar(two.view(0).to_vec()).unwrap();
+    let pose = Viewpoint::new(0.0, 0.0, 1.6).unwrap().pose();
+    let zero = PlanOptions {
+        candidates: 0,
+        ..PlanOptions::default()
+    };
+    let err = agent
+        .plan(&one, &pose, &one, &zero)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("candidates must be between 1"), "{err}");
+    let err = agent
+        .plan(&two, &pose, &one, &PlanOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("holds 2 views; expected one"), "{err}");
+}
+
+#[test]
+fn vaesp_prediction_keeps_the_shape_belief_and_moves_the_pose() {
+    let agent = agent(ModelKind::Vaesp);
+    let device = agent.device().clone();
+    let view = random_views(1, 14, &device);
+    let current = Viewpoint::new(10.0, 5.0, 1.6).unwrap().pose();
+    let action = current.action_to(&Viewpoint::new(100.0, 40.0, 1.6).unwrap().pose());
+    let posterior = agent.encode(&view).unwrap().remove(0);
+    let prediction = agent.predict(&view, &current, &action).unwrap();
+    let layout = agent.layout();
+    let shape = layout.shape_columns().unwrap();
+    assert_eq!(prediction.belief.part(shape.clone()), posterior.part(shape));
+    let pose = layout.pose_columns();
+    assert_ne!(prediction.belief.part(pose.clone()), posterior.part(pose));
+    assert_eq!(prediction.image.len(), 1);
+}

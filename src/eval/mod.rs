@@ -1,0 +1,965 @@
+//! The evaluation stage: the paper's experiments on test instances only, as one command that
+//! recomputes every table and figure from checkpoints and writes `report.md` (for people),
+//! `results.json` (every number, for programs) and the PNG figures.
+//!
+//! - **One-step prediction** (the paper's Table 1): MSE and SSIM of the predicted next view against
+//!   the rendered truth, for random test observations and uniformly random next viewpoints, beside
+//!   two reference rows every model must beat: *no motion* (the current view offered as the next)
+//!   and the *mean training image*.
+//! - **Reaching a preferred viewpoint** (Table 2): the preferred image shows a *different* test
+//!   instance; the agent plans one action over K candidates; scored by the MSE between renders of
+//!   its own object at the preferred and the reached viewpoint, and the angular error; with
+//!   *random* actions and the *oracle* (the best candidate chosen with the true images) as
+//!   references, paired Wilcoxon signed-rank tests, and multi-step reaching.
+//! - **Disentanglement** (Figure 3 and appendix): violin plots of every latent dimension for one
+//!   shape from many poses and many shapes from one pose, and the score of [`disentangle`].
+//! - **Figures**: the VAEsp's shape–pose swap grid (Figure 5) and qualitative one-step predictions.
+
+pub mod disentangle;
+pub mod metrics;
+mod report;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail, ensure};
+use burn::prelude::Device;
+use image::RgbImage;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use crate::agent::{Agent, PlanOptions, Scene, checkpoint_file};
+use crate::camera::{Pose, Viewpoint, ViewpointRanges, ViewpointSampler};
+use crate::mesh::Mesh;
+use crate::mesh::obj::{self, ObjOptions};
+use crate::mesh::procedural::{self, Category};
+use crate::model::{ComputeDevice, ModelKind};
+use crate::render::{GpuMesh, ImageBatch, MAX_VIEWS_PER_CALL, RenderSettings, Renderer, View};
+use crate::train::Checkpoint;
+use crate::train::format_duration;
+use disentangle::Disentanglement;
+use metrics::{SignedRank, mean_std, mse, view_ssim, wilcoxon_signed_rank};
+
+/// How large the protocol is (the paper's sizes by default) and how it is seeded.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Protocol {
+    /// Test observations of the one-step prediction experiment (500).
+    pub observations: usize,
+    /// Test meshes of the reaching experiment (50).
+    pub meshes: usize,
+    /// Candidate viewpoints per plan (10,000).
+    pub candidates: usize,
+    /// Steps of the multi-step reach (0: skipped).
+    pub reach_steps: usize,
+    /// Candidates per plan of the multi-step reach.
+    pub reach_step_candidates: usize,
+    /// Views per set of the disentanglement experiment (50).
+    pub latent_views: usize,
+    /// Seed of every draw.
+    pub seed: u64,
+}
+
+impl Default for Protocol {
+    fn default() -> Self {
+        Self {
+            observations: 500,
+            meshes: 50,
+            candidates: crate::agent::DEFAULT_CANDIDATES,
+            reach_steps: 5,
+            reach_step_candidates: 1_000,
+            latent_views: 50,
+            seed: 0,
+        }
+    }
+}
+
+/// Where the test objects come from.
+#[derive(Debug, Clone)]
+pub enum TestObjects {
+    /// The models' own procedural test instances (`data.test_instances` of their config).
+    Procedural,
+    /// A folder of OBJ models, one per sub-folder (or one `.obj` file each).
+    Folder {
+        /// The folder.
+        path: PathBuf,
+        /// How to load each model.
+        options: ObjOptions,
+    },
+}
+
+/// What `shapepose eval` does.
+#[derive(Debug, Clone)]
+pub struct EvalOptions {
+    /// Folder of run folders (`<category>-<model>/`) or shipped models.
+    pub runs: PathBuf,
+    /// Output folder (one sub-folder per category with `--all`).
+    pub out: PathBuf,
+    /// Categories to evaluate.
+    pub categories: Vec<Category>,
+    /// Protocol sizes and seed.
+    pub protocol: Protocol,
+    /// Test objects.
+    pub test_objects: TestObjects,
+    /// Where the models run.
+    pub device: ComputeDevice,
+}
+
+/// Mean ± standard deviation.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Stat {
+    /// Mean.
+    pub mean: f64,
+    /// Population standard deviation.
+    pub std: f64,
+}
+
+impl Stat {
+    fn of(values: &[f64]) -> Self {
+        let (mean, std) = mean_std(values);
+        Self { mean, std }
+    }
+}
+
+/// One row of the one-step prediction table.
+#[derive(Debug, Clone, Serialize)]
+pub struct PredictionRow {
+    /// Model name, or the reference (`no motion`, `mean training image`).
+    pub name: String,
+    /// Pixel MSE against the true next view.
+    pub mse: Stat,
+    /// SSIM against the true next view.
+    pub ssim: Stat,
+    /// Per-observation MSE.
+    pub mse_values: Vec<f64>,
+    /// Per-observation SSIM.
+    pub ssim_values: Vec<f64>,
+}
+
+/// One row of the reaching table.
+#[derive(Debug, Clone, Serialize)]
+pub struct ReachRow {
+    /// Model name, or the reference (`random`, `oracle`).
+    pub name: String,
+    /// MSE between the own object's renders at the preferred and the reached viewpoint.
+    pub mse: Stat,
+    /// Angle between the preferred and the reached camera directions, degrees.
+    pub angular_error: Stat,
+    /// Per-mesh MSE.
+    pub mse_values: Vec<f64>,
+    /// Per-mesh angular error.
+    pub angular_values: Vec<f64>,
+}
+
+/// A paired comparison of two rows of the reaching table.
+#[derive(Debug, Clone, Serialize)]
+pub struct Comparison {
+    /// The first row's name.
+    pub a: String,
+    /// The second row's name.
+    pub b: String,
+    /// The two-sided Wilcoxon signed-rank test of their per-mesh MSE.
+    pub test: SignedRank,
+    /// Mean of `a − b`.
+    pub mean_difference: f64,
+}
+
+/// The multi-step reach of one model: mean MSE and angular error after each step.
+#[derive(Debug, Clone, Serialize)]
+pub struct MultiStep {
+    /// Model name.
+    pub name: String,
+    /// Per step, the MSE to the preferred view.
+    pub mse: Vec<Stat>,
+    /// Per step, the angular error.
+    pub angular_error: Vec<Stat>,
+}
+
+/// Every number of one category's evaluation.
+#[derive(Debug, Clone, Serialize)]
+pub struct CategoryResults {
+    /// The category.
+    pub category: Category,
+    /// The protocol used.
+    pub protocol: Protocol,
+    /// The models evaluated: name → where its checkpoint was and its training step.
+    pub models: BTreeMap<String, ModelEntry>,
+    /// The test objects' names.
+    pub test_objects: Vec<String>,
+    /// The viewpoint ranges of observations, actions and candidates.
+    pub ranges: ViewpointRanges,
+    /// One-step prediction rows (models, then references).
+    pub prediction: Vec<PredictionRow>,
+    /// Reaching rows (models, then references).
+    pub reaching: Vec<ReachRow>,
+    /// Paired tests between reaching rows.
+    pub comparisons: Vec<Comparison>,
+    /// Multi-step reaching.
+    pub multi_step: Vec<MultiStep>,
+    /// Disentanglement per model.
+    pub disentanglement: BTreeMap<String, Disentanglement>,
+    /// Median seconds of one plan, per model.
+    pub plan_seconds: BTreeMap<String, f64>,
+    /// Wall time of the whole category, seconds.
+    pub seconds: f64,
+}
+
+/// A model of the evaluation.
+#[derive(Debug, Clone, Serialize)]
+pub struct ModelEntry {
+    /// Its checkpoint file.
+    pub checkpoint: PathBuf,
+    /// Its training step.
+    pub step: u64,
+    /// Its trainable parameters.
+    pub parameters: usize,
+}
+
+/// The models under `runs`, found through each checkpoint's own metadata (category and kind),
+/// for `category`, in the paper's order. Folders without a checkpoint are skipped; two
+/// checkpoints of the same category and kind are an error.
+pub fn find_models(runs: &Path, category: Category) -> Result<Vec<(ModelKind, PathBuf)>> {
+    if !runs.is_dir() {
+        bail!(
+            "{} is not a folder; expected a folder of run folders (e.g. models/)",
+            runs.display()
+        );
+    }
+    let mut found: BTreeMap<usize, (ModelKind, PathBuf)> = BTreeMap::new();
+    let mut entries: Vec<PathBuf> = std::fs::read_dir(runs)
+        .with_context(|| format!("cannot list {}", runs.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_dir())
+        .collect();
+    entries.sort();
+    for dir in entries {
+        let Ok(file) = checkpoint_file(&dir) else {
+            continue;
+        };
+        let meta = Checkpoint::load(&file)?.meta;
+        if meta.config.category != category {
+            continue;
+        }
+        let rank = ModelKind::ALL
+            .iter()
+            .position(|&k| k == meta.model)
+            .expect("a known kind");
+        if let Some((_, other)) = found.get(&rank) {
+            bail!(
+                "both {} and {} hold a {category} {}; keep one per category and model under {}",
+                other.display(),
+                file.display(),
+                meta.model,
+                runs.display()
+            );
+        }
+        found.insert(rank, (meta.model, file));
+    }
+    Ok(found.into_values().collect())
+}
+
+/// The test objects of a category with their names.
+fn load_test_objects(
+    objects: &TestObjects,
+    category: Category,
+    ids: [u64; 2],
+) -> Result<Vec<(String, Mesh)>> {
+    match objects {
+        TestObjects::Procedural => Ok((ids[0]..ids[1])
+            .map(|id| {
+                (
+                    format!("{category} {id}"),
+                    procedural::instance(category, id),
+                )
+            })
+            .collect()),
+        TestObjects::Folder { path, options } => {
+            let mut entries: Vec<PathBuf> = std::fs::read_dir(path)
+                .with_context(|| format!("cannot list the test meshes in {}", path.display()))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| {
+                    p.is_dir() || p.extension().is_some_and(|e| e.eq_ignore_ascii_case("obj"))
+                })
+                .collect();
+            entries.sort();
+            let meshes = entries
+                .iter()
+                .map(|p| {
+                    let name = p
+                        .file_name()
+                        .unwrap_or_default()
+                        .to_string_lossy()
+                        .to_string();
+                    obj::load(p, options)
+                        .with_context(|| format!("test mesh {}", p.display()))
+                        .map(|m| (name, m))
+                })
+                .collect::<Result<Vec<_>>>()?;
+            ensure!(!meshes.is_empty(), "{} holds no OBJ models", path.display());
+            Ok(meshes)
+        }
+    }
+}
+
+/// A renderer and the test objects on it.
+struct World {
+    renderer: Renderer,
+    meshes: Vec<GpuMesh>,
+    names: Vec<String>,
+}
+
+impl World {
+    /// Renders `(object, viewpoint)` pairs, in batches the renderer accepts.
+    fn render(&self, views: &[(usize, Viewpoint)]) -> Result<ImageBatch> {
+        let mut out = Vec::new();
+        for chunk in views.chunks(MAX_VIEWS_PER_CALL.min(1024)) {
+            let views: Vec<View<'_>> = chunk
+                .iter()
+                .map(|&(object, viewpoint)| View {
+                    mesh: &self.meshes[object],
+                    pose: viewpoint.pose(),
+                })
+                .collect();
+            out.extend(self.renderer.render(&views)?.into_vec());
+        }
+        Ok(ImageBatch::from_planar(out)?)
+    }
+
+    fn scene(&self, object: usize) -> Scene<'_> {
+        Scene {
+            renderer: &self.renderer,
+            mesh: &self.meshes[object],
+        }
+    }
+}
+
+/// Runs the evaluation of every category in `options` and writes the reports; with more than one
+/// category also `summary.md` and `summary.json` in `options.out`.
+pub fn evaluate(options: &EvalOptions) -> Result<Vec<CategoryResults>> {
+    let started = Instant::now();
+    let (device, _) = options.device.open(false)?;
+    let several = options.categories.len() > 1;
+    let mut all = Vec::new();
+    for &category in &options.categories {
+        let out = if several {
+            options.out.join(category.name())
+        } else {
+            options.out.clone()
+        };
+        let results = evaluate_category(options, category, &device, &out)?;
+        all.push(results);
+    }
+    if several {
+        report::write_summary(&options.out, &all, started.elapsed().as_secs_f64())?;
+    }
+    tracing::info!(
+        "evaluated {} categories in {}; report in {}",
+        all.len(),
+        format_duration(started.elapsed().as_secs_f64()),
+        options.out.display()
+    );
+    Ok(all)
+}
+
+fn evaluate_category(
+    options: &EvalOptions,
+    category: Category,
+    device: &Device,
+    out: &Path,
+) -> Result<CategoryResults> {
+    let started = Instant::now();
+    let protocol = options.protocol;
+    ensure!(
+        protocol.observations >= 1,
+        "--observations must be at least 1"
+    );
+    ensure!(protocol.meshes >= 1, "--meshes must be at least 1");
+    ensure!(
+        (1..=crate::agent::MAX_CANDIDATES).contains(&protocol.candidates),
+        "--candidates must be between 1 and {}, got {}",
+        crate::agent::MAX_CANDIDATES,
+        protocol.candidates
+    );
+    let found = find_models(&options.runs, category)?;
+    if found.is_empty() {
+        bail!(
+            "{} holds no {category} model; expected run folders such as {}/{category}-vaesp written by `shapepose train`",
+            options.runs.display(),
+            options.runs.display()
+        );
+    }
+    let agents = found
+        .iter()
+        .map(|(kind, path)| Ok((*kind, Agent::load(path, device)?)))
+        .collect::<Result<Vec<_>>>()?;
+    let reference = agents[0].1.config().clone();
+    let ranges = reference.data.viewpoint_ranges();
+    for (kind, agent) in &agents {
+        if agent.config().data.test_instances != reference.data.test_instances {
+            tracing::warn!(
+                "the {kind}'s test instances differ from the {}'s; using the {}'s",
+                agents[0].0,
+                agents[0].0
+            );
+        }
+    }
+    let objects = load_test_objects(
+        &options.test_objects,
+        category,
+        reference.data.test_instances,
+    )?;
+    ensure!(
+        objects.len() >= 2,
+        "the reaching experiment needs at least two test objects"
+    );
+    let renderer = Renderer::new(RenderSettings {
+        msaa_samples: reference.data.msaa,
+        ..RenderSettings::default()
+    })?;
+    let meshes = objects
+        .iter()
+        .map(|(_, m)| renderer.upload(m))
+        .collect::<Result<Vec<_>, _>>()?;
+    let world = World {
+        renderer,
+        meshes,
+        names: objects.into_iter().map(|(n, _)| n).collect(),
+    };
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    tracing::info!(
+        "evaluating {} {category} models ({}) on {} test objects: {} observations, {} meshes × {} candidates",
+        agents.len(),
+        agents
+            .iter()
+            .map(|(k, _)| k.name())
+            .collect::<Vec<_>>()
+            .join(", "),
+        world.names.len(),
+        protocol.observations,
+        protocol.meshes,
+        protocol.candidates
+    );
+
+    let (prediction, qualitative) =
+        one_step_prediction(&agents, &world, &reference, &ranges, &protocol)?;
+    crate::render::save_png(&qualitative, &out.join("predictions.png"))?;
+    let (reaching, multi_step, plan_seconds, reach_sheet) =
+        reaching(&agents, &world, &ranges, &protocol)?;
+    crate::render::save_png(&reach_sheet, &out.join("reaching.png"))?;
+    let comparisons = compare_rows(&reaching);
+    let mut disentanglement = BTreeMap::new();
+    for (kind, agent) in &agents {
+        let (score, violin) = latent_experiment(agent, &world, &ranges, &protocol)?;
+        crate::render::save_png(&violin, &out.join(format!("violin-{kind}.png")))?;
+        disentanglement.insert(kind.name().to_string(), score);
+    }
+    if let Some((_, vaesp)) = agents.iter().find(|(k, _)| *k == ModelKind::Vaesp) {
+        let grid = swap_grid(vaesp, &world, &ranges, protocol.seed)?;
+        crate::render::save_png(&grid, &out.join("swap-grid.png"))?;
+    }
+    let results = CategoryResults {
+        category,
+        protocol,
+        models: found
+            .iter()
+            .zip(&agents)
+            .map(|((kind, path), (_, agent))| {
+                (
+                    kind.name().to_string(),
+                    ModelEntry {
+                        checkpoint: path.clone(),
+                        step: agent.meta().step,
+                        parameters: agent.meta().parameters,
+                    },
+                )
+            })
+            .collect(),
+        test_objects: world.names.clone(),
+        ranges,
+        prediction,
+        reaching,
+        comparisons,
+        multi_step,
+        disentanglement,
+        plan_seconds,
+        seconds: started.elapsed().as_secs_f64(),
+    };
+    report::write_category(out, &results)?;
+    tracing::info!(
+        "{category}: done in {}; wrote {}",
+        format_duration(results.seconds),
+        out.join("report.md").display()
+    );
+    Ok(results)
+}
+
+/// A ChaCha8 stream for one experiment of the protocol.
+fn stream(seed: u64, experiment: u64) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6576_616c_0000_0000);
+    rng.set_stream(experiment);
+    rng
+}
+
+/// Periodic progress lines with rate and ETA.
+struct Progress {
+    what: &'static str,
+    total: usize,
+    started: Instant,
+    last: Instant,
+}
+
+impl Progress {
+    fn new(what: &'static str, total: usize) -> Self {
+        let now = Instant::now();
+        Self {
+            what,
+            total,
+            started: now,
+            last: now,
+        }
+    }
+
+    fn tick(&mut self, done: usize) {
+        if self.last.elapsed().as_secs_f64() < 10.0 && done < self.total {
+            return;
+        }
+        self.last = Instant::now();
+        let elapsed = self.started.elapsed().as_secs_f64();
+        let rate = done as f64 / elapsed.max(1e-9);
+        let eta = (self.total - done) as f64 / rate.max(1e-9);
+        tracing::info!(
+            "{} {done}/{} ({rate:.2}/s, ETA {})",
+            self.what,
+            self.total,
+            format_duration(eta)
+        );
+    }
+}
+
+fn one_step_prediction(
+    agents: &[(ModelKind, Agent)],
+    world: &World,
+    reference: &crate::config::TrainConfig,
+    ranges: &ViewpointRanges,
+    protocol: &Protocol,
+) -> Result<(Vec<PredictionRow>, RgbImage)> {
+    let mut rng = stream(protocol.seed, 1);
+    let mut sampler = ViewpointSampler::new(*ranges, rng.random())?;
+    let samples: Vec<(usize, Viewpoint, Viewpoint)> = (0..protocol.observations)
+        .map(|_| {
+            let object = rng.random_range(0..world.meshes.len());
+            (object, sampler.sample(), sampler.sample())
+        })
+        .collect();
+    let firsts = world.render(&samples.iter().map(|&(o, v, _)| (o, v)).collect::<Vec<_>>())?;
+    let nexts = world.render(&samples.iter().map(|&(o, _, v)| (o, v)).collect::<Vec<_>>())?;
+    let actions: Vec<_> = samples
+        .iter()
+        .map(|(_, a, b)| a.pose().action_to(&b.pose()))
+        .collect();
+    let next_poses: Vec<Pose> = samples.iter().map(|(_, _, b)| b.pose()).collect();
+
+    let score = |name: &str, predicted: &ImageBatch| -> PredictionRow {
+        let (mut mse_values, mut ssim_values) = (Vec::new(), Vec::new());
+        for i in 0..predicted.len() {
+            mse_values.push(mse(predicted.view(i), nexts.view(i)));
+            ssim_values.push(view_ssim(predicted.view(i), nexts.view(i)));
+        }
+        PredictionRow {
+            name: name.to_string(),
+            mse: Stat::of(&mse_values),
+            ssim: Stat::of(&ssim_values),
+            mse_values,
+            ssim_values,
+        }
+    };
+    let mut rows = Vec::new();
+    let mut predictions = Vec::new();
+    for (kind, agent) in agents {
+        let t = Instant::now();
+        let predicted = agent.predict_views(&firsts, &actions, &next_poses)?;
+        tracing::info!(
+            "one-step prediction: {kind} on {} observations in {:.1} s",
+            predicted.len(),
+            t.elapsed().as_secs_f64()
+        );
+        rows.push(score(kind.name(), &predicted));
+        predictions.push(predicted);
+    }
+    rows.push(score("no motion", &firsts));
+    let mean = mean_training_image(world, reference, ranges, protocol.seed)?;
+    let repeated = ImageBatch::from_planar(mean.as_slice().repeat(nexts.len()))?;
+    rows.push(score("mean training image", &repeated));
+
+    // Qualitative: the first eight observations, as columns; rows input, truth, each model.
+    let shown = samples.len().min(8);
+    let mut tiles = Vec::new();
+    for batch in [&firsts, &nexts].into_iter().chain(predictions.iter()) {
+        tiles.extend((0..shown).map(|i| batch.to_image(i)));
+    }
+    Ok((rows, crate::render::contact_sheet(&tiles, shown)))
+}
+
+/// The mean of 512 training views (training instances at random viewpoints): the best constant
+/// prediction a model could learn without looking at its input.
+fn mean_training_image(
+    world: &World,
+    reference: &crate::config::TrainConfig,
+    ranges: &ViewpointRanges,
+    seed: u64,
+) -> Result<ImageBatch> {
+    let [lo, hi] = reference.data.train_instances;
+    let mut rng = stream(seed, 2);
+    let mut sampler = ViewpointSampler::new(*ranges, rng.random())?;
+    let count = 512;
+    let meshes: Vec<Mesh> = (lo..hi)
+        .map(|id| procedural::instance(reference.category, id))
+        .collect();
+    let uploaded = meshes
+        .iter()
+        .map(|m| world.renderer.upload(m))
+        .collect::<Result<Vec<_>, _>>()?;
+    let views: Vec<View<'_>> = (0..count)
+        .map(|_| View {
+            mesh: &uploaded[rng.random_range(0..uploaded.len())],
+            pose: sampler.sample().pose(),
+        })
+        .collect();
+    let batch = world.renderer.render(&views)?;
+    let mut mean = vec![0.0f32; crate::render::VIEW_LEN];
+    for i in 0..batch.len() {
+        for (m, v) in mean.iter_mut().zip(batch.view(i)) {
+            *m += v / count as f32;
+        }
+    }
+    Ok(ImageBatch::from_planar(
+        mean.into_iter().map(|v| v.clamp(0.0, 1.0)).collect(),
+    )?)
+}
+
+/// Angle between the camera directions of two viewpoints, degrees.
+pub fn angular_error(a: &Viewpoint, b: &Viewpoint) -> f64 {
+    let (p, q) = (a.pose().position.normalize(), b.pose().position.normalize());
+    f64::from(p.dot(q).clamp(-1.0, 1.0)).acos().to_degrees()
+}
+
+/// One reaching task: the agent's object, where it starts, and what it is shown.
+struct ReachTask {
+    object: usize,
+    start: Viewpoint,
+    preferred_object: usize,
+    preferred: Viewpoint,
+}
+
+type ReachOutcome = (
+    Vec<ReachRow>,
+    Vec<MultiStep>,
+    BTreeMap<String, f64>,
+    RgbImage,
+);
+
+fn reaching(
+    agents: &[(ModelKind, Agent)],
+    world: &World,
+    ranges: &ViewpointRanges,
+    protocol: &Protocol,
+) -> Result<ReachOutcome> {
+    let n_objects = world.meshes.len();
+    let mut rng = stream(protocol.seed, 3);
+    let mut sampler = ViewpointSampler::new(*ranges, rng.random())?;
+    let tasks: Vec<ReachTask> = (0..protocol.meshes)
+        .map(|m| {
+            let object = m % n_objects;
+            let other = rng.random_range(0..n_objects - 1);
+            ReachTask {
+                object,
+                start: sampler.sample(),
+                preferred_object: if other >= object { other + 1 } else { other },
+                preferred: sampler.sample(),
+            }
+        })
+        .collect();
+    let names: Vec<String> = agents.iter().map(|(k, _)| k.name().to_string()).collect();
+    let mut mse_values: Vec<Vec<f64>> = vec![Vec::new(); agents.len() + 2];
+    let mut angular: Vec<Vec<f64>> = vec![Vec::new(); agents.len() + 2];
+    let steps = protocol.reach_steps;
+    let mut multi: Vec<Vec<Vec<(f64, f64)>>> = vec![vec![Vec::new(); steps]; agents.len()];
+    let mut plan_times: Vec<Vec<f64>> = vec![Vec::new(); agents.len()];
+    let mut sheet_tiles = Vec::new();
+    let mut progress = Progress::new("reaching: meshes", tasks.len());
+    for (m, task) in tasks.iter().enumerate() {
+        let candidates = ViewpointSampler::new(*ranges, protocol.seed ^ (m as u64 + 1) << 20)?
+            .sample_many(protocol.candidates);
+        let images = world.render(&[
+            (task.preferred_object, task.preferred),
+            (task.object, task.preferred),
+            (task.object, task.start),
+        ])?;
+        let one = |i: usize| ImageBatch::from_planar(images.view(i).to_vec());
+        let (preferred, target, start) = (one(0)?, one(1)?, one(2)?);
+        let score = |viewpoint: &Viewpoint| -> Result<(f64, f64)> {
+            let reached = world.render(&[(task.object, *viewpoint)])?;
+            Ok((
+                mse(reached.view(0), target.view(0)),
+                angular_error(viewpoint, &task.preferred),
+            ))
+        };
+        let mut reached_views = Vec::new();
+        for (a, (_, agent)) in agents.iter().enumerate() {
+            let plan = agent.plan_over(&start, &task.start.pose(), &preferred, &candidates, 1)?;
+            plan_times[a].push(plan.seconds);
+            let (e, angle) = score(&plan.chosen.viewpoint)?;
+            mse_values[a].push(e);
+            angular[a].push(angle);
+            if m < 4 {
+                reached_views.push((plan.chosen.viewpoint, plan.imagined.to_image(0)));
+            }
+            if steps > 0 {
+                let options = PlanOptions {
+                    candidates: protocol.reach_step_candidates,
+                    seed: protocol.seed ^ (m as u64 + 1) << 40,
+                    ranges: Some(*ranges),
+                    keep_best: 1,
+                };
+                let trajectory = agent.reach(
+                    &world.scene(task.object),
+                    task.start,
+                    &preferred,
+                    steps,
+                    &options,
+                )?;
+                for (s, step) in trajectory.iter().enumerate() {
+                    multi[a][s].push((
+                        mse(step.observation.view(0), target.view(0)),
+                        angular_error(&step.viewpoint, &task.preferred),
+                    ));
+                }
+            }
+        }
+        // References: a random candidate, and the best candidate judged with the true images.
+        let random = candidates[rng.random_range(0..candidates.len())];
+        let (e, angle) = score(&random)?;
+        mse_values[agents.len()].push(e);
+        angular[agents.len()].push(angle);
+        let (best, best_mse) = oracle(world, task.object, &candidates, &target)?;
+        mse_values[agents.len() + 1].push(best_mse);
+        angular[agents.len() + 1].push(angular_error(&best, &task.preferred));
+        if m < 4 {
+            // Row: preferred image, start view, then per model the reached view and its imagined view.
+            sheet_tiles.push(preferred.to_image(0));
+            sheet_tiles.push(start.to_image(0));
+            for (viewpoint, imagined) in reached_views {
+                sheet_tiles.push(world.render(&[(task.object, viewpoint)])?.to_image(0));
+                sheet_tiles.push(imagined);
+            }
+        }
+        progress.tick(m + 1);
+    }
+    let mut rows: Vec<ReachRow> = names
+        .iter()
+        .cloned()
+        .chain(["random".to_string(), "oracle".to_string()])
+        .zip(mse_values.into_iter().zip(angular))
+        .map(|(name, (mse_values, angular_values))| ReachRow {
+            name,
+            mse: Stat::of(&mse_values),
+            angular_error: Stat::of(&angular_values),
+            mse_values,
+            angular_values,
+        })
+        .collect();
+    rows.shrink_to_fit();
+    let multi_step = names
+        .iter()
+        .zip(&multi)
+        .filter(|_| steps > 0)
+        .map(|(name, per_step)| MultiStep {
+            name: name.clone(),
+            mse: per_step
+                .iter()
+                .map(|v| Stat::of(&v.iter().map(|p| p.0).collect::<Vec<_>>()))
+                .collect(),
+            angular_error: per_step
+                .iter()
+                .map(|v| Stat::of(&v.iter().map(|p| p.1).collect::<Vec<_>>()))
+                .collect(),
+        })
+        .collect();
+    let plan_seconds = names
+        .iter()
+        .zip(plan_times)
+        .map(|(name, mut times)| {
+            times.sort_by(f64::total_cmp);
+            (name.clone(), times[times.len() / 2])
+        })
+        .collect();
+    let columns = 2 + 2 * agents.len();
+    Ok((
+        rows,
+        multi_step,
+        plan_seconds,
+        crate::render::contact_sheet(&sheet_tiles, columns),
+    ))
+}
+
+/// The candidate whose true render of `object` is closest (MSE) to `target`, and that MSE.
+fn oracle(
+    world: &World,
+    object: usize,
+    candidates: &[Viewpoint],
+    target: &ImageBatch,
+) -> Result<(Viewpoint, f64)> {
+    let mut best = (candidates[0], f64::INFINITY);
+    for chunk in candidates.chunks(512) {
+        let views: Vec<_> = chunk.iter().map(|&v| (object, v)).collect();
+        let rendered = world.render(&views)?;
+        for (i, v) in chunk.iter().enumerate() {
+            let e = mse(rendered.view(i), target.view(0));
+            if e < best.1 {
+                best = (*v, e);
+            }
+        }
+    }
+    Ok(best)
+}
+
+/// Paired tests of every model against every other model and against random actions.
+fn compare_rows(rows: &[ReachRow]) -> Vec<Comparison> {
+    let models: Vec<&ReachRow> = rows
+        .iter()
+        .filter(|r| r.name != "random" && r.name != "oracle")
+        .collect();
+    let random = rows.iter().find(|r| r.name == "random");
+    let mut out = Vec::new();
+    for (i, a) in models.iter().enumerate() {
+        for b in models.iter().skip(i + 1).copied().chain(random) {
+            let diff: Vec<f64> = a
+                .mse_values
+                .iter()
+                .zip(&b.mse_values)
+                .map(|(x, y)| x - y)
+                .collect();
+            out.push(Comparison {
+                a: a.name.clone(),
+                b: b.name.clone(),
+                test: wilcoxon_signed_rank(&a.mse_values, &b.mse_values),
+                mean_difference: mean_std(&diff).0,
+            });
+        }
+    }
+    out
+}
+
+/// Groups of anchors averaged by the disentanglement score (the violin plots show the first).
+const LATENT_GROUPS: usize = 5;
+
+fn latent_experiment(
+    agent: &Agent,
+    world: &World,
+    ranges: &ViewpointRanges,
+    protocol: &Protocol,
+) -> Result<(Disentanglement, RgbImage)> {
+    let n = protocol.latent_views.max(2);
+    let n_objects = world.meshes.len();
+    let mut rng = stream(protocol.seed, 4);
+    let mut sampler = ViewpointSampler::new(*ranges, rng.random())?;
+    let (mut fixed_shape, mut fixed_pose) = (Vec::new(), Vec::new());
+    for group in 0..LATENT_GROUPS {
+        let object = group % n_objects;
+        let views: Vec<_> = (0..n).map(|_| (object, sampler.sample())).collect();
+        let beliefs = agent.encode(&world.render(&views)?)?;
+        fixed_shape.push(beliefs.into_iter().map(|b| b.mean).collect::<Vec<_>>());
+        let viewpoint = sampler.sample();
+        let views: Vec<_> = (0..n)
+            .map(|i| ((group + i) % n_objects, viewpoint))
+            .collect();
+        let beliefs = agent.encode(&world.render(&views)?)?;
+        fixed_pose.push(beliefs.into_iter().map(|b| b.mean).collect::<Vec<_>>());
+    }
+    let score = disentangle::disentanglement(&fixed_shape, &fixed_pose, agent.layout());
+    let dim = agent.layout().dim();
+    let chart = crate::plot::ViolinChart {
+        title: format!(
+            "{} {} latent dims: fixed shape (blue), fixed pose (orange), score {:.2}",
+            agent.config().category,
+            agent.kind(),
+            score.score
+        ),
+        sets: [
+            ("fixed shape, varying pose".into(), [31, 119, 180]),
+            ("fixed pose, varying shape".into(), [255, 127, 14]),
+        ],
+        dims: (0..dim)
+            .map(|d| {
+                let column = |set: &[Vec<f32>]| set.iter().map(|v| f64::from(v[d])).collect();
+                [column(&fixed_shape[0]), column(&fixed_pose[0])]
+            })
+            .collect(),
+    };
+    Ok((score, crate::plot::violin_chart(&chart)))
+}
+
+/// Figure 5: images decoded from the shape latent of each row's instance and the pose latent of
+/// each column's view. The top row shows the pose sources, the left column the shape sources.
+fn swap_grid(
+    agent: &Agent,
+    world: &World,
+    ranges: &ViewpointRanges,
+    seed: u64,
+) -> Result<RgbImage> {
+    let layout = agent.layout();
+    let (Some(shape_columns), pose_columns) = (layout.shape_columns(), layout.pose_columns())
+    else {
+        bail!("the swap grid needs a model with shape and pose latents");
+    };
+    let mut rng = stream(seed, 5);
+    let mut sampler = ViewpointSampler::new(*ranges, rng.random())?;
+    let n_objects = world.meshes.len();
+    let (rows, columns) = (5.min(n_objects), 6);
+    let fixed = sampler.sample();
+    let shape_views: Vec<_> = (0..rows).map(|r| (r, fixed)).collect();
+    let pose_views: Vec<_> = (0..columns)
+        .map(|_| ((rows) % n_objects, sampler.sample()))
+        .collect();
+    let shape_images = world.render(&shape_views)?;
+    let pose_images = world.render(&pose_views)?;
+    let shapes = agent.encode(&shape_images)?;
+    let poses = agent.encode(&pose_images)?;
+    let mut latents = Vec::new();
+    let mut decode_poses = Vec::new();
+    for shape in &shapes {
+        for (c, pose) in poses.iter().enumerate() {
+            let mut latent = shape.mean[shape_columns.clone()].to_vec();
+            latent.extend_from_slice(&pose.mean[pose_columns.clone()]);
+            latents.push(latent);
+            decode_poses.push(pose_views[c].1.pose());
+        }
+    }
+    let decoded = agent.decode(&latents, &decode_poses)?;
+    let mut tiles = vec![RgbImage::new(
+        crate::render::IMAGE_SIZE,
+        crate::render::IMAGE_SIZE,
+    )];
+    tiles.extend((0..columns).map(|c| pose_images.to_image(c)));
+    for r in 0..rows {
+        tiles.push(shape_images.to_image(r));
+        tiles.extend((0..columns).map(|c| decoded.to_image(r * columns + c)));
+    }
+    Ok(crate::render::contact_sheet(&tiles, columns + 1))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn angular_error_is_the_angle_between_camera_directions() {
+        let a = Viewpoint::new(0.0, 0.0, 1.6).unwrap();
+        let b = Viewpoint::new(90.0, 0.0, 1.5).unwrap();
+        let c = Viewpoint::new(0.0, 60.0, 1.7).unwrap();
+        assert!((angular_error(&a, &b) - 90.0).abs() < 1e-3);
+        assert!((angular_error(&a, &c) - 60.0).abs() < 1e-3);
+        assert!(angular_error(&a, &a).abs() < 1e-2);
+    }
+}

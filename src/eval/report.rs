@@ -1,0 +1,452 @@
+//! `report.md`, `results.json` and the all-category summary: the paper's tables with its own
+//! numbers beside ours.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+
+use super::{CategoryResults, Stat};
+use crate::mesh::procedural::Category;
+use crate::train::write_atomically;
+
+/// The paper's Table 1 (one-step prediction): per model, (MSE, SSIM) means for bottle, bowl, can,
+/// mug. Its MSE column is on another scale than a per-pixel mean (0.47–0.71 for images in [0, 1]
+/// cannot be a per-pixel MSE of these renders), so only its SSIM is comparable.
+const PAPER_PREDICTION: [(&str, [(f64, f64); 4]); 3] = [
+    (
+        "gqn",
+        [
+            (0.473, 0.748),
+            (0.487, 0.814),
+            (0.707, 0.868),
+            (0.656, 0.824),
+        ],
+    ),
+    (
+        "vae",
+        [
+            (0.471, 0.828),
+            (0.486, 0.907),
+            (0.693, 0.844),
+            (0.646, 0.874),
+        ],
+    ),
+    (
+        "vaesp",
+        [
+            (0.480, 0.854),
+            (0.485, 0.902),
+            (0.702, 0.880),
+            (0.626, 0.814),
+        ],
+    ),
+];
+
+/// The paper's Table 2 (reaching): per model, MSE mean ± std for bottle, bowl, can, mug.
+const PAPER_REACHING: [(&str, [(f64, f64); 4]); 3] = [
+    (
+        "gqn",
+        [
+            (0.0833, 0.0580),
+            (0.0888, 0.0594),
+            (0.0806, 0.0547),
+            (0.1250, 0.0681),
+        ],
+    ),
+    (
+        "vae",
+        [
+            (0.0698, 0.0564),
+            (0.0795, 0.0599),
+            (0.0608, 0.0560),
+            (0.1247, 0.0656),
+        ],
+    ),
+    (
+        "vaesp",
+        [
+            (0.0557, 0.0404),
+            (0.0799, 0.0737),
+            (0.0487, 0.0381),
+            (0.1212, 0.0572),
+        ],
+    ),
+];
+
+fn column(category: Category) -> usize {
+    Category::ALL
+        .iter()
+        .position(|&c| c == category)
+        .expect("a known category")
+}
+
+fn paper<'a>(
+    table: &'a [(&str, [(f64, f64); 4]); 3],
+    model: &str,
+    category: Category,
+) -> Option<&'a (f64, f64)> {
+    table
+        .iter()
+        .find(|(m, _)| *m == model)
+        .map(|(_, values)| &values[column(category)])
+}
+
+fn stat(s: &Stat, digits: usize) -> String {
+    format!("{:.digits$} ± {:.digits$}", s.mean, s.std)
+}
+
+/// Writes `report.md` and `results.json` of one category into `out`.
+pub fn write_category(out: &Path, r: &CategoryResults) -> Result<()> {
+    let json = serde_json::to_string_pretty(r).context("results serialise")?;
+    write_atomically(&out.join("results.json"), json.as_bytes())?;
+    write_atomically(&out.join("report.md"), category_markdown(r).as_bytes())?;
+    Ok(())
+}
+
+fn category_markdown(r: &CategoryResults) -> String {
+    let c = r.category;
+    let p = &r.protocol;
+    let mut md = String::new();
+    let _ = writeln!(md, "# {c}: the paper's experiments\n");
+    let _ = writeln!(
+        md,
+        "Written by `shapepose eval` in {:.0} s. Every number is in `results.json`; the same command with the same seed and checkpoints gives the same numbers.\n",
+        r.seconds
+    );
+    let _ = writeln!(md, "## Protocol\n");
+    let _ = writeln!(md, "- models (checkpoint, training step, parameters):");
+    for (name, m) in &r.models {
+        let _ = writeln!(
+            md,
+            "  - {name}: `{}`, step {}, {} parameters",
+            m.checkpoint.display(),
+            m.step,
+            m.parameters
+        );
+    }
+    let _ = writeln!(
+        md,
+        "- test objects: {} ({} … {}), never seen in training",
+        r.test_objects.len(),
+        r.test_objects.first().map_or("", String::as_str),
+        r.test_objects.last().map_or("", String::as_str)
+    );
+    let g = &r.ranges;
+    let _ = writeln!(
+        md,
+        "- viewpoints, actions and candidates: uniform azimuth {:?}°, elevation {:?}°, radius {:?} (the models' training ranges); an action is the move to a uniformly random next viewpoint, as in the paper",
+        g.azimuth, g.elevation, g.radius
+    );
+    let _ = writeln!(
+        md,
+        "- one-step prediction: {} observations (object and both viewpoints drawn at random); reaching: {} tasks × {} candidates, multi-step reaching: {} steps × {} candidates; disentanglement: sets of {} views, 5 anchor groups; seed {}\n",
+        p.observations,
+        p.meshes,
+        p.candidates,
+        p.reach_steps,
+        p.reach_step_candidates,
+        p.latent_views,
+        p.seed
+    );
+
+    let _ = writeln!(md, "## One-step prediction (Table 1)\n");
+    let _ = writeln!(md, "| | MSE | SSIM | paper SSIM | paper MSE |");
+    let _ = writeln!(md, "| --- | --- | --- | --- | --- |");
+    for row in &r.prediction {
+        let (ps, pm) = paper(&PAPER_PREDICTION, &row.name, c)
+            .map_or(("—".into(), "—".into()), |(m, s)| {
+                (format!("{s:.3}"), format!("{m:.3}"))
+            });
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {ps} | {pm} |",
+            row.name,
+            stat(&row.mse, 4),
+            stat(&row.ssim, 3)
+        );
+    }
+    let _ = writeln!(
+        md,
+        "\nSSIM (DESIGN.md: 11×11 Gaussian window, σ 1.5) is dominated by the black background at this framing: *no motion* — offering the current view as the next — already scores high, so a model's SSIM means something only by its margin over that row. The paper's MSE column cannot be a per-pixel MSE of images in [0, 1] (it is 5–10× an all-black image's error); compare its SSIM only.\n"
+    );
+    let _ = writeln!(md, "![one-step predictions](predictions.png)\n");
+    let _ = writeln!(
+        md,
+        "Columns: the first eight test observations. Rows: input view, true next view, then each model's prediction ({}).\n",
+        r.prediction
+            .iter()
+            .map(|p| p.name.as_str())
+            .filter(|n| r.models.contains_key(*n))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+
+    let _ = writeln!(md, "## Reaching a preferred viewpoint (Table 2)\n");
+    let _ = writeln!(md, "| | MSE | angular error (°) | paper MSE |");
+    let _ = writeln!(md, "| --- | --- | --- | --- |");
+    for row in &r.reaching {
+        let paper = paper(&PAPER_REACHING, &row.name, c)
+            .map_or("—".into(), |(m, s)| format!("{m:.4} ± {s:.4}"));
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {paper} |",
+            row.name,
+            stat(&row.mse, 4),
+            stat(&row.angular_error, 1)
+        );
+    }
+    let _ = writeln!(
+        md,
+        "\nThe preferred image shows a different test instance; the MSE is between renders of the agent's own object at the preferred and at the reached viewpoint. *random*: a uniformly random candidate; *oracle*: the candidate whose true render is closest to the target, the best any planner over the same candidates can do. The VAE and VAEsp score candidates in latent space (the negative log density of the predicted latent under the preferred image's posterior, over the VAEsp's pose latent only); the GQN, whose latent does not depend on the viewpoint, in image space (the likelihood of the preferred image under the view it decodes at the candidate pose).\n"
+    );
+    let _ = writeln!(
+        md,
+        "Paired two-sided Wilcoxon signed-rank tests on the per-task MSE:\n"
+    );
+    let _ = writeln!(md, "| a | b | mean MSE a − b | W | n | p |");
+    let _ = writeln!(md, "| --- | --- | --- | --- | --- | --- |");
+    for cmp in &r.comparisons {
+        let _ = writeln!(
+            md,
+            "| {} | {} | {:+.4} | {} | {} | {:.2e}{} |",
+            cmp.a,
+            cmp.b,
+            cmp.mean_difference,
+            cmp.test.statistic,
+            cmp.test.n,
+            cmp.test.p_value,
+            if cmp.test.exact { " (exact)" } else { "" }
+        );
+    }
+    if !r.multi_step.is_empty() {
+        let _ = writeln!(
+            md,
+            "\nMulti-step reaching (not in the paper): MSE after each step of a closed loop (plan, move, observe):\n"
+        );
+        let steps = r.multi_step[0].mse.len();
+        let _ = writeln!(
+            md,
+            "| | {} |",
+            (1..=steps)
+                .map(|s| format!("step {s}"))
+                .collect::<Vec<_>>()
+                .join(" | ")
+        );
+        let _ = writeln!(md, "| --- |{}", " --- |".repeat(steps));
+        for m in &r.multi_step {
+            let cells: Vec<String> = m
+                .mse
+                .iter()
+                .zip(&m.angular_error)
+                .map(|(e, a)| format!("{:.4} ({:.0}°)", e.mean, a.mean))
+                .collect();
+            let _ = writeln!(md, "| {} | {} |", m.name, cells.join(" | "));
+        }
+    }
+    let _ = writeln!(
+        md,
+        "\nPlanning time, median per plan over {} candidates on this machine's CPU: {}.\n",
+        p.candidates,
+        r.plan_seconds
+            .iter()
+            .map(|(n, s)| format!("{n} {:.1} ms", s * 1e3))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    let _ = writeln!(md, "![reaching](reaching.png)\n");
+    let _ = writeln!(
+        md,
+        "Rows: the first four tasks. Columns: the preferred image (another instance), the start view, then per model the reached view and the view the model imagined.\n"
+    );
+
+    let _ = writeln!(md, "## Disentanglement (Figure 3, appendix)\n");
+    let _ = writeln!(md, "| | score | VAEsp slot score |");
+    let _ = writeln!(md, "| --- | --- | --- |");
+    for (name, d) in &r.disentanglement {
+        let slot = d.slot_score.map_or("—".into(), |s| format!("{s:.3}"));
+        let _ = writeln!(md, "| {name} | {:.3} | {slot} |", d.score);
+    }
+    let _ = writeln!(
+        md,
+        "\nScore: for each latent dimension, the share of its variance due to pose (variance over one shape from {n} poses) against shape (over {n} shapes from one pose), averaged over 5 anchors; `Σ_d w_d |2·share_d − 1|` with `w_d` the dimension's share of the total variance. 1: every dimension varies with the pose alone or with the shape alone; 0: every dimension with both equally. The VAEsp slot score asks in addition that its pose columns carry the pose and its shape columns the shape (1), not the reverse (−1).\n",
+        n = p.latent_views
+    );
+    for name in r.disentanglement.keys() {
+        let _ = writeln!(md, "![{name} violins](violin-{name}.png)\n");
+    }
+    if r.models.contains_key("vaesp") {
+        let _ = writeln!(md, "## Shape–pose swap (Figure 5)\n");
+        let _ = writeln!(md, "![swap grid](swap-grid.png)\n");
+        let _ = writeln!(
+            md,
+            "Top row: the views whose pose latent each column takes; left column: the instances whose shape latent each row takes; inside: the VAEsp's decoding of that shape in that pose.\n"
+        );
+    }
+    md
+}
+
+/// Writes `summary.md` and `summary.json`: the tables of every category side by side.
+pub fn write_summary(out: &Path, all: &[CategoryResults], seconds: f64) -> Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let json = serde_json::json!({
+        "seconds": seconds,
+        "categories": all.iter().map(|r| serde_json::json!({
+            "category": r.category,
+            "prediction": r.prediction.iter().map(|row| serde_json::json!({"name": row.name, "mse": row.mse, "ssim": row.ssim})).collect::<Vec<_>>(),
+            "reaching": r.reaching.iter().map(|row| serde_json::json!({"name": row.name, "mse": row.mse, "angular_error": row.angular_error})).collect::<Vec<_>>(),
+            "comparisons": r.comparisons,
+            "disentanglement": r.disentanglement.iter().map(|(n, d)| (n.clone(), d.score)).collect::<std::collections::BTreeMap<_, _>>(),
+        })).collect::<Vec<_>>(),
+    });
+    write_atomically(
+        &out.join("summary.json"),
+        serde_json::to_string_pretty(&json)?.as_bytes(),
+    )?;
+    write_atomically(
+        &out.join("summary.md"),
+        summary_markdown(all, seconds).as_bytes(),
+    )?;
+    Ok(())
+}
+
+fn summary_markdown(all: &[CategoryResults], seconds: f64) -> String {
+    let mut md = String::new();
+    let _ = writeln!(md, "# Summary of the paper's experiments\n");
+    let _ = writeln!(
+        md,
+        "Written by `shapepose eval --all` in {:.0} s; each category's `report.md` has the protocol, the figures and the significance tests.\n",
+        seconds
+    );
+    let header: Vec<String> = all.iter().map(|r| r.category.to_string()).collect();
+    let table = |md: &mut String, title: &str, rows: Vec<(String, Vec<String>)>| {
+        let _ = writeln!(md, "## {title}\n");
+        let _ = writeln!(md, "| | {} |", header.join(" | "));
+        let _ = writeln!(md, "| --- |{}", " --- |".repeat(header.len()));
+        for (name, cells) in rows {
+            let _ = writeln!(md, "| {name} | {} |", cells.join(" | "));
+        }
+        let _ = writeln!(md);
+    };
+    let names = |rows: Vec<Vec<String>>| -> Vec<String> {
+        let mut names: Vec<String> = Vec::new();
+        for row in rows.into_iter().flatten() {
+            if !names.contains(&row) {
+                names.push(row);
+            }
+        }
+        names
+    };
+    let prediction_names = names(
+        all.iter()
+            .map(|r| r.prediction.iter().map(|p| p.name.clone()).collect())
+            .collect(),
+    );
+    let cell = |r: &CategoryResults, name: &str, f: &dyn Fn(&super::PredictionRow) -> String| {
+        r.prediction
+            .iter()
+            .find(|p| p.name == name)
+            .map_or("—".into(), f)
+    };
+    table(
+        &mut md,
+        "One-step SSIM (paper in brackets)",
+        prediction_names
+            .iter()
+            .map(|n| {
+                (
+                    n.clone(),
+                    all.iter()
+                        .map(|r| {
+                            let paper = paper(&PAPER_PREDICTION, n, r.category)
+                                .map_or(String::new(), |(_, s)| format!(" ({s:.3})"));
+                            cell(r, n, &|p| format!("{:.3}{paper}", p.ssim.mean))
+                        })
+                        .collect(),
+                )
+            })
+            .collect(),
+    );
+    table(
+        &mut md,
+        "One-step MSE",
+        prediction_names
+            .iter()
+            .map(|n| {
+                (
+                    n.clone(),
+                    all.iter()
+                        .map(|r| cell(r, n, &|p| format!("{:.4}", p.mse.mean)))
+                        .collect(),
+                )
+            })
+            .collect(),
+    );
+    let reach_names = names(
+        all.iter()
+            .map(|r| r.reaching.iter().map(|p| p.name.clone()).collect())
+            .collect(),
+    );
+    table(
+        &mut md,
+        "Reaching MSE (paper in brackets)",
+        reach_names
+            .iter()
+            .map(|n| {
+                (
+                    n.clone(),
+                    all.iter()
+                        .map(|r| {
+                            let paper = paper(&PAPER_REACHING, n, r.category)
+                                .map_or(String::new(), |(m, _)| format!(" ({m:.4})"));
+                            r.reaching
+                                .iter()
+                                .find(|p| &p.name == n)
+                                .map_or("—".into(), |p| format!("{:.4}{paper}", p.mse.mean))
+                        })
+                        .collect(),
+                )
+            })
+            .collect(),
+    );
+    table(
+        &mut md,
+        "Reaching: p-value of VAEsp against random (Wilcoxon)",
+        vec![(
+            "vaesp vs random".into(),
+            all.iter()
+                .map(|r| {
+                    r.comparisons
+                        .iter()
+                        .find(|c| c.a == "vaesp" && c.b == "random")
+                        .map_or("—".into(), |c| format!("{:.1e}", c.test.p_value))
+                })
+                .collect(),
+        )],
+    );
+    let model_names = names(
+        all.iter()
+            .map(|r| r.disentanglement.keys().cloned().collect())
+            .collect(),
+    );
+    table(
+        &mut md,
+        "Disentanglement score",
+        model_names
+            .iter()
+            .map(|n| {
+                (
+                    n.clone(),
+                    all.iter()
+                        .map(|r| {
+                            r.disentanglement
+                                .get(n)
+                                .map_or("—".into(), |d| format!("{:.3}", d.score))
+                        })
+                        .collect(),
+                )
+            })
+            .collect(),
+    );
+    md
+}

@@ -1,0 +1,340 @@
+//! End-to-end tests of the agent and evaluation stages on the shipped models, the real renderer
+//! and the binary.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use common::{failure, succeed};
+use shapepose::agent::{Agent, PlanOptions};
+use shapepose::camera::ViewpointSampler;
+use shapepose::eval::{self, EvalOptions, Protocol, TestObjects, metrics};
+use shapepose::mesh::procedural::{self, Category};
+use shapepose::model::ComputeDevice;
+
+fn shipped(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("models")
+        .join(name)
+}
+
+#[test]
+fn a_trained_agent_reaches_preferred_views_better_than_random_actions() {
+    // Twelve tasks on unseen test cans: the preferred image shows another instance; the agent
+    // plans one action over 2,000 candidates. Its reached view of its own object must be closer
+    // to that object's view at the preferred viewpoint than a random candidate's, on average.
+    let device = burn::prelude::Device::flex();
+    let renderer = common::renderer();
+    for model in ["can-vae", "can-vaesp"] {
+        let agent = Agent::load(&shipped(model), &device).unwrap();
+        let ranges = agent.config().data.viewpoint_ranges();
+        let mut sampler = ViewpointSampler::new(ranges, 9).unwrap();
+        let (mut planned, mut random) = (Vec::new(), Vec::new());
+        for task in 0..12u64 {
+            let own = renderer
+                .upload(&procedural::instance(Category::Can, 1000 + task))
+                .unwrap();
+            let other = renderer
+                .upload(&procedural::instance(Category::Can, 1020 + task))
+                .unwrap();
+            let (start, goal) = (sampler.sample(), sampler.sample());
+            let preferred = renderer.render_poses(&other, &[goal.pose()]).unwrap();
+            let target = renderer.render_poses(&own, &[goal.pose()]).unwrap();
+            let observation = renderer.render_poses(&own, &[start.pose()]).unwrap();
+            let options = PlanOptions {
+                candidates: 2_000,
+                seed: task,
+                ..PlanOptions::default()
+            };
+            let plan = agent
+                .plan(&observation, &start.pose(), &preferred, &options)
+                .unwrap();
+            let score = |v: &shapepose::camera::Viewpoint| {
+                let reached = renderer.render_poses(&own, &[v.pose()]).unwrap();
+                metrics::mse(reached.view(0), target.view(0))
+            };
+            planned.push(score(&plan.chosen.viewpoint));
+            // A random candidate of the same set: the plan's 1,000th.
+            let candidates = ViewpointSampler::new(ranges, task)
+                .unwrap()
+                .sample_many(2_000);
+            random.push(score(&candidates[999]));
+        }
+        let (planned_mean, random_mean) =
+            (metrics::mean_std(&planned).0, metrics::mean_std(&random).0);
+        assert!(
+            planned_mean < 0.8 * random_mean,
+            "{model}: planned MSE {planned_mean:.4} vs random {random_mean:.4}"
+        );
+    }
+}
+
+#[test]
+fn eval_writes_a_report_that_people_and_programs_can_read() {
+    let out = tempfile::tempdir().unwrap();
+    let options = EvalOptions {
+        runs: Path::new(env!("CARGO_MANIFEST_DIR")).join("models"),
+        out: out.path().to_path_buf(),
+        categories: vec![Category::Can],
+        protocol: Protocol {
+            observations: 12,
+            meshes: 4,
+            candidates: 64,
+            reach_steps: 2,
+            reach_step_candidates: 32,
+            latent_views: 6,
+            seed: 1,
+        },
+        test_objects: TestObjects::Procedural,
+        device: ComputeDevice::Cpu,
+    };
+    let results = eval::evaluate(&options).unwrap();
+    assert_eq!(results.len(), 1);
+    let text = std::fs::read_to_string(out.path().join("results.json")).unwrap();
+    let json: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let rows = json["prediction"].as_array().unwrap();
+    let names: Vec<&str> = rows.iter().map(|r| r["name"].as_str().unwrap()).collect();
+    assert_eq!(
+        names,
+        ["vae", "gqn", "vaesp", "no motion", "mean training image"]
+    );
+    for row in rows {
+        assert_eq!(row["mse_values"].as_array().unwrap().len(), 12);
+        let ssim = row["ssim"]["mean"].as_f64().unwrap();
+        assert!(ssim > 0.0 && ssim < 1.0, "{row}");
+    }
+    let reach: Vec<&str> = json["reaching"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(reach, ["vae", "gqn", "vaesp", "random", "oracle"]);
+    // The oracle picks the best candidate by the true images: nothing over the same candidates
+    // does better on any task.
+    let values = |name: &str| -> Vec<f64> {
+        let row = json["reaching"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|r| r["name"] == name)
+            .unwrap();
+        row["mse_values"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect()
+    };
+    let oracle = values("oracle");
+    for name in ["vae", "gqn", "vaesp", "random"] {
+        // (Up to the rasteriser's rounding between a batch and a single view.)
+        assert!(
+            values(name)
+                .iter()
+                .zip(&oracle)
+                .all(|(m, o)| *m >= o - 1e-5),
+            "{name}"
+        );
+    }
+    assert_eq!(json["multi_step"].as_array().unwrap().len(), 3);
+    assert!(json["disentanglement"]["vaesp"]["slot_score"].is_number());
+    // Same seed, same numbers.
+    let again = tempfile::tempdir().unwrap();
+    eval::evaluate(&EvalOptions {
+        out: again.path().to_path_buf(),
+        ..options
+    })
+    .unwrap();
+    let strip = |text: &str| -> serde_json::Value {
+        let mut v: serde_json::Value = serde_json::from_str(text).unwrap();
+        v.as_object_mut().unwrap().remove("seconds");
+        v.as_object_mut().unwrap().remove("plan_seconds");
+        v
+    };
+    let second = std::fs::read_to_string(again.path().join("results.json")).unwrap();
+    assert_eq!(strip(&text), strip(&second));
+    let report = std::fs::read_to_string(out.path().join("report.md")).unwrap();
+    for needle in [
+        "Table 1",
+        "Table 2",
+        "Wilcoxon",
+        "0.880",
+        "swap-grid.png",
+        "violin-vaesp.png",
+    ] {
+        assert!(report.contains(needle), "report lacks {needle}");
+    }
+    for png in [
+        "predictions.png",
+        "reaching.png",
+        "swap-grid.png",
+        "violin-vae.png",
+    ] {
+        image::open(out.path().join(png)).unwrap();
+    }
+}
+
+#[test]
+fn reach_predict_and_compare_print_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = shipped("can-vaesp");
+    let run = run.to_str().unwrap();
+    let strip = dir.path().join("reach");
+    let out = succeed(&[
+        "reach",
+        "--run",
+        run,
+        "--instance",
+        "1003",
+        "--start",
+        "-40,10",
+        "--preferred",
+        "120,45",
+        "--preferred-instance",
+        "1010",
+        "--steps",
+        "2",
+        "--candidates",
+        "500",
+        "--out",
+        strip.to_str().unwrap(),
+    ]);
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let steps = json["steps"].as_array().unwrap();
+    assert_eq!(steps.len(), 2);
+    for step in steps {
+        assert_eq!(step["action"].as_array().unwrap().len(), 7);
+        assert!(step["mse"].as_f64().unwrap() >= 0.0);
+        assert!(step["angular_error"].as_f64().unwrap() <= 180.0);
+    }
+    let trajectory = image::open(strip.join("trajectory.png")).unwrap();
+    assert_eq!(trajectory.width(), 4 * 122 + 2); // four tiles and their gutters
+
+    let view = strip.join("start.png");
+    let imagined = dir.path().join("next.png");
+    let out = succeed(&[
+        "predict",
+        "--run",
+        run,
+        "--image",
+        view.to_str().unwrap(),
+        "--from",
+        "-40,10",
+        "--to",
+        "20,30",
+        "--out",
+        imagined.to_str().unwrap(),
+    ]);
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(json["belief"]["mean"].as_array().unwrap().len(), 24);
+    assert_eq!(json["layout"]["kind"], "shape_pose");
+    let out = succeed(&["compare", view.to_str().unwrap(), view.to_str().unwrap()]);
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(json["mse"], 0.0);
+    assert!((json["ssim"].as_f64().unwrap() - 1.0).abs() < 1e-9);
+}
+
+#[test]
+fn bad_agent_inputs_are_one_line_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = shipped("can-vae");
+    let run = run.to_str().unwrap();
+    let not_image = dir.path().join("notes.png");
+    std::fs::write(&not_image, b"these are not pixels").unwrap();
+    let not_image = not_image.to_str().unwrap();
+    let missing = dir.path().join("nowhere");
+    let missing = missing.to_str().unwrap();
+    let err = failure(&[
+        "reach",
+        "--run",
+        missing,
+        "--start",
+        "0,0",
+        "--preferred",
+        "10,10",
+    ]);
+    assert!(err.contains("does not exist"), "{err}");
+    let empty = dir.path().join("empty");
+    std::fs::create_dir(&empty).unwrap();
+    let err = failure(&[
+        "predict",
+        "--run",
+        empty.to_str().unwrap(),
+        "--image",
+        not_image,
+        "--to",
+        "1,1",
+    ]);
+    assert!(err.contains("holds no model.ckpt"), "{err}");
+    let err = failure(&["predict", "--run", run, "--image", not_image, "--to", "1,1"]);
+    assert!(err.contains("not a PNG or JPEG"), "{err}");
+    let err = failure(&[
+        "reach",
+        "--run",
+        run,
+        "--start",
+        "0,0",
+        "--preferred-image",
+        not_image,
+    ]);
+    assert!(err.contains("not a PNG or JPEG"), "{err}");
+    let err = failure(&[
+        "reach",
+        "--run",
+        run,
+        "--start",
+        "0,0",
+        "--preferred",
+        "5,5",
+        "--candidates",
+        "0",
+    ]);
+    assert!(err.contains("candidates must be between 1"), "{err}");
+    let err = failure(&[
+        "predict", "--run", run, "--image", not_image, "--action", "1,2,3",
+    ]);
+    assert!(err.contains("expected 7"), "{err}");
+    let err = failure(&[
+        "eval",
+        "--category",
+        "mug",
+        "--runs",
+        "models",
+        "--out",
+        missing,
+    ]);
+    assert!(err.contains("holds no mug model"), "{err}");
+    // A checkpoint of the wrong kind under a folder named for another: the metadata decides.
+    let runs = dir.path().join("runs");
+    std::fs::create_dir_all(runs.join("can-vaesp")).unwrap();
+    std::fs::copy(
+        shipped("can-vae").join("model.ckpt"),
+        runs.join("can-vaesp/model.ckpt"),
+    )
+    .unwrap();
+    std::fs::create_dir_all(runs.join("can-vae")).unwrap();
+    std::fs::copy(
+        shipped("can-vae").join("model.ckpt"),
+        runs.join("can-vae/model.ckpt"),
+    )
+    .unwrap();
+    let err = failure(&[
+        "eval",
+        "--category",
+        "can",
+        "--runs",
+        runs.to_str().unwrap(),
+        "--out",
+        missing,
+    ]);
+    assert!(err.contains("both") && err.contains("vae"), "{err}");
+    let huge = dir.path().join("huge.png");
+    image::GrayImage::new(9000, 1).save(&huge).unwrap();
+    let err = failure(&["compare", huge.to_str().unwrap(), huge.to_str().unwrap()]);
+    assert!(err.contains("8192"), "{err}");
+    let small = dir.path().join("small.png");
+    image::RgbImage::new(7, 5).save(&small).unwrap();
+    let out = succeed(&["compare", small.to_str().unwrap(), small.to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&out.stdout).contains("\"ssim\""));
+}
