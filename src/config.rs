@@ -12,6 +12,11 @@ use serde::{Deserialize, Serialize};
 use crate::camera::{MAX_ABS_ELEVATION_DEG, MAX_RADIUS, NEAR_PLANE, ViewpointRanges};
 use crate::mesh::procedural::Category;
 
+/// The most instance ids `data.train_instances` or `data.test_instances` may span: the trainer
+/// builds and uploads every training mesh before its first step (a few thousand triangles each),
+/// so a range of a billion ids would exhaust memory long before it trained.
+pub const MAX_INSTANCES: u64 = 100_000;
+
 /// A configuration that cannot be used, naming the key at fault.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
@@ -119,9 +124,11 @@ pub struct ScheduleConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DataConfig {
-    /// Training instance ids `[first, end)` of the procedural generator.
+    /// Training instance ids `[first, end)` of the procedural generator, at most
+    /// [`MAX_INSTANCES`] of them (every one is built and uploaded before training starts).
     pub train_instances: [u64; 2],
     /// Test instance ids `[first, end)`, for the pictures and evaluation; must not overlap training.
+    /// At most [`MAX_INSTANCES`] of them.
     pub test_instances: [u64; 2],
     /// Azimuth range, degrees.
     pub azimuth: [f32; 2],
@@ -285,6 +292,16 @@ impl TrainConfig {
                     format!("must be [first, end) with first < end, got [{lo}, {hi}]"),
                 );
             }
+            if hi - lo > MAX_INSTANCES {
+                return invalid(
+                    key,
+                    format!(
+                        "spans {} instances, got [{lo}, {hi}]; expected at most {MAX_INSTANCES} \
+                         (each one is generated and uploaded before training)",
+                        hi - lo
+                    ),
+                );
+            }
         }
         let [a, b] = d.train_instances;
         let [c, e] = d.test_instances;
@@ -385,6 +402,16 @@ mod tests {
                 "data.test_instances",
             ),
             (
+                "train_instances = [0, 15]",
+                "train_instances = [0, 1000000000]",
+                "data.train_instances",
+            ),
+            (
+                "test_instances = [1000, 1050]",
+                "test_instances = [1000, 100001000]",
+                "data.test_instances",
+            ),
+            (
                 "learning_rate = 0.001",
                 "learning_rate = nan",
                 "train.learning_rate",
@@ -396,6 +423,27 @@ mod tests {
             let err = TrainConfig::parse(&text.replace(from, to), "x.toml").unwrap_err();
             assert!(err.to_string().contains(key), "{to}: {err}");
         }
+    }
+
+    #[test]
+    fn instance_ranges_are_bounded_and_the_error_names_the_key() {
+        let mut config = TrainConfig::for_category(Category::Can);
+        config.data.train_instances = [0, MAX_INSTANCES];
+        config.data.test_instances = [MAX_INSTANCES, 2 * MAX_INSTANCES];
+        config.validate().unwrap();
+
+        let mut too_many = config.clone();
+        too_many.data.train_instances = [0, MAX_INSTANCES + 1];
+        too_many.data.test_instances = [MAX_INSTANCES + 1, MAX_INSTANCES + 2];
+        let err = too_many.validate().unwrap_err().to_string();
+        assert!(err.contains("`data.train_instances`"), "{err}");
+        assert!(err.contains("at most 100000"), "{err}");
+
+        let mut too_many = config;
+        too_many.data.train_instances = [1_000_000_000, 1_000_000_015];
+        too_many.data.test_instances = [0, 1_000_000_000];
+        let err = too_many.validate().unwrap_err().to_string();
+        assert!(err.contains("`data.test_instances`"), "{err}");
     }
 
     #[test]
