@@ -514,9 +514,46 @@ mod tests {
 
     #[test]
     fn default_radius_never_clips_a_normalised_mesh() {
-        let half_fov = (FIELD_OF_VIEW_DEG / 2.0).to_radians();
-        let min_radius = ViewpointRanges::default().radius[0];
-        // A normalised mesh fits in a sphere of radius 0.5 around the origin.
-        assert!(0.5 / min_radius < half_fov.sin());
+        // A normalised mesh (bounding-box diagonal 1, centred) fits in the sphere of radius 0.5
+        // about the origin. Seen through the real view and projection from the nearest cameras the
+        // default ranges allow, every point of that sphere lands inside the frame and between the
+        // clipping planes.
+        let ranges = ViewpointRanges::default();
+        let nearest = ViewpointRanges {
+            radius: [ranges.radius[0]; 2],
+            ..ranges
+        };
+        let mut viewpoints = ViewpointSampler::new(nearest, 1).unwrap().sample_many(20);
+        for azimuth in [-180.0, -45.0, 0.0, 90.0] {
+            for elevation in ranges.elevation {
+                viewpoints.push(Viewpoint::new(azimuth, elevation, ranges.radius[0]).unwrap());
+            }
+        }
+        let projection = projection_matrix();
+        let mut widest = 0.0_f32;
+        for viewpoint in viewpoints {
+            let to_clip = projection * viewpoint.pose().view_matrix();
+            for i in 0..=32 {
+                let polar = std::f32::consts::PI * i as f32 / 32.0;
+                for j in 0..64 {
+                    let around = std::f32::consts::TAU * j as f32 / 64.0;
+                    let point = 0.5
+                        * Vec3::new(
+                            polar.sin() * around.cos(),
+                            polar.cos(),
+                            polar.sin() * around.sin(),
+                        );
+                    let ndc = to_clip.project_point3(point);
+                    widest = widest.max(ndc.x.abs()).max(ndc.y.abs());
+                    assert!(
+                        ndc.x.abs() < 1.0 && ndc.y.abs() < 1.0 && (0.0..1.0).contains(&ndc.z),
+                        "{viewpoint:?}: {point} projects to {ndc}"
+                    );
+                }
+            }
+        }
+        // The margin is thin (the sphere spans about 97% of the frame from the nearest cameras):
+        // the check is not passing for a projection far wider than the one documented.
+        assert!(widest > 0.9, "{widest}");
     }
 }
