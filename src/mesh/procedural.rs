@@ -793,11 +793,16 @@ mod tests {
     }
 
     #[test]
-    fn splits_do_not_overlap() {
+    fn splits_are_the_configured_instances_and_do_not_overlap() {
         let (train, test) = (Split::Train.instance_ids(), Split::Test.instance_ids());
-        assert_eq!(train.clone().count(), 15);
-        assert_eq!(test.clone().count(), 50);
-        assert!(train.end <= test.start);
+        for category in Category::ALL {
+            // What the runs train and test on is what the splits say, and the configuration's own
+            // check (which refuses overlapping ranges) accepts it.
+            let config = crate::config::TrainConfig::for_category(category);
+            assert_eq!(config.data.train_instances, [train.start, train.end]);
+            assert_eq!(config.data.test_instances, [test.start, test.end]);
+            config.validate().unwrap();
+        }
     }
 
     #[test]
