@@ -389,3 +389,92 @@ fn closed_surfaces_face_outward_and_are_lit_from_the_camera_side() {
         "centre {centre}"
     );
 }
+
+#[test]
+fn the_light_turns_with_the_camera() {
+    // The shader lights with a direction fixed in the camera's frame (up, left and in front of
+    // it), turned into world space per view. A sphere looks the same from every side then: lit
+    // alike, its highlight where the light direction meets the sphere, seen from the camera. A
+    // light fixed in world space would light the far side of it from some of these cameras, and
+    // from others move the highlight across it or leave the visible side in ambient light only.
+    let radius = 0.3;
+    let distance = 1.6;
+    let grey = 0.8;
+    let sphere = uv_sphere(
+        radius,
+        Vec3::ZERO,
+        64,
+        128,
+        Material::color("grey", [grey; 3]),
+    );
+    let r = renderer();
+    let mesh = r.upload(&sphere).unwrap();
+    let viewpoints = [
+        (0.0, 0.0),
+        (180.0, 0.0),
+        (90.0, 0.0),
+        (-90.0, 0.0),
+        (30.0, 60.0),
+        (210.0, -40.0),
+    ];
+    let poses: Vec<_> = viewpoints
+        .iter()
+        .map(|&(az, el)| pose(az, el, distance))
+        .collect();
+    let images = r.render_poses(&mesh, &poses).unwrap();
+
+    // Where the highlight must be: the sphere's point whose normal is the light direction (the
+    // brightest Lambert shading), projected into the image (+X right, +Y up, the camera on +Z).
+    let settings = RenderSettings::default();
+    let light = settings.light_direction.normalize();
+    assert!(light.z > 0.0, "the light is in front of the camera");
+    let focal = (IMAGE_SIZE as f32 / 2.0) / (FIELD_OF_VIEW_DEG.to_radians() / 2.0).tan();
+    let depth = distance - radius * light.z;
+    let centre = IMAGE_SIZE as f32 / 2.0;
+    let expected = (
+        centre + focal * radius * light.x / depth,
+        centre - focal * radius * light.y / depth,
+    );
+    let brightest = (grey * (settings.ambient + settings.diffuse)).min(1.0);
+
+    let plane = (IMAGE_SIZE * IMAGE_SIZE) as usize;
+    let total = |i: usize| images.view(i).iter().sum::<f32>();
+    for (i, &(az, el)) in viewpoints.iter().enumerate() {
+        // The same picture from every side, as bright overall.
+        assert!(
+            mse(&images, i, &images, 0) < 1e-5,
+            "az {az} el {el} looks different from az 0 el 0: mse {}",
+            mse(&images, i, &images, 0)
+        );
+        assert!(
+            (total(i) - total(0)).abs() < 0.005 * total(0),
+            "az {az} el {el}: brightness {} vs {}",
+            total(i),
+            total(0)
+        );
+        // The highlight is fully lit, and centred where the light meets the sphere.
+        let red = &images.view(i)[..plane];
+        let peak = red.iter().copied().fold(0.0, f32::max);
+        assert!(
+            (peak - brightest).abs() < 0.02,
+            "az {az} el {el}: brightest value {peak}, expected {brightest}"
+        );
+        let lit: Vec<(f32, f32)> = (0..plane)
+            .filter(|&p| red[p] >= peak - 0.02)
+            .map(|p| {
+                let (x, y) = (p % IMAGE_SIZE as usize, p / IMAGE_SIZE as usize);
+                (x as f32 + 0.5, y as f32 + 0.5)
+            })
+            .collect();
+        let n = lit.len() as f32;
+        let (x, y) = lit
+            .iter()
+            .fold((0.0, 0.0), |(sx, sy), (x, y)| (sx + x / n, sy + y / n));
+        assert!(
+            (x - expected.0).abs() < 2.0 && (y - expected.1).abs() < 2.0,
+            "az {az} el {el}: highlight at ({x:.1}, {y:.1}), expected ({:.1}, {:.1})",
+            expected.0,
+            expected.1
+        );
+    }
+}
