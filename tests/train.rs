@@ -10,7 +10,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use common::{failure, shapepose, succeed};
-use shapepose::train::{StepMetrics, read_metrics};
+use shapepose::train::{Checkpoint, StepMetrics, read_metrics};
 
 fn config() -> String {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -115,24 +115,69 @@ fn scrape(port: u16) -> Option<String> {
     Some(response)
 }
 
-fn scraped_step(response: &str) -> Option<u64> {
+/// The value of the sample `shapepose_train_<name>{...}` in a Prometheus scrape.
+fn scraped(response: &str, name: &str) -> Option<f64> {
+    let prefix = format!("shapepose_train_{name}{{");
     response
         .lines()
-        .find(|l| l.starts_with("shapepose_train_step{"))
+        .find(|l| l.starts_with(&prefix))
         .and_then(|l| l.rsplit(' ').next())
         .and_then(|v| v.parse::<f64>().ok())
-        .map(|v| v as u64)
+}
+
+/// The `(step, line)` records of a run's `metrics.jsonl`, as written (a torn last line skipped).
+fn metric_lines(dir: &Path) -> Vec<(u64, String)> {
+    std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .expect("metrics.jsonl is readable")
+        .lines()
+        .filter_map(|line| {
+            let m: StepMetrics = serde_json::from_str(line).ok()?;
+            Some((m.step, line.to_string()))
+        })
+        .collect()
+}
+
+/// Every value of a record that does not depend on timing, as exact bits. The destructuring names
+/// every field, so a field added to the records has to be placed on one side or the other.
+fn curve_values(m: &StepMetrics) -> (u64, [u64; 8]) {
+    let StepMetrics {
+        step,
+        loss,
+        recon_mse,
+        pred_mse,
+        kl,
+        kl_prior,
+        kl_transition,
+        lambda,
+        constraint,
+        steps_per_second: _,
+        data_wait: _,
+        elapsed_seconds: _,
+    } = *m;
+    let values = [
+        loss,
+        recon_mse,
+        pred_mse,
+        kl,
+        kl_prior,
+        kl_transition,
+        lambda,
+        constraint,
+    ];
+    (step, values.map(f64::to_bits))
 }
 
 #[test]
 fn a_killed_run_resumes_where_its_checkpoint_left_it_with_the_same_curve() {
+    // `small_run` logs every 5 steps and checkpoints every 10.
+    const STEPS: u64 = 30;
     let dir = tempfile::tempdir().unwrap();
     let reference = dir.path().join("reference");
-    run(&small_run("vaesp", &reference, 30));
+    run(&small_run("vaesp", &reference, STEPS));
 
     let killed = dir.path().join("killed");
     let port = free_port();
-    let mut args = small_run("vaesp", &killed, 30);
+    let mut args = small_run("vaesp", &killed, STEPS);
     args.extend(["--metrics-addr".to_string(), format!("127.0.0.1:{port}")]);
     let mut child = Command::new(env!("CARGO_BIN_EXE_shapepose"))
         .args(&args)
@@ -142,29 +187,65 @@ fn a_killed_run_resumes_where_its_checkpoint_left_it_with_the_same_curve() {
         .spawn()
         .unwrap();
     // Watch the run through its Prometheus endpoint, as a dashboard would, and kill it (SIGKILL)
-    // once it is past its second checkpoint (step 20) but before it ends.
+    // as soon as it reports its first checkpoint: the counter moves only once the checkpoint of
+    // step 10 is on disk, and 20 steps are left then.
     let deadline = Instant::now() + Duration::from_secs(300);
-    let mut seen = None;
-    while Instant::now() < deadline {
-        if let Some(step) = scrape(port).as_deref().and_then(scraped_step) {
-            seen = Some(step);
-            if step >= 20 {
+    let mut last = None;
+    loop {
+        assert!(
+            Instant::now() < deadline,
+            "no checkpoint reported in 300 s; last scrape {last:?}"
+        );
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("the run ended ({status}) before it was killed; last scrape {last:?}");
+        }
+        if let Some(response) = scrape(port) {
+            let checkpoints = scraped(&response, "checkpoints_total");
+            last = Some((scraped(&response, "step"), checkpoints));
+            if checkpoints.is_some_and(|n| n >= 1.0) {
                 break;
             }
         }
-        std::thread::sleep(Duration::from_millis(20));
+        std::thread::sleep(Duration::from_millis(10));
     }
     child.kill().unwrap();
     child.wait().unwrap();
-    let seen = seen.expect("the metrics endpoint answered while training");
-    assert!(seen >= 20, "killed at step {seen}");
 
-    let before: Vec<u64> = metrics(&killed).iter().map(|m| m.step).collect();
-    assert!(before.len() >= 4, "{before:?}");
-    let mut resume = small_run("vaesp", &killed, 30);
+    // The kill landed mid-run: nothing of a finished run is there, and the checkpoint holds a
+    // step strictly between the start and the end, on the checkpoint interval.
+    for file in ["model.ckpt", "summary.json", "recon.png"] {
+        assert!(
+            !killed.join(file).exists(),
+            "{file} exists: the run had finished when it was killed"
+        );
+    }
+    let checkpoint = Checkpoint::load(&killed.join("checkpoint.ckpt")).unwrap();
+    let at = checkpoint.meta.step;
+    assert!(
+        0 < at && at < STEPS && at.is_multiple_of(10),
+        "checkpoint of step {at}"
+    );
+    assert_eq!(checkpoint.meta.rng.next_step, at);
+    let before = metric_lines(&killed);
+    let kept: Vec<(u64, String)> = before.iter().filter(|(s, _)| *s <= at).cloned().collect();
+    assert_eq!(
+        kept.iter().map(|(s, _)| *s).collect::<Vec<_>>(),
+        (1..=at / 5).map(|i| i * 5).collect::<Vec<_>>(),
+        "the records up to the checkpoint were written before the kill"
+    );
+
+    let mut resume = small_run("vaesp", &killed, STEPS);
     resume.push("--resume".into());
     run(&resume);
 
+    // The resumed run kept the records up to its checkpoint exactly as the killed process wrote
+    // them, timings included (a run started over would have rewritten them), and logged the rest.
+    let after = metric_lines(&killed);
+    assert_eq!(
+        after.get(..kept.len()),
+        Some(&kept[..]),
+        "the records up to step {at} were rewritten: the resumed run started over"
+    );
     let (a, b) = (metrics(&reference), metrics(&killed));
     let steps = |r: &[StepMetrics]| r.iter().map(|m| m.step).collect::<Vec<_>>();
     assert_eq!(
@@ -174,12 +255,23 @@ fn a_killed_run_resumes_where_its_checkpoint_left_it_with_the_same_curve() {
     );
     assert_eq!(steps(&a), steps(&b));
     for (x, y) in a.iter().zip(&b) {
-        // Same batches, same noise, same optimiser and GECO state: the same curve.
-        let close = |p: f64, q: f64| (p - q).abs() <= 1e-3 * p.abs().max(q.abs()).max(1e-6);
-        assert!(
-            close(x.loss, y.loss) && close(x.recon_mse, y.recon_mse) && close(x.lambda, y.lambda),
-            "step {}: {x:?} vs {y:?}",
+        // Same batches, same noise, same optimiser and GECO state: the same curve, bit for bit.
+        assert_eq!(
+            curve_values(x),
+            curve_values(y),
+            "step {}: the resumed run departs from the uninterrupted one\n{x:?}\n{y:?}",
             x.step
+        );
+    }
+    // Training time adds up over the two processes rather than starting again from zero.
+    for pair in b.windows(2) {
+        assert!(
+            pair[1].elapsed_seconds > pair[0].elapsed_seconds,
+            "training time went from {} s at step {} to {} s at step {}",
+            pair[0].elapsed_seconds,
+            pair[0].step,
+            pair[1].elapsed_seconds,
+            pair[1].step
         );
     }
     let info = run(&["info".into(), killed.display().to_string()]);
