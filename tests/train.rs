@@ -10,6 +10,8 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use common::{failure, shapepose, succeed};
+use shapepose::config::TrainConfig;
+use shapepose::render::VIEW_LEN;
 use shapepose::train::{Checkpoint, StepMetrics, read_metrics};
 
 fn config() -> String {
@@ -63,6 +65,7 @@ fn a_short_run_lowers_the_reconstruction_error_and_leaves_its_files() {
     let records = metrics(&out);
     let steps: Vec<u64> = records.iter().map(|m| m.step).collect();
     assert_eq!(steps, (1..=8).map(|i| i * 5).collect::<Vec<_>>());
+    let geco = TrainConfig::load(Path::new(&config())).unwrap().geco;
     let first = records[0].recon_mse;
     let last = records[records.len() - 1].recon_mse;
     assert!(
@@ -70,8 +73,40 @@ fn a_short_run_lowers_the_reconstruction_error_and_leaves_its_files() {
         "reconstruction MSE went from {first} to {last}"
     );
     for m in &records {
-        assert!(m.loss.is_finite() && m.lambda > 0.0 && (0.0..=1.0).contains(&m.data_wait));
+        // The constraint is the mean per-image SSE of the reconstructions and predictions minus
+        // the tolerance, and the total KL is the sum of its two terms.
+        let sse = 0.5 * (m.recon_mse + m.pred_mse) * VIEW_LEN as f64;
+        assert!(
+            (m.constraint - (sse - geco.tolerance)).abs() <= 1e-6 * sse,
+            "step {}: constraint {} for a mean SSE of {sse}",
+            m.step,
+            m.constraint
+        );
+        assert!(
+            (m.kl - (m.kl_prior + m.kl_transition)).abs() <= 1e-9 * m.kl.abs().max(1.0),
+            "{m:?}"
+        );
     }
+    // At initialisation the error is far above the tolerance, so GECO raises λ from its initial
+    // value, record after record, for as long as the error stays above it.
+    assert!(records[0].constraint > 0.0, "{:?}", records[0]);
+    let mut lambda = geco.lambda_init;
+    for m in records.iter().take_while(|m| m.constraint > 0.0) {
+        assert!(
+            m.lambda > lambda,
+            "step {}: λ {} did not rise from {lambda}",
+            m.step,
+            m.lambda
+        );
+        lambda = m.lambda;
+    }
+    // The first batch cannot be ready when the loop first asks for it (the render thread must
+    // open its device and upload the meshes first), so some of the first steps' time is waiting.
+    assert!(
+        records[0].data_wait > 1e-3,
+        "the first steps waited {} of their time for data",
+        records[0].data_wait
+    );
     for file in [
         "checkpoint.ckpt",
         "model.ckpt",
