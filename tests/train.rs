@@ -317,19 +317,21 @@ fn a_killed_run_resumes_where_its_checkpoint_left_it_with_the_same_curve() {
 fn training_refuses_bad_configs_and_runs_it_would_overwrite() {
     let dir = tempfile::tempdir().unwrap();
     let text = std::fs::read_to_string(config()).unwrap();
+    // An edit that did not match would leave a valid config, and a full-length run would start.
+    let edit = |from: &str, to: &str| {
+        let edited = text.replace(from, to);
+        assert_ne!(edited, text, "{from:?} is not in {}", config());
+        edited
+    };
     let bad: PathBuf = dir.path().join("bad.toml");
-    std::fs::write(&bad, text.replace("tolerance = 280.0", "tolerance = -5.0")).unwrap();
+    std::fs::write(&bad, edit("tolerance = 280.0", "tolerance = -5.0")).unwrap();
     let bad = bad.display().to_string();
     let out = dir.path().join("out").display().to_string();
     let error = failure(&["train", "--config", &bad, "--model", "vae", "--out", &out]);
     assert!(error.contains("geco.tolerance"), "{error}");
 
     let typo = dir.path().join("typo.toml");
-    std::fs::write(
-        &typo,
-        text.replace("[train]\n", "[train]\nlearning_rat = 0.1\n"),
-    )
-    .unwrap();
+    std::fs::write(&typo, edit("[train]\n", "[train]\nlearning_rat = 0.1\n")).unwrap();
     let error = failure(&[
         "train",
         "--config",
