@@ -10,8 +10,12 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use common::{failure, shapepose, succeed};
+use shapepose::camera::Viewpoint;
 use shapepose::config::TrainConfig;
-use shapepose::render::VIEW_LEN;
+use shapepose::data::{DataSource, Prefetcher, plan_batch};
+use shapepose::mesh::procedural::{Category, instance};
+use shapepose::model::{ComputeDevice, ModelKind};
+use shapepose::render::{ImageBatch, RenderSettings, Renderer, VIEW_LEN};
 use shapepose::train::{Checkpoint, StepMetrics, read_metrics};
 
 fn config() -> String {
@@ -384,5 +388,116 @@ fn bench_train_prints_step_phases_and_images_per_second() {
         "291779 parameters",
     ] {
         assert!(text.contains(expected), "{expected} not in\n{text}");
+    }
+}
+
+/// Whether two views are the same render: equal but for a few values one 8-bit step apart (where a
+/// view lands in the render atlas can flip the rounding of a few edge samples).
+fn same_render(a: &[f32], b: &[f32]) -> bool {
+    let differing = a.iter().zip(b).filter(|(x, y)| x != y).count();
+    let largest = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max);
+    differing <= 32 && largest <= 1.0 / 255.0 + 1e-6
+}
+
+fn tensor_values<const D: usize>(t: burn::tensor::Tensor<D>) -> Vec<f32> {
+    t.into_data().try_into_vec().unwrap()
+}
+
+#[test]
+fn a_prefetched_batch_holds_the_planned_instances_at_the_planned_viewpoints_in_order() {
+    // The VAEsp's data, as a run of it would draw them, on mugs: the handle makes every
+    // viewpoint of an instance look different.
+    let config = TrainConfig::load(Path::new(&config())).unwrap();
+    let source = DataSource {
+        category: Category::Mug,
+        batch_size: 3,
+        ..DataSource::for_run(&config, ModelKind::Vaesp)
+    };
+    assert!(source.with_partner);
+    // An independent renderer with the run's settings draws each planned view on its own.
+    let reference = Renderer::new(RenderSettings {
+        msaa_samples: source.msaa,
+        ..RenderSettings::default()
+    })
+    .unwrap();
+    let render = |id: u64, at: [Viewpoint; 2]| -> ImageBatch {
+        let mesh = reference.upload(&instance(source.category, id)).unwrap();
+        reference
+            .render_poses(&mesh, &at.map(|v| v.pose()))
+            .unwrap()
+    };
+    let (device, _) = ComputeDevice::Cpu.open(false).unwrap();
+
+    let first_step = 7;
+    let mut prefetcher = Prefetcher::start(source.clone(), None, first_step, 2);
+    for step in first_step..first_step + 2 {
+        let (batch, _) = prefetcher.next_batch().unwrap();
+        assert_eq!(batch.step, step);
+        assert_eq!(batch.plans, plan_batch(&source, step));
+        assert_eq!(batch.len(), source.batch_size);
+        let (partner_first, partner_next) = batch.partner.as_ref().expect("partner views");
+        let blocks = [
+            ("first", &batch.first),
+            ("next", &batch.next),
+            ("partner first", partner_first),
+            ("partner next", partner_next),
+        ];
+        for block in &blocks {
+            assert_eq!(block.1.len(), batch.len() * VIEW_LEN, "{}", block.0);
+        }
+        for (i, plan) in batch.plans.iter().enumerate() {
+            let partner = plan.partner.expect("a VAEsp sample has a partner");
+            assert_ne!(partner, plan.instance, "step {step} sample {i}");
+            // What each block must hold: the instance at its first and next viewpoints, then
+            // the partner at exactly the same two viewpoints.
+            let own = render(plan.instance, [plan.first, plan.next]);
+            let other = render(partner, [plan.first, plan.next]);
+            let expected = [own.view(0), own.view(1), other.view(0), other.view(1)];
+            for (k, (name, values)) in blocks.iter().enumerate() {
+                let got = &values[i * VIEW_LEN..(i + 1) * VIEW_LEN];
+                assert!(
+                    same_render(got, expected[k]),
+                    "step {step} sample {i}: the {name} view is not the planned render"
+                );
+                // The four renders all differ, so a block in another's place would be caught.
+                for (j, other) in expected.iter().enumerate().filter(|(j, _)| *j != k) {
+                    assert!(
+                        !same_render(got, other),
+                        "step {step} sample {i}: the {name} view looks like the {} one",
+                        blocks[j].0
+                    );
+                }
+            }
+        }
+
+        // The tensors the models get are those views and the planned poses, block for block.
+        let observations = batch.to_observations(&device);
+        let (first, next) = observations.partner.expect("partner tensors");
+        let tensors = [observations.first, observations.next, first, next];
+        for ((name, values), tensor) in blocks.iter().zip(tensors) {
+            assert!(
+                tensor_values(tensor) == **values,
+                "step {step}: the {name} tensor is not the {name} block"
+            );
+        }
+        let poses = |f: &dyn Fn(&shapepose::data::SamplePlan) -> [f32; 7]| -> Vec<f32> {
+            batch.plans.iter().flat_map(f).collect()
+        };
+        assert_eq!(
+            tensor_values(observations.first_pose),
+            poses(&|p| p.first.pose().to_array())
+        );
+        assert_eq!(
+            tensor_values(observations.next_pose),
+            poses(&|p| p.next.pose().to_array())
+        );
+        assert_eq!(
+            tensor_values(observations.action),
+            poses(&|p| p.first.pose().action_to(&p.next.pose()).to_array())
+        );
     }
 }
