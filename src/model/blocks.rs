@@ -321,8 +321,15 @@ mod tests {
         let decoder = ConvDecoder::new(24, &channels, 0.01, &device);
         let images = to_image(decoder.forward(Tensor::zeros([2, 24], &device)));
         assert_eq!(images.dims(), [2, 3, 120, 120]);
-        let values: Vec<f32> = images.into_data().try_into_vec().unwrap();
-        assert!(values.iter().all(|v| (0.0..=1.0).contains(v)));
+    }
+
+    #[test]
+    fn images_for_people_clamp_only_what_lies_outside_the_unit_range() {
+        let device = device();
+        let decoded =
+            Tensor::<1>::from_floats([-0.5, 0.0, 0.3, 1.0, 1.7], &device).reshape([1, 5, 1, 1]);
+        let values: Vec<f32> = to_image(decoded).into_data().try_into_vec().unwrap();
+        assert_eq!(values, [0.0, 0.0, 0.3, 1.0, 1.0]);
     }
 
     #[test]
