@@ -338,3 +338,82 @@ fn bad_agent_inputs_are_one_line_errors() {
     let out = succeed(&["compare", small.to_str().unwrap(), small.to_str().unwrap()]);
     assert!(String::from_utf8_lossy(&out.stdout).contains("\"ssim\""));
 }
+
+/// Writes `mesh` as a plain OBJ file (positions and triangles; no materials, so it renders grey).
+fn write_obj(mesh: &shapepose::mesh::Mesh, path: &Path) {
+    let mut text = String::new();
+    for v in mesh.vertices() {
+        let [x, y, z] = v.position;
+        text.push_str(&format!("v {x} {y} {z}\n"));
+    }
+    for t in mesh.indices().chunks(3) {
+        text.push_str(&format!("f {} {} {}\n", t[0] + 1, t[1] + 1, t[2] + 1));
+    }
+    std::fs::write(path, text).unwrap();
+}
+
+#[test]
+fn eval_takes_its_test_objects_from_a_folder_of_obj_models() {
+    let dir = tempfile::tempdir().unwrap();
+    let meshes = dir.path().join("meshes");
+    for (i, id) in [1003u64, 1017, 1042].iter().enumerate() {
+        let folder = meshes.join(format!("can-{i}"));
+        std::fs::create_dir_all(&folder).unwrap();
+        write_obj(
+            &procedural::instance(Category::Can, *id),
+            &folder.join("model.obj"),
+        );
+    }
+    let runs = dir.path().join("runs");
+    std::fs::create_dir_all(runs.join("can-vae")).unwrap();
+    std::fs::copy(
+        shipped("can-vae").join("model.ckpt"),
+        runs.join("can-vae/model.ckpt"),
+    )
+    .unwrap();
+    let out = dir.path().join("report");
+    succeed(&[
+        "eval",
+        "--category",
+        "can",
+        "--runs",
+        runs.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--test-meshes",
+        meshes.to_str().unwrap(),
+        "--observations",
+        "6",
+        "--meshes",
+        "3",
+        "--candidates",
+        "40",
+        "--reach-steps",
+        "0",
+        "--latent-views",
+        "4",
+    ]);
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
+    assert_eq!(
+        json["test_objects"],
+        serde_json::json!(["can-0", "can-1", "can-2"])
+    );
+    assert_eq!(json["prediction"][0]["name"], "vae");
+    assert!(json["multi_step"].as_array().unwrap().is_empty());
+    // A folder without OBJ models is an error before anything is computed.
+    let empty = dir.path().join("none");
+    std::fs::create_dir(&empty).unwrap();
+    let err = failure(&[
+        "eval",
+        "--category",
+        "can",
+        "--runs",
+        runs.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--test-meshes",
+        empty.to_str().unwrap(),
+    ]);
+    assert!(err.contains("holds no OBJ models"), "{err}");
+}

@@ -477,7 +477,8 @@ impl Agent {
                 "every candidate's expected free energy is NaN: the model's outputs are not finite"
             );
         }
-        let mut order: Vec<usize> = (0..efe.len()).collect();
+        // The best few by EFE (NaN last, ties to the lower index): a selection, then a sort of
+        // those few only.
         let key = |i: usize| {
             if efe[i].is_nan() {
                 f32::INFINITY
@@ -485,10 +486,16 @@ impl Agent {
                 efe[i]
             }
         };
-        order.sort_by(|&a, &b| key(a).total_cmp(&key(b)).then(a.cmp(&b)));
+        let by_efe = |a: &usize, b: &usize| key(*a).total_cmp(&key(*b)).then(a.cmp(b));
+        let keep = keep_best.clamp(1, efe.len());
+        let mut order: Vec<usize> = (0..efe.len()).collect();
+        if keep < order.len() {
+            order.select_nth_unstable_by(keep - 1, by_efe);
+            order.truncate(keep);
+        }
+        order.sort_by(by_efe);
         let best: Vec<Candidate> = order
             .iter()
-            .take(keep_best.max(1))
             .map(|&index| Candidate {
                 index,
                 viewpoint: candidates[index],

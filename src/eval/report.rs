@@ -92,6 +92,15 @@ fn paper<'a>(
         .map(|(_, values)| &values[column(category)])
 }
 
+/// Appends a Markdown table: a header row, its rule, then one row per entry.
+fn table(md: &mut String, header: &[&str], rows: impl IntoIterator<Item = Vec<String>>) {
+    let _ = writeln!(md, "| {} |", header.join(" | "));
+    let _ = writeln!(md, "|{}", " --- |".repeat(header.len()));
+    for row in rows {
+        let _ = writeln!(md, "| {} |", row.join(" | "));
+    }
+}
+
 fn stat(s: &Stat, digits: usize) -> String {
     format!("{:.digits$} ± {:.digits$}", s.mean, s.std)
 }
@@ -151,21 +160,23 @@ fn category_markdown(r: &CategoryResults) -> String {
     );
 
     let _ = writeln!(md, "## One-step prediction (Table 1)\n");
-    let _ = writeln!(md, "| | MSE | SSIM | paper SSIM | paper MSE |");
-    let _ = writeln!(md, "| --- | --- | --- | --- | --- |");
-    for row in &r.prediction {
-        let (ps, pm) = paper(&PAPER_PREDICTION, &row.name, c)
-            .map_or(("—".into(), "—".into()), |(m, s)| {
-                (format!("{s:.3}"), format!("{m:.3}"))
-            });
-        let _ = writeln!(
-            md,
-            "| {} | {} | {} | {ps} | {pm} |",
-            row.name,
-            stat(&row.mse, 4),
-            stat(&row.ssim, 3)
-        );
-    }
+    table(
+        &mut md,
+        &["", "MSE", "SSIM", "paper SSIM", "paper MSE"],
+        r.prediction.iter().map(|row| {
+            let (ps, pm) = paper(&PAPER_PREDICTION, &row.name, c)
+                .map_or(("—".into(), "—".into()), |(m, s)| {
+                    (format!("{s:.3}"), format!("{m:.3}"))
+                });
+            vec![
+                row.name.clone(),
+                stat(&row.mse, 4),
+                stat(&row.ssim, 3),
+                ps,
+                pm,
+            ]
+        }),
+    );
     let _ = writeln!(
         md,
         "\nSSIM (DESIGN.md: 11×11 Gaussian window, σ 1.5) is dominated by the black background at this framing: *no motion* — offering the current view as the next — already scores high, so a model's SSIM means something only by its margin over that row. The paper's MSE column cannot be a per-pixel MSE of images in [0, 1] (it is 5–10× an all-black image's error); compare its SSIM only.\n"
@@ -183,19 +194,20 @@ fn category_markdown(r: &CategoryResults) -> String {
     );
 
     let _ = writeln!(md, "## Reaching a preferred viewpoint (Table 2)\n");
-    let _ = writeln!(md, "| | MSE | angular error (°) | paper MSE |");
-    let _ = writeln!(md, "| --- | --- | --- | --- |");
-    for row in &r.reaching {
-        let paper = paper(&PAPER_REACHING, &row.name, c)
-            .map_or("—".into(), |(m, s)| format!("{m:.4} ± {s:.4}"));
-        let _ = writeln!(
-            md,
-            "| {} | {} | {} | {paper} |",
-            row.name,
-            stat(&row.mse, 4),
-            stat(&row.angular_error, 1)
-        );
-    }
+    table(
+        &mut md,
+        &["", "MSE", "angular error (°)", "paper MSE"],
+        r.reaching.iter().map(|row| {
+            let paper = paper(&PAPER_REACHING, &row.name, c)
+                .map_or("—".into(), |(m, s)| format!("{m:.4} ± {s:.4}"));
+            vec![
+                row.name.clone(),
+                stat(&row.mse, 4),
+                stat(&row.angular_error, 1),
+                paper,
+            ]
+        }),
+    );
     let _ = writeln!(
         md,
         "\nThe preferred image shows a different test instance; the MSE is between renders of the agent's own object at the preferred and at the reached viewpoint. *random*: a uniformly random candidate; *oracle*: the candidate whose true render is closest to the target, the best any planner over the same candidates can do. The VAE and VAEsp score candidates in latent space (the negative log density of the predicted latent under the preferred image's posterior, over the VAEsp's pose latent only); the GQN, whose latent does not depend on the viewpoint, in image space (the likelihood of the preferred image under the view it decodes at the candidate pose).\n"
@@ -204,45 +216,46 @@ fn category_markdown(r: &CategoryResults) -> String {
         md,
         "Paired two-sided Wilcoxon signed-rank tests on the per-task MSE:\n"
     );
-    let _ = writeln!(md, "| a | b | mean MSE a − b | W | n | p |");
-    let _ = writeln!(md, "| --- | --- | --- | --- | --- | --- |");
-    for cmp in &r.comparisons {
-        let _ = writeln!(
-            md,
-            "| {} | {} | {:+.4} | {} | {} | {:.2e}{} |",
-            cmp.a,
-            cmp.b,
-            cmp.mean_difference,
-            cmp.test.statistic,
-            cmp.test.n,
-            cmp.test.p_value,
-            if cmp.test.exact { " (exact)" } else { "" }
-        );
-    }
+    table(
+        &mut md,
+        &["a", "b", "mean MSE a − b", "W", "n", "p"],
+        r.comparisons.iter().map(|cmp| {
+            let exact = if cmp.test.exact { " (exact)" } else { "" };
+            vec![
+                cmp.a.clone(),
+                cmp.b.clone(),
+                format!("{:+.4}", cmp.mean_difference),
+                cmp.test.statistic.to_string(),
+                cmp.test.n.to_string(),
+                format!("{:.2e}{exact}", cmp.test.p_value),
+            ]
+        }),
+    );
     if !r.multi_step.is_empty() {
         let _ = writeln!(
             md,
             "\nMulti-step reaching (not in the paper): MSE after each step of a closed loop (plan, move, observe):\n"
         );
-        let steps = r.multi_step[0].mse.len();
-        let _ = writeln!(
-            md,
-            "| | {} |",
-            (1..=steps)
-                .map(|s| format!("step {s}"))
-                .collect::<Vec<_>>()
-                .join(" | ")
+        let steps: Vec<String> = (1..=r.multi_step[0].mse.len())
+            .map(|s| format!("step {s}"))
+            .collect();
+        let header: Vec<&str> = std::iter::once("")
+            .chain(steps.iter().map(String::as_str))
+            .collect();
+        table(
+            &mut md,
+            &header,
+            r.multi_step.iter().map(|m| {
+                std::iter::once(m.name.clone())
+                    .chain(
+                        m.mse
+                            .iter()
+                            .zip(&m.angular_error)
+                            .map(|(e, a)| format!("{:.4} ({:.0}°)", e.mean, a.mean)),
+                    )
+                    .collect()
+            }),
         );
-        let _ = writeln!(md, "| --- |{}", " --- |".repeat(steps));
-        for m in &r.multi_step {
-            let cells: Vec<String> = m
-                .mse
-                .iter()
-                .zip(&m.angular_error)
-                .map(|(e, a)| format!("{:.4} ({:.0}°)", e.mean, a.mean))
-                .collect();
-            let _ = writeln!(md, "| {} | {} |", m.name, cells.join(" | "));
-        }
     }
     let _ = writeln!(
         md,
@@ -261,12 +274,14 @@ fn category_markdown(r: &CategoryResults) -> String {
     );
 
     let _ = writeln!(md, "## Disentanglement (Figure 3, appendix)\n");
-    let _ = writeln!(md, "| | score | VAEsp slot score |");
-    let _ = writeln!(md, "| --- | --- | --- |");
-    for (name, d) in &r.disentanglement {
-        let slot = d.slot_score.map_or("—".into(), |s| format!("{s:.3}"));
-        let _ = writeln!(md, "| {name} | {:.3} | {slot} |", d.score);
-    }
+    table(
+        &mut md,
+        &["", "score", "VAEsp slot score"],
+        r.disentanglement.iter().map(|(name, d)| {
+            let slot = d.slot_score.map_or("—".into(), |s| format!("{s:.3}"));
+            vec![name.clone(), format!("{:.3}", d.score), slot]
+        }),
+    );
     let _ = writeln!(
         md,
         "\nScore: for each latent dimension, the share of its variance due to pose (variance over one shape from {n} poses) against shape (over {n} shapes from one pose), averaged over 5 anchors; `Σ_d w_d |2·share_d − 1|` with `w_d` the dimension's share of the total variance. 1: every dimension varies with the pose alone or with the shape alone; 0: every dimension with both equally. The VAEsp slot score asks in addition that its pose columns carry the pose and its shape columns the shape (1), not the reverse (−1).\n",
@@ -319,13 +334,17 @@ fn summary_markdown(all: &[CategoryResults], seconds: f64) -> String {
         seconds
     );
     let header: Vec<String> = all.iter().map(|r| r.category.to_string()).collect();
-    let table = |md: &mut String, title: &str, rows: Vec<(String, Vec<String>)>| {
+    let header: Vec<&str> = std::iter::once("")
+        .chain(header.iter().map(String::as_str))
+        .collect();
+    let section = |md: &mut String, title: &str, rows: Vec<(String, Vec<String>)>| {
         let _ = writeln!(md, "## {title}\n");
-        let _ = writeln!(md, "| | {} |", header.join(" | "));
-        let _ = writeln!(md, "| --- |{}", " --- |".repeat(header.len()));
-        for (name, cells) in rows {
-            let _ = writeln!(md, "| {name} | {} |", cells.join(" | "));
-        }
+        table(
+            md,
+            &header,
+            rows.into_iter()
+                .map(|(name, cells)| std::iter::once(name).chain(cells).collect()),
+        );
         let _ = writeln!(md);
     };
     let names = |rows: Vec<Vec<String>>| -> Vec<String> {
@@ -348,7 +367,7 @@ fn summary_markdown(all: &[CategoryResults], seconds: f64) -> String {
             .find(|p| p.name == name)
             .map_or("—".into(), f)
     };
-    table(
+    section(
         &mut md,
         "One-step SSIM (paper in brackets)",
         prediction_names
@@ -367,7 +386,7 @@ fn summary_markdown(all: &[CategoryResults], seconds: f64) -> String {
             })
             .collect(),
     );
-    table(
+    section(
         &mut md,
         "One-step MSE",
         prediction_names
@@ -387,7 +406,7 @@ fn summary_markdown(all: &[CategoryResults], seconds: f64) -> String {
             .map(|r| r.reaching.iter().map(|p| p.name.clone()).collect())
             .collect(),
     );
-    table(
+    section(
         &mut md,
         "Reaching MSE (paper in brackets)",
         reach_names
@@ -409,7 +428,7 @@ fn summary_markdown(all: &[CategoryResults], seconds: f64) -> String {
             })
             .collect(),
     );
-    table(
+    section(
         &mut md,
         "Reaching: p-value of VAEsp against random (Wilcoxon)",
         vec![(
@@ -429,7 +448,7 @@ fn summary_markdown(all: &[CategoryResults], seconds: f64) -> String {
             .map(|r| r.disentanglement.keys().cloned().collect())
             .collect(),
     );
-    table(
+    section(
         &mut md,
         "Disentanglement score",
         model_names
