@@ -90,6 +90,18 @@ fn eval_writes_a_report_that_people_and_programs_can_read() {
     };
     let results = eval::evaluate(&options).unwrap();
     assert_eq!(results.len(), 1);
+    // The summary `--all` writes: one column per category, the paper's numbers in brackets.
+    eval::write_summary(out.path(), &results, 1.0).unwrap();
+    let summary = std::fs::read_to_string(out.path().join("summary.md")).unwrap();
+    assert!(summary.contains(" | can |"), "{summary}");
+    assert!(
+        summary.contains("(0.880)") && summary.contains("vaesp vs random"),
+        "{summary}"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.path().join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(summary["categories"][0]["category"], "can");
     let text = std::fs::read_to_string(out.path().join("results.json")).unwrap();
     let json: serde_json::Value = serde_json::from_str(&text).unwrap();
     let rows = json["prediction"].as_array().unwrap();

@@ -19,6 +19,8 @@ pub mod disentangle;
 pub mod metrics;
 mod report;
 
+pub use report::write_summary;
+
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
