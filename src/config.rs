@@ -154,10 +154,15 @@ impl DataConfig {
 }
 
 impl TrainConfig {
-    /// The built-in configuration of `category`: the paper's architecture and tolerance.
+    /// The built-in configuration of `category`: the paper's architecture and tolerance, except
+    /// for bottles. The paper's 350 for bottles was tuned on its own renders; on ours a bottle
+    /// covers few pixels and an image that draws nothing of it is already within 350 (an MSE of
+    /// 0.0081): trained with it, the VAE's KL fell to 0.2 and λ to its floor while its error rose
+    /// to the tolerance, a model that ignores its input (measured, 4,000 × 32 steps). At 150 the
+    /// constraint stays active and the latents informative.
     pub fn for_category(category: Category) -> Self {
         let tolerance = match category {
-            Category::Bottle => 350.0,
+            Category::Bottle => 150.0,
             Category::Bowl => 250.0,
             Category::Can => 280.0,
             Category::Mug => 520.0,
@@ -388,7 +393,7 @@ mod tests {
     #[test]
     fn out_of_range_values_name_their_key() {
         let cases = [
-            ("tolerance = 350.0", "tolerance = -1.0", "geco.tolerance"),
+            ("tolerance = 150.0", "tolerance = -1.0", "geco.tolerance"),
             ("batch_size = 32", "batch_size = 0", "train.batch_size"),
             ("msaa = 1", "msaa = 2", "data.msaa"),
             (
@@ -447,7 +452,7 @@ mod tests {
     }
 
     #[test]
-    fn shipped_config_files_parse_and_match_the_paper_tolerances() {
+    fn shipped_config_files_parse_and_match_the_built_in_tolerances() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("config");
         for category in Category::ALL {
             let path = root.join(format!("{}.toml", category.name()));
