@@ -155,14 +155,9 @@ fn batching_does_not_change_any_view() {
     for (i, view) in views.iter().enumerate() {
         let alone = r.render(std::slice::from_ref(view)).unwrap();
         let (a, b) = (batch.view(i), alone.view(0));
-        let differing = a.iter().zip(b).filter(|(x, y)| x != y).count();
-        let largest = a
-            .iter()
-            .zip(b)
-            .map(|(x, y)| (x - y).abs())
-            .fold(0.0, f32::max);
+        let (differing, largest) = common::render_difference(a, b);
         assert!(
-            differing <= 32 && largest <= 1.0 / 255.0 + 1e-6,
+            common::same_render(a, b),
             "view {i} differs when batched: {differing} values, by up to {largest}"
         );
     }

@@ -391,18 +391,6 @@ fn bench_train_prints_step_phases_and_images_per_second() {
     }
 }
 
-/// Whether two views are the same render: equal but for a few values one 8-bit step apart (where a
-/// view lands in the render atlas can flip the rounding of a few edge samples).
-fn same_render(a: &[f32], b: &[f32]) -> bool {
-    let differing = a.iter().zip(b).filter(|(x, y)| x != y).count();
-    let largest = a
-        .iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max);
-    differing <= 32 && largest <= 1.0 / 255.0 + 1e-6
-}
-
 fn tensor_values<const D: usize>(t: burn::tensor::Tensor<D>) -> Vec<f32> {
     t.into_data().try_into_vec().unwrap()
 }
@@ -460,13 +448,13 @@ fn a_prefetched_batch_holds_the_planned_instances_at_the_planned_viewpoints_in_o
             for (k, (name, values)) in blocks.iter().enumerate() {
                 let got = &values[i * VIEW_LEN..(i + 1) * VIEW_LEN];
                 assert!(
-                    same_render(got, expected[k]),
+                    common::same_render(got, expected[k]),
                     "step {step} sample {i}: the {name} view is not the planned render"
                 );
                 // The four renders all differ, so a block in another's place would be caught.
                 for (j, other) in expected.iter().enumerate().filter(|(j, _)| *j != k) {
                     assert!(
-                        !same_render(got, other),
+                        !common::same_render(got, other),
                         "step {step} sample {i}: the {name} view looks like the {} one",
                         blocks[j].0
                     );

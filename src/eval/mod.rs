@@ -758,7 +758,7 @@ fn reaching(
         }
         progress.tick(m + 1);
     }
-    let mut rows: Vec<ReachRow> = names
+    let rows: Vec<ReachRow> = names
         .iter()
         .cloned()
         .chain(["random".to_string(), "oracle".to_string()])
@@ -771,7 +771,6 @@ fn reaching(
             angular_values,
         })
         .collect();
-    rows.shrink_to_fit();
     let multi_step = names
         .iter()
         .zip(&multi)

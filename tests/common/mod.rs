@@ -83,3 +83,22 @@ pub fn failure(args: &[&str]) -> String {
     );
     errors[0].to_string()
 }
+
+/// How view `a` differs from view `b`: the number of values that differ and the largest difference.
+pub fn render_difference(a: &[f32], b: &[f32]) -> (usize, f32) {
+    let differing = a.iter().zip(b).filter(|(x, y)| x != y).count();
+    let largest = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max);
+    (differing, largest)
+}
+
+/// Whether two views are the same render: equal but for a few values one 8-bit step apart (where a
+/// view lands in the render atlas moves its pixel grid by whole pixels, which can flip the rounding
+/// of a few edge samples).
+pub fn same_render(a: &[f32], b: &[f32]) -> bool {
+    let (differing, largest) = render_difference(a, b);
+    differing <= 32 && largest <= 1.0 / 255.0 + 1e-6
+}
