@@ -8,7 +8,9 @@
 #       train --config config/can.toml --model vaesp --out /runs/can-vaesp --resume \
 #       --metrics-addr 0.0.0.0:9100
 #
-# `--resume` makes a restarted container continue its run from the last checkpoint.
+# `--resume` makes a restarted container continue its run from the last checkpoint. `docker stop`
+# (SIGTERM) lets the job finish its step and write a checkpoint first (well inside docker's 10 s
+# grace period): tini, as PID 1, forwards the signal and reaps, and the job's own handlers act on it.
 
 FROM rust:1.95-bookworm AS build
 WORKDIR /src
@@ -20,7 +22,7 @@ RUN cargo build --locked --bin shapepose && cp target/debug/shapepose /usr/local
 
 FROM debian:bookworm-slim
 RUN apt-get update \
-    && apt-get install -y --no-install-recommends mesa-vulkan-drivers libvulkan1 ca-certificates \
+    && apt-get install -y --no-install-recommends mesa-vulkan-drivers libvulkan1 ca-certificates tini \
     && rm -rf /var/lib/apt/lists/*
 COPY --from=build /usr/local/bin/shapepose /usr/local/bin/shapepose
 WORKDIR /app
@@ -29,5 +31,5 @@ COPY models models
 ENV XDG_RUNTIME_DIR=/tmp/runtime RUST_LOG=info
 RUN mkdir -m 700 /tmp/runtime
 EXPOSE 9100
-ENTRYPOINT ["shapepose"]
+ENTRYPOINT ["/usr/bin/tini", "--", "shapepose"]
 CMD ["pipeline", "--out", "/runs/pipeline"]

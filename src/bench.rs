@@ -169,7 +169,8 @@ fn train_steps<M: crate::model::GenerativeModel>(
     config.train.batch_size = options.batch;
     let (device, gpu) = options.device.open(true)?;
     device.seed(0);
-    let source = DataSource::for_run(&config, M::KIND);
+    let objects = std::sync::Arc::new(crate::mesh::library::MeshLibrary::open(&config)?);
+    let source = DataSource::for_run(&config, M::KIND, objects);
     let batch = BatchRenderer::new(&source, gpu)?.render(0, plan_batch(&source, 0))?;
     let mut model = M::init(&config.model, &device);
     let parameters = model.num_params();

@@ -5,11 +5,13 @@
 //! reported with the dotted name of its key (`geco.tolerance`, `data.elevation`, …), so a typo
 //! never silently falls back to a default.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
 use crate::camera::{MAX_ABS_ELEVATION_DEG, MAX_RADIUS, NEAR_PLANE, ViewpointRanges};
+use crate::mesh::DEFAULT_TRIANGLE_BUDGET;
+use crate::mesh::obj::UpAxis;
 use crate::mesh::procedural::Category;
 
 /// The most instance ids `data.train_instances` or `data.test_instances` may span: the trainer
@@ -21,12 +23,12 @@ pub const MAX_INSTANCES: u64 = 100_000;
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     /// The file could not be read.
-    #[error("cannot read config {path}: {source}")]
+    #[error("cannot read config {path}: {cause}")]
     Read {
         /// The file.
         path: String,
-        /// The I/O error.
-        source: std::io::Error,
+        /// The I/O error (part of the message, so not also reported as a source).
+        cause: std::io::Error,
     },
     /// The TOML is malformed, has an unknown key or a value of the wrong type.
     #[error("invalid config {path}: {message}")]
@@ -118,6 +120,58 @@ pub struct ScheduleConfig {
     pub checkpoint_every: u64,
     /// Steps between log lines and `metrics.jsonl` records.
     pub log_every: u64,
+    /// The learning rate after the warm-up: constant, or a cosine decay to zero at `steps`.
+    #[serde(default)]
+    pub lr_schedule: LrSchedule,
+    /// Steps of linear warm-up from `learning_rate / warmup_steps` to `learning_rate` (0: none).
+    #[serde(default)]
+    pub warmup_steps: u64,
+    /// Steps between evaluations of the model on a fixed batch of held-out test instances (0:
+    /// never); a multiple of `log_every`. The best checkpoint by that error is kept as `best.ckpt`.
+    #[serde(default = "default_held_out_every")]
+    pub held_out_every: u64,
+    /// Samples in the held-out batch.
+    #[serde(default = "default_held_out_samples")]
+    pub held_out_samples: usize,
+}
+
+/// The shape of the learning rate over a run (after any warm-up).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LrSchedule {
+    /// `learning_rate` throughout.
+    #[default]
+    Constant,
+    /// `learning_rate · ½(1 + cos(π·t))`, t going from 0 after the warm-up to 1 at the last step.
+    Cosine,
+}
+
+fn default_held_out_every() -> u64 {
+    250
+}
+
+fn default_held_out_samples() -> usize {
+    32
+}
+
+impl ScheduleConfig {
+    /// The learning rate of the update at `step` (0-based).
+    pub fn learning_rate_at(&self, step: u64) -> f64 {
+        let warm = if step < self.warmup_steps {
+            (step + 1) as f64 / self.warmup_steps as f64
+        } else {
+            1.0
+        };
+        let decay = match self.lr_schedule {
+            LrSchedule::Constant => 1.0,
+            LrSchedule::Cosine => {
+                let span = self.steps.saturating_sub(self.warmup_steps).max(1) as f64;
+                let t = (step.saturating_sub(self.warmup_steps) as f64 / span).min(1.0);
+                0.5 * (1.0 + (std::f64::consts::PI * t).cos())
+            }
+        };
+        self.learning_rate * warm * decay
+    }
 }
 
 /// The rendered training data.
@@ -125,10 +179,12 @@ pub struct ScheduleConfig {
 #[serde(deny_unknown_fields)]
 pub struct DataConfig {
     /// Training instance ids `[first, end)` of the procedural generator, at most
-    /// [`MAX_INSTANCES`] of them (every one is built and uploaded before training starts).
+    /// [`MAX_INSTANCES`] of them (every one is built and uploaded before training starts). With
+    /// [`meshes`](Self::meshes), positions in its list of training models instead.
     pub train_instances: [u64; 2],
     /// Test instance ids `[first, end)`, for the pictures and evaluation; must not overlap training.
-    /// At most [`MAX_INSTANCES`] of them.
+    /// At most [`MAX_INSTANCES`] of them. With [`meshes`](Self::meshes), positions in its list of
+    /// test models (a list of its own, so no overlap is possible).
     pub test_instances: [u64; 2],
     /// Azimuth range, degrees.
     pub azimuth: [f32; 2],
@@ -140,6 +196,48 @@ pub struct DataConfig {
     pub msaa: u32,
     /// Batches rendered ahead of the optimiser.
     pub prefetch: usize,
+    /// Objects from meshes on disk instead of the procedural generator (`[data.meshes]`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub meshes: Option<MeshFiles>,
+}
+
+/// Meshes on disk that a run trains and is evaluated on, in place of the procedural instances
+/// (the paper's ShapeNet objects, or any OBJ models). `data.train_instances` and
+/// `data.test_instances` pick positions `[first, end)` of the two lists.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "source", rename_all = "lowercase", deny_unknown_fields)]
+pub enum MeshFiles {
+    /// A ShapeNetCore v2 copy (`ROOT/<synset>/<model id>/models/model_normalized.obj`, +Y up).
+    #[serde(rename = "shapenet")]
+    ShapeNet {
+        /// The copy's root folder.
+        root: PathBuf,
+        /// Model ids (folder names) of the training objects, in order.
+        train_ids: Vec<String>,
+        /// Model ids of the test objects.
+        test_ids: Vec<String>,
+        /// Models with more triangles are simplified to about this many.
+        #[serde(default = "default_triangle_budget")]
+        triangle_budget: usize,
+    },
+    /// Two folders of OBJ models, one model per sub-folder (its `.obj` files merged) or `.obj`
+    /// file, taken in sorted order.
+    Folders {
+        /// The training models.
+        train: PathBuf,
+        /// The test models.
+        test: PathBuf,
+        /// The files' up axis (`y`, the default, or `z`).
+        #[serde(default)]
+        up: UpAxis,
+        /// Models with more triangles are simplified to about this many.
+        #[serde(default = "default_triangle_budget")]
+        triangle_budget: usize,
+    },
+}
+
+fn default_triangle_budget() -> usize {
+    DEFAULT_TRIANGLE_BUDGET
 }
 
 impl DataConfig {
@@ -165,7 +263,7 @@ impl TrainConfig {
             Category::Bottle => 150.0,
             Category::Bowl => 250.0,
             Category::Can => 280.0,
-            Category::Mug => 520.0,
+            Category::Mug => 300.0,
         };
         let ranges = ViewpointRanges::default();
         Self {
@@ -194,6 +292,10 @@ impl TrainConfig {
                 steps: 6000,
                 checkpoint_every: 250,
                 log_every: 10,
+                lr_schedule: LrSchedule::Constant,
+                warmup_steps: 0,
+                held_out_every: default_held_out_every(),
+                held_out_samples: default_held_out_samples(),
             },
             data: DataConfig {
                 train_instances: [0, 15],
@@ -203,15 +305,16 @@ impl TrainConfig {
                 radius: ranges.radius,
                 msaa: 1,
                 prefetch: 3,
+                meshes: None,
             },
         }
     }
 
     /// Reads and validates a TOML file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+        let text = std::fs::read_to_string(path).map_err(|cause| ConfigError::Read {
             path: path.display().to_string(),
-            source,
+            cause,
         })?;
         Self::parse(&text, &path.display().to_string())
     }
@@ -285,6 +388,30 @@ impl TrainConfig {
         positive("train.steps", t.steps as f64)?;
         positive("train.checkpoint_every", t.checkpoint_every as f64)?;
         positive("train.log_every", t.log_every as f64)?;
+        if t.warmup_steps >= t.steps {
+            return invalid(
+                "train.warmup_steps",
+                format!(
+                    "must be below train.steps ({}), got {}",
+                    t.steps, t.warmup_steps
+                ),
+            );
+        }
+        if !t.held_out_every.is_multiple_of(t.log_every) {
+            return invalid(
+                "train.held_out_every",
+                format!(
+                    "must be 0 or a multiple of train.log_every ({}), got {}",
+                    t.log_every, t.held_out_every
+                ),
+            );
+        }
+        within(
+            "train.held_out_samples",
+            t.held_out_samples as f64,
+            1.0,
+            512.0,
+        )?;
 
         let d = &self.data;
         for (key, [lo, hi]) in [
@@ -310,7 +437,7 @@ impl TrainConfig {
         }
         let [a, b] = d.train_instances;
         let [c, e] = d.test_instances;
-        if a < e && c < b {
+        if d.meshes.is_none() && a < e && c < b {
             return invalid(
                 "data.test_instances",
                 format!(
@@ -342,6 +469,51 @@ impl TrainConfig {
             return invalid("data.msaa", format!("must be 1 or 4, got {}", d.msaa));
         }
         within("data.prefetch", d.prefetch as f64, 1.0, 64.0)?;
+        match &d.meshes {
+            Some(MeshFiles::ShapeNet {
+                train_ids,
+                test_ids,
+                triangle_budget,
+                ..
+            }) => {
+                for (key, ids) in [
+                    ("data.meshes.train_ids", train_ids),
+                    ("data.meshes.test_ids", test_ids),
+                ] {
+                    if ids.is_empty() || ids.iter().any(|id| id.trim().is_empty()) {
+                        return invalid(
+                            key,
+                            format!("must list ShapeNet model ids (folder names), got {ids:?}"),
+                        );
+                    }
+                }
+                if let Some(id) = test_ids.iter().find(|id| train_ids.contains(id)) {
+                    return invalid(
+                        "data.meshes.test_ids",
+                        format!("lists '{id}', a training model: test models must be unseen"),
+                    );
+                }
+                positive("data.meshes.triangle_budget", *triangle_budget as f64)?;
+            }
+            Some(MeshFiles::Folders {
+                train,
+                test,
+                triangle_budget,
+                ..
+            }) => {
+                if train == test {
+                    return invalid(
+                        "data.meshes.test",
+                        format!(
+                            "is the training folder {}: test models must be unseen",
+                            train.display()
+                        ),
+                    );
+                }
+                positive("data.meshes.triangle_budget", *triangle_budget as f64)?;
+            }
+            None => {}
+        }
         Ok(())
     }
 }
@@ -381,6 +553,128 @@ mod tests {
             let back = TrainConfig::parse(&config.to_toml(), "test").unwrap();
             assert_eq!(back, config);
         }
+    }
+
+    #[test]
+    fn meshes_on_disk_are_read_from_toml_and_checked() {
+        let base =
+            default_toml().replace("test_instances = [1000, 1050]", "test_instances = [0, 2]");
+        let shapenet = format!(
+            "{base}\n[data.meshes]\nsource = \"shapenet\"\nroot = \"/data/ShapeNetCore.v2\"\n\
+             train_ids = [\"a\", \"b\"]\ntest_ids = [\"c\", \"d\"]\n"
+        );
+        // Positions in two lists of their own may overlap, unlike procedural ids.
+        let config = TrainConfig::parse(&shapenet, "x.toml").unwrap();
+        let Some(MeshFiles::ShapeNet {
+            root,
+            test_ids,
+            triangle_budget,
+            ..
+        }) = &config.data.meshes
+        else {
+            panic!("{:?}", config.data.meshes)
+        };
+        assert_eq!(root, Path::new("/data/ShapeNetCore.v2"));
+        assert_eq!(test_ids, &["c", "d"]);
+        assert_eq!(*triangle_budget, DEFAULT_TRIANGLE_BUDGET);
+        assert_eq!(
+            TrainConfig::parse(&config.to_toml(), "back").unwrap(),
+            config
+        );
+        let without = TrainConfig::parse(&base, "x.toml");
+        assert!(without.unwrap_err().to_string().contains("overlaps"));
+
+        let folders = format!(
+            "{base}\n[data.meshes]\nsource = \"folders\"\ntrain = \"meshes/train\"\n\
+             test = \"meshes/test\"\nup = \"z\"\n"
+        );
+        let config = TrainConfig::parse(&folders, "x.toml").unwrap();
+        assert!(matches!(
+            config.data.meshes,
+            Some(MeshFiles::Folders { up: UpAxis::Z, .. })
+        ));
+        assert_eq!(
+            TrainConfig::parse(&config.to_toml(), "back").unwrap(),
+            config
+        );
+
+        for (from, to, expected) in [
+            ("\"shapenet\"", "\"shapnet\"", "shapnet"),
+            (
+                "test_ids = [\"c\", \"d\"]",
+                "test_ids = [\"c\", \"a\"]",
+                "lists 'a'",
+            ),
+            (
+                "test_ids = [\"c\", \"d\"]",
+                "test_ids = []",
+                "data.meshes.test_ids",
+            ),
+            ("train_ids", "train_models", "train_models"),
+        ] {
+            assert!(shapenet.contains(from), "{from}");
+            let err = TrainConfig::parse(&shapenet.replace(from, to), "x.toml").unwrap_err();
+            assert!(err.to_string().contains(expected), "{to}: {err}");
+        }
+        let same = folders.replace("\"meshes/test\"", "\"meshes/train\"");
+        assert_ne!(same, folders);
+        let err = TrainConfig::parse(&same, "x.toml").unwrap_err();
+        assert!(err.to_string().contains("data.meshes.test"), "{err}");
+    }
+
+    #[test]
+    fn learning_rate_schedules_warm_up_and_decay() {
+        let mut t = TrainConfig::for_category(Category::Can).train;
+        t.steps = 110;
+        t.learning_rate = 1e-3;
+        assert_eq!(t.learning_rate_at(0), 1e-3);
+        assert_eq!(t.learning_rate_at(109), 1e-3);
+        t.warmup_steps = 10;
+        assert!((t.learning_rate_at(0) - 1e-4).abs() < 1e-12);
+        assert!((t.learning_rate_at(4) - 5e-4).abs() < 1e-12);
+        assert_eq!(t.learning_rate_at(10), 1e-3);
+        t.lr_schedule = LrSchedule::Cosine;
+        assert_eq!(t.learning_rate_at(10), 1e-3);
+        // Half way through the 100 steps after the warm-up: half the rate; at the end: none.
+        assert!((t.learning_rate_at(60) - 5e-4).abs() < 1e-12);
+        assert!(t.learning_rate_at(110) < 1e-12);
+        let rates: Vec<f64> = (10..110).map(|s| t.learning_rate_at(s)).collect();
+        assert!(rates.windows(2).all(|w| w[1] < w[0]));
+    }
+
+    #[test]
+    fn held_out_and_warm_up_settings_are_checked() {
+        let mut config = TrainConfig::for_category(Category::Can);
+        config.train.held_out_every = 25;
+        let err = config.validate().unwrap_err().to_string();
+        assert!(
+            err.contains("train.held_out_every") && err.contains("multiple"),
+            "{err}"
+        );
+        config.train.held_out_every = 0;
+        config.validate().unwrap();
+        config.train.warmup_steps = config.train.steps;
+        let err = config.validate().unwrap_err().to_string();
+        assert!(err.contains("train.warmup_steps"), "{err}");
+        // A config from before these keys (a shipped model's) still parses, with the defaults.
+        let old: String = default_toml()
+            .lines()
+            .filter(|l| {
+                ![
+                    "lr_schedule",
+                    "warmup_steps",
+                    "held_out_every",
+                    "held_out_samples",
+                ]
+                .iter()
+                .any(|k| l.starts_with(k))
+            })
+            .map(|l| format!("{l}\n"))
+            .collect();
+        assert!(!old.contains("held_out_every"));
+        let parsed = TrainConfig::parse(&old, "old.toml").unwrap();
+        assert_eq!(parsed.train.held_out_every, 250);
+        assert_eq!(parsed.train.lr_schedule, LrSchedule::Constant);
     }
 
     #[test]

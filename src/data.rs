@@ -16,12 +16,10 @@ use burn::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::camera::{POSE_LEN, Pose, Viewpoint, ViewpointRanges, ViewpointSampler};
-use crate::mesh::procedural::{Category, instance};
+use crate::camera::{POSE_LEN, Viewpoint, ViewpointRanges, ViewpointSampler};
+use crate::mesh::library::{MeshLibrary, Split};
 use crate::model::{ModelKind, Observations};
-use crate::render::{
-    GpuContext, GpuMesh, ImageBatch, RenderError, RenderSettings, Renderer, VIEW_LEN, View,
-};
+use crate::render::{GpuContext, GpuMesh, RenderError, RenderSettings, Renderer, VIEW_LEN, View};
 
 /// One planned training sample: which instances, seen from where.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -37,12 +35,12 @@ pub struct SamplePlan {
 }
 
 /// Which instances and viewpoints a run draws its samples from.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone)]
 pub struct DataSource {
-    /// Object category.
-    pub category: Category,
-    /// Instance ids `[first, end)`.
-    pub instances: [u64; 2],
+    /// The run's objects.
+    pub objects: Arc<MeshLibrary>,
+    /// Which of their splits samples are drawn from (training, or test for held-out batches).
+    pub split: Split,
     /// Viewpoint ranges.
     pub ranges: ViewpointRanges,
     /// Samples per batch.
@@ -56,12 +54,16 @@ pub struct DataSource {
 }
 
 impl DataSource {
-    /// The training data of a run of `kind` with `config`: its category, training instances,
-    /// viewpoint ranges, batch size, seed and MSAA.
-    pub fn for_run(config: &crate::config::TrainConfig, kind: ModelKind) -> Self {
+    /// The training data of a run of `kind` with `config` and its `objects`: their training
+    /// split, the viewpoint ranges, batch size, seed and MSAA.
+    pub fn for_run(
+        config: &crate::config::TrainConfig,
+        kind: ModelKind,
+        objects: Arc<MeshLibrary>,
+    ) -> Self {
         Self {
-            category: config.category,
-            instances: config.data.train_instances,
+            objects,
+            split: Split::Train,
             ranges: config.data.viewpoint_ranges(),
             batch_size: config.train.batch_size,
             with_partner: kind.needs_partner(),
@@ -92,7 +94,7 @@ pub fn open_renderer(msaa: u32, gpu: Option<GpuContext>) -> Result<Renderer, Ren
 pub fn plan_batch(source: &DataSource, step: u64) -> Vec<SamplePlan> {
     let mut rng = ChaCha8Rng::seed_from_u64(source.seed ^ 0x6461_7461_0000_0000);
     rng.set_stream(step);
-    let [lo, hi] = source.instances;
+    let [lo, hi] = source.objects.ids(source.split);
     let mut viewpoints = ViewpointSampler::new(source.ranges, rng.random())
         .expect("ranges are validated with the config");
     (0..source.batch_size)
@@ -184,9 +186,9 @@ impl BatchRenderer {
     /// instances.
     pub fn new(source: &DataSource, gpu: Option<GpuContext>) -> Result<Self, RenderError> {
         let renderer = open_renderer(source.msaa, gpu)?;
-        let [lo, hi] = source.instances;
+        let [lo, hi] = source.objects.ids(source.split);
         let meshes = (lo..hi)
-            .map(|id| renderer.upload(&instance(source.category, id)))
+            .map(|id| renderer.upload(&source.objects.mesh(source.split, id)))
             .collect::<Result<_, _>>()?;
         Ok(Self {
             renderer,
@@ -232,17 +234,6 @@ impl BatchRenderer {
             plans,
             render_seconds: start.elapsed().as_secs_f64(),
         })
-    }
-
-    /// Renders `poses` of instance `id` (which need not be in the source: test instances).
-    pub fn render_instance(
-        &self,
-        category: Category,
-        id: u64,
-        poses: &[Pose],
-    ) -> Result<ImageBatch, RenderError> {
-        let mesh = self.renderer.upload(&instance(category, id))?;
-        self.renderer.render_poses(&mesh, poses)
     }
 }
 
@@ -327,8 +318,12 @@ mod tests {
 
     fn source(with_partner: bool) -> DataSource {
         DataSource {
-            category: Category::Can,
-            instances: [0, 15],
+            objects: Arc::new(MeshLibrary::procedural(
+                crate::mesh::procedural::Category::Can,
+                [0, 15],
+                [1000, 1050],
+            )),
+            split: Split::Train,
             ranges: ViewpointRanges::default(),
             batch_size: 64,
             with_partner,

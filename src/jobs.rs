@@ -3,7 +3,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, ensure};
 use serde::Serialize;
 
 use crate::camera::{Viewpoint, ViewpointRanges, ViewpointSampler};
@@ -126,6 +126,13 @@ pub fn render_to_folder(
     let renderer = Renderer::new(settings)?;
     let gpu_mesh = renderer.upload(&mesh)?;
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let removed = remove_earlier_views(out)?;
+    if removed > 0 {
+        tracing::info!(
+            "removed {removed} view_*.png of an earlier render from {}",
+            out.display()
+        );
+    }
     let digits = (viewpoints.len().saturating_sub(1))
         .to_string()
         .len()
@@ -186,6 +193,24 @@ pub fn render_to_folder(
         triangles: mesh.triangle_count(),
         render_seconds,
     })
+}
+
+/// Removes the `view_*.png` files in `folder` (those a render writes), so that `poses.json` and
+/// the files beside it always describe the same render; returns how many there were.
+fn remove_earlier_views(folder: &Path) -> Result<usize> {
+    let mut removed = 0;
+    for entry in
+        std::fs::read_dir(folder).with_context(|| format!("cannot list {}", folder.display()))?
+    {
+        let path = entry?.path();
+        let name = path.file_name().unwrap_or_default().to_string_lossy();
+        if name.starts_with("view_") && name.ends_with(".png") && path.is_file() {
+            std::fs::remove_file(&path)
+                .with_context(|| format!("cannot remove {}", path.display()))?;
+            removed += 1;
+        }
+    }
+    Ok(removed)
 }
 
 fn sheet_columns(views: usize) -> usize {
@@ -287,14 +312,16 @@ pub fn pipeline_train_and_evaluate(
         config.train.batch_size = plan.batch;
         config.train.checkpoint_every = plan.steps.div_ceil(2).max(1);
         config.train.log_every = (plan.steps / 10).max(1);
+        config.train.held_out_every = 5 * config.train.log_every;
         let summary = crate::train::train(&crate::train::TrainOptions {
-            config,
+            config: Some(config),
+            overrides: crate::train::Overrides::default(),
             model,
             out: runs.join(format!("{}-{model}", plan.category)),
             resume: true,
             device: crate::model::ComputeDevice::Cpu,
             metrics_addr: None,
-            stop_after: None,
+            interrupt: None,
         })?;
         tracing::info!(
             "pipeline: {model} trained to step {} in {}",
@@ -324,7 +351,7 @@ pub fn pipeline_train_and_evaluate(
             out: report.clone(),
             categories: vec![plan.category],
             protocol: plan.protocol,
-            test_objects: crate::eval::TestObjects::Procedural,
+            test_objects: crate::eval::TestObjects::FromConfig,
             device: crate::model::ComputeDevice::Cpu,
         })?;
         reports.push(report.join("report.md"));
@@ -335,19 +362,23 @@ pub fn pipeline_train_and_evaluate(
 /// For every shipped model under `models` (`<category>-<model>/model.ckpt`), one-step predictions
 /// on unseen test instances: `<category>-<model>-recon.png` in `out`.
 fn pretrained_pictures(out: &Path, models: &Path) -> Result<Vec<PathBuf>> {
-    let mut folders: Vec<PathBuf> = match std::fs::read_dir(models) {
-        Ok(entries) => entries
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.join(crate::train::files::MODEL).is_file())
-            .collect(),
-        Err(_) => {
-            tracing::warn!(
-                "no {} folder: skipping the pretrained models' predictions",
+    let mut folders: Vec<PathBuf> = std::fs::read_dir(models)
+        .with_context(|| {
+            format!(
+                "cannot read the models folder {} (the pipeline draws and evaluates the shipped \
+                 models; pass --models with a folder of them)",
                 models.display()
-            );
-            return Ok(Vec::new());
-        }
-    };
+            )
+        })?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.join(crate::train::files::MODEL).is_file())
+        .collect();
+    ensure!(
+        !folders.is_empty(),
+        "the models folder {} holds no model folders (<name>/model.ckpt); expected the shipped \
+         models/ or a folder of them",
+        models.display()
+    );
     folders.sort();
     let mut written = Vec::new();
     for folder in folders {

@@ -2,6 +2,8 @@
 
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicI32, Ordering};
 
 use anyhow::{Result, bail};
 use clap::{Args, Parser, Subcommand};
@@ -18,7 +20,9 @@ use shapepose::mesh::procedural::Category;
 use shapepose::mesh::shapenet;
 use shapepose::model::{ComputeDevice, ModelKind};
 use shapepose::render::{MAX_VIEWS_PER_CALL, RenderSettings};
-use shapepose::train::{Checkpoint, TrainOptions, files as train_files};
+use shapepose::train::{
+    Checkpoint, Overrides, ScheduleOverrides, TrainOptions, files as train_files,
+};
 
 /// Headless renderer, trainer and server for object-centric deep active inference models.
 #[derive(Parser)]
@@ -122,7 +126,7 @@ struct RenderArgs {
     #[arg(long, requires = "azimuth", allow_hyphen_values = true)]
     elevation: Option<f32>,
     /// Camera distance of the given view.
-    #[arg(long, requires = "azimuth")]
+    #[arg(long, requires = "azimuth", allow_hyphen_values = true)]
     radius: Option<f32>,
     /// MSAA samples (4, or 1 for no anti-aliasing: about three times faster on lavapipe).
     #[arg(long, default_value_t = RenderSettings::default().msaa_samples)]
@@ -134,9 +138,10 @@ struct RenderArgs {
 
 #[derive(Args)]
 struct TrainArgs {
-    /// Configuration file, e.g. config/bottle.toml.
-    #[arg(long)]
-    config: PathBuf,
+    /// Configuration file, e.g. config/bottle.toml (with --resume: optional, and it must agree
+    /// with the run's own configuration).
+    #[arg(long, required_unless_present = "resume")]
+    config: Option<PathBuf>,
     /// Which model: vaesp, vae or gqn.
     #[arg(long)]
     model: ModelKind,
@@ -146,7 +151,8 @@ struct TrainArgs {
     /// Run folder [default: runs/<category>-<model>].
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Continue the run in --out from its checkpoint (starts fresh if there is none).
+    /// Continue the run in --out from its checkpoint, with its own configuration (starts fresh if
+    /// there is none). Only --steps, --checkpoint-every, --log-every and --metrics-addr may change.
     #[arg(long)]
     resume: bool,
     /// Steps between checkpoints (overrides train.checkpoint_every).
@@ -161,8 +167,9 @@ struct TrainArgs {
     /// cpu (burn flex) or wgpu.
     #[arg(long, default_value = "cpu")]
     device: ComputeDevice,
-    /// Serve Prometheus metrics on this address while training, e.g. 127.0.0.1:9100.
-    #[arg(long)]
+    /// Serve Prometheus metrics on this address while training, e.g. 127.0.0.1:9100 or
+    /// localhost:9100.
+    #[arg(long, value_parser = parse_socket_address)]
     metrics_addr: Option<SocketAddr>,
     /// Seed (overrides seed).
     #[arg(long)]
@@ -393,8 +400,10 @@ fn main() -> ExitCode {
         )
         .with_writer(std::io::stderr)
         .init();
-    match run(Cli::parse()) {
-        Ok(()) => ExitCode::SUCCESS,
+    let cli = Cli::parse();
+    keep_default_device_on_the_cpu(&cli);
+    match run(cli) {
+        Ok(code) => code,
         Err(e) => {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE
@@ -439,7 +448,19 @@ fn ensure_runtime_dir() {
     }
 }
 
-fn run(cli: Cli) -> Result<()> {
+/// burn's optimiser restores its state on `Device::default()`, which with the wgpu backend compiled
+/// in is the wgpu device: resuming a CPU run started a wgpu runtime, whose GL probe logged an EGL
+/// `ERROR` on machines without a GL driver. A CPU training job pins burn's default to its CPU
+/// backend (unless `BURN_DEVICE` says otherwise).
+fn keep_default_device_on_the_cpu(cli: &Cli) {
+    let on_cpu = matches!(&cli.command, Command::Train(args) if args.device == ComputeDevice::Cpu);
+    if on_cpu && std::env::var_os("BURN_DEVICE").is_none() {
+        // SAFETY: called in `main` before any thread is started.
+        unsafe { std::env::set_var("BURN_DEVICE", "flex") };
+    }
+}
+
+fn run(cli: Cli) -> Result<ExitCode> {
     match cli.command {
         Command::Pipeline {
             out,
@@ -471,7 +492,7 @@ fn run(cli: Cli) -> Result<()> {
                 println!("{id}");
             }
         }
-        Command::Train(args) => train(args)?,
+        Command::Train(args) => return train(args),
         Command::Eval(args) => eval(args)?,
         Command::Reach(args) => reach(args)?,
         Command::Predict(args) => predict(args)?,
@@ -594,45 +615,78 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
     }
-    Ok(())
+    Ok(ExitCode::SUCCESS)
 }
 
-fn train(args: TrainArgs) -> Result<()> {
-    let mut config = TrainConfig::load(&args.config)?;
-    if let Some(steps) = args.steps {
-        config.train.steps = steps;
-    }
-    if let Some(every) = args.checkpoint_every {
-        config.train.checkpoint_every = every;
-    }
-    if let Some(every) = args.log_every {
-        config.train.log_every = every;
-    }
-    if let Some(batch) = args.batch {
-        config.train.batch_size = batch;
-    }
-    if let Some(seed) = args.seed {
-        config.seed = seed;
-    }
-    config.validate()?;
-    let out = args
-        .out
-        .unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}", config.category, args.model)));
+/// `HOST:PORT` with HOST an IP address or a name the system resolves (`localhost:9100`).
+fn parse_socket_address(text: &str) -> Result<SocketAddr, String> {
+    use std::net::ToSocketAddrs;
+    text.to_socket_addrs()
+        .map_err(|e| {
+            format!("cannot resolve '{text}' ({e}); expected HOST:PORT, e.g. 127.0.0.1:9100")
+        })?
+        .next()
+        .ok_or_else(|| format!("'{text}' resolves to no address; expected HOST:PORT"))
+}
+
+fn train(args: TrainArgs) -> Result<ExitCode> {
+    let config = args.config.as_deref().map(TrainConfig::load).transpose()?;
+    let out = match (args.out, &config) {
+        (Some(out), _) => out,
+        (None, Some(config)) => PathBuf::from(format!("runs/{}-{}", config.category, args.model)),
+        (None, None) => anyhow::bail!("--resume without --config needs --out, the run folder"),
+    };
+    let interrupt = stop_on_signals()?;
     let summary = shapepose::train::train(&TrainOptions {
         config,
+        overrides: Overrides {
+            schedule: ScheduleOverrides {
+                steps: args.steps,
+                checkpoint_every: args.checkpoint_every,
+                log_every: args.log_every,
+            },
+            batch: args.batch,
+            seed: args.seed,
+        },
         model: args.model,
         out,
         resume: args.resume,
         device: args.device,
         metrics_addr: args.metrics_addr,
-        stop_after: None,
+        interrupt: Some(interrupt),
     })?;
     println!(
         "{} steps; run folder {}",
         summary.step,
         summary.out.display()
     );
-    Ok(())
+    Ok(match summary.interrupted_by {
+        // The shell's convention for a process ended by signal N.
+        Some(signal) => ExitCode::from(128 + signal as u8),
+        None => ExitCode::SUCCESS,
+    })
+}
+
+/// Makes SIGINT and SIGTERM stop training gracefully: the first sets the returned flag to the
+/// signal's number (the trainer finishes its step, checkpoints and returns); a second one ends the
+/// process at once with the shell's status for it (130 or 143). Handlers are installed, not left
+/// to the default action, so this also holds when the process is PID 1 of a container, which the
+/// kernel gives no default signal handling.
+fn stop_on_signals() -> Result<Arc<AtomicI32>> {
+    use signal_hook::consts::{SIGINT, SIGTERM};
+    let interrupt = Arc::new(AtomicI32::new(0));
+    let seen = Arc::new(AtomicBool::new(false));
+    for signal in [SIGINT, SIGTERM] {
+        // Registered first, so it sees `seen` as the previous signal left it.
+        signal_hook::flag::register_conditional_shutdown(signal, 128 + signal, seen.clone())?;
+        signal_hook::flag::register(signal, seen.clone())?;
+        let flag = interrupt.clone();
+        // SAFETY: the action only stores to an atomic, which is async-signal-safe.
+        unsafe {
+            signal_hook::low_level::register(signal, move || flag.store(signal, Ordering::SeqCst))
+        }?;
+    }
+    Ok(interrupt)
 }
 
 fn eval(args: EvalArgs) -> Result<()> {
@@ -644,7 +698,7 @@ fn eval(args: EvalArgs) -> Result<()> {
                 triangle_budget: DEFAULT_TRIANGLE_BUDGET,
             },
         },
-        None => TestObjects::Procedural,
+        None => TestObjects::FromConfig,
     };
     let categories = match args.category {
         Some(c) => vec![c],
@@ -756,18 +810,9 @@ fn predict(args: PredictArgs) -> Result<()> {
 }
 
 fn info(dir: &std::path::Path) -> Result<()> {
-    let path = [train_files::CHECKPOINT, train_files::MODEL]
-        .iter()
-        .map(|name| dir.join(name))
-        .find(|p| p.exists())
-        .ok_or_else(|| {
-            anyhow::anyhow!(
-                "{} holds no {} or {}; expected a run folder or a shipped model folder",
-                dir.display(),
-                train_files::CHECKPOINT,
-                train_files::MODEL
-            )
-        })?;
+    // The training checkpoint first: it is where a run stands now.
+    let path =
+        shapepose::train::find_checkpoint(dir, [train_files::CHECKPOINT, train_files::MODEL])?;
     let meta = Checkpoint::load(&path)?.meta;
     let paper = meta.model.paper_parameter_count();
     println!("run:        {}", dir.display());

@@ -85,7 +85,7 @@ fn eval_writes_a_report_that_people_and_programs_can_read() {
             latent_views: 6,
             seed: 1,
         },
-        test_objects: TestObjects::Procedural,
+        test_objects: TestObjects::FromConfig,
         device: ComputeDevice::Cpu,
     };
     let results = eval::evaluate(&options).unwrap();
@@ -307,12 +307,19 @@ fn bad_agent_inputs_are_one_line_errors() {
         "predict", "--run", run, "--image", not_image, "--action", "1,2,3",
     ]);
     assert!(err.contains("expected 7"), "{err}");
+    let only_cans = dir.path().join("only-cans");
+    std::fs::create_dir_all(only_cans.join("can-vae")).unwrap();
+    std::fs::copy(
+        shipped("can-vae").join("model.ckpt"),
+        only_cans.join("can-vae/model.ckpt"),
+    )
+    .unwrap();
     let err = failure(&[
         "eval",
         "--category",
         "mug",
         "--runs",
-        "models",
+        only_cans.to_str().unwrap(),
         "--out",
         missing,
     ]);
@@ -351,19 +358,6 @@ fn bad_agent_inputs_are_one_line_errors() {
     assert!(String::from_utf8_lossy(&out.stdout).contains("\"ssim\""));
 }
 
-/// Writes `mesh` as a plain OBJ file (positions and triangles; no materials, so it renders grey).
-fn write_obj(mesh: &shapepose::mesh::Mesh, path: &Path) {
-    let mut text = String::new();
-    for v in mesh.vertices() {
-        let [x, y, z] = v.position;
-        text.push_str(&format!("v {x} {y} {z}\n"));
-    }
-    for t in mesh.indices().chunks(3) {
-        text.push_str(&format!("f {} {} {}\n", t[0] + 1, t[1] + 1, t[2] + 1));
-    }
-    std::fs::write(path, text).unwrap();
-}
-
 #[test]
 fn eval_takes_its_test_objects_from_a_folder_of_obj_models() {
     let dir = tempfile::tempdir().unwrap();
@@ -371,7 +365,7 @@ fn eval_takes_its_test_objects_from_a_folder_of_obj_models() {
     for (i, id) in [1003u64, 1017, 1042].iter().enumerate() {
         let folder = meshes.join(format!("can-{i}"));
         std::fs::create_dir_all(&folder).unwrap();
-        write_obj(
+        common::write_obj(
             &procedural::instance(Category::Can, *id),
             &folder.join("model.obj"),
         );

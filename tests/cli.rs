@@ -76,6 +76,29 @@ fn render_writes_views_poses_and_a_contact_sheet() {
         std::fs::read(out.join("view_004.png")).unwrap(),
         std::fs::read(again.join("view_004.png")).unwrap()
     );
+    // A smaller render into the same folder leaves only its own views beside its poses.json
+    // (and what else is there, untouched).
+    std::fs::write(out.join("notes.txt"), "mine").unwrap();
+    succeed(&[
+        "render",
+        "--category",
+        "mug",
+        "--views",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let mut views: Vec<String> = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+        .filter(|n| n.starts_with("view_"))
+        .collect();
+    views.sort();
+    assert_eq!(views, ["view_000.png", "view_001.png"]);
+    let poses: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("poses.json")).unwrap()).unwrap();
+    assert_eq!(poses.as_array().unwrap().len(), 2);
+    assert!(out.join("notes.txt").is_file());
 }
 
 /// OBJ text of a box `sx × sy × sz` centred on the origin, faces wound outward.
@@ -319,6 +342,58 @@ fn bad_input_exits_non_zero_with_one_line_that_says_what_was_wrong() {
     for (args, expected) in cases {
         let line = failure(args);
         assert!(line.contains(expected), "{args:?}: {line}");
+    }
+}
+
+#[test]
+fn what_users_type_gets_a_clear_message() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("views").display().to_string();
+    // A negative radius is a value, refused by its range rather than taken for a flag.
+    let err = failure(&[
+        "render",
+        "--category",
+        "can",
+        "--azimuth",
+        "10",
+        "--elevation",
+        "-5",
+        "--radius",
+        "-1",
+        "--out",
+        &out,
+    ]);
+    assert!(
+        err.contains("radius") && !err.contains("unexpected argument"),
+        "{err}"
+    );
+    // An OS error is said once.
+    let err = failure(&["train", "--config", "no/such.toml", "--model", "vae"]);
+    assert_eq!(err.matches("No such file or directory").count(), 1, "{err}");
+    // `info` on a path that is not there says so.
+    let missing = dir.path().join("nothing-here").display().to_string();
+    let err = failure(&["info", &missing]);
+    assert!(err.contains("does not exist"), "{err}");
+    // A models folder for the pipeline that is missing, or holds no models, names the folder.
+    let empty = dir.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    for models in [dir.path().join("no-models"), empty] {
+        let models = models.display().to_string();
+        let err = failure(&["pipeline", "--out", &out, "--models", &models]);
+        assert!(err.contains(&models), "{err}");
+    }
+}
+
+#[test]
+fn info_reads_a_checkpoint_file_as_well_as_its_folder() {
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/can-vae");
+    for path in [shipped.clone(), shipped.join("model.ckpt")] {
+        let out = succeed(&["info", path.to_str().unwrap()]);
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            text.contains("model:      vae") && text.contains("category:   can"),
+            "{text}"
+        );
     }
 }
 

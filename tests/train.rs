@@ -7,13 +7,18 @@ use std::io::{Read, Write};
 use std::net::{TcpListener, TcpStream};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use common::{failure, shapepose, succeed};
 use shapepose::camera::Viewpoint;
-use shapepose::config::TrainConfig;
+use shapepose::config::{MeshFiles, TrainConfig};
 use shapepose::data::{DataSource, Prefetcher, plan_batch};
+use shapepose::mesh::Mesh;
+use shapepose::mesh::library::{MeshLibrary, Split};
+use shapepose::mesh::obj::ObjOptions;
 use shapepose::mesh::procedural::{Category, instance};
+use shapepose::mesh::shapenet;
 use shapepose::model::{ComputeDevice, ModelKind};
 use shapepose::render::{ImageBatch, RenderSettings, Renderer, VIEW_LEN};
 use shapepose::train::{Checkpoint, StepMetrics, read_metrics};
@@ -176,9 +181,12 @@ fn metric_lines(dir: &Path) -> Vec<(u64, String)> {
         .collect()
 }
 
+/// A record's step and timing-independent values, as exact bits.
+type CurvePoint = (u64, [u64; 8], [Option<u64>; 3]);
+
 /// Every value of a record that does not depend on timing, as exact bits. The destructuring names
 /// every field, so a field added to the records has to be placed on one side or the other.
-fn curve_values(m: &StepMetrics) -> (u64, [u64; 8]) {
+fn curve_values(m: &StepMetrics) -> CurvePoint {
     let StepMetrics {
         step,
         loss,
@@ -192,6 +200,9 @@ fn curve_values(m: &StepMetrics) -> (u64, [u64; 8]) {
         steps_per_second: _,
         data_wait: _,
         elapsed_seconds: _,
+        learning_rate,
+        held_out_mse,
+        held_out_kl,
     } = *m;
     let values = [
         loss,
@@ -203,7 +214,8 @@ fn curve_values(m: &StepMetrics) -> (u64, [u64; 8]) {
         lambda,
         constraint,
     ];
-    (step, values.map(f64::to_bits))
+    let optional = [learning_rate, held_out_mse, held_out_kl].map(|v| v.map(f64::to_bits));
+    (step, values.map(f64::to_bits), optional)
 }
 
 #[test]
@@ -399,12 +411,153 @@ fn tensor_values<const D: usize>(t: burn::tensor::Tensor<D>) -> Vec<f32> {
 fn a_prefetched_batch_holds_the_planned_instances_at_the_planned_viewpoints_in_order() {
     // The VAEsp's data, as a run of it would draw them, on mugs: the handle makes every
     // viewpoint of an instance look different.
-    let config = TrainConfig::load(Path::new(&config())).unwrap();
-    let source = DataSource {
-        category: Category::Mug,
-        batch_size: 3,
-        ..DataSource::for_run(&config, ModelKind::Vaesp)
+    let mut config = TrainConfig::load(Path::new(&config())).unwrap();
+    config.category = Category::Mug;
+    config.train.batch_size = 3;
+    let objects = Arc::new(MeshLibrary::open(&config).unwrap());
+    let source = DataSource::for_run(&config, ModelKind::Vaesp, objects);
+    assert_prefetched_batches_match_their_plans(&source, &|id| instance(Category::Mug, id));
+}
+
+/// Writes mug models in the ShapeNetCore v2 layout under `root` (procedural mugs saved as OBJ
+/// files, each normalised as ShapeNet's are) and returns their model ids.
+fn write_shapenet_mugs(root: &Path, ids: &[&str], first_instance: u64) -> Vec<String> {
+    ids.iter()
+        .zip(first_instance..)
+        .map(|(id, instance_id)| {
+            let path = shapenet::model_path(root, Category::Mug, id);
+            std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+            common::write_obj(&instance(Category::Mug, instance_id), &path);
+            id.to_string()
+        })
+        .collect()
+}
+
+/// A mug config whose objects are ShapeNet models under `root`.
+fn shapenet_config(root: &Path, train_ids: &[String], test_ids: &[String]) -> TrainConfig {
+    let mut config = TrainConfig::for_category(Category::Mug);
+    config.data.train_instances = [0, train_ids.len() as u64];
+    config.data.test_instances = [0, test_ids.len() as u64];
+    config.data.meshes = Some(MeshFiles::ShapeNet {
+        root: root.to_path_buf(),
+        train_ids: train_ids.to_vec(),
+        test_ids: test_ids.to_vec(),
+        triangle_budget: shapepose::mesh::DEFAULT_TRIANGLE_BUDGET,
+    });
+    config.validate().unwrap();
+    config
+}
+
+#[test]
+fn a_run_configured_with_a_shapenet_folder_trains_on_those_models() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ShapeNetCore.v2");
+    // Mugs 3–5 of the generator, saved as ShapeNet models: not the procedural ids 0–2 that a
+    // run without [data.meshes] would draw.
+    let train = write_shapenet_mugs(&root, &["m-a", "m-b", "m-c"], 3);
+    let test = write_shapenet_mugs(&root, &["t-a", "t-b"], 1010);
+    let mut config = shapenet_config(&root, &train, &test);
+    config.train.batch_size = 3;
+    let objects = Arc::new(MeshLibrary::open(&config).unwrap());
+    assert_eq!(objects.ids(Split::Train), [0, 3]);
+    let names: Vec<String> = objects
+        .named_meshes(Split::Test)
+        .into_iter()
+        .map(|(n, _)| n)
+        .collect();
+    assert_eq!(names, test);
+    let source = DataSource::for_run(&config, ModelKind::Vaesp, objects);
+    // The reference loads each model straight from its file.
+    let from_disk = |id: u64| {
+        shapenet::load_model(
+            &root,
+            Category::Mug,
+            &train[id as usize],
+            &ObjOptions::default(),
+        )
+        .unwrap()
     };
+    assert_prefetched_batches_match_their_plans(&source, &from_disk);
+    // And those are not the procedural instances of the same ids.
+    let reference = common::renderer();
+    let pose = [Viewpoint::new(30.0, 20.0, 1.6).unwrap().pose()];
+    let disk = reference.upload(&from_disk(0)).unwrap();
+    let procedural = reference.upload(&instance(Category::Mug, 0)).unwrap();
+    assert!(!common::same_render(
+        reference.render_poses(&disk, &pose).unwrap().view(0),
+        reference.render_poses(&procedural, &pose).unwrap().view(0),
+    ));
+}
+
+#[test]
+fn train_and_eval_take_their_objects_from_the_configs_shapenet_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ShapeNetCore.v2");
+    let train = write_shapenet_mugs(&root, &["m-a", "m-b"], 3);
+    let test = write_shapenet_mugs(&root, &["t-a", "t-b"], 1010);
+    let config_path = dir.path().join("shapenet.toml");
+    let write_config = |train_ids: &[String]| {
+        let text = shapenet_config(&root, train_ids, &test).to_toml();
+        std::fs::write(&config_path, text).unwrap();
+    };
+    let config_arg = config_path.display().to_string();
+    let run_dir = dir.path().join("runs/mug-vae");
+    let args = |out: &Path| -> Vec<String> {
+        let mut args = small_run("vae", out, 4);
+        args[2] = config_arg.clone();
+        args
+    };
+
+    // A model id with no file is refused before anything trains, naming the file it expected.
+    let missing = [train.clone(), vec!["gone".to_string()]].concat();
+    write_config(&missing);
+    let refs: Vec<String> = args(&run_dir);
+    let err = failure(&refs.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(
+        err.contains("no ShapeNet model 'gone'") && err.contains("model_normalized.obj"),
+        "{err}"
+    );
+    assert!(!run_dir.join("model.ckpt").exists());
+
+    write_config(&train);
+    run(&args(&run_dir));
+    let checkpoint = Checkpoint::load(&run_dir.join("model.ckpt")).unwrap();
+    assert_eq!(checkpoint.meta.step, 4);
+    assert!(matches!(
+        checkpoint.meta.config.data.meshes,
+        Some(MeshFiles::ShapeNet { .. })
+    ));
+
+    // The evaluation of that run draws the config's test models, and names them.
+    let report = dir.path().join("report");
+    let runs = dir.path().join("runs").display().to_string();
+    let report_arg = report.display().to_string();
+    succeed(&[
+        "eval",
+        "--category",
+        "mug",
+        "--runs",
+        &runs,
+        "--out",
+        &report_arg,
+        "--observations",
+        "4",
+        "--meshes",
+        "2",
+        "--candidates",
+        "20",
+        "--latent-views",
+        "3",
+    ]);
+    let results: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(report.join("results.json")).unwrap())
+            .unwrap();
+    assert_eq!(results["test_objects"], serde_json::json!(["t-a", "t-b"]));
+}
+
+/// Checks two prefetched VAEsp batches of `source` against independent renders of `mesh(id)` at
+/// the planned viewpoints, block by block, and the tensors built from them.
+fn assert_prefetched_batches_match_their_plans(source: &DataSource, mesh: &dyn Fn(u64) -> Mesh) {
     assert!(source.with_partner);
     // An independent renderer with the run's settings draws each planned view on its own.
     let reference = Renderer::new(RenderSettings {
@@ -413,7 +566,7 @@ fn a_prefetched_batch_holds_the_planned_instances_at_the_planned_viewpoints_in_o
     })
     .unwrap();
     let render = |id: u64, at: [Viewpoint; 2]| -> ImageBatch {
-        let mesh = reference.upload(&instance(source.category, id)).unwrap();
+        let mesh = reference.upload(&mesh(id)).unwrap();
         reference
             .render_poses(&mesh, &at.map(|v| v.pose()))
             .unwrap()
@@ -425,7 +578,7 @@ fn a_prefetched_batch_holds_the_planned_instances_at_the_planned_viewpoints_in_o
     for step in first_step..first_step + 2 {
         let (batch, _) = prefetcher.next_batch().unwrap();
         assert_eq!(batch.step, step);
-        assert_eq!(batch.plans, plan_batch(&source, step));
+        assert_eq!(batch.plans, plan_batch(source, step));
         assert_eq!(batch.len(), source.batch_size);
         let (partner_first, partner_next) = batch.partner.as_ref().expect("partner views");
         let blocks = [
@@ -488,4 +641,431 @@ fn a_prefetched_batch_holds_the_planned_instances_at_the_planned_viewpoints_in_o
             poses(&|p| p.first.pose().action_to(&p.next.pose()).to_array())
         );
     }
+}
+
+/// `args` with the value after `flag` replaced by `value`.
+fn with_value(mut args: Vec<String>, flag: &str, value: &str) -> Vec<String> {
+    let at = args.iter().position(|a| a == flag).expect("flag present") + 1;
+    args[at] = value.to_string();
+    args
+}
+
+/// Starts the binary with `args`, its stderr written to `log` (read after it ends).
+fn spawn(args: &[String], log: &Path) -> std::process::Child {
+    spawn_program(env!("CARGO_BIN_EXE_shapepose"), &[], args, log)
+}
+
+fn spawn_program(
+    program: &str,
+    before: &[&str],
+    args: &[String],
+    log: &Path,
+) -> std::process::Child {
+    Command::new(program)
+        .args(before)
+        .args(args)
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(log).unwrap())
+        .spawn()
+        .unwrap()
+}
+
+/// Waits until the run in `dir` has logged a record at or past `step`, failing if `child` ends.
+fn wait_for_step(child: &mut std::process::Child, dir: &Path, step: u64) {
+    let deadline = Instant::now() + Duration::from_secs(300);
+    loop {
+        assert!(Instant::now() < deadline, "no step {step} in 300 s");
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("the run ended ({status}) before step {step}");
+        }
+        let logged = read_metrics(&dir.join("metrics.jsonl"))
+            .ok()
+            .and_then(|r| r.last().map(|m| m.step));
+        if logged.is_some_and(|s| s >= step) {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn send(pid: u32, signal: i32) {
+    // SAFETY: `kill` has no memory effects; the pid is a child of this test.
+    assert_eq!(
+        unsafe { libc::kill(pid as i32, signal) },
+        0,
+        "kill({pid}, {signal})"
+    );
+}
+
+/// Runs a command that must succeed, with its info log, and returns its output.
+fn run_logged(args: &[String]) -> std::process::Output {
+    let out = Command::new(env!("CARGO_BIN_EXE_shapepose"))
+        .args(args)
+        .env("RUST_LOG", "info")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+/// Runs a command that must fail (see [`common::failure`]).
+fn refused(args: &[String]) -> String {
+    failure(&args.iter().map(String::as_str).collect::<Vec<_>>())
+}
+
+fn steps_of(dir: &Path) -> Vec<u64> {
+    metrics(dir).iter().map(|m| m.step).collect()
+}
+
+#[test]
+fn sigint_and_sigterm_finish_the_step_checkpoint_it_and_the_run_resumes_from_there() {
+    for (signal, name, code) in [
+        (libc::SIGINT, "SIGINT", 130),
+        (libc::SIGTERM, "SIGTERM", 143),
+    ] {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("run");
+        // No periodic checkpoint before step 100,000: the only one can come from the signal.
+        let args = with_value(
+            small_run("vae", &out, 100_000),
+            "--checkpoint-every",
+            "100000",
+        );
+        let log = dir.path().join("stderr.log");
+        let mut child = spawn(&args, &log);
+        wait_for_step(&mut child, &out, 12);
+        send(child.id(), signal);
+        let status = child.wait().unwrap();
+        let stderr = std::fs::read_to_string(&log).unwrap();
+        assert_eq!(status.code(), Some(code), "{name}: {status}\n{stderr}");
+
+        let at = Checkpoint::load(&out.join("checkpoint.ckpt"))
+            .unwrap()
+            .meta
+            .step;
+        assert!(
+            (12..100_000).contains(&at),
+            "{name}: checkpoint of step {at}"
+        );
+        assert!(
+            stderr.contains(&format!("stopped by {name} at step {at} of 100000"))
+                && stderr.contains("--resume"),
+            "{stderr}"
+        );
+        assert!(!out.join("model.ckpt").exists());
+
+        // The resumed run starts at that step: its records carry on after the last one written
+        // before the signal, without a gap or a repeat, and it ends where asked.
+        let before = steps_of(&out);
+        let resume = [
+            with_value(
+                small_run("vae", &out, 100_000),
+                "--steps",
+                &(at + 7).to_string(),
+            ),
+            vec!["--resume".into()],
+        ]
+        .concat();
+        let resumed = run_logged(&resume);
+        // Loading the checkpoint for the CPU starts no wgpu runtime (whose GL probe logs an
+        // EGL error on machines without a GL driver).
+        assert!(
+            !String::from_utf8_lossy(&resumed.stderr).contains("ERROR"),
+            "{}",
+            String::from_utf8_lossy(&resumed.stderr)
+        );
+        assert!(
+            String::from_utf8_lossy(&resumed.stderr)
+                .contains(&format!("resuming vae at step {at} from")),
+            "{}",
+            String::from_utf8_lossy(&resumed.stderr)
+        );
+        let after = steps_of(&out);
+        assert_eq!(&after[..before.len()], &before[..]);
+        assert!(after.windows(2).all(|w| w[0] < w[1]), "{after:?}");
+        assert_eq!(*after.last().unwrap(), at + 7);
+        assert_eq!(
+            Checkpoint::load(&out.join("model.ckpt")).unwrap().meta.step,
+            at + 7
+        );
+    }
+}
+
+#[test]
+fn a_run_started_as_pid_1_of_a_new_pid_namespace_stops_on_sigterm() {
+    // SAFETY: `geteuid` only reads the process's credentials.
+    if unsafe { libc::geteuid() } != 0 {
+        eprintln!("skipped: a new PID namespace needs root (CI runs as root)");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let args = small_run("vae", &out, 100_000);
+    let log = dir.path().join("stderr.log");
+    let mut unshare = spawn_program(
+        "unshare",
+        &["--fork", "--pid", "--kill-child", "--"],
+        &[
+            vec![env!("CARGO_BIN_EXE_shapepose").to_string()],
+            args.clone(),
+        ]
+        .concat(),
+        &log,
+    );
+    wait_for_step(&mut unshare, &out, 8);
+    // The trainer is the child of `unshare`, and PID 1 inside its namespace.
+    let children =
+        std::fs::read_to_string(format!("/proc/{0}/task/{0}/children", unshare.id())).unwrap();
+    let trainer: u32 = children.split_whitespace().next().unwrap().parse().unwrap();
+    let status = std::fs::read_to_string(format!("/proc/{trainer}/status")).unwrap();
+    let ns_pid = status
+        .lines()
+        .find(|l| l.starts_with("NSpid:"))
+        .and_then(|l| l.split_whitespace().last())
+        .unwrap();
+    assert_eq!(ns_pid, "1", "{status}");
+
+    send(trainer, libc::SIGTERM);
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let exit = loop {
+        if let Some(exit) = unshare.try_wait().unwrap() {
+            break exit;
+        }
+        assert!(Instant::now() < deadline, "PID 1 ignored SIGTERM for 60 s");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let stderr = std::fs::read_to_string(&log).unwrap();
+    assert_eq!(exit.code(), Some(143), "{exit}\n{stderr}");
+    assert!(stderr.contains("stopped by SIGTERM"), "{stderr}");
+    assert!(out.join("checkpoint.ckpt").is_file());
+}
+
+#[test]
+fn resume_continues_the_run_not_the_flags() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let first = small_run("vae", &out, 10);
+    run(&first);
+    let resume = |args: Vec<String>| [args, vec!["--resume".to_string()]].concat();
+
+    // The config file's 6,000 steps do not stretch the run: it is finished at its own 10.
+    let plain = vec![
+        "train".to_string(),
+        "--config".into(),
+        config(),
+        "--model".into(),
+        "vae".into(),
+        "--batch".into(),
+        "4".into(),
+        "--out".into(),
+        out.display().to_string(),
+        "--resume".into(),
+    ];
+    let again = run_logged(&plain);
+    assert!(
+        String::from_utf8_lossy(&again.stderr).contains("already finished at step 10"),
+        "{}",
+        String::from_utf8_lossy(&again.stderr)
+    );
+    assert_eq!(
+        Checkpoint::load(&out.join("model.ckpt")).unwrap().meta.step,
+        10
+    );
+
+    // Another category, or another batch size, is another experiment: refused, naming the keys.
+    let mug = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/mug.toml");
+    let err = refused(&resume(with_value(
+        first.clone(),
+        "--config",
+        &mug.display().to_string(),
+    )));
+    assert!(
+        err.contains("category = \"mug\" (the run has \"can\")") && err.contains("geco.tolerance"),
+        "{err}"
+    );
+    let err = refused(&resume(with_value(first.clone(), "--batch", "8")));
+    assert!(
+        err.contains("train.batch_size = 8 (the run has 4)"),
+        "{err}"
+    );
+
+    // Fewer steps than the run has done is an error, not a "finished".
+    let err = refused(&resume(with_value(first.clone(), "--steps", "5")));
+    assert!(err.contains("is at step 10 but --steps 5"), "{err}");
+
+    // More steps, with no config file at all: the run's own config, the new length applied and
+    // logged, and the earlier finish's results replaced by the new one's.
+    let out_arg = out.display().to_string();
+    let longer = run_logged(
+        &[
+            "train", "--model", "vae", "--out", &out_arg, "--resume", "--steps", "15",
+        ]
+        .map(String::from),
+    );
+    assert!(
+        String::from_utf8_lossy(&longer.stderr).contains("train.steps: 10 -> 15"),
+        "{}",
+        String::from_utf8_lossy(&longer.stderr)
+    );
+    assert_eq!(
+        Checkpoint::load(&out.join("model.ckpt")).unwrap().meta.step,
+        15
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["step"], 15);
+    assert_eq!(
+        Checkpoint::load(&out.join("checkpoint.ckpt"))
+            .unwrap()
+            .meta
+            .config
+            .train
+            .batch_size,
+        4
+    );
+
+    // A folder with a finished model and no training checkpoint (what models/ ships) is neither
+    // resumed nor overwritten.
+    let shipped = dir.path().join("shipped");
+    std::fs::create_dir_all(&shipped).unwrap();
+    std::fs::copy(out.join("model.ckpt"), shipped.join("model.ckpt")).unwrap();
+    for extra in [vec!["--resume".to_string()], vec![]] {
+        let err = refused(&[small_run("vae", &shipped, 20), extra].concat());
+        assert!(err.contains("holds a finished model"), "{err}");
+    }
+    assert_eq!(
+        Checkpoint::load(&shipped.join("model.ckpt"))
+            .unwrap()
+            .meta
+            .step,
+        15
+    );
+}
+
+#[test]
+fn a_second_job_on_a_run_folder_fails_at_once_and_a_killed_holder_releases_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let args = small_run("vae", &out, 100_000);
+    let mut holder = spawn(&args, &dir.path().join("stderr.log"));
+    wait_for_step(&mut holder, &out, 15);
+    let started = Instant::now();
+    let resume = [args.clone(), vec!["--resume".to_string()]].concat();
+    let err = refused(&resume);
+    assert!(
+        err.contains("in use by another training job")
+            && err.contains(&format!("process {}", holder.id())),
+        "{err}"
+    );
+    assert!(started.elapsed() < Duration::from_secs(10));
+    // Both jobs never wrote the log at once: its steps never repeat.
+    holder.kill().unwrap();
+    holder.wait().unwrap();
+    let steps = steps_of(&out);
+    assert!(steps.windows(2).all(|w| w[0] < w[1]), "{steps:?}");
+    // SIGKILL released the lock: the run resumes at once.
+    let at = Checkpoint::load(&out.join("checkpoint.ckpt"))
+        .unwrap()
+        .meta
+        .step;
+    run(&with_value(resume, "--steps", &(at + 5).to_string()));
+}
+
+#[test]
+fn the_same_seed_gives_the_same_curve_bit_for_bit() {
+    let dir = tempfile::tempdir().unwrap();
+    // The default batch of 32: the size at which rayon split the kernels' gradient sums
+    // differently from run to run before they were summed in a fixed order.
+    let curves: Vec<Vec<CurvePoint>> = ["a", "b"]
+        .iter()
+        .map(|name| {
+            let out = dir.path().join(name);
+            let args = with_value(
+                with_value(small_run("vae", &out, 10), "--batch", "32"),
+                "--log-every",
+                "1",
+            );
+            run(&args);
+            metrics(&out).iter().map(curve_values).collect()
+        })
+        .collect();
+    assert_eq!(curves[0].len(), 10);
+    assert_eq!(curves[0], curves[1]);
+}
+
+#[test]
+fn a_run_scores_a_held_out_batch_keeps_the_best_checkpoint_and_follows_its_schedule() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(config()).unwrap();
+    let edited = text
+        .replace("held_out_every = 250", "held_out_every = 5")
+        .replace("log_every = 10", "log_every = 5")
+        .replace("lr_schedule = \"constant\"", "lr_schedule = \"cosine\"")
+        .replace("warmup_steps = 0", "warmup_steps = 4");
+    assert_eq!(
+        edited.matches("= 5\n").count(),
+        2,
+        "held_out_every and log_every edits"
+    );
+    assert!(edited.contains("cosine") && edited.contains("warmup_steps = 4"));
+    let path = dir.path().join("held-out.toml");
+    std::fs::write(&path, edited).unwrap();
+    let out = dir.path().join("run");
+    let args = with_value(
+        small_run("vae", &out, 20),
+        "--config",
+        &path.display().to_string(),
+    );
+    run(&args);
+
+    let records = metrics(&out);
+    let config = Checkpoint::load(&out.join("checkpoint.ckpt"))
+        .unwrap()
+        .meta
+        .config;
+    let scored: Vec<(u64, f64)> = records
+        .iter()
+        .filter_map(|m| m.held_out_mse.map(|v| (m.step, v)))
+        .collect();
+    assert_eq!(
+        scored.iter().map(|s| s.0).collect::<Vec<_>>(),
+        [5, 10, 15, 20]
+    );
+    for m in &records {
+        // Each record names the rate of its step's update, from the configured schedule.
+        assert_eq!(
+            m.learning_rate,
+            Some(config.train.learning_rate_at(m.step - 1)),
+            "step {}",
+            m.step
+        );
+        assert_eq!(m.held_out_kl.is_some(), m.held_out_mse.is_some());
+    }
+    // best.ckpt holds the weights of the lowest held-out error, and scoring them again on the
+    // held-out batch gives exactly the logged number.
+    let (best_step, best_mse) = scored
+        .iter()
+        .copied()
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .unwrap();
+    let best = Checkpoint::load(&out.join("best.ckpt")).unwrap().meta;
+    assert_eq!(best.step, best_step);
+    assert_eq!(best.best_held_out.map(|b| b.step), Some(best_step));
+    let device = burn::prelude::Device::flex();
+    let (model, _) =
+        shapepose::train::load_model::<shapepose::model::Vae>(&out.join("best.ckpt"), &device)
+            .unwrap();
+    let objects = Arc::new(MeshLibrary::open(&config).unwrap());
+    let batch =
+        shapepose::train::HeldOutBatch::render(&config, ModelKind::Vae, objects, None, &device)
+            .unwrap();
+    assert_eq!(batch.evaluate(&model).unwrap().mse, best_mse);
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["best_held_out"]["step"], best_step);
 }

@@ -246,6 +246,7 @@ impl Agent {
             parameters,
             train_seconds: 0.0,
             last_metrics: None,
+            best_held_out: None,
             config,
         };
         Self {
@@ -605,27 +606,7 @@ impl Agent {
 /// The checkpoint file of `path`: the file itself, or a run folder's `model.ckpt` (finished
 /// runs and shipped models), else its `checkpoint.ckpt` (a run still training).
 pub fn checkpoint_file(path: &Path) -> Result<std::path::PathBuf> {
-    if path.is_file() {
-        return Ok(path.to_path_buf());
-    }
-    if !path.exists() {
-        bail!(
-            "{} does not exist; expected a run folder or a checkpoint file",
-            path.display()
-        );
-    }
-    [files::MODEL, files::CHECKPOINT]
-        .iter()
-        .map(|name| path.join(name))
-        .find(|p| p.is_file())
-        .with_context(|| {
-            format!(
-                "{} holds no {} or {}; expected a run folder written by `shapepose train`",
-                path.display(),
-                files::MODEL,
-                files::CHECKPOINT
-            )
-        })
+    crate::train::find_checkpoint(path, [files::MODEL, files::CHECKPOINT])
 }
 
 /// The latent-space expected free energy of predicted latent means `[K, D]` under the preferred

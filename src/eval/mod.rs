@@ -35,8 +35,9 @@ use serde::Serialize;
 use crate::agent::{Agent, PlanOptions, Scene, checkpoint_file};
 use crate::camera::{Pose, Viewpoint, ViewpointRanges, ViewpointSampler};
 use crate::mesh::Mesh;
+use crate::mesh::library::{self, MeshLibrary, Split};
 use crate::mesh::obj::{self, ObjOptions};
-use crate::mesh::procedural::{self, Category};
+use crate::mesh::procedural::Category;
 use crate::model::{ComputeDevice, ModelKind};
 use crate::render::{GpuMesh, ImageBatch, MAX_VIEWS_PER_CALL, RenderSettings, Renderer, View};
 use crate::train::Checkpoint;
@@ -80,8 +81,9 @@ impl Default for Protocol {
 /// Where the test objects come from.
 #[derive(Debug, Clone)]
 pub enum TestObjects {
-    /// The models' own procedural test instances (`data.test_instances` of their config).
-    Procedural,
+    /// The models' own test objects, as their config names them (`data.test_instances` of the
+    /// procedural generator, or of the models on disk in `data.meshes`).
+    FromConfig,
     /// A folder of OBJ models, one per sub-folder (or one `.obj` file each).
     Folder {
         /// The folder.
@@ -261,46 +263,18 @@ pub fn find_models(runs: &Path, category: Category) -> Result<Vec<(ModelKind, Pa
     Ok(found.into_values().collect())
 }
 
-/// The test objects of a category with their names.
-fn load_test_objects(
-    objects: &TestObjects,
-    category: Category,
-    ids: [u64; 2],
-) -> Result<Vec<(String, Mesh)>> {
+/// The test objects with their names.
+fn load_test_objects(objects: &TestObjects, library: &MeshLibrary) -> Result<Vec<(String, Mesh)>> {
     match objects {
-        TestObjects::Procedural => Ok((ids[0]..ids[1])
-            .map(|id| {
-                (
-                    format!("{category} {id}"),
-                    procedural::instance(category, id),
-                )
+        TestObjects::FromConfig => Ok(library.named_meshes(Split::Test)),
+        TestObjects::Folder { path, options } => library::model_paths(path)?
+            .iter()
+            .map(|p| {
+                obj::load(p, options)
+                    .with_context(|| format!("test mesh {}", p.display()))
+                    .map(|m| (library::model_name(p), m))
             })
-            .collect()),
-        TestObjects::Folder { path, options } => {
-            let mut entries: Vec<PathBuf> = std::fs::read_dir(path)
-                .with_context(|| format!("cannot list the test meshes in {}", path.display()))?
-                .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|p| {
-                    p.is_dir() || p.extension().is_some_and(|e| e.eq_ignore_ascii_case("obj"))
-                })
-                .collect();
-            entries.sort();
-            let meshes = entries
-                .iter()
-                .map(|p| {
-                    let name = p
-                        .file_name()
-                        .unwrap_or_default()
-                        .to_string_lossy()
-                        .to_string();
-                    obj::load(p, options)
-                        .with_context(|| format!("test mesh {}", p.display()))
-                        .map(|m| (name, m))
-                })
-                .collect::<Result<Vec<_>>>()?;
-            ensure!(!meshes.is_empty(), "{} holds no OBJ models", path.display());
-            Ok(meshes)
-        }
+            .collect(),
     }
 }
 
@@ -398,7 +372,10 @@ fn evaluate_category(
     let reference = agents[0].1.config().clone();
     let ranges = reference.data.viewpoint_ranges();
     for (kind, agent) in &agents {
-        if agent.config().data.test_instances != reference.data.test_instances {
+        let data = &agent.config().data;
+        if (data.test_instances, &data.meshes)
+            != (reference.data.test_instances, &reference.data.meshes)
+        {
             tracing::warn!(
                 "the {kind}'s test instances differ from the {}'s; using the {}'s",
                 agents[0].0,
@@ -406,11 +383,8 @@ fn evaluate_category(
             );
         }
     }
-    let objects = load_test_objects(
-        &options.test_objects,
-        category,
-        reference.data.test_instances,
-    )?;
+    let library = MeshLibrary::open(&reference).context("cannot load the models' meshes")?;
+    let objects = load_test_objects(&options.test_objects, &library)?;
     ensure!(
         objects.len() >= 2,
         "the reaching experiment needs at least two test objects"
@@ -444,7 +418,7 @@ fn evaluate_category(
     );
 
     let (prediction, qualitative) =
-        one_step_prediction(&agents, &world, &reference, &ranges, &protocol)?;
+        one_step_prediction(&agents, &world, &library, &ranges, &protocol)?;
     crate::render::save_png(&qualitative, &out.join("predictions.png"))?;
     let (reaching, multi_step, plan_seconds, reach_sheet) =
         reaching(&agents, &world, &ranges, &protocol)?;
@@ -542,7 +516,7 @@ impl Progress {
 fn one_step_prediction(
     agents: &[(ModelKind, Agent)],
     world: &World,
-    reference: &crate::config::TrainConfig,
+    library: &MeshLibrary,
     ranges: &ViewpointRanges,
     protocol: &Protocol,
 ) -> Result<(Vec<PredictionRow>, RgbImage)> {
@@ -590,7 +564,7 @@ fn one_step_prediction(
         predictions.push(predicted);
     }
     rows.push(score("no motion", &firsts));
-    let mean = mean_training_image(world, reference, ranges, protocol.seed)?;
+    let mean = mean_training_image(world, library, ranges, protocol.seed)?;
     let repeated = ImageBatch::from_planar(mean.as_slice().repeat(nexts.len()))?;
     rows.push(score("mean training image", &repeated));
 
@@ -607,17 +581,15 @@ fn one_step_prediction(
 /// prediction a model could learn without looking at its input.
 fn mean_training_image(
     world: &World,
-    reference: &crate::config::TrainConfig,
+    library: &MeshLibrary,
     ranges: &ViewpointRanges,
     seed: u64,
 ) -> Result<ImageBatch> {
-    let [lo, hi] = reference.data.train_instances;
+    let [lo, hi] = library.ids(Split::Train);
     let mut rng = stream(seed, 2);
     let mut sampler = ViewpointSampler::new(*ranges, rng.random())?;
     let count = 512;
-    let meshes: Vec<Mesh> = (lo..hi)
-        .map(|id| procedural::instance(reference.category, id))
-        .collect();
+    let meshes: Vec<Mesh> = (lo..hi).map(|id| library.mesh(Split::Train, id)).collect();
     let uploaded = meshes
         .iter()
         .map(|m| world.renderer.upload(m))

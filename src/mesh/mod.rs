@@ -9,9 +9,13 @@
 //! * [`obj`]: real `.obj` files (or folders of them) through `tobj`, with MTL colours and textures;
 //! * [`shapenet`]: the ShapeNetCore v2 folder layout, listing and loading a category's models.
 //!
+//! A [`library::MeshLibrary`] hands every later stage a run's training and test objects from
+//! whichever of these its config names.
+//!
 //! Every mesh is validated on construction ([`Mesh::new`]) and can be normalised to DESIGN.md's
 //! convention (bounding box centred on the origin, diagonal 1) with [`Mesh::normalized`].
 
+pub mod library;
 pub mod obj;
 pub mod procedural;
 pub mod shapenet;

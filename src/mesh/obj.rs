@@ -15,7 +15,8 @@ use super::{DEFAULT_TRIANGLE_BUDGET, Material, Mesh, MeshError, MeshPart, Textur
 
 /// Which axis of the file points up. The project's world is +Y up; files from Z-up tools are
 /// rotated on load.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum UpAxis {
     /// +Y up (ShapeNet, most OBJ exporters): loaded as is.
     #[default]
@@ -145,7 +146,13 @@ fn load_file(path: &Path, up: UpAxis) -> Result<Mesh, MeshError> {
     };
     let (models, materials) = tobj::load_obj(path, &options).map_err(|e| MeshError::Obj {
         path: path.to_path_buf(),
-        reason: e.to_string(),
+        reason: match std::fs::read(path)
+            .ok()
+            .and_then(|bytes| offending_line(&String::from_utf8_lossy(&bytes), &e))
+        {
+            Some((line, text)) => format!("{e} at line {line}: `{text}`"),
+            None => e.to_string(),
+        },
     })?;
     let folder = path.parent().unwrap_or(Path::new("."));
     let mut materials: Vec<Material> = match materials {
@@ -287,6 +294,73 @@ fn load_texture(path: &Path) -> Option<Texture> {
             None
         }
     }
+}
+
+/// The first line of OBJ `text` that explains `error` (tobj names the problem, not where it is):
+/// its 1-based number and its text, shortened. Covers the statements people get wrong by hand or
+/// by truncation: `v`/`vn` without three numbers, `vt` without two, and `f` with an index that is
+/// not a number or points past the file's vertices, texture coordinates or normals.
+fn offending_line(text: &str, error: &tobj::LoadError) -> Option<(usize, String)> {
+    use tobj::LoadError as E;
+    let numbers = |rest: &[&str], n: usize| {
+        rest.len() >= n && rest[..n].iter().all(|v| v.parse::<f32>().is_ok())
+    };
+    // Totals over the file: tobj checks face indices against them once all is read.
+    let mut totals = [0usize; 3];
+    for line in text.lines() {
+        match line.split_whitespace().next() {
+            Some("v") => totals[0] += 1,
+            Some("vt") => totals[1] += 1,
+            Some("vn") => totals[2] += 1,
+            _ => {}
+        }
+    }
+    let mut seen = [0usize; 3];
+    let face_ok = |rest: &[&str], seen: &[usize; 3], check_bounds: bool| {
+        rest.iter().all(|corner| {
+            corner.split('/').enumerate().all(|(slot, index)| {
+                if index.is_empty() {
+                    return slot > 0;
+                }
+                let Some(&count) = seen.get(slot) else {
+                    return false;
+                };
+                match index.parse::<isize>() {
+                    Ok(i) if i < 0 => !check_bounds || count as isize + i >= 0,
+                    Ok(i) => !check_bounds || (i >= 1 && i as usize <= totals[slot]),
+                    Err(_) => false,
+                }
+            })
+        })
+    };
+    for (number, line) in text.lines().enumerate() {
+        let mut words = line.split_whitespace();
+        let keyword = words.next();
+        let rest: Vec<&str> = words.collect();
+        let bad = match (keyword, error) {
+            (Some("v"), E::PositionParseError) | (Some("vn"), E::NormalParseError) => {
+                !numbers(&rest, 3)
+            }
+            (Some("vt"), E::TexcoordParseError) => !numbers(&rest, 2),
+            (Some("f"), E::FaceParseError) => !face_ok(&rest, &seen, false),
+            (
+                Some("f"),
+                E::FaceVertexOutOfBounds | E::FaceTexCoordOutOfBounds | E::FaceNormalOutOfBounds,
+            ) => !face_ok(&rest, &seen, true),
+            _ => false,
+        };
+        if bad {
+            let shown: String = line.trim().chars().take(80).collect();
+            return Some((number + 1, shown));
+        }
+        match keyword {
+            Some("v") => seen[0] += 1,
+            Some("vt") => seen[1] += 1,
+            Some("vn") => seen[2] += 1,
+            _ => {}
+        }
+    }
+    None
 }
 
 #[cfg(test)]
@@ -474,7 +548,17 @@ mod tests {
             (
                 "range.obj",
                 "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n",
-                "face vertex index out of bounds",
+                "face vertex index out of bounds at line 4: `f 1 2 9`",
+            ),
+            (
+                "truncated.obj",
+                "# cut off\nv 0 0 0\nv 1 0\nv 0 1 0\nf 1 2 3\n",
+                "position parse error at line 3: `v 1 0`",
+            ),
+            (
+                "face.obj",
+                "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\nf 1 two 3\n",
+                "face parse error at line 5: `f 1 two 3`",
             ),
             (
                 "points.obj",

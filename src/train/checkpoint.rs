@@ -22,12 +22,14 @@ const MAGIC: &[u8] = b"SHAPEPOSE-CHECKPOINT 1\n";
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
     /// File system error.
-    #[error("checkpoint {path}: {source}")]
+    #[error("cannot {action} {path}: {cause}")]
     Io {
+        /// What failed: `read` or `write`.
+        action: &'static str,
         /// The file.
         path: String,
-        /// The I/O error.
-        source: std::io::Error,
+        /// The I/O error (part of the message, so not also reported as a source).
+        cause: std::io::Error,
     },
     /// Not a checkpoint, or truncated or corrupt.
     #[error("checkpoint {path} is not a valid shapepose checkpoint: {problem}")]
@@ -59,6 +61,9 @@ pub struct CheckpointMeta {
     pub train_seconds: f64,
     /// The last logged metrics, if any.
     pub last_metrics: Option<serde_json::Value>,
+    /// The lowest held-out error so far and its step (absent before held-out evaluation existed).
+    #[serde(default)]
+    pub best_held_out: Option<super::BestHeldOut>,
 }
 
 /// The random state of a run at a step boundary.
@@ -98,7 +103,7 @@ impl Checkpoint {
 
     /// Reads a checkpoint, checking its structure.
     pub fn load(path: &Path) -> Result<Self, CheckpointError> {
-        let bytes = fs::read(path).map_err(|source| io_error(path, source))?;
+        let bytes = fs::read(path).map_err(|cause| io_error("read", path, cause))?;
         let format = |problem: &str| CheckpointError::Format {
             path: path.display().to_string(),
             problem: problem.to_string(),
@@ -135,10 +140,11 @@ impl Checkpoint {
     }
 }
 
-fn io_error(path: &Path, source: std::io::Error) -> CheckpointError {
+fn io_error(action: &'static str, path: &Path, cause: std::io::Error) -> CheckpointError {
     CheckpointError::Io {
+        action,
         path: path.display().to_string(),
-        source,
+        cause,
     }
 }
 
@@ -160,9 +166,9 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError
         }
         Ok(())
     })();
-    result.map_err(|source| {
+    result.map_err(|cause| {
         let _ = fs::remove_file(&tmp);
-        io_error(path, source)
+        io_error("write", path, cause)
     })
 }
 
@@ -170,6 +176,33 @@ fn temporary_path(path: &Path) -> PathBuf {
     let mut name = path.file_name().unwrap_or_default().to_os_string();
     name.push(".tmp");
     path.with_file_name(name)
+}
+
+/// The checkpoint `path` names: `path` itself if it is a file, else the first of `names` inside
+/// the folder `path`; an error that says which when there is none.
+pub fn find_checkpoint(path: &Path, names: [&str; 2]) -> anyhow::Result<PathBuf> {
+    if path.is_file() {
+        return Ok(path.to_path_buf());
+    }
+    if !path.exists() {
+        anyhow::bail!(
+            "{} does not exist; expected a run folder or a checkpoint file",
+            path.display()
+        );
+    }
+    names
+        .iter()
+        .map(|name| path.join(name))
+        .find(|p| p.is_file())
+        .ok_or_else(|| {
+            anyhow::anyhow!(
+                "{} holds no {} or {}; expected a run folder written by `shapepose train` or a \
+                 shipped model folder",
+                path.display(),
+                names[0],
+                names[1]
+            )
+        })
 }
 
 #[cfg(test)]
@@ -192,6 +225,7 @@ mod tests {
                 parameters: 10,
                 train_seconds: 1.5,
                 last_metrics: None,
+                best_held_out: Some(super::super::BestHeldOut { step: 7, mse: 0.25 }),
             },
             model: vec![1, 2, 3],
             optimizer: vec![4, 5],

@@ -38,6 +38,16 @@ pub struct StepMetrics {
     pub data_wait: f64,
     /// Seconds of training so far.
     pub elapsed_seconds: f64,
+    /// The learning rate of this step's update (absent in records written before schedules).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub learning_rate: Option<f64>,
+    /// Pixel MSE of the reconstructions and one-step predictions of the fixed held-out batch
+    /// (test instances), on the records of held-out evaluations only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub held_out_mse: Option<f64>,
+    /// Total KL of the held-out batch, beside `held_out_mse`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub held_out_kl: Option<f64>,
 }
 
 /// The append-only `metrics.jsonl` of a run.
@@ -132,6 +142,8 @@ pub struct LiveMetrics {
     pub data_wait_seconds_total: f64,
     /// Checkpoints written by this process.
     pub checkpoints_total: u64,
+    /// The latest held-out evaluation: its step and pixel MSE.
+    pub held_out: Option<(u64, f64)>,
 }
 
 impl LiveMetrics {
@@ -218,6 +230,28 @@ impl LiveMetrics {
                 "gauge",
                 "Share of step time spent waiting for data.",
                 m.data_wait,
+            );
+            if let Some(rate) = m.learning_rate {
+                metric(
+                    "learning_rate",
+                    "gauge",
+                    "Learning rate of the last logged step.",
+                    rate,
+                );
+            }
+        }
+        if let Some((step, mse)) = self.held_out {
+            metric(
+                "held_out_mse",
+                "gauge",
+                "Pixel MSE of the held-out batch (test instances) at its last evaluation.",
+                mse,
+            );
+            metric(
+                "held_out_step",
+                "gauge",
+                "Step of the last held-out evaluation.",
+                step as f64,
             );
         }
         out
@@ -309,6 +343,9 @@ mod tests {
             steps_per_second: 2.0,
             data_wait: 0.01,
             elapsed_seconds: step as f64,
+            learning_rate: Some(1e-3),
+            held_out_mse: None,
+            held_out_kl: None,
         }
     }
 
@@ -342,6 +379,7 @@ mod tests {
             ..LiveMetrics::default()
         }));
         live.lock().unwrap().latest = Some(record(20));
+        live.lock().unwrap().held_out = Some((20, 0.0125));
         let server = MetricsServer::start("127.0.0.1:0".parse().unwrap(), live).unwrap();
         let get = |path: &str| {
             let mut stream = TcpStream::connect(server.address()).unwrap();
@@ -357,6 +395,12 @@ mod tests {
             "{response}"
         );
         assert!(response.contains("# TYPE shapepose_train_steps_total counter"));
+        for line in [
+            "shapepose_train_held_out_mse{category=\"can\",model=\"vae\"} 0.0125\n",
+            "shapepose_train_learning_rate{category=\"can\",model=\"vae\"} 0.001\n",
+        ] {
+            assert!(response.contains(line), "{line} not in {response}");
+        }
         assert!(get("/other").starts_with("HTTP/1.1 404"));
     }
 }

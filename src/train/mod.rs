@@ -6,11 +6,14 @@
 
 mod checkpoint;
 mod geco;
+mod held_out;
 mod metrics;
 mod pictures;
+pub mod run_folder;
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicI32, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -20,15 +23,21 @@ use burn::prelude::*;
 use burn::store::ModuleRecord;
 use burn::tensor::Bytes;
 
-pub use checkpoint::{Checkpoint, CheckpointError, CheckpointMeta, RngState, write_atomically};
+pub use checkpoint::{
+    Checkpoint, CheckpointError, CheckpointMeta, RngState, find_checkpoint, write_atomically,
+};
 pub use geco::Geco;
+pub use held_out::{BestHeldOut, HeldOutBatch, HeldOutScore};
 pub use metrics::{LiveMetrics, MetricsLog, MetricsServer, StepMetrics, read_metrics};
 pub use pictures::{curves_chart, reconstruction_sheet};
+pub use run_folder::ScheduleOverrides;
 
 use crate::config::TrainConfig;
 use crate::data::{DataSource, Prefetcher};
+use crate::mesh::library::MeshLibrary;
 use crate::model::{ComputeDevice, GenerativeModel, Gqn, ModelKind, Noise, Objective, Vae, Vaesp};
 use crate::render::VIEW_LEN;
+use run_folder::RunLock;
 
 /// File names inside a run folder.
 pub mod files {
@@ -46,25 +55,53 @@ pub mod files {
     pub const RECON: &str = "recon.png";
     /// Loss terms and multiplier over steps.
     pub const CURVES: &str = "curves.png";
+    /// Weights (without optimiser state) of the step with the lowest held-out error so far.
+    pub const BEST: &str = "best.ckpt";
 }
 
 /// How to run a training job.
 #[derive(Debug, Clone)]
 pub struct TrainOptions {
-    /// The configuration (already with command-line overrides applied).
-    pub config: TrainConfig,
+    /// The configuration asked for (a config file). A new run trains it, with `overrides`; a
+    /// resumed run must agree with it on every experiment key (see [`run_folder`]). `None` resumes
+    /// with the run's own configuration (and is an error for a new run).
+    pub config: Option<TrainConfig>,
+    /// Values given on the command line.
+    pub overrides: Overrides,
     /// Which model.
     pub model: ModelKind,
     /// The run folder.
     pub out: PathBuf,
-    /// Continue from the run folder's checkpoint if there is one.
+    /// Continue the run in the folder from its checkpoint if there is one.
     pub resume: bool,
     /// Where the tensors live.
     pub device: ComputeDevice,
     /// Serve Prometheus metrics here while training.
     pub metrics_addr: Option<SocketAddr>,
-    /// Stop after this many steps of this process (tests and benchmarks), then checkpoint.
-    pub stop_after: Option<u64>,
+    /// Set (by a signal handler) to a signal's number to stop the run: it finishes the current
+    /// step, writes a checkpoint and returns [`TrainSummary::interrupted_by`] that signal.
+    pub interrupt: Option<Arc<AtomicI32>>,
+}
+
+/// Command-line values over a config file: the schedule (which a resumed run takes) and the
+/// experiment's batch size and seed (which a resumed run must already have).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Overrides {
+    /// The schedule: total steps, checkpoint and log intervals.
+    pub schedule: ScheduleOverrides,
+    /// `--batch`.
+    pub batch: Option<usize>,
+    /// `--seed`.
+    pub seed: Option<u64>,
+}
+
+impl Overrides {
+    /// `config` with the batch size and seed given.
+    fn experiment(&self, mut config: TrainConfig) -> TrainConfig {
+        config.train.batch_size = self.batch.unwrap_or(config.train.batch_size);
+        config.seed = self.seed.unwrap_or(config.seed);
+        config
+    }
 }
 
 /// What a finished (or stopped) run reports.
@@ -74,13 +111,16 @@ pub struct TrainSummary {
     pub step: u64,
     /// Whether the run reached its configured number of steps.
     pub finished: bool,
+    /// The signal that stopped the run early, after its checkpoint was written.
+    pub interrupted_by: Option<i32>,
     /// The last logged metrics.
     pub last: Option<StepMetrics>,
     /// The run folder.
     pub out: PathBuf,
 }
 
-/// Runs a training job to its configured number of steps (or `stop_after`).
+/// Runs a training job to its configured number of steps, or until [`TrainOptions::interrupt`] is
+/// set.
 pub fn train(options: &TrainOptions) -> Result<TrainSummary> {
     match options.model {
         ModelKind::Vae => run::<Vae>(options),
@@ -95,6 +135,7 @@ struct RunState {
     geco: Geco,
     train_seconds: f64,
     last: Option<StepMetrics>,
+    best_held_out: Option<BestHeldOut>,
 }
 
 /// Running sums over the steps since the last log record.
@@ -115,6 +156,7 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
     let out = &options.out;
     std::fs::create_dir_all(out)
         .with_context(|| format!("cannot create run folder {}", out.display()))?;
+    let _lock = RunLock::acquire(out)?;
     let checkpoint_path = out.join(files::CHECKPOINT);
     let resumed = if checkpoint_path.exists() {
         if !options.resume {
@@ -134,22 +176,63 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
         }
         Some(checkpoint)
     } else {
+        if out.join(files::MODEL).is_file() {
+            bail!(
+                "{} holds a finished model (model.ckpt) but no training checkpoint ({}, which keeps \
+                 the optimiser's state), so it can neither be resumed nor trained into without \
+                 losing that model; choose another --out",
+                out.display(),
+                files::CHECKPOINT
+            );
+        }
+        if options.resume {
+            tracing::info!("no checkpoint in {}: starting a new run", out.display());
+        }
         None
     };
     let config = match &resumed {
-        // The resumed run keeps its own configuration; only its length and intervals may change.
-        Some(c) => TrainConfig {
-            train: crate::config::ScheduleConfig {
-                steps: options.config.train.steps,
-                checkpoint_every: options.config.train.checkpoint_every,
-                log_every: options.config.train.log_every,
-                ..c.meta.config.train.clone()
-            },
-            ..c.meta.config.clone()
-        },
-        None => options.config.clone(),
+        Some(c) => resumed_config(options, &c.meta)?,
+        None => options.overrides.schedule.apply(
+            options.overrides.experiment(
+                options
+                    .config
+                    .clone()
+                    .context("a new run needs a config file (--config)")?,
+            ),
+        ),
     };
     config.validate()?;
+    if let Some(c) = &resumed
+        && c.meta.step == config.train.steps
+        && out.join(files::MODEL).is_file()
+    {
+        tracing::info!(
+            "{} is already finished at step {}; nothing to train (pass a larger --steps to continue it)",
+            out.display(),
+            c.meta.step
+        );
+        return Ok(TrainSummary {
+            step: c.meta.step,
+            finished: true,
+            interrupted_by: None,
+            last: c
+                .meta
+                .last_metrics
+                .clone()
+                .and_then(|m| serde_json::from_value(m).ok()),
+            out: out.clone(),
+        });
+    }
+    let removed = run_folder::remove_finished_results(out)?;
+    if !removed.is_empty() {
+        tracing::info!(
+            "removed the earlier finish's {} from {}",
+            removed.join(", "),
+            out.display()
+        );
+    }
+    // Every object is generated or loaded (and a bad mesh on disk reported) before any work.
+    let objects = Arc::new(MeshLibrary::open(&config).context("cannot load the run's meshes")?);
     write_atomically(&out.join(files::CONFIG), config.to_toml().as_bytes())?;
 
     let (device, gpu) = options.device.open(true)?;
@@ -162,6 +245,7 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
         geco: Geco::new(&config.geco),
         train_seconds: 0.0,
         last: None,
+        best_held_out: None,
     };
     if let Some(checkpoint) = resumed {
         model = model
@@ -178,11 +262,12 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
                 .meta
                 .last_metrics
                 .and_then(|m| serde_json::from_value(m).ok()),
+            best_held_out: checkpoint.meta.best_held_out,
         };
         tracing::info!(
-            step = state.step,
-            "resuming {} from {}",
+            "resuming {} at step {} from {}",
             M::KIND,
+            state.step,
             checkpoint_path.display()
         );
     }
@@ -213,17 +298,37 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
         out.display()
     );
 
-    let source = DataSource::for_run(&config, M::KIND);
+    let held_out = (config.train.held_out_every > 0)
+        .then(|| {
+            HeldOutBatch::render(
+                &config,
+                M::KIND,
+                objects.clone(),
+                gpu.clone(),
+                &device.clone().inner(),
+            )
+        })
+        .transpose()
+        .context("cannot render the held-out batch")?;
+    let source = DataSource::for_run(&config, M::KIND, objects.clone());
     let images_per_batch = M::KIND.images_per_sample() * config.train.batch_size;
     let mut prefetcher = Prefetcher::start(source, gpu.clone(), state.step, config.data.prefetch);
-    let stop_at = options.stop_after.map_or(config.train.steps, |n| {
-        (state.step + n).min(config.train.steps)
-    });
+    let stop_at = config.train.steps;
+    let mut saved_at = state.step;
+    let mut interrupted_by = None;
     let mut window = Window::default();
     let progress = Progress::new(state.step, config.train.steps);
-    let learning_rate = config.train.learning_rate;
 
     while state.step < stop_at {
+        if let Some(signal) = options
+            .interrupt
+            .as_ref()
+            .map(|flag| flag.load(Ordering::SeqCst))
+            .filter(|&signal| signal != 0)
+        {
+            interrupted_by = Some(signal);
+            break;
+        }
         let started = Instant::now();
         let (batch, waited) = prefetcher.next_batch()?;
         debug_assert_eq!(batch.step, state.step);
@@ -244,6 +349,7 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
             );
         }
         let grads = GradientsParams::from_grads(loss.backward(), &model);
+        let learning_rate = config.train.learning_rate_at(state.step);
         model = optimizer.step(learning_rate, model, grads);
         state.geco.update(constraint);
         state.step += 1;
@@ -258,8 +364,22 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
             live.data_wait_seconds_total += waited.as_secs_f64();
         }
         let at_end = state.step == stop_at;
+        let scored = match &held_out {
+            Some(batch) if state.step.is_multiple_of(config.train.held_out_every) || at_end => {
+                Some(score_held_out(
+                    batch, &model, &config, &mut state, out, parameters,
+                )?)
+            }
+            _ => None,
+        };
         if state.step.is_multiple_of(config.train.log_every) || at_end {
-            let record = window.record(state.step, state.geco.lambda, state.train_seconds);
+            let mut record = window.record(state.step, state.geco.lambda, state.train_seconds);
+            record.learning_rate = Some(learning_rate);
+            if let Some(score) = scored {
+                record.held_out_mse = Some(score.mse);
+                record.held_out_kl = Some(score.kl);
+                live.lock().expect("metrics lock").held_out = Some((state.step, score.mse));
+            }
             log.append(&record)
                 .with_context(|| format!("cannot append to {}", log.path().display()))?;
             progress.report(&record);
@@ -276,10 +396,31 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
                 &state,
                 parameters,
             )?;
+            saved_at = state.step;
             live.lock().expect("metrics lock").checkpoints_total += 1;
         }
     }
     drop(prefetcher);
+    if let Some(signal) = interrupted_by {
+        if saved_at != state.step {
+            save_checkpoint(
+                &checkpoint_path,
+                &model,
+                Some(&optimizer),
+                &config,
+                &state,
+                parameters,
+            )?;
+        }
+        tracing::warn!(
+            "stopped by {} at step {} of {}; checkpoint written to {}; resume with: {}",
+            signal_name(signal),
+            state.step,
+            config.train.steps,
+            checkpoint_path.display(),
+            run_folder::resume_command(M::KIND.name(), out)
+        );
+    }
 
     let finished = state.step >= config.train.steps;
     if finished {
@@ -291,7 +432,7 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
             &state,
             parameters,
         )?;
-        finish_pictures(&model, &config, out, &device, gpu)?;
+        finish_pictures(&model, &config, &objects, out, &device, gpu)?;
         let summary = serde_json::json!({
             "category": config.category,
             "model": M::KIND,
@@ -299,6 +440,7 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
             "parameters": parameters,
             "train_seconds": state.train_seconds,
             "last_metrics": state.last,
+            "best_held_out": state.best_held_out,
         });
         write_atomically(
             &out.join(files::SUMMARY),
@@ -314,9 +456,109 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
     Ok(TrainSummary {
         step: state.step,
         finished,
+        interrupted_by,
         last: state.last,
         out: out.clone(),
     })
+}
+
+/// The configuration of a resumed run: its own, with the command line's schedule applied (and
+/// logged); refused if the command line asks for another experiment (see [`run_folder`]).
+fn resumed_config(options: &TrainOptions, meta: &CheckpointMeta) -> Result<TrainConfig> {
+    let run = &meta.config;
+    let out = options.out.display();
+    let requested = options
+        .overrides
+        .experiment(options.config.clone().unwrap_or_else(|| run.clone()));
+    let conflicts = run_folder::experiment_conflicts(&requested, run);
+    if !conflicts.is_empty() {
+        bail!(
+            "cannot resume {out} as a different experiment: the command line asks for {}; resume \
+             with the run's own settings (leave out --config, or pass {out}/{}) or start a new run \
+             in another --out",
+            conflicts.join(", "),
+            files::CONFIG
+        );
+    }
+    let config = options.overrides.schedule.apply(run.clone());
+    for (key, before, after) in [
+        ("train.steps", run.train.steps, config.train.steps),
+        (
+            "train.checkpoint_every",
+            run.train.checkpoint_every,
+            config.train.checkpoint_every,
+        ),
+        (
+            "train.log_every",
+            run.train.log_every,
+            config.train.log_every,
+        ),
+    ] {
+        if before != after {
+            tracing::info!("{key}: {before} -> {after} (from the command line)");
+        }
+    }
+    if config.train.steps < meta.step {
+        bail!(
+            "{out} is at step {} but --steps {} would end before it; pass --steps of at least {}",
+            meta.step,
+            config.train.steps,
+            meta.step
+        );
+    }
+    Ok(config)
+}
+
+/// Scores the model on the held-out batch at the current step, logs it, and writes `best.ckpt` when
+/// it is the lowest error so far.
+fn score_held_out<M: GenerativeModel>(
+    batch: &HeldOutBatch,
+    model: &M,
+    config: &TrainConfig,
+    state: &mut RunState,
+    out: &Path,
+    parameters: usize,
+) -> Result<HeldOutScore> {
+    let score = batch.evaluate(&model.valid())?;
+    let improved = state.best_held_out.is_none_or(|best| score.mse < best.mse);
+    if improved {
+        state.best_held_out = Some(BestHeldOut {
+            step: state.step,
+            mse: score.mse,
+        });
+        save_checkpoint(
+            &out.join(files::BEST),
+            model,
+            None,
+            config,
+            state,
+            parameters,
+        )?;
+    }
+    let best = state.best_held_out.expect("set above");
+    tracing::info!(
+        "held-out at step {}: pixel mse {:.5}, kl {:.2} (best {:.5} at step {}{})",
+        state.step,
+        score.mse,
+        score.kl,
+        best.mse,
+        best.step,
+        if improved {
+            ", written to best.ckpt"
+        } else {
+            ""
+        }
+    );
+    Ok(score)
+}
+
+/// `SIGINT`, `SIGTERM` or the number.
+fn signal_name(signal: i32) -> String {
+    match signal {
+        2 => "SIGINT".into(),
+        15 => "SIGTERM".into(),
+        other => format!("signal {other}"),
+    }
 }
 
 /// The GECO loss `KL + λ·(SSE − tolerance)` of an objective, with the SSE the mean per-image sum of
@@ -401,6 +643,9 @@ impl Window {
             steps_per_second: self.steps as f64 / seconds,
             data_wait: self.wait.as_secs_f64() / seconds,
             elapsed_seconds,
+            learning_rate: None,
+            held_out_mse: None,
+            held_out_kl: None,
         }
     }
 }
@@ -485,6 +730,7 @@ fn save_checkpoint<M: GenerativeModel>(
                 .last
                 .as_ref()
                 .map(|m| serde_json::to_value(m).expect("metrics serialise")),
+            best_held_out: state.best_held_out,
         },
         model: model_bytes,
         optimizer: optimizer_bytes,
@@ -529,7 +775,8 @@ pub fn checkpoint_sheet(path: &Path, count: usize) -> Result<image::RgbImage> {
     ) -> Result<image::RgbImage> {
         let device = Device::flex();
         let (model, meta) = model_from_checkpoint::<M>(checkpoint, path, &device)?;
-        reconstruction_sheet(&model, &meta.config, &device, None, count)
+        let objects = MeshLibrary::open(&meta.config)?;
+        reconstruction_sheet(&model, &meta.config, &objects, &device, None, count)
     }
     let checkpoint = Checkpoint::load(path)?;
     match checkpoint.meta.model {
@@ -542,11 +789,19 @@ pub fn checkpoint_sheet(path: &Path, count: usize) -> Result<image::RgbImage> {
 fn finish_pictures<M: GenerativeModel>(
     model: &M,
     config: &TrainConfig,
+    objects: &MeshLibrary,
     out: &Path,
     device: &Device,
     gpu: Option<crate::render::GpuContext>,
 ) -> Result<()> {
-    let sheet = reconstruction_sheet(&model.valid(), config, &device.clone().inner(), gpu, 8)?;
+    let sheet = reconstruction_sheet(
+        &model.valid(),
+        config,
+        objects,
+        &device.clone().inner(),
+        gpu,
+        8,
+    )?;
     crate::render::save_png(&sheet, &out.join(files::RECON))?;
     let records = read_metrics(&out.join(files::METRICS))?;
     crate::render::save_png(&curves_chart(&records), &out.join(files::CURVES))?;
@@ -586,6 +841,7 @@ mod tests {
             geco: geco.clone(),
             train_seconds: 0.5,
             last: None,
+            best_held_out: None,
         };
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join(files::CHECKPOINT);

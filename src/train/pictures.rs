@@ -9,7 +9,7 @@ use super::StepMetrics;
 use crate::camera::{POSE_LEN, Viewpoint, ViewpointSampler};
 use crate::config::TrainConfig;
 use crate::data::open_renderer;
-use crate::mesh::procedural::instance;
+use crate::mesh::library::{MeshLibrary, Split};
 use crate::model::GenerativeModel;
 use crate::plot::{Chart, PALETTE, Series, chart_grid};
 use crate::render::{GpuContext, ImageBatch, View, contact_sheet};
@@ -19,16 +19,17 @@ use crate::render::{GpuContext, ImageBatch, View, contact_sheet};
 pub fn reconstruction_sheet<M: GenerativeModel>(
     model: &M,
     config: &TrainConfig,
+    objects: &MeshLibrary,
     device: &Device,
     gpu: Option<GpuContext>,
     count: usize,
 ) -> Result<RgbImage> {
     let renderer = open_renderer(config.data.msaa, gpu)?;
-    let [lo, hi] = config.data.test_instances;
+    let [lo, hi] = objects.ids(Split::Test);
     let ids: Vec<u64> = (0..count as u64).map(|i| lo + i % (hi - lo)).collect();
     let meshes = ids
         .iter()
-        .map(|&id| renderer.upload(&instance(config.category, id)))
+        .map(|&id| renderer.upload(&objects.mesh(Split::Test, id)))
         .collect::<Result<Vec<_>, _>>()?;
     // Fresh test poses, not the training stream.
     let mut sampler =
@@ -97,14 +98,31 @@ pub fn reconstruction_sheet<M: GenerativeModel>(
     Ok(contact_sheet(&tiles, count))
 }
 
-/// Four panels over steps: loss, pixel MSE (reconstruction and prediction), KL terms, multiplier.
+/// Panels over steps: loss, pixel MSE (reconstruction, prediction and, where evaluated, the
+/// held-out batch's), KL terms, multiplier and learning rate.
 pub fn curves_chart(records: &[StepMetrics]) -> RgbImage {
+    let optional = |label: &str, color: usize, value: fn(&StepMetrics) -> Option<f64>| Series {
+        label: label.into(),
+        color: PALETTE[color],
+        points: records
+            .iter()
+            .filter_map(|m| value(m).map(|v| (m.step as f64, v)))
+            .collect(),
+    };
     let series = |label: &str, color: usize, value: fn(&StepMetrics) -> f64| Series {
         label: label.into(),
         color: PALETTE[color],
         points: records.iter().map(|m| (m.step as f64, value(m))).collect(),
     };
-    let charts = [
+    let mut mse = vec![
+        series("recon", 0, |m| m.recon_mse),
+        series("pred", 1, |m| m.pred_mse),
+    ];
+    let held_out = optional("held-out", 2, |m| m.held_out_mse);
+    if !held_out.points.is_empty() {
+        mse.push(held_out);
+    }
+    let mut charts = vec![
         Chart {
             title: "loss".into(),
             series: vec![series("loss", 0, |m| m.loss)],
@@ -112,10 +130,7 @@ pub fn curves_chart(records: &[StepMetrics]) -> RgbImage {
         },
         Chart {
             title: "pixel mse".into(),
-            series: vec![
-                series("recon", 0, |m| m.recon_mse),
-                series("pred", 1, |m| m.pred_mse),
-            ],
+            series: mse,
             log_y: true,
         },
         Chart {
@@ -132,5 +147,13 @@ pub fn curves_chart(records: &[StepMetrics]) -> RgbImage {
             log_y: true,
         },
     ];
+    let rate = optional("learning rate", 3, |m| m.learning_rate);
+    if !rate.points.is_empty() {
+        charts.push(Chart {
+            title: "learning rate".into(),
+            series: vec![rate],
+            log_y: false,
+        });
+    }
     chart_grid(&charts, 2)
 }

@@ -102,3 +102,16 @@ pub fn same_render(a: &[f32], b: &[f32]) -> bool {
     let (differing, largest) = render_difference(a, b);
     differing <= 32 && largest <= 1.0 / 255.0 + 1e-6
 }
+
+/// Writes `mesh` as a plain OBJ file (positions and triangles; no materials, so it renders grey).
+pub fn write_obj(mesh: &shapepose::mesh::Mesh, path: &std::path::Path) {
+    let mut text = String::new();
+    for v in mesh.vertices() {
+        let [x, y, z] = v.position;
+        text.push_str(&format!("v {x} {y} {z}\n"));
+    }
+    for t in mesh.indices().chunks(3) {
+        text.push_str(&format!("f {} {} {}\n", t[0] + 1, t[1] + 1, t[2] + 1));
+    }
+    std::fs::write(path, text).unwrap();
+}

@@ -1,0 +1,345 @@
+//! The objects of a run, by split and instance id: the procedural generator's instances, or models
+//! on disk (a ShapeNetCore v2 copy, or folders of OBJ models) named in the config's `[data.meshes]`.
+//!
+//! Every stage that needs a training or test object asks a [`MeshLibrary`] for it, so a run
+//! configured with meshes on disk trains, draws its pictures and is evaluated on those meshes
+//! without any stage knowing where they came from. Models on disk are all loaded (and validated)
+//! when the library is opened, before training starts: a missing or malformed mesh is an error
+//! that names its file, never a failure halfway through a run.
+
+use std::path::{Path, PathBuf};
+
+use super::obj::{self, ObjOptions};
+use super::procedural::{self, Category};
+use super::{Mesh, MeshError, shapenet};
+use crate::config::{MeshFiles, TrainConfig};
+
+/// Which of a run's two object sets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Split {
+    /// The objects the model is trained on (`data.train_instances`).
+    Train,
+    /// The unseen objects of its pictures and evaluation (`data.test_instances`).
+    Test,
+}
+
+impl Split {
+    fn key(self) -> &'static str {
+        match self {
+            Split::Train => "data.train_instances",
+            Split::Test => "data.test_instances",
+        }
+    }
+}
+
+/// One split's objects: ids `[first, end)` of the generator, or loaded models.
+#[derive(Debug, Clone)]
+enum Objects {
+    Procedural([u64; 2]),
+    /// The loaded models, with their names; instance id `first + i` is `models[i]`.
+    Loaded {
+        first: u64,
+        models: Vec<(String, Mesh)>,
+    },
+}
+
+/// The training and test objects of a run.
+#[derive(Debug, Clone)]
+pub struct MeshLibrary {
+    category: Category,
+    train: Objects,
+    test: Objects,
+}
+
+impl MeshLibrary {
+    /// The procedural instances `train` and `test` (`[first, end)` each) of `category`.
+    pub fn procedural(category: Category, train: [u64; 2], test: [u64; 2]) -> Self {
+        Self {
+            category,
+            train: Objects::Procedural(train),
+            test: Objects::Procedural(test),
+        }
+    }
+
+    /// The objects `config` names: with `[data.meshes]`, the listed models on disk, of which
+    /// `data.train_instances` / `data.test_instances` pick positions `[first, end)` (every picked
+    /// model is loaded now); without it, the procedural instances of those ids.
+    pub fn open(config: &TrainConfig) -> Result<Self, MeshError> {
+        let data = &config.data;
+        let Some(files) = &data.meshes else {
+            return Ok(Self::procedural(
+                config.category,
+                data.train_instances,
+                data.test_instances,
+            ));
+        };
+        let category = config.category;
+        let load = |split: Split, range: [u64; 2]| -> Result<Objects, MeshError> {
+            let listed = files.models(category, split)?;
+            let [lo, hi] = range;
+            if hi as usize > listed.len() {
+                return Err(MeshError::Invalid(format!(
+                    "{} [{lo}, {hi}) picks models up to position {hi} but {} lists {}; \
+                     expected a range within [0, {}]",
+                    split.key(),
+                    files.describe(split),
+                    listed.len(),
+                    listed.len()
+                )));
+            }
+            let models = listed[lo as usize..hi as usize]
+                .iter()
+                .map(|(name, load)| Ok((name.clone(), load()?)))
+                .collect::<Result<Vec<_>, MeshError>>()?;
+            Ok(Objects::Loaded { first: lo, models })
+        };
+        Ok(Self {
+            category,
+            train: load(Split::Train, data.train_instances)?,
+            test: load(Split::Test, data.test_instances)?,
+        })
+    }
+
+    /// The category of every object.
+    pub fn category(&self) -> Category {
+        self.category
+    }
+
+    fn objects(&self, split: Split) -> &Objects {
+        match split {
+            Split::Train => &self.train,
+            Split::Test => &self.test,
+        }
+    }
+
+    /// The instance ids `[first, end)` of `split`.
+    pub fn ids(&self, split: Split) -> [u64; 2] {
+        match self.objects(split) {
+            Objects::Procedural(range) => *range,
+            Objects::Loaded { first, models } => [*first, first + models.len() as u64],
+        }
+    }
+
+    /// The mesh of instance `id` of `split` (generated, or a copy of the loaded one).
+    ///
+    /// # Panics
+    /// If `id` lies outside [`ids`](Self::ids) of a split loaded from disk (ids come from the
+    /// library's own ranges).
+    pub fn mesh(&self, split: Split, id: u64) -> Mesh {
+        match self.objects(split) {
+            Objects::Procedural(_) => procedural::instance(self.category, id),
+            Objects::Loaded { first, models } => models[(id - first) as usize].1.clone(),
+        }
+    }
+
+    /// Every object of `split` with a name for reports: `"<category> <id>"` for procedural
+    /// instances, the model id or folder name for models on disk.
+    pub fn named_meshes(&self, split: Split) -> Vec<(String, Mesh)> {
+        match self.objects(split) {
+            Objects::Procedural([lo, hi]) => (*lo..*hi)
+                .map(|id| {
+                    (
+                        format!("{} {id}", self.category),
+                        procedural::instance(self.category, id),
+                    )
+                })
+                .collect(),
+            Objects::Loaded { models, .. } => models.clone(),
+        }
+    }
+}
+
+/// A deferred load of one listed model.
+type Loader<'a> = Box<dyn Fn() -> Result<Mesh, MeshError> + 'a>;
+
+impl MeshFiles {
+    /// What lists `split`'s models, for messages.
+    fn describe(&self, split: Split) -> String {
+        match (self, split) {
+            (MeshFiles::ShapeNet { .. }, Split::Train) => "data.meshes.train_ids".into(),
+            (MeshFiles::ShapeNet { .. }, Split::Test) => "data.meshes.test_ids".into(),
+            (MeshFiles::Folders { train, .. }, Split::Train) => train.display().to_string(),
+            (MeshFiles::Folders { test, .. }, Split::Test) => test.display().to_string(),
+        }
+    }
+
+    /// The models of `split` in order, each with its name and how to load it.
+    fn models(
+        &self,
+        category: Category,
+        split: Split,
+    ) -> Result<Vec<(String, Loader<'_>)>, MeshError> {
+        match self {
+            MeshFiles::ShapeNet {
+                root,
+                train_ids,
+                test_ids,
+                triangle_budget,
+            } => {
+                let ids = if split == Split::Train {
+                    train_ids
+                } else {
+                    test_ids
+                };
+                let options = ObjOptions {
+                    triangle_budget: *triangle_budget,
+                    ..ObjOptions::default()
+                };
+                Ok(ids
+                    .iter()
+                    .map(|id| {
+                        let load: Loader<'_> =
+                            Box::new(move || shapenet::load_model(root, category, id, &options));
+                        (id.clone(), load)
+                    })
+                    .collect())
+            }
+            MeshFiles::Folders {
+                train,
+                test,
+                up,
+                triangle_budget,
+            } => {
+                let folder = if split == Split::Train { train } else { test };
+                let options = ObjOptions {
+                    up: *up,
+                    triangle_budget: *triangle_budget,
+                };
+                Ok(model_paths(folder)?
+                    .into_iter()
+                    .map(|path| {
+                        let name = model_name(&path);
+                        let load: Loader<'_> = Box::new(move || obj::load(&path, &options));
+                        (name, load)
+                    })
+                    .collect())
+            }
+        }
+    }
+}
+
+/// The models in `folder`, sorted: each sub-folder (its `.obj` files merged into one model) and
+/// each `.obj` file.
+pub fn model_paths(folder: &Path) -> Result<Vec<PathBuf>, MeshError> {
+    let entries = std::fs::read_dir(folder).map_err(|cause| MeshError::Io {
+        path: folder.to_path_buf(),
+        cause,
+    })?;
+    let mut paths: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_dir() || p.extension().is_some_and(|e| e.eq_ignore_ascii_case("obj")))
+        .collect();
+    paths.sort();
+    if paths.is_empty() {
+        return Err(MeshError::Invalid(format!(
+            "{} holds no OBJ models; expected one sub-folder or .obj file per model",
+            folder.display()
+        )));
+    }
+    Ok(paths)
+}
+
+/// The name of the model at `path` in reports: its folder or file name.
+pub fn model_name(path: &Path) -> String {
+    path.file_name()
+        .unwrap_or_default()
+        .to_string_lossy()
+        .to_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const TRIANGLE: &str = "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n";
+    const QUAD: &str = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nf 1 2 3\nf 2 4 3\n";
+
+    /// A mug config whose objects are the OBJ models in `train` and `test`.
+    fn folders_config(train: &Path, test: &Path, ranges: [[u64; 2]; 2]) -> TrainConfig {
+        let mut config = TrainConfig::for_category(Category::Mug);
+        config.data.train_instances = ranges[0];
+        config.data.test_instances = ranges[1];
+        config.data.meshes = Some(MeshFiles::Folders {
+            train: train.to_path_buf(),
+            test: test.to_path_buf(),
+            up: obj::UpAxis::Y,
+            triangle_budget: crate::mesh::DEFAULT_TRIANGLE_BUDGET,
+        });
+        config.validate().unwrap();
+        config
+    }
+
+    #[test]
+    fn folders_give_their_models_in_sorted_order_by_position() {
+        let dir = tempfile::tempdir().unwrap();
+        let (train, test) = (dir.path().join("train"), dir.path().join("test"));
+        std::fs::create_dir_all(train.join("b-quad")).unwrap();
+        std::fs::create_dir_all(&test).unwrap();
+        std::fs::write(train.join("b-quad/part.obj"), QUAD).unwrap();
+        std::fs::write(train.join("a-triangle.obj"), TRIANGLE).unwrap();
+        std::fs::write(train.join("notes.txt"), "not a model").unwrap();
+        std::fs::write(test.join("t.obj"), QUAD).unwrap();
+
+        let library = MeshLibrary::open(&folders_config(&train, &test, [[0, 2], [0, 1]])).unwrap();
+        assert_eq!(library.ids(Split::Train), [0, 2]);
+        assert_eq!(library.mesh(Split::Train, 0).triangle_count(), 1);
+        assert_eq!(library.mesh(Split::Train, 1).triangle_count(), 2);
+        let names: Vec<String> = library
+            .named_meshes(Split::Train)
+            .into_iter()
+            .map(|(n, _)| n)
+            .collect();
+        assert_eq!(names, ["a-triangle.obj", "b-quad"]);
+
+        // Positions [1, 2) pick the second model only, as instance id 1.
+        let library = MeshLibrary::open(&folders_config(&train, &test, [[1, 2], [0, 1]])).unwrap();
+        assert_eq!(library.ids(Split::Train), [1, 2]);
+        assert_eq!(library.mesh(Split::Train, 1).triangle_count(), 2);
+
+        // A range past the list names the key, the folder and how many it holds.
+        let err = MeshLibrary::open(&folders_config(&train, &test, [[0, 3], [0, 1]]))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("data.train_instances [0, 3)") && err.contains("lists 2"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn a_bad_model_on_disk_is_an_error_naming_its_file_when_the_library_opens() {
+        let dir = tempfile::tempdir().unwrap();
+        let (train, test) = (dir.path().join("train"), dir.path().join("test"));
+        std::fs::create_dir_all(&train).unwrap();
+        std::fs::create_dir_all(&test).unwrap();
+        std::fs::write(train.join("good.obj"), TRIANGLE).unwrap();
+        std::fs::write(
+            test.join("broken.obj"),
+            "v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n",
+        )
+        .unwrap();
+        let err = MeshLibrary::open(&folders_config(&train, &test, [[0, 1], [0, 1]]))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("non-finite"), "{err}");
+
+        let empty = dir.path().join("empty");
+        std::fs::create_dir_all(&empty).unwrap();
+        let err = MeshLibrary::open(&folders_config(&train, &empty, [[0, 1], [0, 1]]))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("holds no OBJ models"), "{err}");
+    }
+
+    #[test]
+    fn the_procedural_library_generates_the_configs_instances() {
+        let config = TrainConfig::for_category(Category::Bowl);
+        let library = MeshLibrary::open(&config).unwrap();
+        assert_eq!(library.ids(Split::Test), config.data.test_instances);
+        assert_eq!(
+            library.mesh(Split::Test, 1003),
+            procedural::instance(Category::Bowl, 1003)
+        );
+        assert_eq!(library.named_meshes(Split::Train)[2].0, "bowl 2");
+    }
+}

@@ -1,0 +1,81 @@
+//! The held-out error of a run: a fixed batch of samples of the *test* instances (never trained
+//! on), scored every `train.held_out_every` steps, so that a run shows how it generalises while it
+//! trains and keeps its best checkpoint by that error (`best.ckpt`) beside the latest.
+
+use std::sync::Arc;
+
+use anyhow::Result;
+use burn::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::ObjectiveValues;
+use crate::config::TrainConfig;
+use crate::data::{BatchRenderer, DataSource, plan_batch};
+use crate::mesh::library::{MeshLibrary, Split};
+use crate::model::{GenerativeModel, ModelKind, Noise, Observations};
+use crate::render::{GpuContext, VIEW_LEN};
+
+/// Mixed into the run's seed for the held-out batch's viewpoints and noise, so they are not the
+/// training stream's.
+const HELD_OUT_STREAM: u64 = 0x6865_6c64_6f75_7400;
+
+/// One held-out evaluation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HeldOutScore {
+    /// Pixel MSE of the reconstructions and one-step predictions (their mean).
+    pub mse: f64,
+    /// Total KL (prior and transition terms).
+    pub kl: f64,
+}
+
+/// The best held-out evaluation of a run so far, kept in its checkpoints.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct BestHeldOut {
+    /// The step it was measured at (`best.ckpt` holds the weights of that step).
+    pub step: u64,
+    /// Its pixel MSE.
+    pub mse: f64,
+}
+
+/// The fixed held-out batch of a run, rendered once, as tensors on the evaluation device.
+pub struct HeldOutBatch {
+    observations: Observations,
+    seed: u64,
+    device: Device,
+}
+
+impl HeldOutBatch {
+    /// Renders `config.train.held_out_samples` samples of the test split of `objects` (for a model
+    /// of `kind`: VAEsp samples carry their partner) onto `device` (a device without autodiff).
+    pub fn render(
+        config: &TrainConfig,
+        kind: ModelKind,
+        objects: Arc<MeshLibrary>,
+        gpu: Option<GpuContext>,
+        device: &Device,
+    ) -> Result<Self> {
+        let source = DataSource {
+            split: Split::Test,
+            batch_size: config.train.held_out_samples,
+            seed: config.seed ^ HELD_OUT_STREAM,
+            ..DataSource::for_run(config, kind, objects)
+        };
+        let batch = BatchRenderer::new(&source, gpu)?.render(0, plan_batch(&source, 0))?;
+        Ok(Self {
+            observations: batch.to_observations(device),
+            seed: source.seed,
+            device: device.clone(),
+        })
+    }
+
+    /// Scores `model` (its weights without autodiff) on the batch, with the same latent noise
+    /// every time, so that two evaluations differ only by the weights.
+    pub fn evaluate<M: GenerativeModel>(&self, model: &M) -> Result<HeldOutScore> {
+        let mut noise = Noise::for_step(self.seed, 0, &self.device);
+        let terms = ObjectiveValues::read(&model.objective(&self.observations, &mut noise))?;
+        Ok(HeldOutScore {
+            mse: terms.mean_sse() / VIEW_LEN as f64,
+            kl: terms.kl(),
+        })
+    }
+}
