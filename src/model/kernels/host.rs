@@ -536,7 +536,9 @@ fn gemm_backward(
                 (weight_grad, bias_grad)
             },
         )
-        .reduce(|| (vec![0.0; co * taps], vec![0.0; co]), add_gradients);
+        .collect::<Vec<_>>()
+        .into_iter()
+        .fold((vec![0.0; co * taps], vec![0.0; co]), add_gradients);
     ConvGradients {
         input: input_gradient.then_some(dx),
         weight: weight_grad,
@@ -687,20 +689,23 @@ fn direct_backward(
     let (co, taps, positions) = (g.out_channels, g.taps(), g.positions());
     let input = input_gradient
         .then(|| direct_forward(grad, &flipped_transpose(weight, &g), None, g.transposed()));
+    let group = g.images_per_group();
     let (weight_grad, bias_grad) = x
-        .par_chunks(g.input_len())
-        .zip(grad.par_chunks(g.output_len()))
-        .fold(
-            || (vec![0.0; co * taps], vec![0.0; co]),
-            |(mut dw, mut db), (x, grad)| {
+        .par_chunks(group * g.input_len())
+        .zip(grad.par_chunks(group * g.output_len()))
+        .map(|(x, grad)| {
+            let (mut dw, mut db) = (vec![0.0; co * taps], vec![0.0; co]);
+            for (x, grad) in x.chunks(g.input_len()).zip(grad.chunks(g.output_len())) {
                 direct_weight_grad(x, grad, &g, &mut dw);
                 for (b, plane) in db.iter_mut().zip(grad.chunks(positions)) {
                     *b += plane.iter().sum::<f32>();
                 }
-                (dw, db)
-            },
-        )
-        .reduce(|| (vec![0.0; co * taps], vec![0.0; co]), add_gradients);
+            }
+            (dw, db)
+        })
+        .collect::<Vec<_>>()
+        .into_iter()
+        .fold((vec![0.0; co * taps], vec![0.0; co]), add_gradients);
     ConvGradients {
         input,
         weight: weight_grad,
@@ -709,6 +714,10 @@ fn direct_backward(
 }
 
 /// Sums two partial (weight, bias) gradients.
+/// Adds one group's weight and bias gradients to the running sums. The groups are summed one after
+/// another in batch order, never in a tree that rayon's work stealing shapes: float addition is not
+/// associative, and a split that varied from run to run made training with one seed differ in the
+/// fourth digit of its loss after a few steps.
 fn add_gradients(
     (mut dw, mut db): (Vec<f32>, Vec<f32>),
     (w, b): (Vec<f32>, Vec<f32>),
