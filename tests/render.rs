@@ -8,7 +8,7 @@ use shapepose::camera::{FIELD_OF_VIEW_DEG, Viewpoint, ViewpointRanges, Viewpoint
 use shapepose::mesh::obj::{self, ObjOptions};
 use shapepose::mesh::procedural::{self, Category, uv_sphere};
 use shapepose::mesh::{Material, Mesh};
-use shapepose::render::{IMAGE_SIZE, ImageBatch, RenderSettings, Renderer, View};
+use shapepose::render::{IMAGE_SIZE, RenderSettings, Renderer, View};
 
 fn pose(azimuth: f32, elevation: f32, radius: f32) -> shapepose::camera::Pose {
     Viewpoint::new(azimuth, elevation, radius).unwrap().pose()
@@ -135,37 +135,7 @@ fn batching_does_not_change_any_view() {
         ..RenderSettings::default()
     })
     .unwrap();
-    let meshes: Vec<_> = Category::ALL
-        .iter()
-        .map(|&c| r.upload(&procedural::instance(c, 1)).unwrap())
-        .collect();
-    let mut sampler = ViewpointSampler::new(ViewpointRanges::default(), 3).unwrap();
-    // Enough views that a software rasteriser splits them across its lanes (devices), and a count
-    // that leaves partly filled atlases.
-    let views: Vec<View<'_>> = (0..39)
-        .map(|i| View {
-            mesh: &meshes[i % meshes.len()],
-            pose: sampler.sample().pose(),
-        })
-        .collect();
-    let batch = r.render(&views).unwrap();
-    assert_eq!(batch.len(), views.len());
-    // Where in the atlas a view lands moves its pixel grid by whole pixels, which can flip the
-    // rounding of a few edge samples: allow a handful of values one 8-bit step apart, nothing more.
-    for (i, view) in views.iter().enumerate() {
-        let alone = r.render(std::slice::from_ref(view)).unwrap();
-        let (a, b) = (batch.view(i), alone.view(0));
-        let (differing, largest) = common::render_difference(a, b);
-        assert!(
-            common::same_render(a, b),
-            "view {i} differs when batched: {differing} values, by up to {largest}"
-        );
-    }
-    // Reusing an output batch of another size gives the same result.
-    let mut reused = ImageBatch::default();
-    r.render_into(&views[..3], &mut reused).unwrap();
-    r.render_into(&views, &mut reused).unwrap();
-    assert_eq!(reused, batch);
+    common::assert_batching_keeps_every_view(&r);
 }
 
 #[test]

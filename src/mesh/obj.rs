@@ -144,7 +144,22 @@ fn load_file(path: &Path, up: UpAxis) -> Result<Mesh, MeshError> {
         ignore_points: true,
         ignore_lines: true,
     };
-    let (models, materials) = tobj::load_obj(path, &options).map_err(|e| MeshError::Obj {
+    let folder = path.parent().unwrap_or(Path::new("."));
+    let file = std::fs::File::open(path).map_err(|cause| MeshError::Io {
+        path: path.to_path_buf(),
+        cause,
+    })?;
+    let mut reader = std::io::BufReader::new(file);
+    let loaded = without_panics(path, move || {
+        tobj::load_obj_buf(&mut reader, &options, |mtl| {
+            // A material file tobj panics on is a material file that fails to parse: the warning
+            // and the default material below, like a missing one.
+            let mtl_path = folder.join(mtl);
+            without_panics(&mtl_path, || tobj::load_mtl(&mtl_path))
+                .unwrap_or(Err(tobj::LoadError::MaterialParseError))
+        })
+    })?;
+    let (models, materials) = loaded.map_err(|e| MeshError::Obj {
         path: path.to_path_buf(),
         reason: match std::fs::read(path)
             .ok()
@@ -154,7 +169,6 @@ fn load_file(path: &Path, up: UpAxis) -> Result<Mesh, MeshError> {
             None => e.to_string(),
         },
     })?;
-    let folder = path.parent().unwrap_or(Path::new("."));
     let mut materials: Vec<Material> = match materials {
         Ok(list) => list.iter().map(|m| convert_material(m, folder)).collect(),
         Err(e) => {
@@ -294,6 +308,39 @@ fn load_texture(path: &Path) -> Option<Texture> {
             None
         }
     }
+}
+
+/// Runs the third-party parser `parse` on `path`, turning a panic inside it into an error that names
+/// the file (and keeping the panic's message off stderr). tobj 4.0.5 unwraps a short list in
+/// `parse_float3`, so an MTL colour line with fewer than three numbers (`Kd 0.0`, as a cut-off
+/// download leaves it) panics instead of returning its `MaterialParseError`: a bug of the crate.
+fn without_panics<T>(path: &Path, parse: impl FnOnce() -> T) -> Result<T, MeshError> {
+    std::thread_local! {
+        static QUIET: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+    }
+    static HOOK: std::sync::Once = std::sync::Once::new();
+    HOOK.call_once(|| {
+        let default = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            if !QUIET.with(|q| q.get()) {
+                default(info);
+            }
+        }));
+    });
+    let was = QUIET.with(|q| q.replace(true));
+    let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(parse));
+    QUIET.with(|q| q.set(was));
+    result.map_err(|panic| {
+        let why = panic
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| panic.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "the parser failed".into());
+        MeshError::Obj {
+            path: path.to_path_buf(),
+            reason: format!("the OBJ/MTL parser gave up ({why})"),
+        }
+    })
 }
 
 /// The first line of OBJ `text` that explains `error` (tobj names the problem, not where it is):
@@ -460,6 +507,105 @@ mod tests {
     fn broken_mtl_is_a_warning_with_default_material() {
         let mesh = quad_with_mtl(Some("newmtl red\nKd one two\n"));
         assert_eq!(first_material(&mesh), &Material::fallback());
+    }
+
+    #[test]
+    fn a_truncated_colour_line_in_the_mtl_is_the_default_material_not_a_panic() {
+        // tobj 4.0.5 panics on this line; the guard makes it a material file that fails to parse.
+        for mtl in [
+            "newmtl red\nKd 0.0\n",
+            "newmtl red\nKa 1\nKd 1 0 0\n",
+            "newmtl red\nKs\n",
+        ] {
+            let mesh = quad_with_mtl(Some(mtl));
+            assert_eq!(first_material(&mesh), &Material::fallback(), "{mtl:?}");
+        }
+    }
+
+    #[test]
+    fn no_mutation_of_an_obj_and_its_mtl_panics_the_loader() {
+        use rand::{Rng, SeedableRng};
+        let mtl = "newmtl red\nKa 0.1 0.1 0.1\nKd 1 0 0\nKs 0.5 0.5 0.5\nNs 10\nmap_Kd label.png\n";
+        let dir = tempfile::tempdir().unwrap();
+        image::RgbImage::from_pixel(4, 4, image::Rgb([200, 10, 10]))
+            .save(dir.path().join("label.png"))
+            .unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let junk = [
+            "nan",
+            "inf",
+            "-1e39",
+            "99999999999999999999",
+            "-0",
+            "",
+            "1/2/3/4",
+            "\u{0}",
+        ];
+        let mutate = |text: &str, rng: &mut rand_chacha::ChaCha8Rng| -> Vec<u8> {
+            let mut bytes = text.as_bytes().to_vec();
+            match rng.random_range(0..5) {
+                // Truncated anywhere.
+                0 => bytes.truncate(rng.random_range(0..bytes.len())),
+                // A line deleted.
+                1 => {
+                    let lines: Vec<&str> = text.lines().collect();
+                    let drop = rng.random_range(0..lines.len());
+                    let kept: Vec<&str> = (0..lines.len())
+                        .filter(|&i| i != drop)
+                        .map(|i| lines[i])
+                        .collect();
+                    bytes = (kept.join("\n") + "\n").into_bytes();
+                }
+                // A number or index replaced by junk, a huge or a negative value.
+                2 | 3 => {
+                    let mut words: Vec<String> = text.split(' ').map(str::to_string).collect();
+                    let at = rng.random_range(0..words.len());
+                    let tail = if words[at].ends_with('\n') { "\n" } else { "" };
+                    words[at] = format!("{}{tail}", junk[rng.random_range(0..junk.len())]);
+                    bytes = words.join(" ").into_bytes();
+                }
+                // Junk bytes written over a stretch.
+                _ => {
+                    let at = rng.random_range(0..bytes.len());
+                    for b in bytes.iter_mut().skip(at).take(rng.random_range(1..16)) {
+                        *b = rng.random();
+                    }
+                }
+            }
+            bytes
+        };
+        let (mut loaded, mut refused) = (0, 0);
+        for case in 0..300 {
+            let (obj, material) = if case % 2 == 0 {
+                (mutate(QUAD_OBJ, &mut rng), mtl.as_bytes().to_vec())
+            } else {
+                (QUAD_OBJ.as_bytes().to_vec(), mutate(mtl, &mut rng))
+            };
+            std::fs::write(dir.path().join("quad.obj"), &obj).unwrap();
+            std::fs::write(dir.path().join("quad.mtl"), &material).unwrap();
+            let outcome = std::panic::catch_unwind(|| {
+                load(&dir.path().join("quad.obj"), &ObjOptions::default())
+            });
+            match outcome {
+                Ok(Ok(_)) => loaded += 1,
+                Ok(Err(e)) => {
+                    let message = e.to_string();
+                    assert!(!message.contains('\n'), "case {case}: {message:?}");
+                    refused += 1;
+                }
+                Err(_) => panic!(
+                    "case {case} panicked the loader:\nOBJ {:?}\nMTL {:?}",
+                    String::from_utf8_lossy(&obj),
+                    String::from_utf8_lossy(&material)
+                ),
+            }
+        }
+        // Both outcomes occur, so the mutations reach the parser's failure paths and its
+        // success path alike.
+        assert!(
+            loaded > 20 && refused > 20,
+            "{loaded} loaded, {refused} refused"
+        );
     }
 
     #[test]

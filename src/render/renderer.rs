@@ -780,6 +780,11 @@ impl Lane {
                 pass.draw_indexed(part.indices.clone(), 0, 0..1);
             }
         }
+        // wgpu's GL backend resolves the multisampled atlas at the end of the pass with a blit
+        // that the scissor test still clips: left at the last tile, only the last view of each
+        // pass reached the resolved atlas (the rest stayed black). Open it to the whole atlas.
+        let size = targets.resolved.size();
+        pass.set_scissor_rect(0, 0, size.width, size.height);
     }
 
     /// Colour (multisampled and resolved) and depth targets for an atlas of `columns × rows` tiles.

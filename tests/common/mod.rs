@@ -115,3 +115,48 @@ pub fn write_obj(mesh: &shapepose::mesh::Mesh, path: &std::path::Path) {
     }
     std::fs::write(path, text).unwrap();
 }
+
+/// Renders 39 views of the four categories (several passes, partly filled atlases, every lane) as
+/// one batch and each alone, and asserts that batching changes no view; also that reusing an
+/// output batch of another size gives the same result.
+pub fn assert_batching_keeps_every_view(r: &Renderer) {
+    use shapepose::camera::{ViewpointRanges, ViewpointSampler};
+    use shapepose::mesh::procedural::{self, Category};
+    use shapepose::render::View;
+    let meshes: Vec<_> = Category::ALL
+        .iter()
+        .map(|&c| r.upload(&procedural::instance(c, 1)).unwrap())
+        .collect();
+    let mut sampler = ViewpointSampler::new(ViewpointRanges::default(), 3).unwrap();
+    // Enough views that a software rasteriser splits them across its lanes (devices), and a count
+    // that leaves partly filled atlases.
+    let views: Vec<View<'_>> = (0..39)
+        .map(|i| View {
+            mesh: &meshes[i % meshes.len()],
+            pose: sampler.sample().pose(),
+        })
+        .collect();
+    let batch = r.render(&views).unwrap();
+    assert_eq!(batch.len(), views.len());
+    // Where in the atlas a view lands moves its pixel grid by whole pixels, which can flip the
+    // rounding of a few edge samples: allow a handful of values one 8-bit step apart, nothing more.
+    for (i, view) in views.iter().enumerate() {
+        let alone = r.render(std::slice::from_ref(view)).unwrap();
+        let (a, b) = (batch.view(i), alone.view(0));
+        // Each view draws its object (a few thousand lit values at this framing).
+        let lit = b.iter().filter(|&&v| v > 0.0).count();
+        assert!(
+            lit > 1000,
+            "view {i} alone is (nearly) black: {lit} lit values"
+        );
+        let (differing, largest) = render_difference(a, b);
+        assert!(
+            same_render(a, b),
+            "view {i} differs when batched: {differing} values, by up to {largest}"
+        );
+    }
+    let mut reused = ImageBatch::default();
+    r.render_into(&views[..3], &mut reused).unwrap();
+    r.render_into(&views, &mut reused).unwrap();
+    assert_eq!(reused, batch);
+}
