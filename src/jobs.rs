@@ -88,6 +88,48 @@ struct ViewRecord {
     pose: [f32; 7],
 }
 
+impl MeshSource {
+    /// Where the mesh came from and how it was loaded, for `poses.json`.
+    fn describe(&self) -> serde_json::Value {
+        match self {
+            MeshSource::Procedural { category, instance } => serde_json::json!({
+                "source": "procedural", "category": category, "instance": instance,
+            }),
+            MeshSource::Obj { path, options } => serde_json::json!({
+                "source": "obj", "path": path, "up": options.up,
+                "triangle_budget": options.triangle_budget,
+            }),
+            MeshSource::ShapeNet {
+                root,
+                category,
+                model_id,
+                options,
+            } => serde_json::json!({
+                "source": "shapenet", "root": root, "category": category, "model_id": model_id,
+                "up": options.up, "triangle_budget": options.triangle_budget,
+            }),
+        }
+    }
+}
+
+/// The pinhole intrinsics of every view, for `poses.json`: image size, vertical field of view,
+/// the 3×3 matrix in pixels (pixel `(0, 0)` is the top-left pixel's top-left corner, so the
+/// principal point is at the image centre), clip planes and the axis convention.
+fn intrinsics() -> serde_json::Value {
+    let pixels = crate::render::IMAGE_SIZE;
+    let size = f64::from(pixels);
+    let fov = f64::from(crate::camera::FIELD_OF_VIEW_DEG);
+    let focal = 0.5 * size / (0.5 * fov.to_radians()).tan();
+    let centre = 0.5 * size;
+    serde_json::json!({
+        "width": pixels, "height": pixels, "vertical_fov_deg": fov,
+        "fx": focal, "fy": focal, "cx": centre, "cy": centre,
+        "matrix": [[focal, 0.0, centre], [0.0, focal, centre], [0.0, 0.0, 1.0]],
+        "near": crate::camera::NEAR_PLANE, "far": crate::camera::FAR_PLANE,
+        "axes": "camera looks down -Z with +Y up and +X right (DESIGN.md); image rows run down",
+    })
+}
+
 /// What [`render_to_folder`] wrote.
 #[derive(Debug)]
 pub struct RenderReport {
@@ -180,7 +222,24 @@ pub fn render_to_folder(
             );
         }
     }
-    let json = serde_json::to_string_pretty(&records)?;
+    let seed = match views {
+        ViewChoice::Random { seed, .. } => Some(seed),
+        ViewChoice::Given(_) => None,
+    };
+    let description = serde_json::json!({
+        "intrinsics": intrinsics(),
+        "mesh": source.describe(),
+        "triangles": mesh.triangle_count(),
+        "views_seed": seed,
+        "render": {
+            "msaa_samples": settings.msaa_samples,
+            "ambient": settings.ambient,
+            "diffuse": settings.diffuse,
+            "light_direction_camera": settings.light_direction.to_array(),
+        },
+        "views": records,
+    });
+    let json = serde_json::to_string_pretty(&description)?;
     std::fs::write(out.join("poses.json"), json + "\n")
         .with_context(|| format!("cannot write {}", out.join("poses.json").display()))?;
     save_png(

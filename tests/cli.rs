@@ -39,7 +39,11 @@ fn render_writes_views_poses_and_a_contact_sheet() {
     assert!(!out.join("view_005.png").exists());
     let poses: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("poses.json")).unwrap()).unwrap();
-    let poses = poses.as_array().unwrap();
+    assert_eq!(poses["mesh"]["category"], "mug");
+    assert_eq!(poses["mesh"]["instance"], 3);
+    assert_eq!(poses["views_seed"], 0);
+    assert_eq!(poses["render"]["msaa_samples"], 4);
+    let poses = poses["views"].as_array().unwrap();
     assert_eq!(poses.len(), 5);
     for p in poses {
         let (az, el, r) = (
@@ -97,7 +101,7 @@ fn render_writes_views_poses_and_a_contact_sheet() {
     assert_eq!(views, ["view_000.png", "view_001.png"]);
     let poses: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("poses.json")).unwrap()).unwrap();
-    assert_eq!(poses.as_array().unwrap().len(), 2);
+    assert_eq!(poses["views"].as_array().unwrap().len(), 2);
     assert!(out.join("notes.txt").is_file());
 }
 
@@ -170,15 +174,58 @@ fn render_one_given_view_of_an_obj_file_with_z_up() {
     render("y", &y_up);
     let poses: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(z_up.join("poses.json")).unwrap()).unwrap();
-    assert_eq!(poses.as_array().unwrap().len(), 1);
-    assert_eq!(poses[0]["azimuth"].as_f64().unwrap(), -30.0);
-    assert_eq!(poses[0]["radius"].as_f64().unwrap() as f32, 1.8);
+    assert_eq!(poses["views"].as_array().unwrap().len(), 1);
+    assert_eq!(poses["views"][0]["azimuth"].as_f64().unwrap(), -30.0);
+    assert_eq!(poses["views"][0]["radius"].as_f64().unwrap() as f32, 1.8);
+    assert_eq!(poses["mesh"]["source"], "obj");
+    assert_eq!(poses["mesh"]["up"], "z");
+    assert_eq!(poses["views_seed"], serde_json::Value::Null);
     // Read as Z-up the post stands upright: a tall, narrow silhouette. Read as Y-up it lies
     // along the ground, pointing mostly at the camera: wider than tall.
     let (w, h) = silhouette_size(&z_up.join("view_000.png"));
     assert!(h > 3 * w, "z-up post is {w}×{h}");
     let (w, h) = silhouette_size(&y_up.join("view_000.png"));
     assert!(w > h, "y-up post is {w}×{h}");
+}
+
+#[test]
+fn the_intrinsics_in_poses_json_predict_where_a_cube_lands_in_the_image() {
+    let dir = tempfile::tempdir().unwrap();
+    let mesh = dir.path().join("cube.obj");
+    std::fs::write(&mesh, box_obj(1.0, 1.0, 1.0)).unwrap();
+    let out = dir.path().join("cube");
+    succeed(&[
+        "render",
+        "--mesh",
+        mesh.to_str().unwrap(),
+        "--azimuth",
+        "0",
+        "--elevation",
+        "0",
+        "--radius",
+        "2",
+        "--msaa",
+        "1",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let poses: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("poses.json")).unwrap()).unwrap();
+    let k = &poses["intrinsics"];
+    let (fx, fy) = (k["fx"].as_f64().unwrap(), k["fy"].as_f64().unwrap());
+    assert_eq!(k["matrix"][0][0].as_f64(), Some(fx));
+    assert_eq!(k["matrix"][1][2].as_f64(), Some(60.0));
+    assert_eq!(k["width"], 120);
+    // Loaded meshes are normalised to a bounding-box diagonal of 1: a cube of side 1/√3. Seen
+    // face on from 2 units, its silhouette is its front face, at depth 2 − side/2.
+    let side = 1.0 / 3f64.sqrt();
+    let depth = 2.0 - side / 2.0;
+    let expected = (fx * side / depth, fy * side / depth);
+    let (w, h) = silhouette_size(&out.join("view_000.png"));
+    assert!(
+        (f64::from(w) - expected.0).abs() <= 1.5 && (f64::from(h) - expected.1).abs() <= 1.5,
+        "silhouette {w}×{h}, intrinsics predict {expected:?}"
+    );
 }
 
 #[test]
