@@ -13,10 +13,8 @@ use crate::render::{ImageBatch, RenderSettings, Renderer, View, describe};
 pub struct RenderBenchOptions {
     /// Views per submission to measure, each its own figure.
     pub batches: Vec<usize>,
-    /// The procedural mesh to draw.
-    pub category: Category,
-    /// Its instance id.
-    pub instance: u64,
+    /// The mesh to draw (a procedural instance, or a mesh from disk with its load options).
+    pub mesh: crate::jobs::MeshSource,
     /// Measuring time per batch size (after one warm-up submission).
     pub seconds: f64,
     /// Renderer settings (MSAA, tiles per pass).
@@ -51,7 +49,7 @@ pub struct RenderBench {
 /// views per second including read-back into host memory.
 pub fn render(options: &RenderBenchOptions) -> Result<RenderBench> {
     let renderer = Renderer::new(options.settings)?;
-    let mesh = procedural::instance(options.category, options.instance);
+    let mesh = options.mesh.load()?;
     let gpu_mesh = renderer.upload(&mesh)?;
     let mut results = Vec::new();
     for &batch in &options.batches {

@@ -357,6 +357,15 @@ enum BenchCommand {
         /// Instance id of the mesh drawn.
         #[arg(long, default_value_t = 0)]
         instance: u64,
+        /// Draw this .obj file (or folder of them) instead of a procedural instance.
+        #[arg(long)]
+        mesh: Option<PathBuf>,
+        /// Up axis of the OBJ file: y (default) or z.
+        #[arg(long, requires = "mesh")]
+        up: Option<String>,
+        /// The OBJ mesh is simplified to about this many triangles.
+        #[arg(long, requires = "mesh", default_value_t = DEFAULT_TRIANGLE_BUDGET)]
+        triangle_budget: usize,
         /// Seconds of measurement per batch size.
         #[arg(long, default_value_t = 3.0)]
         seconds: f64,
@@ -581,6 +590,9 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     batch,
                     category,
                     instance,
+                    mesh,
+                    up,
+                    triangle_budget,
                     seconds,
                     msaa,
                     tiles_per_side,
@@ -594,10 +606,20 @@ fn run(cli: Cli) -> Result<ExitCode> {
             if !(seconds.is_finite() && seconds > 0.0) {
                 bail!("--seconds must be a positive number, got {seconds}");
             }
+            let source = match mesh {
+                Some(path) => mesh_source(path, up.as_deref(), triangle_budget)?,
+                None => MeshSource::Procedural {
+                    category: category.parse()?,
+                    instance,
+                },
+            };
+            let name = match &source {
+                MeshSource::Obj { path, .. } => path.display().to_string(),
+                _ => format!("{category} instance {instance}"),
+            };
             let options = RenderBenchOptions {
                 batches: batch,
-                category: category.parse()?,
-                instance,
+                mesh: source,
                 seconds,
                 settings: RenderSettings {
                     msaa_samples: msaa,
@@ -609,7 +631,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             println!("adapter: {}", report.adapter);
             for r in &report.results {
                 println!(
-                    "render {category} instance {instance} ({} triangles) batch {:>4}: {:>8.1} views/s  {:>8.2} ms/batch  ({} batches)",
+                    "render {name} ({} triangles) batch {:>4}: {:>8.1} views/s  {:>8.2} ms/batch  ({} batches)",
                     report.triangles, r.batch, r.views_per_second, r.ms_per_batch, r.submissions
                 );
             }
@@ -728,12 +750,12 @@ fn eval(args: EvalArgs) -> Result<()> {
     Ok(())
 }
 
-fn mesh_source(path: PathBuf, up: Option<&str>) -> Result<MeshSource> {
+fn mesh_source(path: PathBuf, up: Option<&str>, triangle_budget: usize) -> Result<MeshSource> {
     Ok(MeshSource::Obj {
         path,
         options: ObjOptions {
             up: up.unwrap_or("y").parse::<UpAxis>()?,
-            triangle_budget: DEFAULT_TRIANGLE_BUDGET,
+            triangle_budget,
         },
     })
 }
@@ -743,7 +765,7 @@ fn reach(args: ReachArgs) -> Result<()> {
     let meta = Checkpoint::load(&checkpoint)?.meta;
     let category = args.category.unwrap_or(meta.config.category);
     let object = match args.mesh {
-        Some(path) => mesh_source(path, args.up.as_deref())?,
+        Some(path) => mesh_source(path, args.up.as_deref(), DEFAULT_TRIANGLE_BUDGET)?,
         None => MeshSource::Procedural {
             category,
             instance: args.instance.unwrap_or(meta.config.data.test_instances[0]),
@@ -754,7 +776,11 @@ fn reach(args: ReachArgs) -> Result<()> {
             viewpoint,
             object: match (args.preferred_instance, args.preferred_mesh) {
                 (Some(instance), _) => Some(MeshSource::Procedural { category, instance }),
-                (None, Some(path)) => Some(mesh_source(path, args.preferred_up.as_deref())?),
+                (None, Some(path)) => Some(mesh_source(
+                    path,
+                    args.preferred_up.as_deref(),
+                    DEFAULT_TRIANGLE_BUDGET,
+                )?),
                 (None, None) => None,
             },
         },

@@ -507,4 +507,49 @@ fn bench_render_prints_one_figure_per_batch_size() {
     let figures: Vec<&str> = stdout.lines().filter(|l| l.contains("views/s")).collect();
     assert_eq!(figures.len(), 2, "{stdout}");
     assert!(figures[1].contains("batch    8"), "{stdout}");
+
+    // A mesh from disk, simplified to the budget asked for: a 20,000-triangle grid to about 500.
+    let dir = tempfile::tempdir().unwrap();
+    let n = 100;
+    let mut grid = String::new();
+    for j in 0..=n {
+        for i in 0..=n {
+            let (u, v) = (i as f32 / n as f32, j as f32 / n as f32);
+            grid += &format!("v {u} {v} {}\n", 0.1 * (6.0 * u).sin() * (5.0 * v).cos());
+        }
+    }
+    for j in 0..n {
+        for i in 0..n {
+            let at = |i: u32, j: u32| j * (n + 1) + i + 1;
+            let (a, b, c, d) = (at(i, j), at(i + 1, j), at(i + 1, j + 1), at(i, j + 1));
+            grid += &format!("f {a} {b} {c} {d}\n");
+        }
+    }
+    let path = dir.path().join("grid.obj");
+    std::fs::write(&path, grid).unwrap();
+    let path = path.to_str().unwrap();
+    let result = succeed(&[
+        "bench",
+        "render",
+        "--mesh",
+        path,
+        "--up",
+        "z",
+        "--triangle-budget",
+        "500",
+        "--batch",
+        "4",
+        "--seconds",
+        "0.1",
+    ]);
+    let stdout = String::from_utf8_lossy(&result.stdout);
+    let figure = stdout.lines().find(|l| l.contains("views/s")).unwrap();
+    assert!(figure.contains(path), "{stdout}");
+    let triangles: usize = figure
+        .split('(')
+        .nth(1)
+        .and_then(|t| t.split_whitespace().next())
+        .and_then(|t| t.parse().ok())
+        .unwrap_or_else(|| panic!("no triangle count in {figure}"));
+    assert!((250..=1000).contains(&triangles), "{figure}");
 }

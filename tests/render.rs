@@ -2,6 +2,8 @@
 
 mod common;
 
+use std::path::Path;
+
 use common::{coverage, mse, renderer, unlit_renderer};
 use glam::Vec3;
 use shapepose::camera::{FIELD_OF_VIEW_DEG, Viewpoint, ViewpointRanges, ViewpointSampler};
@@ -442,4 +444,231 @@ fn the_light_turns_with_the_camera() {
             expected.1
         );
     }
+}
+
+/// The label of [`atlas_can`]: sharp stripes, at label coordinates `(u, v)` in `[0, 1]²`.
+fn label(u: f32, v: f32) -> image::Rgb<u8> {
+    if ((u * 16.0) as u32).is_multiple_of(2) {
+        image::Rgb([220, 30, 30])
+    } else if ((v * 8.0) as u32).is_multiple_of(2) {
+        image::Rgb([250, 220, 40])
+    } else {
+        image::Rgb([20, 20, 20])
+    }
+}
+
+/// A finely tessellated textured can, as a scanner writes one: a side of `segments × rings` quads
+/// whose texture is an atlas of `charts × charts` UV charts, each a block of the side placed in
+/// its own (shuffled) tile of the texture, so that every chart border is a UV seam on duplicated
+/// vertices; a lid on its own UV island; sharp label stripes. Normals are per vertex, or with
+/// `flat` per face, as flat-shaded exports write them: then no two side faces share a vertex.
+fn atlas_can(dir: &Path, segments: u32, rings: u32, charts: u32, flat: bool) -> std::path::PathBuf {
+    let tiles = charts + 1; // one more row and column of tiles: the lid's island is the last tile
+    let tile_px = 32u32;
+    let size = tiles * tile_px;
+    // Chart (a, b) lives in tile `place[a * charts + b]`: a fixed shuffle.
+    let place: Vec<u32> = (0..charts * charts)
+        .map(|k| (k * 7 + 3) % (charts * charts))
+        .collect();
+    let tile_of = |k: u32| (place[k as usize] % charts, place[k as usize] / charts);
+    let mut texture = image::RgbImage::from_pixel(size, size, image::Rgb([240, 240, 240]));
+    for a in 0..charts {
+        for b in 0..charts {
+            let (tx, ty) = tile_of(a * charts + b);
+            for y in 0..tile_px {
+                for x in 0..tile_px {
+                    let u = (a as f32 + (x as f32 + 0.5) / tile_px as f32) / charts as f32;
+                    let v = (b as f32 + (y as f32 + 0.5) / tile_px as f32) / charts as f32;
+                    texture.put_pixel(tx * tile_px + x, ty * tile_px + y, label(u, v));
+                }
+            }
+        }
+    }
+    let lid_tile = (charts, charts);
+    for y in 0..tile_px {
+        for x in 0..tile_px {
+            let (dx, dy) = (x as f32 - 16.0, y as f32 - 16.0);
+            if dx * dx + dy * dy < 14.0 * 14.0 {
+                let pixel = image::Rgb([30, 60, 200]);
+                texture.put_pixel(lid_tile.0 * tile_px + x, lid_tile.1 * tile_px + y, pixel);
+            }
+        }
+    }
+    texture.save(dir.join("label.png")).unwrap();
+    std::fs::write(
+        dir.join("can.mtl"),
+        "newmtl label\nKd 1 1 1\nmap_Kd label.png\n",
+    )
+    .unwrap();
+
+    let (radius, height) = (0.3f32, 0.8f32);
+    let mut text = String::from("mtllib can.mtl\nusemtl label\n");
+    let mut count = 0u32;
+    let mut vertex = |text: &mut String, p: [f32; 3], uv: [f32; 2], n: [f32; 3]| -> u32 {
+        // OBJ's v runs up from the bottom of the texture.
+        *text += &format!(
+            "v {} {} {}\nvt {} {}\nvn {} {} {}\n",
+            p[0],
+            p[1],
+            p[2],
+            uv[0],
+            1.0 - uv[1],
+            n[0],
+            n[1],
+            n[2]
+        );
+        count += 1;
+        count
+    };
+    let (cw, ch) = (segments / charts, rings / charts);
+    for a in 0..charts {
+        for b in 0..charts {
+            let (tx, ty) = tile_of(a * charts + b);
+            let mut ids = vec![vec![0u32; ch as usize + 1]; cw as usize + 1];
+            for (di, column) in ids.iter_mut().enumerate() {
+                for (dj, id) in column.iter_mut().enumerate() {
+                    let (i, j) = (a * cw + di as u32, b * ch + dj as u32);
+                    let angle = i as f32 / segments as f32 * std::f32::consts::TAU;
+                    let y = -height / 2.0 + height * j as f32 / rings as f32;
+                    let uv = [
+                        (tx as f32 + di as f32 / cw as f32) * tile_px as f32 / size as f32,
+                        (ty as f32 + dj as f32 / ch as f32) * tile_px as f32 / size as f32,
+                    ];
+                    let (c, s) = (angle.cos(), angle.sin());
+                    *id = vertex(&mut text, [radius * c, y, radius * s], uv, [c, 0.0, s]);
+                }
+            }
+            for di in 0..cw as usize {
+                for dj in 0..ch as usize {
+                    let (p, q, r, t) = (
+                        ids[di][dj],
+                        ids[di + 1][dj],
+                        ids[di + 1][dj + 1],
+                        ids[di][dj + 1],
+                    );
+                    if flat {
+                        let angle = ((a * cw) as f32 + di as f32 + 0.5) / segments as f32
+                            * std::f32::consts::TAU;
+                        text += &format!("vn {} 0 {}\n", angle.cos(), angle.sin());
+                        let nn = -1;
+                        text += &format!("f {p}/{p}/{nn} {t}/{t}/{nn} {r}/{r}/{nn} {q}/{q}/{nn}\n");
+                    } else {
+                        text += &format!("f {p}/{p}/{p} {t}/{t}/{t} {r}/{r}/{r} {q}/{q}/{q}\n");
+                    }
+                }
+            }
+        }
+    }
+    // The lid: rings around its centre, mapped into the lid's tile.
+    let lid_rings = 20;
+    let to_lid_uv = |x: f32, z: f32| {
+        [
+            (lid_tile.0 as f32 + 0.5 + 0.45 * x / radius) * tile_px as f32 / size as f32,
+            (lid_tile.1 as f32 + 0.5 + 0.45 * z / radius) * tile_px as f32 / size as f32,
+        ]
+    };
+    let up = [0.0, 1.0, 0.0];
+    let centre = vertex(&mut text, [0.0, height / 2.0, 0.0], to_lid_uv(0.0, 0.0), up);
+    let mut rings_ids = Vec::new();
+    for k in 1..=lid_rings {
+        let r = radius * k as f32 / lid_rings as f32;
+        let ring: Vec<u32> = (0..segments)
+            .map(|i| {
+                let angle = i as f32 / segments as f32 * std::f32::consts::TAU;
+                let (x, z) = (r * angle.cos(), r * angle.sin());
+                vertex(&mut text, [x, height / 2.0, z], to_lid_uv(x, z), up)
+            })
+            .collect();
+        rings_ids.push(ring);
+    }
+    let n = segments as usize;
+    for i in 0..n {
+        let (a, b) = (rings_ids[0][i], rings_ids[0][(i + 1) % n]);
+        text += &format!("f {centre}/{centre}/{centre} {b}/{b}/{b} {a}/{a}/{a}\n");
+    }
+    for k in 0..lid_rings as usize - 1 {
+        for i in 0..n {
+            let (a, b) = (rings_ids[k][i], rings_ids[k][(i + 1) % n]);
+            let (c, d) = (rings_ids[k + 1][(i + 1) % n], rings_ids[k + 1][i]);
+            text += &format!("f {a}/{a}/{a} {b}/{b}/{b} {c}/{c}/{c} {d}/{d}/{d}\n");
+        }
+    }
+    let path = dir.join("can.obj");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+#[test]
+fn simplifying_a_textured_seamed_mesh_to_the_budget_keeps_its_look() {
+    for flat in [false, true] {
+        simplified_can_looks_like_the_full_one(flat);
+    }
+}
+
+/// Renders [`atlas_can`] (31,800 triangles) simplified to the default budget and in full from
+/// eight viewpoints: mean SSIM at least 0.95, and no view loses more than 1% of its lit pixels.
+fn simplified_can_looks_like_the_full_one(flat: bool) {
+    let dir = tempfile::tempdir().unwrap();
+    let path = atlas_can(dir.path(), 200, 60, 10, flat);
+    let load = |budget| {
+        obj::load(
+            &path,
+            &ObjOptions {
+                triangle_budget: budget,
+                ..ObjOptions::default()
+            },
+        )
+        .unwrap()
+    };
+    let full = load(usize::MAX);
+    assert!(full.triangle_count() > 20_000, "{}", full.triangle_count());
+    let simplified = load(shapepose::mesh::DEFAULT_TRIANGLE_BUDGET);
+    assert!(simplified.triangle_count() < full.triangle_count());
+    let r = renderer();
+    let poses: Vec<_> = [
+        (0.0, 10.0),
+        (45.0, 30.0),
+        (90.0, -10.0),
+        (135.0, 60.0),
+        (180.0, 20.0),
+        (-135.0, 0.0),
+        (-90.0, 45.0),
+        (-45.0, 75.0),
+    ]
+    .iter()
+    .map(|&(az, el)| pose(az, el, 1.6))
+    .collect();
+    let a = r.render_poses(&r.upload(&full).unwrap(), &poses).unwrap();
+    let b = r
+        .render_poses(&r.upload(&simplified).unwrap(), &poses)
+        .unwrap();
+    let mut scores = Vec::new();
+    for i in 0..poses.len() {
+        let ssim = shapepose::eval::metrics::view_ssim(a.view(i), b.view(i));
+        // Lit pixels of the full render that the simplified one draws (near) black.
+        let plane = a.view(i).len() / 3;
+        let lit = |view: &[f32], p: usize| (0..3).any(|c| view[c * plane + p] > 0.02);
+        let full_lit = (0..plane).filter(|&p| lit(a.view(i), p)).count();
+        let lost = (0..plane)
+            .filter(|&p| lit(a.view(i), p) && !lit(b.view(i), p))
+            .count();
+        scores.push((ssim, lost as f64 / full_lit as f64));
+    }
+    let mean = scores.iter().map(|s| s.0).sum::<f64>() / scores.len() as f64;
+    let triangles = (full.triangle_count(), simplified.triangle_count());
+    assert!(
+        mean >= 0.95,
+        "flat {flat}, {triangles:?}: mean SSIM {mean}: {scores:?}"
+    );
+    for (i, (_, lost)) in scores.iter().enumerate() {
+        assert!(
+            *lost <= 0.01,
+            "flat {flat}, {triangles:?}: view {i} lost {lost} of its lit pixels: {scores:?}"
+        );
+    }
+    // It was simplified, not kept whole: at most twice the budget.
+    assert!(
+        triangles.1 <= 2 * shapepose::mesh::DEFAULT_TRIANGLE_BUDGET,
+        "{triangles:?}"
+    );
 }

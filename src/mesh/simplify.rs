@@ -34,8 +34,7 @@ pub(super) fn simplify_to_budget(mesh: Mesh, budget: usize) -> Mesh {
         UV_WEIGHT,
         UV_WEIGHT,
     ];
-    // meshopt reads one lock flag per vertex: an empty slice would be read past its end.
-    let no_locks = vec![false; vertices.len()];
+    let flags = seam_flags(&vertices);
     let mut new_indices = Vec::with_capacity(budget * 3);
     let mut new_parts = Vec::with_capacity(parts.len());
     for part in &parts {
@@ -44,24 +43,22 @@ pub(super) fn simplify_to_budget(mesh: Mesh, budget: usize) -> Mesh {
         let share = part_indices.len() as f64 / (before * 3) as f64;
         // At least one triangle per part, so no material disappears.
         let target = ((budget as f64 * share).round() as usize).max(1) * 3;
+        // Collapses may cross a normal-only discontinuity (a flat-shaded file gives every face
+        // its own vertices, which would otherwise pin every edge), never a UV seam. Where the
+        // error limit stops the simplifier above the budget, the mesh keeps those triangles: a
+        // topology-blind (sloppy) fallback reached the budget but tore holes and smeared labels.
         let mut reduced = meshopt::simplify_with_attributes_and_locks(
             part_indices,
             &adapter,
             &attributes,
             &weights,
             size_of::<[f32; 5]>(), // attribute stride, in bytes
-            &no_locks,
+            &flags,
             target,
-            0.05,
-            meshopt::SimplifyOptions::None,
+            ERROR_LIMIT,
+            meshopt::SimplifyOptions::Permissive,
             None,
         );
-        if reduced.len() > target * 3 / 2 {
-            // Topology (many small disconnected pieces) or the error limit stopped the
-            // edge-collapse simplifier far above the budget: fall back to the sloppy one, which
-            // ignores topology, with no error limit so that it reaches the budget.
-            reduced = meshopt::simplify_sloppy(part_indices, &adapter, target, 1.0, None);
-        }
         if reduced.is_empty() {
             reduced = part_indices[..3].to_vec();
         }
@@ -92,6 +89,35 @@ pub(super) fn simplify_to_budget(mesh: Mesh, budget: usize) -> Mesh {
         );
     }
     simplified
+}
+
+/// The simplifier's error limit, relative to the mesh's extent: beyond it a collapse would change
+/// the silhouette visibly at 120×120.
+const ERROR_LIMIT: f32 = 0.02;
+
+/// Per vertex, `Protect` where a vertex at the same position has other texture coordinates (a UV
+/// seam, which a collapse across would smear), else nothing.
+fn seam_flags(vertices: &[Vertex]) -> Vec<meshopt::SimplifyVertex> {
+    use std::collections::HashMap;
+    let key = |v: &Vertex| v.position.map(f32::to_bits);
+    let mut first_uv: HashMap<[u32; 3], [f32; 2]> = HashMap::new();
+    let mut seams: std::collections::HashSet<[u32; 3]> = Default::default();
+    for v in vertices {
+        let uv = *first_uv.entry(key(v)).or_insert(v.uv);
+        if uv != v.uv {
+            seams.insert(key(v));
+        }
+    }
+    vertices
+        .iter()
+        .map(|v| {
+            if seams.contains(&key(v)) {
+                meshopt::SimplifyVertex::Protect
+            } else {
+                meshopt::SimplifyVertex::None
+            }
+        })
+        .collect()
 }
 
 /// Keeps only the vertices `indices` use, in first-use order (which also suits the GPU's vertex
