@@ -208,11 +208,49 @@ impl Renderer {
         );
         static NEXT_ID: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
         let id = NEXT_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        Ok(Self {
+        let renderer = Self {
             id,
             lanes,
             settings,
-        })
+        };
+        renderer.check_every_view_is_drawn()?;
+        Ok(renderer)
+    }
+
+    /// Draws a small sphere in the first tiles of one pass and fails unless every view shows it:
+    /// a backend that silently drops views (wgpu's GL backend once resolved only the last tile of
+    /// each pass) is an error at start-up, not a run of black images.
+    fn check_every_view_is_drawn(&self) -> Result<(), RenderError> {
+        let sphere = crate::mesh::procedural::uv_sphere(
+            0.3,
+            glam::Vec3::ZERO,
+            8,
+            16,
+            crate::mesh::Material::color("start-up check", [1.0, 1.0, 1.0]),
+        );
+        let mesh = self.upload(&sphere)?;
+        let per_pass = (self.settings.tiles_per_side * self.settings.tiles_per_side) as usize;
+        let poses: Vec<Pose> = (0..per_pass.clamp(1, 4))
+            .map(|k| {
+                crate::camera::Viewpoint::new(90.0 * k as f32, 20.0, 1.6)
+                    .expect("a valid viewpoint")
+                    .pose()
+            })
+            .collect();
+        let images = self.render_poses(&mesh, &poses)?;
+        let centre = IMAGE_SIZE / 2;
+        let blank = (0..images.len())
+            .filter(|&i| images.pixel(i, centre, centre).iter().all(|&v| v == 0.0))
+            .count();
+        if blank > 0 {
+            return Err(RenderError::Gpu(format!(
+                "{} drew {blank} of {} views of its start-up check black; its output cannot be \
+                 trusted (WGPU_BACKEND chooses another backend)",
+                device::describe(self.adapter_info()),
+                images.len()
+            )));
+        }
+        Ok(())
     }
 
     /// The adapter this renderer draws on.
