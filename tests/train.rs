@@ -977,6 +977,28 @@ fn a_second_job_on_a_run_folder_fails_at_once_and_a_killed_holder_releases_it() 
 }
 
 #[test]
+fn a_metrics_address_by_name_resolves_and_an_unwritable_run_file_is_named_as_what_it_is() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    run(&[
+        small_run("vae", &out, 2),
+        vec!["--metrics-addr".into(), "localhost:0".into()],
+    ]
+    .concat());
+    assert!(out.join("model.ckpt").is_file());
+
+    // A run folder whose config.toml cannot be written: the error names that file, and does not
+    // call it a checkpoint.
+    let blocked = dir.path().join("blocked");
+    std::fs::create_dir_all(blocked.join("config.toml")).unwrap();
+    let err = refused(&small_run("vae", &blocked, 2));
+    assert!(
+        err.contains("cannot write") && err.contains("config.toml") && !err.contains("checkpoint"),
+        "{err}"
+    );
+}
+
+#[test]
 fn the_same_seed_gives_the_same_curve_bit_for_bit() {
     let dir = tempfile::tempdir().unwrap();
     // The default batch of 32: the size at which rayon split the kernels' gradient sums
