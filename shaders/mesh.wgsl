@@ -20,6 +20,10 @@ struct MaterialUniform {
 // skip the sampling, which is a large share of a software rasteriser's fragment cost).
 override TEXTURED: bool = true;
 
+// The far plane (world units) and the largest packed depth, for the depth output.
+override FAR: f32 = 10.0;
+override DEPTH_UNITS: f32 = 16777215.0;
+
 @group(0) @binding(0) var<uniform> view: View;
 @group(1) @binding(0) var<uniform> material: MaterialUniform;
 @group(1) @binding(1) var diffuse_texture: texture_2d<f32>;
@@ -59,4 +63,28 @@ fn fs_main(in: VertexOutput, @builtin(front_facing) front_facing: bool) -> @loca
         albedo = albedo * textureSample(diffuse_texture, diffuse_sampler, in.uv).rgb;
     }
     return vec4<f32>(clamp(albedo * shade, vec3<f32>(0.0), vec3<f32>(1.0)), 1.0);
+}
+
+// The depth output: the same geometry and camera, each pixel the depth of its surface along the
+// optical axis (clip-space w of a perspective projection is the camera-space distance in front of
+// the camera), packed as a 24-bit fraction of FAR over r, g, b (8 bits each, exact in Rgba8Unorm).
+
+struct DepthOutput {
+    @builtin(position) clip_position: vec4<f32>,
+    @location(0) depth: f32,
+};
+
+@vertex
+fn vs_depth(in: VertexInput) -> DepthOutput {
+    var out: DepthOutput;
+    out.clip_position = view.view_proj * vec4<f32>(in.position, 1.0);
+    out.depth = out.clip_position.w;
+    return out;
+}
+
+@fragment
+fn fs_depth(in: DepthOutput) -> @location(0) vec4<f32> {
+    let units = u32(clamp(in.depth / FAR, 0.0, 1.0) * DEPTH_UNITS + 0.5);
+    let bytes = vec3<u32>((units >> 16u) & 255u, (units >> 8u) & 255u, units & 255u);
+    return vec4<f32>(vec3<f32>(bytes) / 255.0, 1.0);
 }

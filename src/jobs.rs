@@ -130,6 +130,18 @@ fn intrinsics() -> serde_json::Value {
     })
 }
 
+/// Per-view images `render` writes beside the colour views, from a depth render of the same poses.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ExtraOutputs {
+    /// `depth_NNN.png`: 16-bit depth along the optical axis, [`DEPTH_METRES_PER_UNIT`] per unit.
+    pub depth: bool,
+    /// `mask_NNN.png`: 8-bit silhouette, 255 on the object.
+    pub mask: bool,
+}
+
+/// Metres per unit of a `depth_NNN.png` (0.2 mm; 65,535 units reach 13.1 m, past the far plane).
+pub const DEPTH_METRES_PER_UNIT: f64 = 0.0002;
+
 /// What [`render_to_folder`] wrote.
 #[derive(Debug)]
 pub struct RenderReport {
@@ -156,6 +168,7 @@ pub fn render_to_folder(
     source: &MeshSource,
     views: ViewChoice,
     settings: RenderSettings,
+    extras: ExtraOutputs,
     out: &Path,
 ) -> Result<RenderReport> {
     let mesh = source.load()?;
@@ -167,6 +180,19 @@ pub fn render_to_folder(
     };
     let renderer = Renderer::new(settings)?;
     let gpu_mesh = renderer.upload(&mesh)?;
+    let depth_renderer = (extras.depth || extras.mask)
+        .then(|| {
+            Renderer::new(RenderSettings {
+                msaa_samples: 1,
+                output: crate::render::RenderOutput::Depth,
+                ..settings
+            })
+        })
+        .transpose()?;
+    let depth_mesh = depth_renderer
+        .as_ref()
+        .map(|r| r.upload(&mesh))
+        .transpose()?;
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let removed = remove_earlier_views(out)?;
     if removed > 0 {
@@ -195,12 +221,19 @@ pub fn render_to_folder(
             .collect();
         let render_started = Instant::now();
         renderer.render_into(&views, &mut batch)?;
+        let depths = match (&depth_renderer, &depth_mesh) {
+            (Some(r), Some(mesh)) => Some(r.render_poses(mesh, &poses)?),
+            _ => None,
+        };
         render_seconds += render_started.elapsed().as_secs_f64();
         for (k, (viewpoint, pose)) in chunk.iter().zip(&poses).enumerate() {
             let index = step * RENDER_STEP + k;
             let file = format!("view_{index:0digits$}.png");
             let image = batch.to_image(k);
             save_png(&image, &out.join(&file))?;
+            if let Some(depths) = &depths {
+                write_depth_and_mask(depths.view(k), extras, out, index, digits)?;
+            }
             if sheet.len() < SHEET_MAX_VIEWS {
                 sheet.push(image);
             }
@@ -237,6 +270,21 @@ pub fn render_to_folder(
             "diffuse": settings.diffuse,
             "light_direction_camera": settings.light_direction.to_array(),
         },
+        "depth": extras.depth.then(|| serde_json::json!({
+            "files": "depth_NNN.png, beside view_NNN.png",
+            "format": "16-bit grey PNG",
+            "metres_per_unit": DEPTH_METRES_PER_UNIT,
+            "measures": "depth along the camera's optical axis (camera-space -z), metres",
+            "background": 0,
+            "antialiased": false,
+        })),
+        "mask": extras.mask.then(|| serde_json::json!({
+            "files": "mask_NNN.png, beside view_NNN.png",
+            "format": "8-bit grey PNG",
+            "object": 255,
+            "background": 0,
+            "antialiased": false,
+        })),
         "views": records,
     });
     let json = serde_json::to_string_pretty(&description)?;
@@ -254,7 +302,43 @@ pub fn render_to_folder(
     })
 }
 
-/// Removes the `view_*.png` files in `folder` (those a render writes), so that `poses.json` and
+/// Writes `depth_NNN.png` and/or `mask_NNN.png` of view `index` from its depth render.
+fn write_depth_and_mask(
+    depth_view: &[f32],
+    extras: ExtraOutputs,
+    out: &Path,
+    index: usize,
+    digits: usize,
+) -> Result<()> {
+    let side = crate::render::IMAGE_SIZE;
+    let depth = crate::render::decode_depth(depth_view);
+    if extras.depth {
+        let units: Vec<u16> = depth
+            .iter()
+            .map(|&z| (f64::from(z) / DEPTH_METRES_PER_UNIT).round().min(65_535.0) as u16)
+            .collect();
+        let path = out.join(format!("depth_{index:0digits$}.png"));
+        image::ImageBuffer::<image::Luma<u16>, _>::from_raw(side, side, units)
+            .expect("one value per pixel")
+            .save(&path)
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    if extras.mask {
+        let mask: Vec<u8> = depth
+            .iter()
+            .map(|&z| if z > 0.0 { 255 } else { 0 })
+            .collect();
+        let path = out.join(format!("mask_{index:0digits$}.png"));
+        image::GrayImage::from_raw(side, side, mask)
+            .expect("one value per pixel")
+            .save(&path)
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// Removes the `view_*.png`, `depth_*.png` and `mask_*.png` files in `folder` (those a render
+/// writes), so that `poses.json` and
 /// the files beside it always describe the same render; returns how many there were.
 fn remove_earlier_views(folder: &Path) -> Result<usize> {
     let mut removed = 0;
@@ -263,7 +347,10 @@ fn remove_earlier_views(folder: &Path) -> Result<usize> {
     {
         let path = entry?.path();
         let name = path.file_name().unwrap_or_default().to_string_lossy();
-        if name.starts_with("view_") && name.ends_with(".png") && path.is_file() {
+        let owned = ["view_", "depth_", "mask_"]
+            .iter()
+            .any(|p| name.starts_with(p));
+        if owned && name.ends_with(".png") && path.is_file() {
             std::fs::remove_file(&path)
                 .with_context(|| format!("cannot remove {}", path.display()))?;
             removed += 1;

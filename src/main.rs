@@ -128,6 +128,13 @@ struct RenderArgs {
     /// Camera distance of the given view.
     #[arg(long, requires = "azimuth", allow_hyphen_values = true)]
     radius: Option<f32>,
+    /// Also write depth_NNN.png: depth along the optical axis, 16-bit, 0.2 mm per unit (see
+    /// poses.json).
+    #[arg(long)]
+    depth: bool,
+    /// Also write mask_NNN.png: the object's silhouette (255) on 0.
+    #[arg(long)]
+    mask: bool,
     /// MSAA samples (4, or 1 for no anti-aliasing: about three times faster on lavapipe).
     #[arg(long, default_value_t = RenderSettings::default().msaa_samples)]
     msaa: u32,
@@ -910,7 +917,11 @@ fn render(args: RenderArgs) -> Result<()> {
         msaa_samples: args.msaa,
         ..RenderSettings::default()
     };
-    let report = jobs::render_to_folder(&source, views, settings, &args.out)?;
+    let extras = jobs::ExtraOutputs {
+        depth: args.depth,
+        mask: args.mask,
+    };
+    let report = jobs::render_to_folder(&source, views, settings, extras, &args.out)?;
     println!(
         "rendered {} views of a {}-triangle mesh in {:.3} s on {}; wrote {}",
         report.views,

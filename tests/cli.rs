@@ -189,6 +189,75 @@ fn render_one_given_view_of_an_obj_file_with_z_up() {
 }
 
 #[test]
+fn render_writes_depth_and_mask_that_agree_with_the_colour_view() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("mug");
+    succeed(&[
+        "render",
+        "--category",
+        "mug",
+        "--instance",
+        "2",
+        "--views",
+        "3",
+        "--msaa",
+        "1",
+        "--depth",
+        "--mask",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let poses: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("poses.json")).unwrap()).unwrap();
+    let scale = poses["depth"]["metres_per_unit"].as_f64().unwrap();
+    for (i, view) in poses["views"].as_array().unwrap().iter().enumerate() {
+        let colour = image::open(out.join(format!("view_{i:03}.png")))
+            .unwrap()
+            .into_rgb8();
+        let mask = image::open(out.join(format!("mask_{i:03}.png")))
+            .unwrap()
+            .into_luma8();
+        let depth = image::open(out.join(format!("depth_{i:03}.png")))
+            .unwrap()
+            .into_luma16();
+        let radius = view["radius"].as_f64().unwrap();
+        let mut object = 0;
+        for (x, y, p) in colour.enumerate_pixels() {
+            let lit = p.0 != [0, 0, 0];
+            let m = mask.get_pixel(x, y).0[0];
+            let z = f64::from(depth.get_pixel(x, y).0[0]) * scale;
+            // Without MSAA the silhouette is the colour view's lit pixels exactly, and the depth
+            // is set exactly there, within the object's extent around the camera distance.
+            assert_eq!(
+                m == 255,
+                lit,
+                "view {i} pixel ({x}, {y}): mask {m}, colour {p:?}"
+            );
+            assert_eq!(z > 0.0, lit, "view {i} pixel ({x}, {y}): depth {z}");
+            if lit {
+                assert!(
+                    (z - radius).abs() < 0.5,
+                    "view {i}: depth {z} m at distance {radius}"
+                );
+                object += 1;
+            }
+        }
+        assert!(object > 1000, "view {i}: {object} object pixels");
+    }
+    // A render without them removes the earlier depth and mask files.
+    succeed(&[
+        "render",
+        "--category",
+        "mug",
+        "--views",
+        "1",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!out.join("depth_000.png").exists() && !out.join("mask_001.png").exists());
+}
+
+#[test]
 fn the_intrinsics_in_poses_json_predict_where_a_cube_lands_in_the_image() {
     let dir = tempfile::tempdir().unwrap();
     let mesh = dir.path().join("cube.obj");

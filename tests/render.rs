@@ -10,7 +10,7 @@ use shapepose::camera::{FIELD_OF_VIEW_DEG, Viewpoint, ViewpointRanges, Viewpoint
 use shapepose::mesh::obj::{self, ObjOptions};
 use shapepose::mesh::procedural::{self, Category, uv_sphere};
 use shapepose::mesh::{Material, Mesh};
-use shapepose::render::{IMAGE_SIZE, RenderSettings, Renderer, View};
+use shapepose::render::{IMAGE_SIZE, RenderOutput, RenderSettings, Renderer, View};
 
 fn pose(azimuth: f32, elevation: f32, radius: f32) -> shapepose::camera::Pose {
     Viewpoint::new(azimuth, elevation, radius).unwrap().pose()
@@ -47,6 +47,82 @@ fn sphere_silhouette_matches_its_analytic_projected_area() {
             error * 100.0
         );
     }
+}
+
+#[test]
+fn depth_views_give_the_analytic_depth_of_a_sphere_and_its_exact_silhouette() {
+    let radius = 0.3;
+    let sphere = uv_sphere(
+        radius,
+        Vec3::ZERO,
+        64,
+        128,
+        Material::color("white", [1.0; 3]),
+    );
+    let depth_renderer = Renderer::new(RenderSettings {
+        msaa_samples: 1,
+        output: RenderOutput::Depth,
+        ..RenderSettings::default()
+    })
+    .unwrap();
+    let colour_renderer = Renderer::new(RenderSettings {
+        msaa_samples: 1,
+        ..RenderSettings::default()
+    })
+    .unwrap();
+    let focal = (IMAGE_SIZE as f32 / 2.0) / (FIELD_OF_VIEW_DEG.to_radians() / 2.0).tan();
+    for (az, el, d) in [(0.0, 0.0, 1.6), (37.0, 25.0, 1.2), (-120.0, -40.0, 2.5)] {
+        let at = [pose(az, el, d)];
+        let depth = depth_renderer
+            .render_poses(&depth_renderer.upload(&sphere).unwrap(), &at)
+            .unwrap();
+        let depth = shapepose::render::decode_depth(depth.view(0));
+        let colour = colour_renderer
+            .render_poses(&colour_renderer.upload(&sphere).unwrap(), &at)
+            .unwrap();
+        let mut checked = 0;
+        for y in 0..IMAGE_SIZE {
+            for x in 0..IMAGE_SIZE {
+                let z = depth[(y * IMAGE_SIZE + x) as usize];
+                // The object's pixels are exactly the colour view's lit ones.
+                let lit = colour.pixel(0, x, y).iter().any(|&v| v > 0.0);
+                assert_eq!(
+                    z > 0.0,
+                    lit,
+                    "az {az}: pixel ({x}, {y}) depth {z}, lit {lit}"
+                );
+                if z == 0.0 {
+                    continue;
+                }
+                // The ray through the pixel's centre, in camera space with unit depth, meets the
+                // sphere (centre at depth d on the axis) at depth t: |t·ray − (0, 0, d)| = R.
+                let (u, v) = (
+                    (x as f32 + 0.5 - 60.0) / focal,
+                    (60.0 - (y as f32 + 0.5)) / focal,
+                );
+                let a = u * u + v * v + 1.0;
+                let disc = d * d - a * (d * d - radius * radius);
+                if disc < 1e-3 {
+                    continue; // the rim, where the tessellated sphere and the ideal one part
+                }
+                let t = (d - disc.sqrt()) / a;
+                assert!(
+                    (z - t).abs() < 2e-3,
+                    "az {az} el {el} d {d}: pixel ({x}, {y}) depth {z} m, analytic {t} m"
+                );
+                checked += 1;
+            }
+        }
+        assert!(checked > 500, "{checked} pixels checked");
+    }
+    // Depth is drawn without multisampling.
+    let err = Renderer::new(RenderSettings {
+        output: RenderOutput::Depth,
+        ..RenderSettings::default()
+    })
+    .err()
+    .unwrap();
+    assert!(err.to_string().contains("msaa_samples 1"), "{err}");
 }
 
 #[test]

@@ -52,7 +52,40 @@ pub struct RenderSettings {
     /// On a software rasteriser, at most this many devices render a batch in parallel (one per
     /// core); a real GPU always gets one.
     pub max_cpu_lanes: usize,
+    /// What the views hold: shaded colour, or the depth of the surface (see [`RenderOutput`]).
+    pub output: RenderOutput,
 }
+
+/// What a renderer draws into its views.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum RenderOutput {
+    /// Shaded colour, `[3, 120, 120]` values in `[0, 1]`.
+    #[default]
+    Color,
+    /// The depth of the nearest surface along the camera's optical axis (metres, camera space),
+    /// packed into the three channels as a 24-bit fraction of the far plane (exact in 8-bit
+    /// channels); [`decode_depth`] unpacks a view. Background is 0. Drawn with the same meshes,
+    /// poses, culling and rasteriser as the colour views, without MSAA (`msaa_samples` must be 1):
+    /// a pixel is the object exactly where a colour view without MSAA is not black.
+    Depth,
+}
+
+/// The depth in metres of every pixel of a view rendered with [`RenderOutput::Depth`] (planar
+/// `[3, 120, 120]` values in), row by row; 0 where no surface is.
+pub fn decode_depth(view: &[f32]) -> Vec<f32> {
+    let plane = view.len() / 3;
+    let byte = |v: f32| (v * 255.0).round() as u32;
+    (0..plane)
+        .map(|p| {
+            let units =
+                (byte(view[p]) << 16) | (byte(view[plane + p]) << 8) | byte(view[2 * plane + p]);
+            units as f32 / DEPTH_UNITS as f32 * crate::camera::FAR_PLANE
+        })
+        .collect()
+}
+
+/// The largest packed depth: the far plane.
+pub(crate) const DEPTH_UNITS: u32 = (1 << 24) - 1;
 
 impl Default for RenderSettings {
     fn default() -> Self {
@@ -64,6 +97,7 @@ impl Default for RenderSettings {
             msaa_samples: 4,
             tiles_per_side: 8,
             max_cpu_lanes: 4,
+            output: RenderOutput::Color,
         }
     }
 }

@@ -16,7 +16,7 @@ use wgpu::util::DeviceExt;
 use super::device::{self, GpuContext};
 use super::images::{ImageBatch, VIEW_LEN};
 use super::texture::{COLOR_FORMAT, upload_texture};
-use super::{IMAGE_SIZE, RenderError, RenderSettings};
+use super::{IMAGE_SIZE, RenderError, RenderOutput, RenderSettings};
 use crate::camera::{Pose, projection_matrix};
 use crate::mesh::{Mesh, Texture, Vertex};
 
@@ -414,14 +414,22 @@ impl Lane {
             bind_group_layouts: &[Some(&view_layout), Some(&material_layout)],
             immediate_size: 0,
         });
+        let (vertex_entry, fragment_entry) = match settings.output {
+            RenderOutput::Color => ("vs_main", "fs_main"),
+            RenderOutput::Depth => ("vs_depth", "fs_depth"),
+        };
         let pipeline = |two_sided: bool, textured: bool| {
-            let constants = [("TEXTURED", if textured { 1.0 } else { 0.0 })];
+            let constants = [
+                ("TEXTURED", if textured { 1.0 } else { 0.0 }),
+                ("FAR", f64::from(crate::camera::FAR_PLANE)),
+                ("DEPTH_UNITS", f64::from(super::DEPTH_UNITS)),
+            ];
             device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
                 label: Some("mesh"),
                 layout: Some(&layout),
                 vertex: wgpu::VertexState {
                     module: &shader,
-                    entry_point: Some("vs_main"),
+                    entry_point: Some(vertex_entry),
                     compilation_options: Default::default(),
                     buffers: &[Some(wgpu::VertexBufferLayout {
                         array_stride: size_of::<Vertex>() as u64,
@@ -448,7 +456,7 @@ impl Lane {
                 },
                 fragment: Some(wgpu::FragmentState {
                     module: &shader,
-                    entry_point: Some("fs_main"),
+                    entry_point: Some(fragment_entry),
                     compilation_options: wgpu::PipelineCompilationOptions {
                         constants: &constants,
                         ..Default::default()
@@ -936,6 +944,12 @@ fn validate_settings(settings: &RenderSettings) -> Result<(), RenderError> {
         return Err(RenderError::Invalid(format!(
             "tiles_per_side is {}; expected 1 to 32",
             settings.tiles_per_side
+        )));
+    }
+    if settings.output == RenderOutput::Depth && settings.msaa_samples != 1 {
+        return Err(RenderError::Invalid(format!(
+            "depth output is drawn without multisampling; expected msaa_samples 1, got {}",
+            settings.msaa_samples
         )));
     }
     let strengths = [settings.ambient, settings.diffuse];
