@@ -99,7 +99,7 @@ pub fn reconstruction_sheet<M: GenerativeModel>(
 }
 
 /// Panels over steps: loss, pixel MSE (reconstruction, prediction and, where evaluated, the
-/// held-out batch's), KL terms, multiplier and learning rate.
+/// held-out batch's), KL terms, multiplier and, when it changes, the learning rate.
 pub fn curves_chart(records: &[StepMetrics]) -> RgbImage {
     let optional = |label: &str, color: usize, value: fn(&StepMetrics) -> Option<f64>| Series {
         label: label.into(),
@@ -147,8 +147,9 @@ pub fn curves_chart(records: &[StepMetrics]) -> RgbImage {
             log_y: true,
         },
     ];
+    // A constant rate says nothing a panel would show; a schedule does.
     let rate = optional("learning rate", 3, |m| m.learning_rate);
-    if !rate.points.is_empty() {
+    if rate.points.windows(2).any(|w| w[0].1 != w[1].1) {
         charts.push(Chart {
             title: "learning rate".into(),
             series: vec![rate],
