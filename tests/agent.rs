@@ -112,8 +112,21 @@ fn eval_writes_a_report_that_people_and_programs_can_read() {
     );
     for row in rows {
         assert_eq!(row["mse_values"].as_array().unwrap().len(), 12);
+        assert_eq!(row["object_mse_values"].as_array().unwrap().len(), 12);
         let ssim = row["ssim"]["mean"].as_f64().unwrap();
         assert!(ssim > 0.0 && ssim < 1.0, "{row}");
+        // The error concentrates on the object: over its silhouette it is larger than over the
+        // whole, mostly black and mostly right, image (an all-true mask would make them equal, an
+        // inverted one far smaller).
+        let (whole, object) = (
+            row["mse"]["mean"].as_f64().unwrap(),
+            row["object_mse"]["mean"].as_f64().unwrap(),
+        );
+        assert!(
+            object > 1.5 * whole,
+            "{}: object {object}, whole {whole}",
+            row["name"]
+        );
     }
     let reach: Vec<&str> = json["reaching"]
         .as_array()

@@ -3,6 +3,24 @@
 
 use crate::render::IMAGE_SIZE;
 
+/// MSE of planar `[3, H, W]` views `a` and `b` over the pixels where `mask` (one flag per pixel)
+/// is set: the error on the object itself, which the black background cannot dilute. 0 for an
+/// empty mask.
+pub fn masked_mse(a: &[f32], b: &[f32], mask: &[bool]) -> f64 {
+    assert_eq!(a.len(), b.len(), "images of different sizes");
+    assert_eq!(a.len(), 3 * mask.len(), "one mask flag per pixel");
+    let plane = mask.len();
+    let (mut sum, mut count) = (0.0, 0usize);
+    for (p, _) in mask.iter().enumerate().filter(|(_, on)| **on) {
+        for c in 0..3 {
+            let d = f64::from(a[c * plane + p]) - f64::from(b[c * plane + p]);
+            sum += d * d;
+        }
+        count += 3;
+    }
+    if count == 0 { 0.0 } else { sum / count as f64 }
+}
+
 /// Pixel mean squared error of two planar images of the same length (values in `[0, 1]`).
 pub fn mse(a: &[f32], b: &[f32]) -> f64 {
     assert_eq!(a.len(), b.len(), "images of different sizes");
@@ -232,6 +250,17 @@ fn normal_upper_tail(z: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn masked_mse_averages_over_the_masked_pixels_only() {
+        // Two 2×1 images: pixel 0 differs by 0.5 in every channel, pixel 1 by 0.1 in red only.
+        let a = [0.5, 0.1, 0.5, 0.0, 0.5, 0.0];
+        let b = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+        assert!((masked_mse(&a, &b, &[true, false]) - 0.25).abs() < 1e-8);
+        assert!((masked_mse(&a, &b, &[false, true]) - 0.01 / 3.0).abs() < 1e-8);
+        assert!((masked_mse(&a, &b, &[true, true]) - mse(&a, &b)).abs() < 1e-12);
+        assert_eq!(masked_mse(&a, &b, &[false, false]), 0.0);
+    }
 
     #[test]
     fn identical_images_have_ssim_one_and_mse_zero() {

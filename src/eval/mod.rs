@@ -43,7 +43,7 @@ use crate::render::{GpuMesh, ImageBatch, MAX_VIEWS_PER_CALL, RenderSettings, Ren
 use crate::train::Checkpoint;
 use crate::train::format_duration;
 use disentangle::Disentanglement;
-use metrics::{SignedRank, mean_std, mse, view_ssim, wilcoxon_signed_rank};
+use metrics::{SignedRank, masked_mse, mean_std, mse, view_ssim, wilcoxon_signed_rank};
 
 /// How large the protocol is (the paper's sizes by default) and how it is seeded.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -135,10 +135,15 @@ pub struct PredictionRow {
     pub mse: Stat,
     /// SSIM against the true next view.
     pub ssim: Stat,
+    /// MSE over the object's own pixels in the true next view (its silhouette), which the black
+    /// background cannot dilute.
+    pub object_mse: Stat,
     /// Per-observation MSE.
     pub mse_values: Vec<f64>,
     /// Per-observation SSIM.
     pub ssim_values: Vec<f64>,
+    /// Per-observation object MSE.
+    pub object_mse_values: Vec<f64>,
 }
 
 /// One row of the reaching table.
@@ -283,23 +288,48 @@ struct World {
     renderer: Renderer,
     meshes: Vec<GpuMesh>,
     names: Vec<String>,
+    /// The same objects on a depth renderer, for the objects' silhouettes.
+    depth_renderer: Renderer,
+    depth_meshes: Vec<GpuMesh>,
 }
 
 impl World {
-    /// Renders `(object, viewpoint)` pairs, in batches the renderer accepts.
-    fn render(&self, views: &[(usize, Viewpoint)]) -> Result<ImageBatch> {
+    /// Renders `(object, viewpoint)` pairs of `meshes` on `renderer`, in batches it accepts.
+    fn render_on(
+        renderer: &Renderer,
+        meshes: &[GpuMesh],
+        views: &[(usize, Viewpoint)],
+    ) -> Result<ImageBatch> {
         let mut out = Vec::new();
         for chunk in views.chunks(MAX_VIEWS_PER_CALL.min(1024)) {
             let views: Vec<View<'_>> = chunk
                 .iter()
                 .map(|&(object, viewpoint)| View {
-                    mesh: &self.meshes[object],
+                    mesh: &meshes[object],
                     pose: viewpoint.pose(),
                 })
                 .collect();
-            out.extend(self.renderer.render(&views)?.into_vec());
+            out.extend(renderer.render(&views)?.into_vec());
         }
         Ok(ImageBatch::from_planar(out)?)
+    }
+
+    /// Renders `(object, viewpoint)` pairs.
+    fn render(&self, views: &[(usize, Viewpoint)]) -> Result<ImageBatch> {
+        Self::render_on(&self.renderer, &self.meshes, views)
+    }
+
+    /// The silhouette (one flag per pixel) of each `(object, viewpoint)` pair.
+    fn masks(&self, views: &[(usize, Viewpoint)]) -> Result<Vec<Vec<bool>>> {
+        let depths = Self::render_on(&self.depth_renderer, &self.depth_meshes, views)?;
+        Ok((0..depths.len())
+            .map(|i| {
+                crate::render::decode_depth(depths.view(i))
+                    .iter()
+                    .map(|&z| z > 0.0)
+                    .collect()
+            })
+            .collect())
     }
 
     fn scene(&self, object: usize) -> Scene<'_> {
@@ -389,18 +419,31 @@ fn evaluate_category(
         objects.len() >= 2,
         "the reaching experiment needs at least two test objects"
     );
-    let renderer = Renderer::new(RenderSettings {
+    // The objects on a colour renderer with the models' own MSAA, and on a depth renderer for
+    // their silhouettes.
+    let open = |settings: RenderSettings| -> Result<(Renderer, Vec<GpuMesh>)> {
+        let renderer = Renderer::new(settings)?;
+        let meshes = objects
+            .iter()
+            .map(|(_, m)| renderer.upload(m))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok((renderer, meshes))
+    };
+    let (renderer, meshes) = open(RenderSettings {
         msaa_samples: reference.data.msaa,
         ..RenderSettings::default()
     })?;
-    let meshes = objects
-        .iter()
-        .map(|(_, m)| renderer.upload(m))
-        .collect::<Result<Vec<_>, _>>()?;
+    let (depth_renderer, depth_meshes) = open(RenderSettings {
+        msaa_samples: 1,
+        output: crate::render::RenderOutput::Depth,
+        ..RenderSettings::default()
+    })?;
     let world = World {
         renderer,
         meshes,
         names: objects.into_iter().map(|(n, _)| n).collect(),
+        depth_renderer,
+        depth_meshes,
     };
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     tracing::info!(
@@ -535,19 +578,25 @@ fn one_step_prediction(
         .map(|(_, a, b)| a.pose().action_to(&b.pose()))
         .collect();
     let next_poses: Vec<Pose> = samples.iter().map(|(_, _, b)| b.pose()).collect();
+    let next_masks = world.masks(&samples.iter().map(|&(o, _, v)| (o, v)).collect::<Vec<_>>())?;
 
     let score = |name: &str, predicted: &ImageBatch| -> PredictionRow {
-        let (mut mse_values, mut ssim_values) = (Vec::new(), Vec::new());
-        for i in 0..predicted.len() {
-            mse_values.push(mse(predicted.view(i), nexts.view(i)));
-            ssim_values.push(view_ssim(predicted.view(i), nexts.view(i)));
+        let (mut mse_values, mut ssim_values, mut object_mse_values) =
+            (Vec::new(), Vec::new(), Vec::new());
+        for (i, mask) in next_masks.iter().enumerate().take(predicted.len()) {
+            let (p, truth) = (predicted.view(i), nexts.view(i));
+            mse_values.push(mse(p, truth));
+            ssim_values.push(view_ssim(p, truth));
+            object_mse_values.push(masked_mse(p, truth, mask));
         }
         PredictionRow {
             name: name.to_string(),
             mse: Stat::of(&mse_values),
             ssim: Stat::of(&ssim_values),
+            object_mse: Stat::of(&object_mse_values),
             mse_values,
             ssim_values,
+            object_mse_values,
         }
     };
     let mut rows = Vec::new();

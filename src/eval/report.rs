@@ -162,7 +162,7 @@ fn category_markdown(r: &CategoryResults) -> String {
     let _ = writeln!(md, "## One-step prediction (Table 1)\n");
     table(
         &mut md,
-        &["", "MSE", "SSIM", "paper SSIM", "paper MSE"],
+        &["", "MSE", "SSIM", "object MSE", "paper SSIM", "paper MSE"],
         r.prediction.iter().map(|row| {
             let (ps, pm) = paper(&PAPER_PREDICTION, &row.name, c)
                 .map_or(("—".into(), "—".into()), |(m, s)| {
@@ -172,6 +172,7 @@ fn category_markdown(r: &CategoryResults) -> String {
                 row.name.clone(),
                 stat(&row.mse, 4),
                 stat(&row.ssim, 3),
+                stat(&row.object_mse, 4),
                 ps,
                 pm,
             ]
@@ -179,7 +180,7 @@ fn category_markdown(r: &CategoryResults) -> String {
     );
     let _ = writeln!(
         md,
-        "\nSSIM (DESIGN.md: 11×11 Gaussian window, σ 1.5) is dominated by the black background at this framing: *no motion* — offering the current view as the next — already scores high, so a model's SSIM means something only by its margin over that row. The paper's MSE column cannot be a per-pixel MSE of images in [0, 1] (it is 5–10× an all-black image's error); compare its SSIM only.\n"
+        "\nSSIM (DESIGN.md: 11×11 Gaussian window, σ 1.5) is dominated by the black background at this framing: *no motion* — offering the current view as the next — already scores high, so a model's SSIM means something only by its margin over that row. The paper's MSE column cannot be a per-pixel MSE of images in [0, 1] (it is 5–10× an all-black image's error); compare its SSIM only. *Object MSE* is the error over the object's own pixels in the true next view (its silhouette from a depth render of the same pose), where the background cannot dilute it.\n"
     );
     let _ = writeln!(md, "![one-step predictions](predictions.png)\n");
     let _ = writeln!(
@@ -308,7 +309,7 @@ pub fn write_summary(out: &Path, all: &[CategoryResults], seconds: f64) -> Resul
         "seconds": seconds,
         "categories": all.iter().map(|r| serde_json::json!({
             "category": r.category,
-            "prediction": r.prediction.iter().map(|row| serde_json::json!({"name": row.name, "mse": row.mse, "ssim": row.ssim})).collect::<Vec<_>>(),
+            "prediction": r.prediction.iter().map(|row| serde_json::json!({"name": row.name, "mse": row.mse, "ssim": row.ssim, "object_mse": row.object_mse})).collect::<Vec<_>>(),
             "reaching": r.reaching.iter().map(|row| serde_json::json!({"name": row.name, "mse": row.mse, "angular_error": row.angular_error})).collect::<Vec<_>>(),
             "comparisons": r.comparisons,
             "disentanglement": r.disentanglement.iter().map(|(n, d)| (n.clone(), d.score)).collect::<std::collections::BTreeMap<_, _>>(),
@@ -396,6 +397,21 @@ fn summary_markdown(all: &[CategoryResults], seconds: f64) -> String {
                     n.clone(),
                     all.iter()
                         .map(|r| cell(r, n, &|p| format!("{:.4}", p.mse.mean)))
+                        .collect(),
+                )
+            })
+            .collect(),
+    );
+    section(
+        &mut md,
+        "One-step MSE on the object's own pixels",
+        prediction_names
+            .iter()
+            .map(|n| {
+                (
+                    n.clone(),
+                    all.iter()
+                        .map(|r| cell(r, n, &|p| format!("{:.4}", p.object_mse.mean)))
                         .collect(),
                 )
             })
