@@ -127,8 +127,9 @@ pub struct ScheduleConfig {
     #[serde(default)]
     pub warmup_steps: u64,
     /// Steps between evaluations of the model on a fixed batch of held-out test instances (0:
-    /// never); a multiple of `log_every`. The best checkpoint by that error is kept as `best.ckpt`.
-    #[serde(default = "default_held_out_every")]
+    /// never, also what a config without the key means, so runs from before it resume as they
+    /// were); a multiple of `log_every`. The best checkpoint by that error is kept as `best.ckpt`.
+    #[serde(default)]
     pub held_out_every: u64,
     /// Samples in the held-out batch.
     #[serde(default = "default_held_out_samples")]
@@ -144,10 +145,6 @@ pub enum LrSchedule {
     Constant,
     /// `learning_rate · ½(1 + cos(π·t))`, t going from 0 after the warm-up to 1 at the last step.
     Cosine,
-}
-
-fn default_held_out_every() -> u64 {
-    250
 }
 
 fn default_held_out_samples() -> usize {
@@ -294,7 +291,7 @@ impl TrainConfig {
                 log_every: 10,
                 lr_schedule: LrSchedule::Constant,
                 warmup_steps: 0,
-                held_out_every: default_held_out_every(),
+                held_out_every: 250,
                 held_out_samples: default_held_out_samples(),
             },
             data: DataConfig {
@@ -673,7 +670,7 @@ mod tests {
             .collect();
         assert!(!old.contains("held_out_every"));
         let parsed = TrainConfig::parse(&old, "old.toml").unwrap();
-        assert_eq!(parsed.train.held_out_every, 250);
+        assert_eq!(parsed.train.held_out_every, 0);
         assert_eq!(parsed.train.lr_schedule, LrSchedule::Constant);
     }
 

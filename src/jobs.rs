@@ -195,6 +195,13 @@ pub fn render_to_folder(
         .transpose()?;
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let removed = remove_earlier_views(out)?;
+    // Until this render writes its own, no poses.json describes files that are gone.
+    match std::fs::remove_file(out.join("poses.json")) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+            return Err(e).with_context(|| format!("cannot remove {}/poses.json", out.display()));
+        }
+        _ => {}
+    }
     if removed > 0 {
         tracing::info!(
             "removed {removed} view_*.png of an earlier render from {}",
@@ -453,15 +460,24 @@ pub fn pipeline_train_and_evaluate(
 ) -> Result<Vec<PathBuf>> {
     let runs = out.join("runs");
     for model in crate::model::ModelKind::ALL {
+        // The experiment (batch, intervals of logs and held-out scores) does not depend on the
+        // length, which goes in as a schedule override: a rerun with another --train-steps
+        // resumes the same runs for longer.
         let mut config = crate::config::TrainConfig::for_category(plan.category);
-        config.train.steps = plan.steps;
         config.train.batch_size = plan.batch;
-        config.train.checkpoint_every = plan.steps.div_ceil(2).max(1);
-        config.train.log_every = (plan.steps / 10).max(1);
-        config.train.held_out_every = 5 * config.train.log_every;
+        config.train.log_every = 5;
+        config.train.held_out_every = 50;
+        let overrides = crate::train::Overrides {
+            schedule: crate::train::ScheduleOverrides {
+                steps: Some(plan.steps),
+                checkpoint_every: Some(plan.steps.div_ceil(2).max(1)),
+                log_every: None,
+            },
+            ..Default::default()
+        };
         let summary = crate::train::train(&crate::train::TrainOptions {
             config: Some(config),
-            overrides: crate::train::Overrides::default(),
+            overrides,
             model,
             out: runs.join(format!("{}-{model}", plan.category)),
             resume: true,

@@ -877,6 +877,17 @@ fn resume_continues_the_run_not_the_flags() {
         10
     );
 
+    // A finish cut short after model.ckpt but before summary.json is not "finished": resuming
+    // completes it.
+    std::fs::remove_file(out.join("summary.json")).unwrap();
+    let completed = run_logged(&plain);
+    assert!(
+        !String::from_utf8_lossy(&completed.stderr).contains("already finished"),
+        "{}",
+        String::from_utf8_lossy(&completed.stderr)
+    );
+    assert!(out.join("summary.json").is_file() && out.join("recon.png").is_file());
+
     // Another category, or another batch size, is another experiment: refused, naming the keys.
     let mug = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/mug.toml");
     let err = refused(&resume(with_value(
@@ -1090,4 +1101,12 @@ fn a_run_scores_a_held_out_batch_keeps_the_best_checkpoint_and_follows_its_sched
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["best_held_out"]["step"], best_step);
+
+    // A cosine schedule decays to the run's own length: a resume may not stretch it.
+    let longer = with_value(args.clone(), "--steps", "30");
+    let err = refused(&[longer, vec!["--resume".into()]].concat());
+    assert!(
+        err.contains("cosine") && err.contains("--steps 30"),
+        "{err}"
+    );
 }

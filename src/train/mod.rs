@@ -202,9 +202,11 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
         ),
     };
     config.validate()?;
+    // The summary is the last file a finish writes: with it, the finish is complete.
     if let Some(c) = &resumed
         && c.meta.step == config.train.steps
         && out.join(files::MODEL).is_file()
+        && out.join(files::SUMMARY).is_file()
     {
         tracing::info!(
             "{} is already finished at step {}; nothing to train (pass a larger --steps to continue it)",
@@ -222,14 +224,6 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
                 .and_then(|m| serde_json::from_value(m).ok()),
             out: out.clone(),
         });
-    }
-    let removed = run_folder::remove_finished_results(out)?;
-    if !removed.is_empty() {
-        tracing::info!(
-            "removed the earlier finish's {} from {}",
-            removed.join(", "),
-            out.display()
-        );
     }
     // Every object is generated or loaded (and a bad mesh on disk reported) before any work.
     let objects = Arc::new(MeshLibrary::open(&config).context("cannot load the run's meshes")?);
@@ -310,6 +304,19 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
         })
         .transpose()
         .context("cannot render the held-out batch")?;
+    // Everything is ready to train: only now may an earlier finish's results go (a failure above
+    // leaves them as they were). A new run also drops a best.ckpt left by an earlier one.
+    let mut removed = run_folder::remove_finished_results(out)?;
+    if state.step == 0 && std::fs::remove_file(out.join(files::BEST)).is_ok() {
+        removed.push(files::BEST);
+    }
+    if !removed.is_empty() {
+        tracing::info!(
+            "removed the earlier finish's {} from {}",
+            removed.join(", "),
+            out.display()
+        );
+    }
     let source = DataSource::for_run(&config, M::KIND, objects.clone());
     let images_per_batch = M::KIND.images_per_sample() * config.train.batch_size;
     let mut prefetcher = Prefetcher::start(source, gpu.clone(), state.step, config.data.prefetch);
@@ -402,7 +409,8 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
     }
     drop(prefetcher);
     if let Some(signal) = interrupted_by {
-        if saved_at != state.step {
+        // Also before the first step, so that the resume command below always has a run to resume.
+        if saved_at != state.step || !checkpoint_path.exists() {
             save_checkpoint(
                 &checkpoint_path,
                 &model,
@@ -498,6 +506,17 @@ fn resumed_config(options: &TrainOptions, meta: &CheckpointMeta) -> Result<Train
             tracing::info!("{key}: {before} -> {after} (from the command line)");
         }
     }
+    if run.train.lr_schedule == crate::config::LrSchedule::Cosine
+        && config.train.steps != run.train.steps
+    {
+        bail!(
+            "cannot change the length of {out}: its cosine learning rate decays to zero at its \
+             train.steps ({}), so --steps {} would change the rate of every remaining step; \
+             start a new run in another --out",
+            run.train.steps,
+            config.train.steps
+        );
+    }
     if config.train.steps < meta.step {
         bail!(
             "{out} is at step {} but --steps {} would end before it; pass --steps of at least {}",
@@ -520,7 +539,8 @@ fn score_held_out<M: GenerativeModel>(
     parameters: usize,
 ) -> Result<HeldOutScore> {
     let score = batch.evaluate(&model.valid())?;
-    let improved = state.best_held_out.is_none_or(|best| score.mse < best.mse);
+    let improved =
+        score.mse.is_finite() && state.best_held_out.is_none_or(|best| score.mse < best.mse);
     if improved {
         state.best_held_out = Some(BestHeldOut {
             step: state.step,
@@ -535,20 +555,26 @@ fn score_held_out<M: GenerativeModel>(
             parameters,
         )?;
     }
-    let best = state.best_held_out.expect("set above");
-    tracing::info!(
-        "held-out at step {}: pixel mse {:.5}, kl {:.2} (best {:.5} at step {}{})",
-        state.step,
-        score.mse,
-        score.kl,
-        best.mse,
-        best.step,
-        if improved {
-            ", written to best.ckpt"
-        } else {
-            ""
-        }
-    );
+    match state.best_held_out {
+        Some(best) => tracing::info!(
+            "held-out at step {}: pixel mse {:.5}, kl {:.2} (best {:.5} at step {}{})",
+            state.step,
+            score.mse,
+            score.kl,
+            best.mse,
+            best.step,
+            if improved {
+                ", written to best.ckpt"
+            } else {
+                ""
+            }
+        ),
+        None => tracing::warn!(
+            "held-out at step {}: pixel mse {} is not finite",
+            state.step,
+            score.mse
+        ),
+    }
     Ok(score)
 }
 
