@@ -396,3 +396,65 @@ pub fn plan(
         threads: rayon::current_num_threads(),
     })
 }
+
+/// How a mesh looks simplified to its triangle budget against unsimplified (`bench simplify`).
+#[derive(Debug, Clone)]
+pub struct SimplifyBench {
+    /// Triangles of the unsimplified mesh.
+    pub full_triangles: usize,
+    /// Triangles after simplification.
+    pub simplified_triangles: usize,
+    /// Per view, DESIGN.md's SSIM between the two renders.
+    pub ssim: Vec<f64>,
+    /// Per view, the share of the full render's lit pixels that the simplified one draws black.
+    pub lost: Vec<f64>,
+}
+
+/// Renders `views` seeded viewpoints of the mesh at `path` simplified to `budget` triangles and
+/// unsimplified, and compares them view by view (the acceptance test of simplification: mean SSIM
+/// at least 0.95, no view losing more than 1% of its lit pixels to black).
+pub fn simplify(
+    path: &std::path::Path,
+    up: crate::mesh::obj::UpAxis,
+    budget: usize,
+    views: usize,
+) -> Result<SimplifyBench> {
+    use crate::mesh::obj::{self, ObjOptions};
+    anyhow::ensure!(views > 0, "--views must be at least 1");
+    let load = |triangle_budget| {
+        obj::load(
+            path,
+            &ObjOptions {
+                up,
+                triangle_budget,
+            },
+        )
+    };
+    let (full, simplified) = (load(usize::MAX)?, load(budget)?);
+    let renderer = Renderer::new(RenderSettings::default())?;
+    let poses: Vec<_> = ViewpointSampler::new(ViewpointRanges::default(), 3)?
+        .sample_many(views)
+        .iter()
+        .map(|v| v.pose())
+        .collect();
+    let a = renderer.render_poses(&renderer.upload(&full)?, &poses)?;
+    let b = renderer.render_poses(&renderer.upload(&simplified)?, &poses)?;
+    let (mut ssim, mut lost) = (Vec::new(), Vec::new());
+    for i in 0..views {
+        let (x, y) = (a.view(i), b.view(i));
+        ssim.push(crate::eval::metrics::view_ssim(x, y));
+        let plane = x.len() / 3;
+        let lit = |v: &[f32], p: usize, floor: f32| (0..3).any(|c| v[c * plane + p] > floor);
+        let full_lit = (0..plane).filter(|&p| lit(x, p, 0.02)).count();
+        let dropped = (0..plane)
+            .filter(|&p| lit(x, p, 0.02) && !lit(y, p, 0.0))
+            .count();
+        lost.push(dropped as f64 / full_lit.max(1) as f64);
+    }
+    Ok(SimplifyBench {
+        full_triangles: full.triangle_count(),
+        simplified_triangles: simplified.triangle_count(),
+        ssim,
+        lost,
+    })
+}

@@ -338,6 +338,22 @@ fn parse_viewpoint(text: &str) -> Result<Viewpoint, String> {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// How an OBJ mesh looks simplified to its triangle budget against unsimplified: SSIM and the
+    /// share of lit pixels lost to black, over seeded views.
+    Simplify {
+        /// The .obj file (or folder of them).
+        #[arg(long)]
+        mesh: PathBuf,
+        /// Up axis of the file: y (default) or z.
+        #[arg(long, default_value = "y")]
+        up: String,
+        /// The triangle budget.
+        #[arg(long, default_value_t = DEFAULT_TRIANGLE_BUDGET)]
+        triangle_budget: usize,
+        /// Views compared.
+        #[arg(long, default_value_t = 8)]
+        views: usize,
+    },
     /// Milliseconds per planning step over K candidate viewpoints (untrained weights).
     Plan {
         /// Which model: vaesp, vae or gqn.
@@ -535,6 +551,32 @@ fn run(cli: Cli) -> Result<ExitCode> {
             );
         }
         Command::Info { dir } => info(&dir)?,
+        Command::Bench {
+            what:
+                BenchCommand::Simplify {
+                    mesh,
+                    up,
+                    triangle_budget,
+                    views,
+                },
+        } => {
+            let r = bench::simplify(&mesh, up.parse::<UpAxis>()?, triangle_budget, views)?;
+            let mean = r.ssim.iter().sum::<f64>() / r.ssim.len() as f64;
+            let worst = r.ssim.iter().copied().fold(f64::INFINITY, f64::min);
+            let lost = r.lost.iter().copied().fold(0.0, f64::max);
+            println!(
+                "simplify {}: {} -> {} triangles (budget {triangle_budget}); SSIM mean {mean:.4}, min {worst:.4}; lit pixels lost at most {:.2}% ({})",
+                mesh.display(),
+                r.full_triangles,
+                r.simplified_triangles,
+                100.0 * lost,
+                if mean >= 0.95 && lost <= 0.01 {
+                    "keeps its look"
+                } else {
+                    "CHANGES its look"
+                }
+            );
+        }
         Command::Bench {
             what:
                 BenchCommand::Train {

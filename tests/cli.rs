@@ -621,4 +621,23 @@ fn bench_render_prints_one_figure_per_batch_size() {
         .and_then(|t| t.parse().ok())
         .unwrap_or_else(|| panic!("no triangle count in {figure}"));
     assert!((250..=1000).contains(&triangles), "{figure}");
+
+    // The same grid simplified against unsimplified: the acceptance figures of simplification.
+    let result = succeed(&[
+        "bench",
+        "simplify",
+        "--mesh",
+        path,
+        "--up",
+        "z",
+        "--triangle-budget",
+        "2000",
+        "--views",
+        "3",
+    ]);
+    let line = String::from_utf8_lossy(&result.stdout).to_string();
+    assert!(
+        line.contains("20000 ->") && line.contains("SSIM mean") && line.contains("keeps its look"),
+        "{line}"
+    );
 }

@@ -91,9 +91,9 @@ pub(super) fn simplify_to_budget(mesh: Mesh, budget: usize) -> Mesh {
     simplified
 }
 
-/// The simplifier's error limit, relative to the mesh's extent: beyond it a collapse would change
-/// the silhouette visibly at 120×120.
-const ERROR_LIMIT: f32 = 0.02;
+/// The simplifier's error limit, relative to the mesh's extent: about half a pixel at the default
+/// framing. At 2% the silhouettes of real meshes shrank by a pixel (1.4% of their lit pixels lost).
+const ERROR_LIMIT: f32 = 0.005;
 
 /// Per vertex, `Protect` where a vertex at the same position has other texture coordinates (a UV
 /// seam, which a collapse across would smear), else nothing.
