@@ -18,6 +18,17 @@ fn shipped(name: &str) -> PathBuf {
         .join(name)
 }
 
+/// Puts the shipped can VAE's checkpoint into `runs/<folder>/model.ckpt` (the folder's name need
+/// not match the model: the checkpoint's metadata decides).
+fn place_can_vae(runs: &Path, folder: &str) {
+    std::fs::create_dir_all(runs.join(folder)).unwrap();
+    std::fs::copy(
+        shipped("can-vae").join("model.ckpt"),
+        runs.join(folder).join("model.ckpt"),
+    )
+    .unwrap();
+}
+
 #[test]
 fn a_trained_agent_reaches_preferred_views_better_than_random_actions() {
     // Twelve tasks on unseen test cans: the preferred image shows another instance; the agent
@@ -321,12 +332,7 @@ fn bad_agent_inputs_are_one_line_errors() {
     ]);
     assert!(err.contains("expected 7"), "{err}");
     let only_cans = dir.path().join("only-cans");
-    std::fs::create_dir_all(only_cans.join("can-vae")).unwrap();
-    std::fs::copy(
-        shipped("can-vae").join("model.ckpt"),
-        only_cans.join("can-vae/model.ckpt"),
-    )
-    .unwrap();
+    place_can_vae(&only_cans, "can-vae");
     let err = failure(&[
         "eval",
         "--category",
@@ -339,18 +345,8 @@ fn bad_agent_inputs_are_one_line_errors() {
     assert!(err.contains("holds no mug model"), "{err}");
     // A checkpoint of the wrong kind under a folder named for another: the metadata decides.
     let runs = dir.path().join("runs");
-    std::fs::create_dir_all(runs.join("can-vaesp")).unwrap();
-    std::fs::copy(
-        shipped("can-vae").join("model.ckpt"),
-        runs.join("can-vaesp/model.ckpt"),
-    )
-    .unwrap();
-    std::fs::create_dir_all(runs.join("can-vae")).unwrap();
-    std::fs::copy(
-        shipped("can-vae").join("model.ckpt"),
-        runs.join("can-vae/model.ckpt"),
-    )
-    .unwrap();
+    place_can_vae(&runs, "can-vaesp");
+    place_can_vae(&runs, "can-vae");
     let err = failure(&[
         "eval",
         "--category",
@@ -384,12 +380,7 @@ fn eval_takes_its_test_objects_from_a_folder_of_obj_models() {
         );
     }
     let runs = dir.path().join("runs");
-    std::fs::create_dir_all(runs.join("can-vae")).unwrap();
-    std::fs::copy(
-        shipped("can-vae").join("model.ckpt"),
-        runs.join("can-vae/model.ckpt"),
-    )
-    .unwrap();
+    place_can_vae(&runs, "can-vae");
     let out = dir.path().join("report");
     succeed(&[
         "eval",

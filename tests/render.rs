@@ -16,8 +16,8 @@ fn pose(azimuth: f32, elevation: f32, radius: f32) -> shapepose::camera::Pose {
     Viewpoint::new(azimuth, elevation, radius).unwrap().pose()
 }
 
-#[test]
-fn sphere_silhouette_matches_its_analytic_projected_area() {
+/// A finely tessellated white sphere of radius 0.3 at the origin, and its radius.
+fn white_sphere() -> (f32, Mesh) {
     let radius = 0.3;
     let sphere = uv_sphere(
         radius,
@@ -26,6 +26,12 @@ fn sphere_silhouette_matches_its_analytic_projected_area() {
         128,
         Material::color("white", [1.0; 3]),
     );
+    (radius, sphere)
+}
+
+#[test]
+fn sphere_silhouette_matches_its_analytic_projected_area() {
+    let (radius, sphere) = white_sphere();
     let r = unlit_renderer();
     let mesh = r.upload(&sphere).unwrap();
     let focal = (IMAGE_SIZE as f32 / 2.0) / (FIELD_OF_VIEW_DEG.to_radians() / 2.0).tan();
@@ -51,14 +57,7 @@ fn sphere_silhouette_matches_its_analytic_projected_area() {
 
 #[test]
 fn depth_views_give_the_analytic_depth_of_a_sphere_and_its_exact_silhouette() {
-    let radius = 0.3;
-    let sphere = uv_sphere(
-        radius,
-        Vec3::ZERO,
-        64,
-        128,
-        Material::color("white", [1.0; 3]),
-    );
+    let (radius, sphere) = white_sphere();
     let depth_renderer = Renderer::new(RenderSettings {
         msaa_samples: 1,
         output: RenderOutput::Depth,
