@@ -482,10 +482,15 @@ fn ensure_runtime_dir() {
 
 /// burn's optimiser restores its state on `Device::default()`, which with the wgpu backend compiled
 /// in is the wgpu device: resuming a CPU run started a wgpu runtime, whose GL probe logged an EGL
-/// `ERROR` on machines without a GL driver. A CPU training job pins burn's default to its CPU
-/// backend (unless `BURN_DEVICE` says otherwise).
+/// `ERROR` on machines without a GL driver. A job that trains on the CPU (`train --device cpu`, and
+/// `pipeline`, whose training resumes its runs) pins burn's default to its CPU backend (unless
+/// `BURN_DEVICE` says otherwise).
 fn keep_default_device_on_the_cpu(cli: &Cli) {
-    let on_cpu = matches!(&cli.command, Command::Train(args) if args.device == ComputeDevice::Cpu);
+    let on_cpu = match &cli.command {
+        Command::Train(args) => args.device == ComputeDevice::Cpu,
+        Command::Pipeline { .. } => true,
+        _ => false,
+    };
     if on_cpu && std::env::var_os("BURN_DEVICE").is_none() {
         // SAFETY: called in `main` before any thread is started.
         unsafe { std::env::set_var("BURN_DEVICE", "flex") };
