@@ -1,35 +1,41 @@
-# The shapepose job image: the training job (and, in later stages, the server) on any machine with
-# Docker. The renderer and burn's wgpu backend use the host GPU through the Vulkan loader where one
-# is passed in (e.g. `--gpus all` with the NVIDIA container toolkit); without one they fall back to
-# Mesa's software Vulkan (lavapipe), which the image carries, and training uses burn's CPU backend.
+# The shapepose image: the training job and the HTTP server, on any machine with a container
+# engine. The entrypoint is `shapepose`:
 #
 #   docker build -t shapepose .
-#   docker run --rm -v "$PWD/runs:/runs" -p 9100:9100 shapepose \
-#       train --config config/can.toml --model vaesp --out /runs/can-vaesp --resume \
-#       --metrics-addr 0.0.0.0:9100
+#   docker run --rm -v "$PWD/runs:/runs" shapepose \
+#       train --config config/bottle.toml --model vaesp --out /runs/bottle-vaesp --resume
+#   docker run --rm -v "$PWD/runs:/runs" -p 8080:8080 shapepose \
+#       serve --runs /runs --addr 0.0.0.0:8080
 #
-# `--resume` makes a restarted container continue its run from the last checkpoint. `docker stop`
-# (SIGTERM) lets the job finish its step and write a checkpoint first (well inside docker's 10 s
-# grace period): tini, as PID 1, forwards the signal and reaps, and the job's own handlers act on it.
+# Without a GPU, the renderer (and burn's wgpu backend) run on Mesa's software Vulkan (lavapipe),
+# which the image carries; with the NVIDIA container toolkit (`docker run --gpus all`, or the
+# nvidia runtime on a cluster) the Vulkan loader finds the host's GPU driver instead.
+# `--resume` makes a restarted training container continue its run from the last checkpoint.
+# `docker stop` (SIGTERM) lets training finish its step and checkpoint, and lets the server answer
+# the requests in flight, before they exit; tini, as PID 1, forwards signals and reaps.
+#
+# The packages of both stages come from scripts/setup, the script CI runs, so CI proves them.
 
 FROM rust:1.95-bookworm AS build
 WORKDIR /src
-COPY Cargo.toml Cargo.lock ./
+COPY Cargo.toml Cargo.lock build.rs ./
+COPY proto proto
 COPY src src
 COPY shaders shaders
 COPY config config
+# The tests' profile is the build's profile (see Cargo.toml): one build serves both.
 RUN cargo build --locked --bin shapepose && cp target/debug/shapepose /usr/local/bin/shapepose
 
 FROM debian:bookworm-slim
-RUN apt-get update \
-    && apt-get install -y --no-install-recommends mesa-vulkan-drivers libvulkan1 ca-certificates tini \
-    && rm -rf /var/lib/apt/lists/*
+COPY scripts/setup /usr/local/lib/shapepose/setup
+RUN bash /usr/local/lib/shapepose/setup --runtime && rm -rf /var/lib/apt/lists/*
 COPY --from=build /usr/local/bin/shapepose /usr/local/bin/shapepose
 WORKDIR /app
 COPY config config
 COPY models models
 ENV XDG_RUNTIME_DIR=/tmp/runtime RUST_LOG=info
 RUN mkdir -m 700 /tmp/runtime
-EXPOSE 9100
+# 8080: the server; 9100: a training job's --metrics-addr.
+EXPOSE 8080 9100
 ENTRYPOINT ["/usr/bin/tini", "--", "shapepose"]
-CMD ["pipeline", "--out", "/runs/pipeline"]
+CMD ["serve", "--runs", "/app/models", "--addr", "0.0.0.0:8080"]

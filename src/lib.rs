@@ -24,6 +24,7 @@
 pub mod agent;
 pub mod bench;
 pub mod camera;
+pub mod cli;
 pub mod config;
 pub mod data;
 pub mod eval;
@@ -32,4 +33,5 @@ pub mod mesh;
 pub mod model;
 pub mod plot;
 pub mod render;
+pub mod serve;
 pub mod train;

@@ -2,11 +2,10 @@
 //! logged step), and a Prometheus text endpoint on `/metrics` for dashboards.
 
 use std::fs::{File, OpenOptions};
-use std::io::{BufRead, BufReader, Read, Write};
-use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::io::{BufRead, BufReader, Write};
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
@@ -258,71 +257,16 @@ impl LiveMetrics {
     }
 }
 
-/// Serves [`LiveMetrics`] as Prometheus text on `GET /metrics` from a background thread.
-pub struct MetricsServer {
+/// Serves `live` as Prometheus text on `GET /metrics` (with the build info), on the same
+/// axum/tokio stack as the server: [`crate::serve::metrics::MetricsExporter`].
+pub fn start_exporter(
     address: SocketAddr,
-}
-
-impl MetricsServer {
-    /// Binds `address` (port 0 picks a free port) and starts serving `live`.
-    pub fn start(address: SocketAddr, live: Arc<Mutex<LiveMetrics>>) -> std::io::Result<Self> {
-        let listener = TcpListener::bind(address)?;
-        let address = listener.local_addr()?;
-        std::thread::Builder::new()
-            .name("shapepose-metrics".into())
-            .spawn(move || {
-                for stream in listener.incoming().flatten() {
-                    let _ = respond(stream, &live);
-                }
-            })?;
-        Ok(Self { address })
-    }
-
-    /// The bound address.
-    pub fn address(&self) -> SocketAddr {
-        self.address
-    }
-}
-
-fn respond(mut stream: TcpStream, live: &Mutex<LiveMetrics>) -> std::io::Result<()> {
-    stream.set_read_timeout(Some(Duration::from_secs(2)))?;
-    let mut request = Vec::new();
-    let mut buf = [0u8; 1024];
-    // Read the request head (bounded: a dashboard's GET is a few hundred bytes).
-    while !request.windows(4).any(|w| w == b"\r\n\r\n") && request.len() < 16 * 1024 {
-        let n = stream.read(&mut buf)?;
-        if n == 0 {
-            break;
-        }
-        request.extend_from_slice(&buf[..n]);
-    }
-    let head = String::from_utf8_lossy(&request);
-    let mut parts = head.split_whitespace();
-    let (method, target) = (parts.next().unwrap_or(""), parts.next().unwrap_or(""));
-    let path = target.split('?').next().unwrap_or("");
-    let (status, content_type, body) = match (method, path) {
-        ("GET", "/metrics") => (
-            "200 OK",
-            "text/plain; version=0.0.4; charset=utf-8",
-            live.lock().map(|m| m.render()).unwrap_or_default(),
-        ),
-        ("GET", _) => (
-            "404 Not Found",
-            "text/plain",
-            "not found: try /metrics\n".to_string(),
-        ),
-        _ => (
-            "405 Method Not Allowed",
-            "text/plain",
-            "only GET is served\n".to_string(),
-        ),
-    };
-    write!(
-        stream,
-        "HTTP/1.1 {status}\r\nContent-Type: {content_type}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
-        body.len()
-    )?;
-    stream.flush()
+    live: Arc<Mutex<LiveMetrics>>,
+) -> std::io::Result<crate::serve::metrics::MetricsExporter> {
+    crate::serve::metrics::MetricsExporter::start(
+        address,
+        Arc::new(move || live.lock().map(|m| m.render()).unwrap_or_default()),
+    )
 }
 
 #[cfg(test)]
@@ -380,10 +324,15 @@ mod tests {
         }));
         live.lock().unwrap().latest = Some(record(20));
         live.lock().unwrap().held_out = Some((20, 0.0125));
-        let server = MetricsServer::start("127.0.0.1:0".parse().unwrap(), live).unwrap();
+        let server = start_exporter("127.0.0.1:0".parse().unwrap(), live).unwrap();
         let get = |path: &str| {
-            let mut stream = TcpStream::connect(server.address()).unwrap();
-            write!(stream, "GET {path} HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
+            use std::io::Read;
+            let mut stream = std::net::TcpStream::connect(server.address()).unwrap();
+            write!(
+                stream,
+                "GET {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"
+            )
+            .unwrap();
             let mut response = String::new();
             stream.read_to_string(&mut response).unwrap();
             response
@@ -395,6 +344,10 @@ mod tests {
             "{response}"
         );
         assert!(response.contains("# TYPE shapepose_train_steps_total counter"));
+        assert!(
+            response.contains("shapepose_build_info{component=\"trainer\""),
+            "{response}"
+        );
         for line in [
             "shapepose_train_held_out_mse{category=\"can\",model=\"vae\"} 0.0125\n",
             "shapepose_train_learning_rate{category=\"can\",model=\"vae\"} 0.001\n",

@@ -28,7 +28,7 @@ pub use checkpoint::{
 };
 pub use geco::Geco;
 pub use held_out::{BestHeldOut, HeldOutBatch, HeldOutScore};
-pub use metrics::{LiveMetrics, MetricsLog, MetricsServer, StepMetrics, read_metrics};
+pub use metrics::{LiveMetrics, MetricsLog, StepMetrics, read_metrics};
 pub use pictures::{curves_chart, reconstruction_sheet};
 pub use run_folder::ScheduleOverrides;
 
@@ -278,7 +278,7 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
         ..LiveMetrics::default()
     }));
     if let Some(addr) = options.metrics_addr {
-        let server = MetricsServer::start(addr, live.clone())
+        let server = metrics::start_exporter(addr, live.clone())
             .with_context(|| format!("cannot serve metrics on {addr}"))?;
         tracing::info!("metrics on http://{}/metrics", server.address());
     }

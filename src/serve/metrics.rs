@@ -1,0 +1,319 @@
+//! Prometheus metrics over HTTP, for the server and the trainer alike: one axum/tokio stack and
+//! one naming scheme (`shapepose_` prefix, base units, `_total` counters, `_seconds`).
+//!
+//! The server's series live in a [`ServiceMetrics`] registry; the trainer's live values are
+//! rendered by [`crate::train::LiveMetrics`] and served by [`MetricsExporter`]. Both carry
+//! `shapepose_build_info`.
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Instant;
+
+use axum::Router;
+use axum::extract::{MatchedPath, Request, State};
+use axum::http::{HeaderValue, StatusCode};
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+use prometheus::{
+    Counter, CounterVec, Encoder, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge,
+    IntGaugeVec, Opts, Registry, TextEncoder,
+};
+use tracing::Instrument;
+
+use super::error::ApiError;
+
+/// The Prometheus text format's media type.
+pub const TEXT_FORMAT: &str = "text/plain; version=0.0.4; charset=utf-8";
+
+/// The header that carries a request's id (taken from the client when it sends one).
+pub const REQUEST_ID: &str = "x-request-id";
+
+/// The server's series.
+pub struct ServiceMetrics {
+    registry: Registry,
+    /// `shapepose_http_requests_total{route, method, status}`.
+    pub requests: IntCounterVec,
+    /// `shapepose_http_request_duration_seconds{route, method}`.
+    pub latency: HistogramVec,
+    /// `shapepose_plan_candidates_total{category, model}`: candidates scored by plans.
+    pub plan_candidates: IntCounterVec,
+    /// `shapepose_plan_seconds_total{category, model}`: model time spent planning.
+    pub plan_seconds: CounterVec,
+    /// `shapepose_rendered_views_total`: views the server's renderer drew.
+    pub rendered_views: IntCounter,
+    /// `shapepose_render_seconds_total`: time spent rendering.
+    pub render_seconds: Counter,
+    /// `shapepose_models_loaded`.
+    pub models_loaded: IntGauge,
+    /// `shapepose_model_loads_total{result}`: checkpoint loads, `ok` or `error`.
+    pub model_loads: IntCounterVec,
+    /// `shapepose_batch_size{model}`: requests answered per model call.
+    pub batch_size: HistogramVec,
+    /// `shapepose_http_requests_in_flight`.
+    pub in_flight: IntGauge,
+}
+
+fn build_info(registry: &Registry, component: &str) -> prometheus::Result<()> {
+    let info = IntGaugeVec::new(
+        Opts::new("shapepose_build_info", "The binary's version (value 1)."),
+        &["version", "component"],
+    )?;
+    info.with_label_values(&[env!("CARGO_PKG_VERSION"), component])
+        .set(1);
+    registry.register(Box::new(info))
+}
+
+impl ServiceMetrics {
+    /// A registry with every series of the server.
+    pub fn new() -> Self {
+        Self::build().expect("the metric definitions are valid")
+    }
+
+    fn build() -> prometheus::Result<Self> {
+        let registry = Registry::new();
+        macro_rules! register {
+            ($metric:expr) => {{
+                let metric = $metric;
+                registry.register(Box::new(metric.clone()))?;
+                metric
+            }};
+        }
+        build_info(&registry, "server")?;
+        let latency_buckets = vec![
+            0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0,
+        ];
+        Ok(Self {
+            requests: register!(IntCounterVec::new(
+                Opts::new(
+                    "shapepose_http_requests_total",
+                    "HTTP requests answered, by route, method and status."
+                ),
+                &["route", "method", "status"]
+            )?),
+            latency: register!(HistogramVec::new(
+                HistogramOpts::new(
+                    "shapepose_http_request_duration_seconds",
+                    "Time from a request's arrival to its answer, by route and method."
+                )
+                .buckets(latency_buckets),
+                &["route", "method"]
+            )?),
+            plan_candidates: register!(IntCounterVec::new(
+                Opts::new(
+                    "shapepose_plan_candidates_total",
+                    "Candidate actions scored by plans."
+                ),
+                &["category", "model"]
+            )?),
+            plan_seconds: register!(CounterVec::new(
+                Opts::new(
+                    "shapepose_plan_seconds_total",
+                    "Model time spent planning (candidates per second = the ratio of the rates)."
+                ),
+                &["category", "model"]
+            )?),
+            rendered_views: register!(IntCounter::new(
+                "shapepose_rendered_views_total",
+                "Views drawn by the server's renderer."
+            )?),
+            render_seconds: register!(Counter::new(
+                "shapepose_render_seconds_total",
+                "Time spent rendering."
+            )?),
+            models_loaded: register!(IntGauge::new(
+                "shapepose_models_loaded",
+                "Models being served."
+            )?),
+            model_loads: register!(IntCounterVec::new(
+                Opts::new(
+                    "shapepose_model_loads_total",
+                    "Checkpoint loads, by result (ok, error)."
+                ),
+                &["result"]
+            )?),
+            batch_size: register!(HistogramVec::new(
+                HistogramOpts::new(
+                    "shapepose_batch_size",
+                    "Requests answered by one model call, by model."
+                )
+                .buckets(vec![1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0]),
+                &["model"]
+            )?),
+            in_flight: register!(IntGauge::new(
+                "shapepose_http_requests_in_flight",
+                "Requests being answered."
+            )?),
+            registry,
+        }
+        .with_known_labels())
+    }
+
+    /// Series whose labels are known in advance start at zero, so that a dashboard sees them
+    /// (and `rate` and `increase` work) before the first event.
+    fn with_known_labels(self) -> Self {
+        for result in ["ok", "error"] {
+            self.model_loads.with_label_values(&[result]);
+        }
+        self
+    }
+
+    /// Records that one model call answered `size` requests of model `name`.
+    pub fn observe_batch(&self, name: &str, size: usize) {
+        self.batch_size
+            .with_label_values(&[name])
+            .observe(size as f64);
+    }
+
+    /// The Prometheus text exposition of every series.
+    pub fn render(&self) -> String {
+        encode_text(&self.registry)
+    }
+}
+
+impl Default for ServiceMetrics {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+fn encode_text(registry: &Registry) -> String {
+    let mut buffer = Vec::new();
+    TextEncoder::new()
+        .encode(&registry.gather(), &mut buffer)
+        .expect("the text encoder writes to memory");
+    String::from_utf8(buffer).expect("the text format is UTF-8")
+}
+
+/// `shapepose_build_info` in the text format, for exporters whose other series are rendered by
+/// hand (the trainer's).
+pub fn build_info_text(component: &str) -> String {
+    let registry = Registry::new();
+    build_info(&registry, component).expect("the build info series is valid");
+    encode_text(&registry)
+}
+
+static NEXT_REQUEST_ID: AtomicU64 = AtomicU64::new(1);
+
+/// Middleware of every matched route: gives the request an id (the client's `x-request-id`, else
+/// a fresh one) and a tracing span with it and the route, bounds it by `timeout` (503 with the
+/// error body past it), counts it and times it.
+pub async fn observe(
+    State((metrics, timeout)): State<(Arc<ServiceMetrics>, std::time::Duration)>,
+    request: Request,
+    next: Next,
+) -> Response {
+    let started = Instant::now();
+    let route = request
+        .extensions()
+        .get::<MatchedPath>()
+        .map_or("unmatched", |p| p.as_str())
+        .to_string();
+    let method = request.method().as_str().to_string();
+    let id = request
+        .headers()
+        .get(REQUEST_ID)
+        .and_then(|v| v.to_str().ok())
+        .filter(|v| !v.is_empty() && v.len() <= 128)
+        .map_or_else(
+            || format!("{:016x}", NEXT_REQUEST_ID.fetch_add(1, Ordering::Relaxed)),
+            str::to_string,
+        );
+    let span = tracing::info_span!("request", request_id = %id, route = %route, method = %method);
+    metrics.in_flight.inc();
+    let answered = tokio::time::timeout(timeout, next.run(request).instrument(span.clone())).await;
+    metrics.in_flight.dec();
+    let mut response = answered.unwrap_or_else(|_| {
+        ApiError::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "timeout",
+            format!(
+                "the request took longer than the server's limit of {:.1} s",
+                timeout.as_secs_f64()
+            ),
+        )
+        .into_response()
+    });
+    let seconds = started.elapsed().as_secs_f64();
+    let status = response.status();
+    metrics
+        .requests
+        .with_label_values(&[route.as_str(), method.as_str(), status.as_str()])
+        .inc();
+    metrics
+        .latency
+        .with_label_values(&[route.as_str(), method.as_str()])
+        .observe(seconds);
+    span.in_scope(|| {
+        if status.is_server_error() {
+            tracing::warn!(status = status.as_u16(), seconds, "answered");
+        } else {
+            tracing::debug!(status = status.as_u16(), seconds, "answered");
+        }
+    });
+    if let Ok(value) = HeaderValue::from_str(&id) {
+        response.headers_mut().insert(REQUEST_ID, value);
+    }
+    response
+}
+
+/// The trainer's metrics endpoint: `GET /metrics` (whatever `render` returns, plus the build
+/// info) and `GET /healthz`, served by axum on a background thread of its own.
+pub struct MetricsExporter {
+    address: SocketAddr,
+}
+
+impl MetricsExporter {
+    /// Binds `address` (port 0 picks a free port) at once, so a taken port is the caller's error,
+    /// and serves from a background thread.
+    pub fn start(
+        address: SocketAddr,
+        render: Arc<dyn Fn() -> String + Send + Sync>,
+    ) -> std::io::Result<Self> {
+        let listener = std::net::TcpListener::bind(address)?;
+        listener.set_nonblocking(true)?;
+        let address = listener.local_addr()?;
+        let runtime = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()?;
+        std::thread::Builder::new()
+            .name("shapepose-metrics".into())
+            .spawn(move || {
+                runtime.block_on(async move {
+                    let build_info = build_info_text("trainer");
+                    let app =
+                        Router::new()
+                            .route(
+                                "/metrics",
+                                get(move || {
+                                    let text = format!("{}{build_info}", render());
+                                    async move {
+                                        ([(axum::http::header::CONTENT_TYPE, TEXT_FORMAT)], text)
+                                    }
+                                }),
+                            )
+                            .route("/healthz", get(|| async { "ok\n" }))
+                            .fallback(|| async {
+                                ApiError::not_found(
+                                    "no such route; the trainer serves /metrics and /healthz",
+                                )
+                            });
+                    match tokio::net::TcpListener::from_std(listener) {
+                        Ok(listener) => {
+                            if let Err(e) = axum::serve(listener, app).await {
+                                tracing::error!("the metrics endpoint stopped: {e}");
+                            }
+                        }
+                        Err(e) => tracing::error!("the metrics endpoint cannot listen: {e}"),
+                    }
+                });
+            })?;
+        Ok(Self { address })
+    }
+
+    /// The bound address.
+    pub fn address(&self) -> SocketAddr {
+        self.address
+    }
+}

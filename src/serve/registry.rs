@@ -1,0 +1,357 @@
+//! The models a server serves: every checkpoint under its runs folder, found by walking the
+//! folder, identified by the category and model its own metadata names (not by folder names),
+//! each behind a [`ModelWorker`]. [`ModelRegistry::refresh`] reloads checkpoints that appeared
+//! or changed; one that cannot be loaded (half-written, corrupt) is skipped with a logged error
+//! while the model it would replace keeps serving.
+//!
+//! Two checkpoints may name the same (category, model), e.g. `models/can-vaesp/` and
+//! `models/experiments/can-vaesp-500-instances/`: the one nearer the root serves, and at the same
+//! depth the more recently written one (a training job's newer checkpoint).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex, RwLock};
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use burn::prelude::Device;
+
+use super::metrics::ServiceMetrics;
+use super::proto;
+use super::worker::{ModelWorker, WorkerSettings};
+use crate::agent::Agent;
+use crate::mesh::procedural::Category;
+use crate::model::{LatentLayout, ModelKind};
+use crate::train::{Checkpoint, files};
+
+/// How deep below the runs folder checkpoints are looked for.
+const MAX_DEPTH: usize = 4;
+
+/// One served model.
+pub struct ServedModel {
+    /// The category it was trained on.
+    pub category: Category,
+    /// Which model.
+    pub kind: ModelKind,
+    /// What its latent columns mean.
+    pub layout: LatentLayout,
+    /// Its description for `GET /v1/models`.
+    pub info: proto::ModelInfo,
+    /// The viewpoint ranges it was trained on (where its plans draw candidates).
+    pub ranges: crate::camera::ViewpointRanges,
+    /// Its thread.
+    pub worker: ModelWorker,
+}
+
+/// When and how big a checkpoint file was when last read: a change means "load it again".
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct FileStamp {
+    modified: SystemTime,
+    len: u64,
+}
+
+impl FileStamp {
+    fn of(path: &Path) -> Option<Self> {
+        let meta = std::fs::metadata(path).ok()?;
+        Some(Self {
+            modified: meta.modified().ok()?,
+            len: meta.len(),
+        })
+    }
+}
+
+/// A loaded model and the file it came from.
+struct Entry {
+    model: Arc<ServedModel>,
+    file: PathBuf,
+    stamp: FileStamp,
+}
+
+/// What one [`ModelRegistry::refresh`] did.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct RefreshSummary {
+    /// Checkpoints loaded (new or changed).
+    pub loaded: Vec<PathBuf>,
+    /// Checkpoints that failed to load, with the reason.
+    pub failed: Vec<(PathBuf, String)>,
+    /// Checkpoints not served because another one of the same model takes precedence.
+    pub shadowed: Vec<PathBuf>,
+    /// Models unloaded because their file disappeared.
+    pub removed: usize,
+}
+
+/// The served models, keyed by (category, model).
+pub struct ModelRegistry {
+    root: PathBuf,
+    device: Device,
+    settings: WorkerSettings,
+    metrics: Arc<ServiceMetrics>,
+    models: RwLock<HashMap<(Category, ModelKind), Entry>>,
+    /// Files that failed to load, as they were then, so that each is reported once, not on
+    /// every refresh.
+    failed: Mutex<HashMap<PathBuf, FileStamp>>,
+    /// Files shadowed by another checkpoint of their model, reconsidered once a model is
+    /// unloaded.
+    shadowed: Mutex<HashMap<PathBuf, FileStamp>>,
+}
+
+impl ModelRegistry {
+    /// An empty registry over the checkpoints under `root`; call [`refresh`](Self::refresh) to
+    /// load them.
+    pub fn new(
+        root: &Path,
+        device: Device,
+        settings: WorkerSettings,
+        metrics: Arc<ServiceMetrics>,
+    ) -> Self {
+        Self {
+            root: root.to_path_buf(),
+            device,
+            settings,
+            metrics,
+            models: RwLock::new(HashMap::new()),
+            failed: Mutex::new(HashMap::new()),
+            shadowed: Mutex::new(HashMap::new()),
+        }
+    }
+
+    /// The folder served.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// The model for `category` and `kind`, if served.
+    pub fn get(&self, category: Category, kind: ModelKind) -> Option<Arc<ServedModel>> {
+        let models = self.models.read().unwrap_or_else(|e| e.into_inner());
+        models.get(&(category, kind)).map(|e| e.model.clone())
+    }
+
+    /// Every served model, by category then model.
+    pub fn list(&self) -> Vec<Arc<ServedModel>> {
+        let models = self.models.read().unwrap_or_else(|e| e.into_inner());
+        let mut list: Vec<_> = models.values().map(|e| e.model.clone()).collect();
+        list.sort_by_key(|m| (m.category.name(), m.kind.name()));
+        list
+    }
+
+    /// How many models are served.
+    pub fn len(&self) -> usize {
+        self.models.read().unwrap_or_else(|e| e.into_inner()).len()
+    }
+
+    /// Whether no model is served.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Loads every checkpoint under the root that is new or changed since the last refresh,
+    /// replaces the model it names (requests already queued on the old one still finish there),
+    /// and unloads models whose file is gone. Blocking: run it off the async runtime.
+    pub fn refresh(&self) -> RefreshSummary {
+        let mut summary = RefreshSummary::default();
+        let files = checkpoint_files(&self.root);
+        for file in &files {
+            let Some(stamp) = FileStamp::of(file) else {
+                continue;
+            };
+            if self.is_current(file, stamp) {
+                continue;
+            }
+            match self.load(file, stamp) {
+                Ok(Loaded::Serving) => {
+                    self.metrics.model_loads.with_label_values(&["ok"]).inc();
+                    self.failed
+                        .lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .remove(file);
+                    summary.loaded.push(file.clone());
+                }
+                Ok(Loaded::Shadowed { by, what }) => {
+                    tracing::warn!(
+                        "not serving {}: {what} is served from {}, which takes precedence (nearer the runs folder, or as near and newer)",
+                        file.display(),
+                        by.display()
+                    );
+                    self.shadowed
+                        .lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .insert(file.clone(), stamp);
+                    summary.shadowed.push(file.clone());
+                }
+                Err(e) => {
+                    let message = format!("{e:#}");
+                    let mut failed = self.failed.lock().unwrap_or_else(|e| e.into_inner());
+                    if failed.get(file) != Some(&stamp) {
+                        self.metrics.model_loads.with_label_values(&["error"]).inc();
+                        tracing::error!(
+                            "skipped checkpoint {}: {message} (the model it would replace keeps serving)",
+                            file.display()
+                        );
+                        failed.insert(file.clone(), stamp);
+                        summary.failed.push((file.clone(), message));
+                    }
+                }
+            }
+        }
+        let mut models = self.models.write().unwrap_or_else(|e| e.into_inner());
+        let before = models.len();
+        models.retain(|_, entry| {
+            let kept = files.contains(&entry.file);
+            if !kept {
+                tracing::warn!(
+                    "unloaded {} {}: {} is gone",
+                    entry.model.category.name(),
+                    entry.model.kind,
+                    entry.file.display()
+                );
+            }
+            kept
+        });
+        summary.removed = before - models.len();
+        if summary.removed > 0 {
+            // A shadowed checkpoint may be the one to serve now.
+            self.shadowed
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .clear();
+        }
+        self.metrics.models_loaded.set(models.len() as i64);
+        summary
+    }
+
+    /// Whether `file` is already served as it is now, or already failed as it is now.
+    fn is_current(&self, file: &Path, stamp: FileStamp) -> bool {
+        let models = self.models.read().unwrap_or_else(|e| e.into_inner());
+        let served = models.values().any(|e| e.file == file && e.stamp == stamp);
+        let noted = |map: &Mutex<HashMap<PathBuf, FileStamp>>| {
+            map.lock().unwrap_or_else(|e| e.into_inner()).get(file) == Some(&stamp)
+        };
+        served || noted(&self.failed) || noted(&self.shadowed)
+    }
+
+    /// Whether the checkpoint at `a` (written at `a_stamp`) takes precedence over the one at
+    /// `b`: nearer the root, or as near and newer.
+    fn takes_precedence(&self, a: &Path, a_stamp: FileStamp, b: &Path, b_stamp: FileStamp) -> bool {
+        let depth = |p: &Path| p.strip_prefix(&self.root).unwrap_or(p).components().count();
+        (depth(a), std::cmp::Reverse(a_stamp.modified))
+            < (depth(b), std::cmp::Reverse(b_stamp.modified))
+    }
+
+    fn load(&self, file: &Path, stamp: FileStamp) -> anyhow::Result<Loaded> {
+        let checkpoint = Checkpoint::load(file)?;
+        let category = checkpoint.meta.config.category;
+        let kind = checkpoint.meta.model;
+        let key = (category, kind);
+        {
+            let models = self.models.read().unwrap_or_else(|e| e.into_inner());
+            if let Some(other) = models.get(&key)
+                && other.file != file
+                && !self.takes_precedence(file, stamp, &other.file, other.stamp)
+            {
+                return Ok(Loaded::Shadowed {
+                    by: other.file.clone(),
+                    what: format!("{} {kind}", category.name()),
+                });
+            }
+        }
+        let agent = Agent::from_checkpoint(checkpoint, file, &self.device)?;
+        let layout = agent.layout();
+        let meta = agent.meta();
+        let relative = file.strip_prefix(&self.root).unwrap_or(file);
+        let info = proto::ModelInfo {
+            category: category.name().to_string(),
+            model: kind.name().to_string(),
+            step: u32::try_from(meta.step).unwrap_or(u32::MAX),
+            parameters: u32::try_from(meta.parameters).unwrap_or(u32::MAX),
+            latent: Some(layout_message(layout)),
+            checkpoint: relative.display().to_string(),
+            train_seconds: meta.train_seconds,
+            loaded_at: SystemTime::now()
+                .duration_since(UNIX_EPOCH)
+                .map_or(0.0, |d| d.as_secs_f64()),
+        };
+        let ranges = agent.config().data.viewpoint_ranges();
+        let name = format!("{}-{kind}", category.name());
+        let worker = ModelWorker::spawn(agent, &name, self.settings, self.metrics.clone())?;
+        tracing::info!(
+            "serving {} {kind} (step {}) from {}",
+            category.name(),
+            info.step,
+            file.display()
+        );
+        let model = Arc::new(ServedModel {
+            category,
+            kind,
+            layout,
+            info,
+            ranges,
+            worker,
+        });
+        self.models
+            .write()
+            .unwrap_or_else(|e| e.into_inner())
+            .insert(
+                key,
+                Entry {
+                    model,
+                    file: file.to_path_buf(),
+                    stamp,
+                },
+            );
+        Ok(Loaded::Serving)
+    }
+}
+
+/// What a successful read of a checkpoint led to.
+enum Loaded {
+    /// It serves now.
+    Serving,
+    /// Another checkpoint of the same model takes precedence.
+    Shadowed {
+        /// That checkpoint.
+        by: PathBuf,
+        /// The model, for the log.
+        what: String,
+    },
+}
+
+/// The contract's description of a latent layout.
+pub fn layout_message(layout: LatentLayout) -> proto::LatentLayout {
+    let range = |r: std::ops::Range<usize>| proto::ColumnRange {
+        start: r.start as u32,
+        len: r.len() as u32,
+    };
+    proto::LatentLayout {
+        dim: layout.dim() as u32,
+        shape: layout.shape_columns().map(range),
+        pose: Some(range(layout.pose_columns())),
+    }
+}
+
+/// The checkpoint of every run folder under `root` (its `model.ckpt`, else its
+/// `checkpoint.ckpt`), sorted.
+fn checkpoint_files(root: &Path) -> Vec<PathBuf> {
+    let mut found = Vec::new();
+    let mut folders = vec![(root.to_path_buf(), 0)];
+    while let Some((folder, depth)) = folders.pop() {
+        let finished = folder.join(files::MODEL);
+        let training = folder.join(files::CHECKPOINT);
+        if finished.is_file() {
+            found.push(finished);
+        } else if training.is_file() {
+            found.push(training);
+        }
+        if depth >= MAX_DEPTH {
+            continue;
+        }
+        let Ok(entries) = std::fs::read_dir(&folder) else {
+            continue;
+        };
+        for entry in entries.flatten() {
+            if entry.file_type().is_ok_and(|t| t.is_dir()) {
+                folders.push((entry.path(), depth + 1));
+            }
+        }
+    }
+    found.sort();
+    found
+}
