@@ -14,7 +14,8 @@
 # `docker stop` (SIGTERM) lets training finish its step and checkpoint, and lets the server answer
 # the requests in flight, before they exit; tini, as PID 1, forwards signals and reaps.
 #
-# The packages of both stages come from scripts/setup, the script CI runs, so CI proves them.
+# The runtime stage's packages come from scripts/setup --runtime, a subset of what CI installs with
+# the same script, so CI proves them; the build stage needs only the Rust image's toolchain.
 
 FROM rust:1.95-bookworm AS build
 WORKDIR /src

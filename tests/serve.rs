@@ -408,14 +408,21 @@ fn bad_requests_get_clear_errors_and_never_a_5xx() {
             &json!({"image": base64(&view), "action": action}),
         )
     };
-    let message = predict(json!([0.1, 0.0, 0.0])).assert_error(400, "invalid_pose");
+    let message = predict(json!([0.1, 0.0, 0.0])).assert_error(400, "invalid_action");
     assert!(message.contains("has 3 numbers; expected 7"), "{message}");
     // The proto3 JSON mapping spells non-finite floats as strings.
     let message =
-        predict(json!([0.1, "NaN", 0.0, 0.0, 0.0, 0.0, 1.0])).assert_error(400, "invalid_pose");
+        predict(json!([0.1, "NaN", 0.0, 0.0, 0.0, 0.0, 1.0])).assert_error(400, "invalid_action");
     assert!(message.contains("finite"), "{message}");
-    predict(json!([0.1, "Infinity", 0.0, 0.0, 0.0, 0.0, 1.0])).assert_error(400, "invalid_pose");
+    predict(json!([0.1, "Infinity", 0.0, 0.0, 0.0, 0.0, 1.0])).assert_error(400, "invalid_action");
     predict(json!([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])).assert_error(400, "invalid_action");
+    // Finite but absurd: would overflow the quaternion's norm and make the model's output NaN.
+    predict(json!([0.1, 0.0, 0.0, 1e20, 0.0, 0.0, 1.0])).assert_error(400, "invalid_action");
+    http.post_json(
+        "/v1/models/%FF/vaesp/encode",
+        &json!({"image": base64(&view)}),
+    )
+    .assert_error(400, "invalid_path");
 
     for candidates in [0, 100_001] {
         let message =
@@ -437,6 +444,21 @@ fn bad_requests_get_clear_errors_and_never_a_5xx() {
                 "preferred": {"azimuth": 0.0, "elevation": 10.0}, "steps": 0}),
     )
     .assert_error(400, "invalid_steps");
+    let reach = |steps: u32, candidates: u32| {
+        http.post_json(
+            "/v1/reach",
+            &json!({"category": "can", "model": "vaesp", "instance": 1000,
+                    "start": {"azimuth": 0.0, "elevation": 10.0},
+                    "preferred": {"azimuth": 0.0, "elevation": 10.0},
+                    "steps": steps, "candidates": candidates}),
+        )
+    };
+    reach(21, 10).assert_error(400, "invalid_steps");
+    assert_eq!(
+        reach(20, 100_000).status,
+        200,
+        "the largest VAEsp reach is within its budget"
+    );
     http.post_json(
         "/v1/reach",
         &json!({"category": "can", "model": "vaesp", "instance": 1000,
@@ -455,47 +477,67 @@ fn bad_requests_get_clear_errors_and_never_a_5xx() {
 #[test]
 fn slow_requests_time_out_and_a_full_queue_refuses_with_503() {
     let runs = runs_with_tiny_model();
+    let view = {
+        let (_server, http) = start(runs.path(), |_| {});
+        render(&http, 1000, 30.0, 20.0)
+    };
     let (_server, http) = start(runs.path(), |o| {
-        o.request_timeout = Duration::from_millis(150);
+        o.request_timeout = Duration::from_millis(50);
         o.workers = WorkerSettings {
             queue: 1,
             max_batch: 1,
         };
     });
-    let view = render(&http, 1000, 30.0, 20.0);
+    // 100,000 candidates take about a quarter of a second on two cores.
     let body =
         json!({"image": base64(&view), "preferredImage": base64(&view), "candidates": 100000});
     let message = http
         .post_json("/v1/models/can/vaesp/plan", &body)
         .assert_error(503, "timeout");
-    assert!(
-        message.contains("0.1 s") || message.contains("0.2 s"),
-        "{message}"
-    );
+    assert!(message.contains("limit of 50 ms"), "{message}");
 
-    // Sixteen concurrent large plans into a queue of one: some are refused, none fails otherwise.
-    let statuses = http.runtime.block_on(async {
+    // Sixteen concurrent large plans into a queue of one: most are refused at once as overloaded,
+    // the rest time out; no other answer.
+    let answers = http.runtime.block_on(async {
         let requests = (0..16).map(|_| {
             http.client
                 .post(format!("{}/v1/models/can/vaesp/plan", http.base))
                 .json(&body)
         });
-        concurrent_statuses(requests).await
+        concurrent_answers(requests).await
     });
-    assert!(statuses.contains(&503), "{statuses:?}");
-    assert!(statuses.iter().all(|s| *s == 503), "{statuses:?}");
+    let codes: Vec<&str> = answers
+        .iter()
+        .map(|(status, body)| {
+            assert_eq!(*status, 503, "{body}");
+            body["error"]["code"].as_str().unwrap()
+        })
+        .collect();
+    assert!(codes.contains(&"overloaded"), "{codes:?}");
+    assert!(
+        codes.iter().all(|c| ["overloaded", "timeout"].contains(c)),
+        "{codes:?}"
+    );
 }
 
-/// Sends every request at once and returns their statuses in order.
-async fn concurrent_statuses(requests: impl Iterator<Item = reqwest::RequestBuilder>) -> Vec<u16> {
+/// Sends every request at once and returns their statuses and JSON bodies, in order.
+async fn concurrent_answers(
+    requests: impl Iterator<Item = reqwest::RequestBuilder>,
+) -> Vec<(u16, Value)> {
     let handles: Vec<_> = requests
-        .map(|r| tokio::spawn(async move { r.send().await }))
+        .map(|r| {
+            tokio::spawn(async move {
+                let response = r.send().await.unwrap();
+                let status = response.status().as_u16();
+                (status, response.json::<Value>().await.unwrap())
+            })
+        })
         .collect();
-    let mut statuses = Vec::new();
+    let mut answers = Vec::new();
     for handle in handles {
-        statuses.push(handle.await.unwrap().unwrap().status().as_u16());
+        answers.push(handle.await.unwrap());
     }
-    statuses
+    answers
 }
 
 #[test]

@@ -19,10 +19,14 @@ spec:
         prometheus.io/port: "8080"
         prometheus.io/path: /metrics
     spec:
-      terminationGracePeriodSeconds: 60
+      # Longer than the server's 60 s request timeout plus the pre-stop pause: a rollout lets
+      # every request in flight finish.
+      terminationGracePeriodSeconds: 75
       containers:
         - name: server
           image: shapepose
+          # A locally built or preloaded image; set a registry and tag in kustomization.yaml.
+          imagePullPolicy: IfNotPresent
           args:
             - serve
             - --runs
@@ -34,6 +38,11 @@ spec:
           ports:
             - name: http
               containerPort: 8080
+          lifecycle:
+            # Endpoints drop the pod before it stops accepting: no connection is refused.
+            preStop:
+              exec:
+                command: ["sleep", "5"]
           livenessProbe:
             httpGet:
               path: /healthz

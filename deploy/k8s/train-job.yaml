@@ -26,6 +26,8 @@ spec:
       containers:
         - name: train
           image: shapepose
+          # A locally built or preloaded image; set a registry and tag in kustomization.yaml.
+          imagePullPolicy: IfNotPresent
           args:
             - train
             - --job-index

@@ -575,11 +575,29 @@ impl Agent {
         steps: usize,
         options: &PlanOptions,
     ) -> Result<Vec<ReachStep>> {
+        self.reach_while(scene, start, preferred, steps, options, || true)
+    }
+
+    /// [`reach`](Agent::reach), asking `keep_going` before each step and stopping with an error
+    /// when it says no (a server's client that gave up).
+    pub fn reach_while(
+        &self,
+        scene: &Scene<'_>,
+        start: Viewpoint,
+        preferred: &ImageBatch,
+        steps: usize,
+        options: &PlanOptions,
+        keep_going: impl Fn() -> bool,
+    ) -> Result<Vec<ReachStep>> {
         ensure!(steps >= 1, "a reach needs at least one step");
         let mut pose = start.pose();
         let mut observation = scene.observe(&[pose])?;
         let mut trajectory = Vec::with_capacity(steps);
         for step in 0..steps {
+            ensure!(
+                keep_going(),
+                "the reach was cancelled after {step} of {steps} steps"
+            );
             let plan = self.plan(
                 &observation,
                 &pose,

@@ -13,6 +13,10 @@ use crate::render::{IMAGE_SIZE, ImageBatch};
 /// into gigabytes of memory.
 pub const MAX_IMAGE_SIDE: u32 = 8192;
 
+/// The most memory one decode may allocate (an 8192×8192 RGBA8 image; a 16-bit one that large
+/// is refused).
+pub const MAX_DECODE_BYTES: u64 = 256 << 20;
+
 /// An observation from any decoded image: centre-cropped to a square, resized to 120×120,
 /// transparent pixels composited on black (the renders' background), grey levels as RGB.
 pub fn observation(image: &DynamicImage) -> Result<ImageBatch> {
@@ -49,10 +53,12 @@ pub fn observation_from_bytes(bytes: &[u8]) -> Result<ImageBatch> {
     let mut limits = image::Limits::default();
     limits.max_image_width = Some(MAX_IMAGE_SIDE);
     limits.max_image_height = Some(MAX_IMAGE_SIDE);
+    limits.max_alloc = Some(MAX_DECODE_BYTES);
     reader.limits(limits);
     let decoded = reader.decode().map_err(|e| match e {
         image::ImageError::Limits(_) => anyhow::anyhow!(
-            "the image is larger than {MAX_IMAGE_SIDE} pixels a side; expected at most {MAX_IMAGE_SIDE}×{MAX_IMAGE_SIDE}"
+            "the image is too large to decode; expected at most {MAX_IMAGE_SIDE} pixels a side and {} MiB decoded",
+            MAX_DECODE_BYTES >> 20
         ),
         e => anyhow::anyhow!("the {format:?} image cannot be decoded: {e}"),
     })?;

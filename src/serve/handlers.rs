@@ -6,6 +6,7 @@ use std::io::Cursor;
 use std::sync::Arc;
 use std::time::Instant;
 
+use axum::extract::rejection::PathRejection;
 use axum::extract::{Path, State};
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::{IntoResponse, Response};
@@ -28,6 +29,13 @@ pub const MAX_REQUEST_CANDIDATES: u32 = 100_000;
 
 /// The most steps a reach request may ask for.
 pub const MAX_REACH_STEPS: u32 = 20;
+
+/// The most candidates a reach may score over all its steps (20 steps of 100,000: about 3 s for
+/// the VAE and the VAEsp on two cores).
+pub const MAX_REACH_EVALUATIONS: u64 = 2_000_000;
+
+/// The same for the GQN, which decodes an image per candidate (about 0.5 ms each on two cores).
+pub const MAX_GQN_REACH_EVALUATIONS: u64 = 100_000;
 
 /// The most best candidates a plan returns.
 pub const MAX_BEST: u32 = 100;
@@ -112,10 +120,10 @@ pub async fn metrics(State(state): State<Arc<AppState>>) -> Response {
 /// `POST /v1/models/{category}/{model}/encode`.
 pub async fn encode(
     State(state): State<Arc<AppState>>,
-    Path((category, model)): Path<(String, String)>,
+    path: Result<Path<(String, String)>, PathRejection>,
     request: ApiRequest<proto::EncodeRequest>,
 ) -> ApiResult<proto::EncodeResponse> {
-    let served = state.model(&category, &model)?;
+    let served = state.model_at(path)?;
     let image = state.decode_image(request.message.image, "image").await?;
     let (reply, answer) = oneshot::channel();
     served.worker.submit(Job::Encode { image, reply })?;
@@ -138,12 +146,12 @@ pub async fn encode(
 /// `POST /v1/models/{category}/{model}/predict`.
 pub async fn predict(
     State(state): State<Arc<AppState>>,
-    Path((category, model)): Path<(String, String)>,
+    path: Result<Path<(String, String)>, PathRejection>,
     request: ApiRequest<proto::PredictRequest>,
 ) -> ApiResult<proto::PredictResponse> {
-    let served = state.model(&category, &model)?;
+    let served = state.model_at(path)?;
     let message = request.message;
-    let action = Action::from_array(seven("action", &message.action)?)
+    let action = Action::from_array(seven("invalid_action", "action", &message.action)?)
         .map_err(|e| ApiError::bad_request("invalid_action", format!("action: {e}")))?;
     let current = current_pose(&message.current_pose)?;
     let image = state.decode_image(message.image, "image").await?;
@@ -168,10 +176,10 @@ pub async fn predict(
 /// `POST /v1/models/{category}/{model}/plan`.
 pub async fn plan(
     State(state): State<Arc<AppState>>,
-    Path((category, model)): Path<(String, String)>,
+    path: Result<Path<(String, String)>, PathRejection>,
     request: ApiRequest<proto::PlanRequest>,
 ) -> ApiResult<proto::PlanResponse> {
-    let served = state.model(&category, &model)?;
+    let served = state.model_at(path)?;
     let message = request.message;
     let candidates = candidate_count(message.candidates)?;
     let best = message.best.unwrap_or(5);
@@ -238,7 +246,7 @@ pub async fn render(
                 "give either a pose or azimuth and elevation, not both",
             ));
         }
-        Pose::from_array(seven("pose", &message.pose)?)
+        Pose::from_array(seven("invalid_pose", "pose", &message.pose)?)
             .map_err(|e| ApiError::bad_request("invalid_pose", format!("pose: {e}")))?
     } else {
         match (message.azimuth, message.elevation) {
@@ -282,6 +290,20 @@ pub async fn reach(
         ));
     }
     let candidates = candidate_count(message.candidates)?;
+    let budget = match served.kind {
+        ModelKind::Gqn => MAX_GQN_REACH_EVALUATIONS,
+        _ => MAX_REACH_EVALUATIONS,
+    };
+    let evaluations = u64::from(candidates) * u64::from(message.steps);
+    if evaluations > budget {
+        return Err(ApiError::bad_request(
+            "invalid_candidates",
+            format!(
+                "steps × candidates is {evaluations}; a {} reach may score at most {budget} candidates in all",
+                served.kind
+            ),
+        ));
+    }
     let renderer = state.renderer()?;
     let mesh = state.mesh(served.category, message.instance).await?;
     let views = state
@@ -353,6 +375,17 @@ pub async fn wrong_method() -> ApiError {
 }
 
 impl AppState {
+    /// The served model named by a route's `{category}/{model}` segments, or 404 (400 for
+    /// segments that are not text).
+    fn model_at(
+        &self,
+        path: Result<Path<(String, String)>, PathRejection>,
+    ) -> Result<Arc<ServedModel>, ApiError> {
+        let Path((category, model)) =
+            path.map_err(|e| ApiError::bad_request("invalid_path", e.body_text()))?;
+        self.model(&category, &model)
+    }
+
     /// The served model named by the path segments, or 404.
     fn model(&self, category: &str, model: &str) -> Result<Arc<ServedModel>, ApiError> {
         let category = parse_category(category)?;
@@ -386,13 +419,17 @@ impl AppState {
                 format!("{field} is missing: expected PNG or JPEG bytes (base64 in JSON)"),
             ));
         }
-        let _permit = self
+        // The permit moves into the decode, so a client that gives up does not free its slot
+        // while its image is still being decoded.
+        let permit = self
             .decode_slots
-            .acquire()
+            .clone()
+            .acquire_owned()
             .await
             .map_err(|_| ApiError::internal("the server is shutting down"))?;
         let field = field.to_string();
         tokio::task::spawn_blocking(move || {
+            let _permit = permit;
             observation_from_bytes(&bytes)
                 .map_err(|e| ApiError::bad_request("invalid_image", format!("{field}: {e:#}")))
         })
@@ -489,21 +526,31 @@ fn parse_category(name: &str) -> Result<Category, ApiError> {
     })
 }
 
-/// Exactly seven finite numbers, or 400 naming `what`.
-fn seven(what: &str, values: &[f32]) -> Result<[f32; POSE_LEN], ApiError> {
+/// The largest magnitude a pose or action number may have: camera distances are about 1.6 and
+/// quaternion components at most 1, so anything this large is a mistake (and would overflow the
+/// quaternion's norm into a zero rotation).
+const MAX_POSE_VALUE: f32 = 1000.0;
+
+/// Exactly seven finite numbers of at most [`MAX_POSE_VALUE`], or 400 `code` naming `what`.
+fn seven(code: &'static str, what: &str, values: &[f32]) -> Result<[f32; POSE_LEN], ApiError> {
     let array: [f32; POSE_LEN] = values.try_into().map_err(|_| {
         ApiError::bad_request(
-            "invalid_pose",
+            code,
             format!(
                 "{what} has {} numbers; expected {POSE_LEN}: [x, y, z, qx, qy, qz, qw]",
                 values.len()
             ),
         )
     })?;
-    if let Some(bad) = array.iter().find(|v| !v.is_finite()) {
+    if let Some(bad) = array
+        .iter()
+        .find(|v| !v.is_finite() || v.abs() > MAX_POSE_VALUE)
+    {
         return Err(ApiError::bad_request(
-            "invalid_pose",
-            format!("{what} holds {bad}; expected finite numbers"),
+            code,
+            format!(
+                "{what} holds {bad}; expected finite numbers of magnitude at most {MAX_POSE_VALUE}"
+            ),
         ));
     }
     Ok(array)
@@ -516,7 +563,7 @@ fn current_pose(values: &[f32]) -> Result<Pose, ApiError> {
             .expect("the default viewpoint is valid")
             .pose());
     }
-    Pose::from_array(seven("currentPose", values)?)
+    Pose::from_array(seven("invalid_pose", "currentPose", values)?)
         .map_err(|e| ApiError::bad_request("invalid_pose", format!("currentPose: {e}")))
 }
 

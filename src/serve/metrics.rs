@@ -210,7 +210,12 @@ pub async fn observe(
         .get::<MatchedPath>()
         .map_or("unmatched", |p| p.as_str())
         .to_string();
-    let method = request.method().as_str().to_string();
+    // A fixed set of method labels: a client's made-up method must not create series.
+    let method = match request.method().as_str() {
+        m @ ("GET" | "POST" | "PUT" | "DELETE" | "HEAD" | "OPTIONS" | "PATCH") => m,
+        _ => "other",
+    }
+    .to_string();
     let id = request
         .headers()
         .get(REQUEST_ID)
@@ -221,16 +226,16 @@ pub async fn observe(
             str::to_string,
         );
     let span = tracing::info_span!("request", request_id = %id, route = %route, method = %method);
-    metrics.in_flight.inc();
+    let in_flight = InFlight::enter(&metrics.in_flight);
     let answered = tokio::time::timeout(timeout, next.run(request).instrument(span.clone())).await;
-    metrics.in_flight.dec();
+    drop(in_flight);
     let mut response = answered.unwrap_or_else(|_| {
         ApiError::new(
             StatusCode::SERVICE_UNAVAILABLE,
             "timeout",
             format!(
-                "the request took longer than the server's limit of {:.1} s",
-                timeout.as_secs_f64()
+                "the request took longer than the server's limit of {} ms",
+                timeout.as_millis()
             ),
         )
         .into_response()
@@ -256,6 +261,23 @@ pub async fn observe(
         response.headers_mut().insert(REQUEST_ID, value);
     }
     response
+}
+
+/// Counts a request in flight until dropped, also when its future is dropped half-way (a client
+/// that disconnected).
+struct InFlight<'a>(&'a IntGauge);
+
+impl<'a> InFlight<'a> {
+    fn enter(gauge: &'a IntGauge) -> Self {
+        gauge.inc();
+        Self(gauge)
+    }
+}
+
+impl Drop for InFlight<'_> {
+    fn drop(&mut self) {
+        self.0.dec();
+    }
 }
 
 /// The trainer's metrics endpoint: `GET /metrics` (whatever `render` returns, plus the build

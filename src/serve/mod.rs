@@ -56,8 +56,10 @@ pub const DEFAULT_MAX_BODY_BYTES: usize = 8 * 1024 * 1024;
 /// Procedural instances kept on the renderer's devices.
 const MESH_CACHE: usize = 64;
 
-/// Images decoded at once (a large image takes real memory while it is decoded).
-const DECODE_SLOTS: usize = 8;
+/// Images decoded at once: a large image takes real memory while it is decoded (up to
+/// [`crate::agent::observation::MAX_DECODE_BYTES`] and its copies), and two cores decode two at
+/// a time anyway.
+const DECODE_SLOTS: usize = 4;
 
 /// How `shapepose serve` runs.
 #[derive(Debug, Clone)]
@@ -101,7 +103,7 @@ pub struct AppState {
     renderer: Option<Arc<Renderer>>,
     meshes: MeshCache,
     render_slots: Arc<Semaphore>,
-    decode_slots: Semaphore,
+    decode_slots: Arc<Semaphore>,
     metrics: Arc<ServiceMetrics>,
 }
 
@@ -160,14 +162,15 @@ pub fn router(state: Arc<AppState>, options: &ServeOptions) -> Router {
         .route("/v1/render", post(handlers::render))
         .route("/v1/reach", post(handlers::reach))
         .method_not_allowed_fallback(handlers::wrong_method)
-        .route_layer(observed)
-        .fallback(handlers::no_route)
-        .layer(DefaultBodyLimit::max(options.max_body_bytes))
-        .layer(tower_http::catch_panic::CatchPanicLayer::custom(
+        // Inside the observing layer, so a panic is answered, counted and logged like any 500.
+        .route_layer(tower_http::catch_panic::CatchPanicLayer::custom(
             |_: Box<dyn std::any::Any + Send>| {
                 error::ApiError::internal("the handler panicked on this request").into_response()
             },
         ))
+        .route_layer(observed)
+        .fallback(handlers::no_route)
+        .layer(DefaultBodyLimit::max(options.max_body_bytes))
         .with_state(state)
 }
 
@@ -297,7 +300,7 @@ pub fn serve(
         renderer,
         meshes: MeshCache::default(),
         render_slots: Arc::new(Semaphore::new(options.render_queue.max(1))),
-        decode_slots: Semaphore::new(DECODE_SLOTS),
+        decode_slots: Arc::new(Semaphore::new(DECODE_SLOTS)),
         metrics,
     });
     let app = router(state, &options);

@@ -192,11 +192,35 @@ impl ModelRegistry {
                 }
             }
         }
+        let removed = self.unload_missing();
+        summary.removed += removed;
+        if removed > 0 {
+            // A shadowed checkpoint may be the one to serve now: consider it at once.
+            self.shadowed
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .clear();
+            let again = self.refresh();
+            summary.loaded.extend(again.loaded);
+            summary.failed.extend(again.failed);
+            summary.shadowed = again.shadowed;
+        }
+        let models = self.models.read().unwrap_or_else(|e| e.into_inner());
+        self.metrics.models_loaded.set(models.len() as i64);
+        summary
+    }
+
+    /// Unloads the models whose checkpoint file is gone (not found: an unreadable folder on a
+    /// flaky volume does not unload anything); returns how many.
+    fn unload_missing(&self) -> usize {
         let mut models = self.models.write().unwrap_or_else(|e| e.into_inner());
         let before = models.len();
         models.retain(|_, entry| {
-            let kept = files.contains(&entry.file);
-            if !kept {
+            let gone = matches!(
+                std::fs::metadata(&entry.file),
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound
+            );
+            if gone {
                 tracing::warn!(
                     "unloaded {} {}: {} is gone",
                     entry.model.category.name(),
@@ -204,18 +228,9 @@ impl ModelRegistry {
                     entry.file.display()
                 );
             }
-            kept
+            !gone
         });
-        summary.removed = before - models.len();
-        if summary.removed > 0 {
-            // A shadowed checkpoint may be the one to serve now.
-            self.shadowed
-                .lock()
-                .unwrap_or_else(|e| e.into_inner())
-                .clear();
-        }
-        self.metrics.models_loaded.set(models.len() as i64);
-        summary
+        before - models.len()
     }
 
     /// Whether `file` is already served as it is now, or already failed as it is now.
@@ -286,17 +301,17 @@ impl ModelRegistry {
             ranges,
             worker,
         });
-        self.models
-            .write()
-            .unwrap_or_else(|e| e.into_inner())
-            .insert(
-                key,
-                Entry {
-                    model,
-                    file: file.to_path_buf(),
-                    stamp,
-                },
-            );
+        let mut models = self.models.write().unwrap_or_else(|e| e.into_inner());
+        // A file rewritten with another model no longer serves the one it held.
+        models.retain(|other, entry| *other == key || entry.file != file);
+        models.insert(
+            key,
+            Entry {
+                model,
+                file: file.to_path_buf(),
+                stamp,
+            },
+        );
         Ok(Loaded::Serving)
     }
 }

@@ -181,13 +181,21 @@ fn serve_jobs(
                 steps,
                 options,
                 reply,
-            } => answer(reply, || {
+            } => {
                 let scene = Scene {
                     renderer: &scene.renderer,
                     mesh: &scene.mesh,
                 };
-                agent.reach(&scene, start, &preferred, steps, &options)
-            }),
+                if !reply.is_closed() {
+                    // Checked between steps: a client that gave up stops the reach early.
+                    let outcome = caught(|| {
+                        agent.reach_while(&scene, start, &preferred, steps, &options, || {
+                            !reply.is_closed()
+                        })
+                    });
+                    let _ = reply.send(outcome);
+                }
+            }
         }
     }
 }
