@@ -3,10 +3,16 @@ the same timing (forward incl. loss read-back, backward, Adam), on random images
 
     pip install torch
     python3 benches/pytorch_step.py --model vaesp --batch 32 --threads 2
+    python3 benches/pytorch_step.py --channels-last           # PyTorch at its best in fp32
+    python3 benches/pytorch_step.py --channels-last --bf16    # and with bf16 autocast
 
 Prints the parameter count (must equal `shapepose bench train`'s) and ms per phase.
+`--channels-last` keeps the images and the convolution weights in NHWC (torch.channels_last), which
+routes the CPU convolutions through oneDNN; `--bf16` runs the forward pass under CPU autocast to
+bfloat16 (float32 weights and optimiser, as mixed precision does).
 """
 import argparse
+import contextlib
 import statistics
 import time
 
@@ -150,21 +156,28 @@ def main():
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--channels-last", action="store_true",
+                        help="NHWC images and convolution weights (oneDNN convolutions)")
+    parser.add_argument("--bf16", action="store_true", help="bfloat16 autocast of the forward pass")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     model = {"vae": Vae, "gqn": Gqn, "vaesp": Vaesp}[args.model]()
+    layout = torch.channels_last if args.channels_last else torch.contiguous_format
+    model = model.to(memory_format=layout)
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3, eps=1e-8)
     b = args.batch
-    image = lambda: torch.rand(b, 3, 120, 120)
+    image = lambda: torch.rand(b, 3, 120, 120).contiguous(memory_format=layout)
+    autocast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if args.bf16 else contextlib.nullcontext
     inputs = (image(), image(), torch.randn(b, 7), torch.randn(b, 7), torch.randn(b, 7),
               (image(), image()) if args.model == "vaesp" else None)
     tolerance, lam = 280.0, 1.0
     times = {"forward": [], "backward": [], "adam": [], "step": []}
     for i in range(args.warmup + args.steps):
         start = time.perf_counter()
-        recon, pred, kl_prior, kl_transition = model.objective(*inputs)
-        loss = kl_prior + kl_transition + lam * (0.5 * (recon.mean() + pred.mean()) - tolerance)
+        with autocast():
+            recon, pred, kl_prior, kl_transition = model.objective(*inputs)
+            loss = kl_prior + kl_transition + lam * (0.5 * (recon.float().mean() + pred.float().mean()) - tolerance)
         loss.item()
         forward = time.perf_counter()
         optimizer.zero_grad(set_to_none=True)
@@ -179,7 +192,8 @@ def main():
             times["step"].append(end - start)
     params = sum(p.numel() for p in model.parameters())
     images = b * (4 if args.model == "vaesp" else 2)
-    print(f"pytorch {torch.__version__} {args.model} batch {b} ({torch.get_num_threads()} threads, {params} parameters, {images} images/step):")
+    mode = ("channels-last" if args.channels_last else "default NCHW") + (" + bf16 autocast" if args.bf16 else " fp32")
+    print(f"pytorch {torch.__version__} {args.model} batch {b}, {mode} ({torch.get_num_threads()} threads, {params} parameters, {images} images/step):")
     for name, values in times.items():
         ms = [v * 1e3 for v in values]
         print(f"  {name:<8} {statistics.median(ms):>8.1f} ms median  {statistics.mean(ms):>8.1f} ms mean")
