@@ -182,9 +182,10 @@ struct ServeArgs {
     /// Requests that may wait for one model before 503.
     #[arg(long, default_value_t = crate::serve::worker::WorkerSettings::default().queue)]
     queue: usize,
-    /// The most concurrent encode requests answered by one batch (1: no batching).
-    #[arg(long, default_value_t = crate::serve::worker::WorkerSettings::default().max_batch)]
-    max_batch: usize,
+    /// The most concurrent encode requests answered by one batch (1: no batching) [default: 32
+    /// with --device wgpu; 1 on the CPU, where `bench serve` measured batching slower].
+    #[arg(long)]
+    max_batch: Option<usize>,
 }
 
 impl ServeArgs {
@@ -198,7 +199,11 @@ impl ServeArgs {
                 ))
             }
         };
-        if self.max_batch == 0 || self.queue == 0 {
+        let max_batch = self.max_batch.unwrap_or(match self.device {
+            ComputeDevice::Cpu => 1,
+            ComputeDevice::Wgpu => crate::serve::worker::WorkerSettings::default().max_batch,
+        });
+        if max_batch == 0 || self.queue == 0 {
             bail!("--max-batch and --queue must be at least 1");
         }
         Ok(crate::serve::ServeOptions {
@@ -210,7 +215,7 @@ impl ServeArgs {
             reload_interval: seconds("reload-interval", self.reload_interval)?,
             workers: crate::serve::worker::WorkerSettings {
                 queue: self.queue,
-                max_batch: self.max_batch,
+                max_batch,
             },
             ..crate::serve::ServeOptions::default()
         })
