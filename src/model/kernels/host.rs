@@ -22,19 +22,28 @@ const TARGET_COLUMNS: usize = 256;
 /// last two layers (8→4 channels on 60², 4→3 on 120²); its 16→8 layer measured faster on GEMM.
 const DIRECT_MAX_CHANNEL_PAIRS: usize = 32;
 
-/// Defines `fn $name(args)` that runs `$kernel(args)` compiled for AVX2 and FMA when the CPU has
-/// them, and as compiled for the target otherwise. `$kernel` must be `#[inline(always)]`: it is
-/// then inlined into the AVX2 copy and its loops are auto-vectorised with 8-lane registers there,
-/// while the binary still runs on any x86-64 (the check is a cached flag read).
+/// Defines `fn $name(args)` that runs `$kernel(args)` compiled for AVX-512 (F) when the CPU has it,
+/// else for AVX2 and FMA when it has those, and as compiled for the target otherwise. `$kernel`
+/// must be `#[inline(always)]`: it is then inlined into each copy and its loops are
+/// auto-vectorised with that copy's registers (16 or 8 lanes), while the binary still runs on any
+/// x86-64 and on other architectures (the checks are cached flag reads).
 macro_rules! multiversion {
     ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) => $kernel:ident) => {
         $(#[$meta])*
         $vis fn $name($($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
             {
+                #[target_feature(enable = "avx512f,avx2,fma")]
+                fn widest($($arg: $ty),*) {
+                    $kernel($($arg),*)
+                }
                 #[target_feature(enable = "avx2,fma")]
                 fn wide($($arg: $ty),*) {
                     $kernel($($arg),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx512f") && !$crate::model::kernels::host::avx512_disabled() {
+                    // SAFETY: the features `widest` is compiled for were just detected on this CPU.
+                    return unsafe { widest($($arg),*) };
                 }
                 if std::arch::is_x86_feature_detected!("avx2")
                     && std::arch::is_x86_feature_detected!("fma")
@@ -46,6 +55,13 @@ macro_rules! multiversion {
             $kernel($($arg),*)
         }
     };
+}
+
+/// Whether `SHAPEPOSE_NO_AVX512` is set: the kernels then take their AVX2 copies on a CPU with
+/// AVX-512 too (to compare the two, and to test the AVX2 path on such a machine).
+pub fn avx512_disabled() -> bool {
+    static DISABLED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *DISABLED.get_or_init(|| std::env::var_os("SHAPEPOSE_NO_AVX512").is_some())
 }
 
 /// The shape of one 3×3, padding-1 convolution of a batch.
@@ -884,6 +900,32 @@ pub fn resize_backward(grad: &[f32], from: [usize; 2], to: [usize; 2]) -> Vec<f3
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// On a CPU with AVX-512, the tests above run the kernels' AVX-512 copies; this one runs them
+    /// again in a child process told to take the AVX2 copies, so both instruction sets are checked
+    /// against the definitions.
+    #[test]
+    fn the_avx2_copies_pass_the_same_tests() {
+        #[cfg(target_arch = "x86_64")]
+        let has_avx512 = std::arch::is_x86_feature_detected!("avx512f");
+        #[cfg(not(target_arch = "x86_64"))]
+        let has_avx512 = false;
+        if !has_avx512 || avx512_disabled() {
+            return; // These tests already ran on the AVX2 (or portable) copies.
+        }
+        let out = std::process::Command::new(std::env::current_exe().unwrap())
+            .args(["--test-threads", "1", "model::kernels::host::tests::"])
+            .args(["--skip", "the_avx2_copies_pass_the_same_tests"])
+            .env("SHAPEPOSE_NO_AVX512", "1")
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(out.status.success(), "on the AVX2 copies:\n{stdout}");
+        assert!(
+            stdout.contains("convolution_gradients_are_the_adjoint_of_the_forward_pass ... ok"),
+            "{stdout}"
+        );
+    }
 
     /// Direct six-loop convolution, the definition the fast kernel must agree with.
     fn reference_conv(x: &[f32], weight: &[f32], bias: &[f32], g: &ConvGeometry) -> Vec<f32> {
