@@ -503,7 +503,13 @@ fn gemm_backward(
     let (input_len, output_len) = (geometry.input_len(), geometry.output_len());
     let (co, taps, positions) = (geometry.out_channels, geometry.taps(), geometry.positions());
     let group = geometry.images_per_group();
-    // Untouched pages of a zeroed allocation cost nothing, so the unused case is free.
+    // A stride-1 layer's input gradient is a convolution of the output gradient with the flipped,
+    // transposed kernel: one forward pass of the transposed layer, whose im2col matrix is the
+    // output gradient's (out·9 rows), instead of a product into the input's nine-times-larger
+    // im2col matrix and a scatter back (col2im), which took most of the backward step.
+    let as_convolution = input_gradient && geometry.stride == 1;
+    // Untouched pages of a zeroed allocation cost nothing, so the cases that do not scatter into
+    // it are free.
     let mut dx = vec![0.0; geometry.batch * input_len];
     let (weight_grad, bias_grad) = x
         .par_chunks(group * input_len)
@@ -537,7 +543,7 @@ fn gemm_backward(
                     col,
                     (1, columns),
                 );
-                if input_gradient {
+                if input_gradient && !as_convolution {
                     // dcol[taps, columns] = Wᵀ[taps, co] · G[co, columns], then back to pixels.
                     matmul(
                         col,
@@ -555,6 +561,15 @@ fn gemm_backward(
         .collect::<Vec<_>>()
         .into_iter()
         .fold((vec![0.0; co * taps], vec![0.0; co]), add_gradients);
+    if as_convolution {
+        let no_bias = vec![0.0; geometry.in_channels];
+        dx = gemm_forward(
+            grad,
+            &flipped_transpose(weight, &geometry),
+            &no_bias,
+            geometry.transposed(),
+        );
+    }
     ConvGradients {
         input: input_gradient.then_some(dx),
         weight: weight_grad,
