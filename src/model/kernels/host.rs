@@ -533,16 +533,24 @@ fn gemm_backward(
                     .collect();
                 col.resize(taps * columns, 0.0);
                 im2col(x, &geometry, images, col, split);
-                let mut weight_grad = vec![0.0; co * taps];
-                // dW[co, taps] = G[co, columns] · colᵀ[columns, taps].
+                // dWᵀ[taps, co] = col[taps, columns] · Gᵀ[columns, co]: the product with the
+                // many-rowed operand on the left suits the GEMM's kernels (measured faster than
+                // dW = G · colᵀ, whose left operand has only `co` rows), then transposed.
+                let mut transposed = vec![0.0; taps * co];
                 matmul(
-                    &mut weight_grad,
-                    (co, taps, columns),
-                    grad_matrix,
-                    (columns, 1),
+                    &mut transposed,
+                    (taps, co, columns),
                     col,
+                    (columns, 1),
+                    grad_matrix,
                     (1, columns),
                 );
+                let mut weight_grad = vec![0.0; co * taps];
+                for (t, row) in transposed.chunks(co).enumerate() {
+                    for (o, v) in row.iter().enumerate() {
+                        weight_grad[o * taps + t] = *v;
+                    }
+                }
                 if input_gradient && !as_convolution {
                     // dcol[taps, columns] = Wᵀ[taps, co] · G[co, columns], then back to pixels.
                     matmul(
