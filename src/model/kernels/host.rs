@@ -507,79 +507,103 @@ fn gemm_backward(
     // transposed kernel: one forward pass of the transposed layer, whose im2col matrix is the
     // output gradient's (out·9 rows), instead of a product into the input's nine-times-larger
     // im2col matrix and a scatter back (col2im), which took most of the backward step.
-    let as_convolution = input_gradient && geometry.stride == 1;
-    // Untouched pages of a zeroed allocation cost nothing, so the cases that do not scatter into
-    // it are free.
-    let mut dx = vec![0.0; geometry.batch * input_len];
-    let (weight_grad, bias_grad) = x
-        .par_chunks(group * input_len)
-        .zip(grad.par_chunks(group * output_len))
-        .zip(dx.par_chunks_mut(group * input_len))
-        .map_init(
-            || (Vec::new(), Vec::new(), Vec::new()),
-            |(col, gathered, split), ((x, grad), dx)| {
-                let images = x.len() / input_len;
-                let columns = images * positions;
-                let grad_matrix: &[f32] = if images == 1 {
-                    grad
-                } else {
-                    gathered.resize(co * columns, 0.0);
-                    swap_outer_axes(grad, (images, co), positions, gathered);
-                    gathered
-                };
-                let bias_grad: Vec<f32> = grad_matrix
-                    .chunks(columns)
-                    .map(|row| row.iter().sum())
-                    .collect();
-                col.resize(taps * columns, 0.0);
-                im2col(x, &geometry, images, col, split);
-                // dWᵀ[taps, co] = col[taps, columns] · Gᵀ[columns, co]: the product with the
-                // many-rowed operand on the left suits the GEMM's kernels (measured faster than
-                // dW = G · colᵀ, whose left operand has only `co` rows), then transposed.
-                let mut transposed = vec![0.0; taps * co];
-                matmul(
-                    &mut transposed,
-                    (taps, co, columns),
-                    col,
-                    (columns, 1),
-                    grad_matrix,
-                    (1, columns),
-                );
-                let mut weight_grad = vec![0.0; co * taps];
-                for (t, row) in transposed.chunks(co).enumerate() {
-                    for (o, v) in row.iter().enumerate() {
-                        weight_grad[o * taps + t] = *v;
-                    }
-                }
-                if input_gradient && !as_convolution {
-                    // dcol[taps, columns] = Wᵀ[taps, co] · G[co, columns], then back to pixels.
-                    matmul(
-                        col,
-                        (taps, columns, co),
-                        weight,
-                        (1, taps),
-                        grad_matrix,
-                        (columns, 1),
-                    );
-                    col2im(col, &geometry, images, dx, split);
-                }
-                (weight_grad, bias_grad)
-            },
-        )
-        .collect::<Vec<_>>()
+    let scatter = input_gradient && geometry.stride != 1;
+    // One group of images: its weight and bias gradients, and for a scattered input gradient its
+    // share of `dx`.
+    let per_group = |(col, gathered, split): &mut (Vec<f32>, Vec<f32>, Vec<f32>),
+                     x: &[f32],
+                     grad: &[f32],
+                     dx: Option<&mut [f32]>| {
+        let images = x.len() / input_len;
+        let columns = images * positions;
+        let grad_matrix: &[f32] = if images == 1 {
+            grad
+        } else {
+            gathered.resize(co * columns, 0.0);
+            swap_outer_axes(grad, (images, co), positions, gathered);
+            gathered
+        };
+        let bias_grad: Vec<f32> = grad_matrix
+            .chunks(columns)
+            .map(|row| row.iter().sum())
+            .collect();
+        col.resize(taps * columns, 0.0);
+        im2col(x, &geometry, images, col, split);
+        // dWᵀ[taps, co] = col[taps, columns] · Gᵀ[columns, co]: the product with the many-rowed
+        // operand on the left suits the GEMM's kernels (measured faster than dW = G · colᵀ, whose
+        // left operand has only `co` rows), then transposed.
+        let mut transposed = vec![0.0; taps * co];
+        matmul(
+            &mut transposed,
+            (taps, co, columns),
+            col,
+            (columns, 1),
+            grad_matrix,
+            (1, columns),
+        );
+        let mut weight_grad = vec![0.0; co * taps];
+        for (t, row) in transposed.chunks(co).enumerate() {
+            for (o, v) in row.iter().enumerate() {
+                weight_grad[o * taps + t] = *v;
+            }
+        }
+        if let Some(dx) = dx {
+            // dcol[taps, columns] = Wᵀ[taps, co] · G[co, columns], then back to pixels.
+            matmul(
+                col,
+                (taps, columns, co),
+                weight,
+                (1, taps),
+                grad_matrix,
+                (columns, 1),
+            );
+            col2im(col, &geometry, images, dx, split);
+        }
+        (weight_grad, bias_grad)
+    };
+    let scratch = || (Vec::new(), Vec::new(), Vec::new());
+    let groups = || {
+        x.par_chunks(group * input_len)
+            .zip(grad.par_chunks(group * output_len))
+    };
+    // Allocated only when scattered into: freed memory the process keeps is not fresh zero pages,
+    // so a zeroed buffer costs a pass over it.
+    let mut dx = if scatter {
+        vec![0.0; geometry.batch * input_len]
+    } else {
+        Vec::new()
+    };
+    let partials: Vec<(Vec<f32>, Vec<f32>)> = if scatter {
+        groups()
+            .zip(dx.par_chunks_mut(group * input_len))
+            .map_init(scratch, |s, ((x, grad), dx)| {
+                per_group(s, x, grad, Some(dx))
+            })
+            .collect()
+    } else {
+        groups()
+            .map_init(scratch, |s, (x, grad)| per_group(s, x, grad, None))
+            .collect()
+    };
+    let (weight_grad, bias_grad) = partials
         .into_iter()
         .fold((vec![0.0; co * taps], vec![0.0; co]), add_gradients);
-    if as_convolution {
-        let no_bias = vec![0.0; geometry.in_channels];
-        dx = gemm_forward(
+    // A stride-1 layer's input gradient is a convolution of the output gradient with the flipped,
+    // transposed kernel: one forward pass of the transposed layer, whose im2col matrix is the
+    // output gradient's (out·9 rows), instead of a product into the input's nine-times-larger
+    // im2col matrix and a scatter back (col2im), which took most of the backward step.
+    let input = match (input_gradient, scatter) {
+        (false, _) => None,
+        (true, true) => Some(dx),
+        (true, false) => Some(gemm_forward(
             grad,
             &flipped_transpose(weight, &geometry),
-            &no_bias,
+            &vec![0.0; geometry.in_channels],
             geometry.transposed(),
-        );
-    }
+        )),
+    };
     ConvGradients {
-        input: input_gradient.then_some(dx),
+        input,
         weight: weight_grad,
         bias: bias_grad,
     }
