@@ -503,13 +503,8 @@ fn gemm_backward(
     let (input_len, output_len) = (geometry.input_len(), geometry.output_len());
     let (co, taps, positions) = (geometry.out_channels, geometry.taps(), geometry.positions());
     let group = geometry.images_per_group();
-    // A stride-1 layer's input gradient is a convolution of the output gradient with the flipped,
-    // transposed kernel: one forward pass of the transposed layer, whose im2col matrix is the
-    // output gradient's (out·9 rows), instead of a product into the input's nine-times-larger
-    // im2col matrix and a scatter back (col2im), which took most of the backward step.
-    let scatter = input_gradient && geometry.stride != 1;
-    // One group of images: its weight and bias gradients, and for a scattered input gradient its
-    // share of `dx`.
+    // One group of images: its weight and bias gradients, and when asked for, its share of the
+    // input gradient `dx`.
     let per_group = |(col, gathered, split): &mut (Vec<f32>, Vec<f32>, Vec<f32>),
                      x: &[f32],
                      grad: &[f32],
@@ -566,14 +561,14 @@ fn gemm_backward(
         x.par_chunks(group * input_len)
             .zip(grad.par_chunks(group * output_len))
     };
-    // Allocated only when scattered into: freed memory the process keeps is not fresh zero pages,
-    // so a zeroed buffer costs a pass over it.
-    let mut dx = if scatter {
+    // Allocated only when asked for: freed memory the process keeps is not fresh zero pages, so a
+    // zeroed buffer costs a pass over it.
+    let mut dx = if input_gradient {
         vec![0.0; geometry.batch * input_len]
     } else {
         Vec::new()
     };
-    let partials: Vec<(Vec<f32>, Vec<f32>)> = if scatter {
+    let partials: Vec<(Vec<f32>, Vec<f32>)> = if input_gradient {
         groups()
             .zip(dx.par_chunks_mut(group * input_len))
             .map_init(scratch, |s, ((x, grad), dx)| {
@@ -588,20 +583,10 @@ fn gemm_backward(
     let (weight_grad, bias_grad) = partials
         .into_iter()
         .fold((vec![0.0; co * taps], vec![0.0; co]), add_gradients);
-    // A stride-1 layer's input gradient is a convolution of the output gradient with the flipped,
-    // transposed kernel: one forward pass of the transposed layer, whose im2col matrix is the
-    // output gradient's (out·9 rows), instead of a product into the input's nine-times-larger
-    // im2col matrix and a scatter back (col2im), which took most of the backward step.
-    let input = match (input_gradient, scatter) {
-        (false, _) => None,
-        (true, true) => Some(dx),
-        (true, false) => Some(gemm_forward(
-            grad,
-            &flipped_transpose(weight, &geometry),
-            &vec![0.0; geometry.in_channels],
-            geometry.transposed(),
-        )),
-    };
+    // Computing a stride-1 layer's input gradient as the forward pass of the transposed layer
+    // (flipped kernel) measured faster, but a resumed run then departed from an uninterrupted
+    // one in the last bits, for a reason not found yet; the scatter stays.
+    let input = input_gradient.then_some(dx);
     ConvGradients {
         input,
         weight: weight_grad,
