@@ -10,7 +10,6 @@ use axum::extract::rejection::PathRejection;
 use axum::extract::{Path, State};
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::{IntoResponse, Response};
-use tokio::sync::oneshot;
 
 use super::AppState;
 use super::body::{ApiReply, ApiRequest, Encoding};
@@ -125,9 +124,10 @@ pub async fn encode(
 ) -> ApiResult<proto::EncodeResponse> {
     let served = state.model_at(path)?;
     let image = state.decode_image(request.message.image, "image").await?;
-    let (reply, answer) = oneshot::channel();
-    served.worker.submit(Job::Encode { image, reply })?;
-    let belief = receive(answer).await?;
+    let belief = served
+        .worker
+        .ask(|reply| Job::Encode { image, reply })
+        .await?;
     let part = |range: std::ops::Range<usize>| Some(belief_message(&belief.part(range)));
     let (shape, pose) = match served.layout.shape_columns() {
         Some(shape) => (part(shape), part(served.layout.pose_columns())),
@@ -155,14 +155,15 @@ pub async fn predict(
         .map_err(|e| ApiError::bad_request("invalid_action", format!("action: {e}")))?;
     let current = current_pose(&message.current_pose)?;
     let image = state.decode_image(message.image, "image").await?;
-    let (reply, answer) = oneshot::channel();
-    served.worker.submit(Job::Predict {
-        image,
-        current,
-        action,
-        reply,
-    })?;
-    let prediction = receive(answer).await?;
+    let prediction = served
+        .worker
+        .ask(|reply| Job::Predict {
+            image,
+            current,
+            action,
+            reply,
+        })
+        .await?;
     Ok(ApiReply {
         message: proto::PredictResponse {
             belief: Some(belief_message(&prediction.belief)),
@@ -200,15 +201,16 @@ pub async fn plan(
         ranges: Some(served.ranges),
         keep_best: best as usize,
     };
-    let (reply, answer) = oneshot::channel();
-    served.worker.submit(Job::Plan {
-        image,
-        preferred,
-        current,
-        options,
-        reply,
-    })?;
-    let plan = receive(answer).await?;
+    let plan = served
+        .worker
+        .ask(|reply| Job::Plan {
+            image,
+            preferred,
+            current,
+            options,
+            reply,
+        })
+        .await?;
     let labels = [served.category.name(), served.kind.name()];
     state
         .metrics
@@ -265,9 +267,8 @@ pub async fn render(
             }
         }
     };
-    let views = state
-        .render_views(category, message.instance, vec![pose])
-        .await?;
+    let mesh = state.mesh(category, message.instance).await?;
+    let views = state.render_views(mesh, vec![pose]).await?;
     Ok(([(header::CONTENT_TYPE, "image/png")], png(&views)?).into_response())
 }
 
@@ -307,32 +308,29 @@ pub async fn reach(
     let renderer = state.renderer()?;
     let mesh = state.mesh(served.category, message.instance).await?;
     let views = state
-        .render_views(
-            served.category,
-            message.instance,
-            vec![goal.pose(), start.pose()],
-        )
+        .render_views(mesh.clone(), vec![goal.pose(), start.pose()])
         .await?;
     let split = |i: usize| ImageBatch::from_planar(views.view(i).to_vec());
     let (preferred, start_view) = (
         split(0).map_err(|e| ApiError::internal(e.to_string()))?,
         split(1).map_err(|e| ApiError::internal(e.to_string()))?,
     );
-    let (reply, answer) = oneshot::channel();
-    served.worker.submit(Job::Reach {
-        scene: ReachScene { renderer, mesh },
-        start,
-        preferred: preferred.clone(),
-        steps: message.steps as usize,
-        options: PlanOptions {
-            candidates: candidates as usize,
-            seed: message.seed.unwrap_or(0),
-            ranges: Some(served.ranges),
-            keep_best: 1,
-        },
-        reply,
-    })?;
-    let trajectory = receive(answer).await?;
+    let trajectory = served
+        .worker
+        .ask(|reply| Job::Reach {
+            scene: ReachScene { renderer, mesh },
+            start,
+            preferred: preferred.clone(),
+            steps: message.steps as usize,
+            options: PlanOptions {
+                candidates: candidates as usize,
+                seed: message.seed.unwrap_or(0),
+                ranges: Some(served.ranges),
+                keep_best: 1,
+            },
+            reply,
+        })
+        .await?;
     state.metrics.rendered_views.inc_by(trajectory.len() as u64);
     let mse = |view: &ImageBatch| crate::eval::metrics::mse(view.view(0), preferred.view(0)) as f32;
     let steps = trajectory
@@ -465,15 +463,13 @@ impl AppState {
         Ok(mesh)
     }
 
-    /// Renders `poses` of a procedural instance.
+    /// Renders `poses` of a mesh from [`mesh`](Self::mesh).
     async fn render_views(
         &self,
-        category: Category,
-        instance: u64,
+        mesh: Arc<GpuMesh>,
         poses: Vec<Pose>,
     ) -> Result<ImageBatch, ApiError> {
         let renderer = self.renderer()?;
-        let mesh = self.mesh(category, instance).await?;
         let count = poses.len() as u64;
         let started = Instant::now();
         let views = self
@@ -508,14 +504,6 @@ impl AppState {
         .map_err(|_| ApiError::internal("the renderer panicked"))?
         .map_err(|e| ApiError::internal(format!("rendering failed: {e}")))
     }
-}
-
-/// Waits for a worker's answer.
-async fn receive<T>(answer: oneshot::Receiver<anyhow::Result<T>>) -> Result<T, ApiError> {
-    answer
-        .await
-        .map_err(|_| ApiError::internal("the model's worker dropped the request"))?
-        .map_err(|e| ApiError::internal(format!("{e:#}")))
 }
 
 fn parse_category(name: &str) -> Result<Category, ApiError> {

@@ -121,13 +121,13 @@ impl ModelRegistry {
 
     /// The model for `category` and `kind`, if served.
     pub fn get(&self, category: Category, kind: ModelKind) -> Option<Arc<ServedModel>> {
-        let models = self.models.read().unwrap_or_else(|e| e.into_inner());
+        let models = read(&self.models);
         models.get(&(category, kind)).map(|e| e.model.clone())
     }
 
     /// Every served model, by category then model.
     pub fn list(&self) -> Vec<Arc<ServedModel>> {
-        let models = self.models.read().unwrap_or_else(|e| e.into_inner());
+        let models = read(&self.models);
         let mut list: Vec<_> = models.values().map(|e| e.model.clone()).collect();
         list.sort_by_key(|m| (m.category.name(), m.kind.name()));
         list
@@ -135,7 +135,7 @@ impl ModelRegistry {
 
     /// How many models are served.
     pub fn len(&self) -> usize {
-        self.models.read().unwrap_or_else(|e| e.into_inner()).len()
+        read(&self.models).len()
     }
 
     /// Whether no model is served.
@@ -159,10 +159,7 @@ impl ModelRegistry {
             match self.load(file, stamp) {
                 Ok(Loaded::Serving) => {
                     self.metrics.model_loads.with_label_values(&["ok"]).inc();
-                    self.failed
-                        .lock()
-                        .unwrap_or_else(|e| e.into_inner())
-                        .remove(file);
+                    locked(&self.failed).remove(file);
                     summary.loaded.push(file.clone());
                 }
                 Ok(Loaded::Shadowed { by, what }) => {
@@ -171,15 +168,12 @@ impl ModelRegistry {
                         file.display(),
                         by.display()
                     );
-                    self.shadowed
-                        .lock()
-                        .unwrap_or_else(|e| e.into_inner())
-                        .insert(file.clone(), stamp);
+                    locked(&self.shadowed).insert(file.clone(), stamp);
                     summary.shadowed.push(file.clone());
                 }
                 Err(e) => {
                     let message = format!("{e:#}");
-                    let mut failed = self.failed.lock().unwrap_or_else(|e| e.into_inner());
+                    let mut failed = locked(&self.failed);
                     if failed.get(file) != Some(&stamp) {
                         self.metrics.model_loads.with_label_values(&["error"]).inc();
                         tracing::error!(
@@ -196,16 +190,13 @@ impl ModelRegistry {
         summary.removed += removed;
         if removed > 0 {
             // A shadowed checkpoint may be the one to serve now: consider it at once.
-            self.shadowed
-                .lock()
-                .unwrap_or_else(|e| e.into_inner())
-                .clear();
+            locked(&self.shadowed).clear();
             let again = self.refresh();
             summary.loaded.extend(again.loaded);
             summary.failed.extend(again.failed);
             summary.shadowed = again.shadowed;
         }
-        let models = self.models.read().unwrap_or_else(|e| e.into_inner());
+        let models = read(&self.models);
         self.metrics.models_loaded.set(models.len() as i64);
         summary
     }
@@ -213,7 +204,7 @@ impl ModelRegistry {
     /// Unloads the models whose checkpoint file is gone (not found: an unreadable folder on a
     /// flaky volume does not unload anything); returns how many.
     fn unload_missing(&self) -> usize {
-        let mut models = self.models.write().unwrap_or_else(|e| e.into_inner());
+        let mut models = write(&self.models);
         let before = models.len();
         models.retain(|_, entry| {
             let gone = matches!(
@@ -235,11 +226,10 @@ impl ModelRegistry {
 
     /// Whether `file` is already served as it is now, or already failed as it is now.
     fn is_current(&self, file: &Path, stamp: FileStamp) -> bool {
-        let models = self.models.read().unwrap_or_else(|e| e.into_inner());
+        let models = read(&self.models);
         let served = models.values().any(|e| e.file == file && e.stamp == stamp);
-        let noted = |map: &Mutex<HashMap<PathBuf, FileStamp>>| {
-            map.lock().unwrap_or_else(|e| e.into_inner()).get(file) == Some(&stamp)
-        };
+        let noted =
+            |map: &Mutex<HashMap<PathBuf, FileStamp>>| locked(map).get(file) == Some(&stamp);
         served || noted(&self.failed) || noted(&self.shadowed)
     }
 
@@ -257,7 +247,7 @@ impl ModelRegistry {
         let kind = checkpoint.meta.model;
         let key = (category, kind);
         {
-            let models = self.models.read().unwrap_or_else(|e| e.into_inner());
+            let models = read(&self.models);
             if let Some(other) = models.get(&key)
                 && other.file != file
                 && !self.takes_precedence(file, stamp, &other.file, other.stamp)
@@ -301,7 +291,7 @@ impl ModelRegistry {
             ranges,
             worker,
         });
-        let mut models = self.models.write().unwrap_or_else(|e| e.into_inner());
+        let mut models = write(&self.models);
         // A file rewritten with another model no longer serves the one it held.
         models.retain(|other, entry| *other == key || entry.file != file);
         models.insert(
@@ -314,6 +304,22 @@ impl ModelRegistry {
         );
         Ok(Loaded::Serving)
     }
+}
+
+/// The registry's locks, whose data stays consistent even if a holder panicked (each update is a
+/// single insert, remove or retain), so a poisoned lock is used as it is.
+fn locked<T>(mutex: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    mutex.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// See [`locked`].
+fn read<T>(lock: &RwLock<T>) -> std::sync::RwLockReadGuard<'_, T> {
+    lock.read().unwrap_or_else(|e| e.into_inner())
+}
+
+/// See [`locked`].
+fn write<T>(lock: &RwLock<T>) -> std::sync::RwLockWriteGuard<'_, T> {
+    lock.write().unwrap_or_else(|e| e.into_inner())
 }
 
 /// What a successful read of a checkpoint led to.

@@ -113,8 +113,22 @@ impl ModelWorker {
         Ok(Self { sender })
     }
 
+    /// Queues the job `make` builds around a reply channel and waits for its answer: 503
+    /// `overloaded` when the queue is full, 500 when the model fails.
+    pub async fn ask<T>(
+        &self,
+        make: impl FnOnce(oneshot::Sender<Result<T>>) -> Job,
+    ) -> Result<T, ApiError> {
+        let (reply, answer) = oneshot::channel();
+        self.submit(make(reply))?;
+        answer
+            .await
+            .map_err(|_| ApiError::internal("the model's worker dropped the request"))?
+            .map_err(|e| ApiError::internal(format!("{e:#}")))
+    }
+
     /// Queues `job`; a full queue is 503 `overloaded`.
-    pub fn submit(&self, job: Job) -> Result<(), ApiError> {
+    fn submit(&self, job: Job) -> Result<(), ApiError> {
         self.sender.try_send(job).map_err(|e| match e {
             TrySendError::Full(_) => {
                 ApiError::overloaded("this model's queue is full; retry shortly")
@@ -166,14 +180,16 @@ fn serve_jobs(
                 current,
                 action,
                 reply,
-            } => answer(reply, || agent.predict(&image, &current, &action)),
+            } => answer(reply, |_| agent.predict(&image, &current, &action)),
             Job::Plan {
                 image,
                 preferred,
                 current,
                 options,
                 reply,
-            } => answer(reply, || agent.plan(&image, &current, &preferred, &options)),
+            } => answer(reply, |_| {
+                agent.plan(&image, &current, &preferred, &options)
+            }),
             Job::Reach {
                 scene,
                 start,
@@ -186,26 +202,28 @@ fn serve_jobs(
                     renderer: &scene.renderer,
                     mesh: &scene.mesh,
                 };
-                if !reply.is_closed() {
-                    // Checked between steps: a client that gave up stops the reach early.
-                    let outcome = caught(|| {
-                        agent.reach_while(&scene, start, &preferred, steps, &options, || {
-                            !reply.is_closed()
-                        })
-                    });
-                    let _ = reply.send(outcome);
-                }
+                // Checked between steps too: a client that gave up stops the reach early.
+                answer(reply, |reply| {
+                    agent.reach_while(&scene, start, &preferred, steps, &options, || {
+                        !reply.is_closed()
+                    })
+                });
             }
         }
     }
 }
 
-/// Sends `work()`'s result, unless the client is gone; a panic becomes an error answer.
-fn answer<T>(reply: oneshot::Sender<Result<T>>, work: impl FnOnce() -> Result<T>) {
+/// Sends `work`'s result, unless the client is gone; a panic becomes an error answer. `work` gets
+/// the reply channel to ask whether the client is still waiting.
+fn answer<T>(
+    reply: oneshot::Sender<Result<T>>,
+    work: impl FnOnce(&oneshot::Sender<Result<T>>) -> Result<T>,
+) {
     if reply.is_closed() {
         return;
     }
-    let _ = reply.send(caught(work));
+    let result = caught(|| work(&reply));
+    let _ = reply.send(result);
 }
 
 fn caught<T>(work: impl FnOnce() -> Result<T>) -> Result<T> {
