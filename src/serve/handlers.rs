@@ -331,7 +331,11 @@ pub async fn reach(
             reply,
         })
         .await?;
-    state.metrics.rendered_views.inc_by(trajectory.len() as u64);
+    // The agent rendered its start view and one view per step.
+    state
+        .metrics
+        .rendered_views
+        .inc_by(trajectory.len() as u64 + 1);
     let mse = |view: &ImageBatch| crate::eval::metrics::mse(view.view(0), preferred.view(0)) as f32;
     let steps = trajectory
         .iter()
