@@ -591,8 +591,7 @@ fn concurrent_encodes_are_batched_and_answer_each_client_its_own_image() {
 
 /// The value of the series `name{labels}` in a Prometheus text exposition.
 fn metric_value(text: &str, series: &str) -> f64 {
-    text.lines()
-        .find_map(|line| line.strip_prefix(series).map(|v| v.trim().parse().unwrap()))
+    shapepose::serve::metrics::sample(text, series)
         .unwrap_or_else(|| panic!("{series} not in:\n{text}"))
 }
 

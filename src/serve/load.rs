@@ -223,12 +223,12 @@ pub fn run(options: &LoadOptions) -> Result<LoadReport> {
         options.category.name(),
         options.model.name()
     );
-    let mut images = None;
+    let mut images: Option<(Vec<u8>, Vec<u8>)> = None;
     for max_batch in [1, WorkerSettings::default().max_batch] {
         let server = start(options, max_batch)?;
         let base = format!("http://{}", server.address());
         let (observation, preferred) = match &images {
-            Some(pair) => Clone::clone(pair),
+            Some(pair) => pair.clone(),
             None => {
                 let pair = runtime.block_on(render_pair(&client, &base, options.category))?;
                 images = Some(pair.clone());
@@ -367,9 +367,7 @@ async fn mean_batch(client: &reqwest::Client, base: &str, name: &str) -> Result<
         .text()
         .await?;
     let value = |series: &str| {
-        text.lines()
-            .find_map(|l| l.strip_prefix(series))
-            .and_then(|v| v.trim().parse::<f64>().ok())
+        super::metrics::sample(&text, series)
             .with_context(|| format!("{series} is not in the server's metrics"))
     };
     let labels = format!("{{model=\"{name}\"}}");

@@ -194,6 +194,15 @@ pub fn build_info_text(component: &str) -> String {
     encode_text(&registry)
 }
 
+/// The value of the sample `series` (a metric name with its labels exactly as exposed, e.g.
+/// `shapepose_batch_size_count{model="can-vaesp"}`) in a text exposition; `None` when absent.
+pub fn sample(exposition: &str, series: &str) -> Option<f64> {
+    exposition.lines().find_map(|line| {
+        let value = line.strip_prefix(series)?.strip_prefix(' ')?;
+        value.trim().parse().ok()
+    })
+}
+
 static NEXT_REQUEST_ID: AtomicU64 = AtomicU64::new(1);
 
 /// Middleware of every matched route: gives the request an id (the client's `x-request-id`, else
@@ -337,5 +346,30 @@ impl MetricsExporter {
     /// The bound address.
     pub fn address(&self) -> SocketAddr {
         self.address
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_sample_is_found_by_its_whole_name_and_labels() {
+        let text = "# TYPE a_total counter\na_total_extra 9\na_total{x=\"1\"} 2\na_total 3.5\n";
+        assert_eq!(sample(text, "a_total"), Some(3.5));
+        assert_eq!(sample(text, "a_total{x=\"1\"}"), Some(2.0));
+        assert_eq!(sample(text, "a_total{x=\"2\"}"), None);
+        // The server's own exposition: the build info is always there.
+        let server = ServiceMetrics::new().render();
+        assert_eq!(
+            sample(
+                &server,
+                &format!(
+                    "shapepose_build_info{{component=\"server\",version=\"{}\"}}",
+                    env!("CARGO_PKG_VERSION")
+                )
+            ),
+            Some(1.0)
+        );
     }
 }
