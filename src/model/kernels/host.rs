@@ -22,6 +22,11 @@ const TARGET_COLUMNS: usize = 256;
 /// last two layers (8→4 channels on 60², 4→3 on 120²); its 16→8 layer measured faster on GEMM.
 const DIRECT_MAX_CHANNEL_PAIRS: usize = 32;
 
+/// Stride-1 layers at least this wide run as implicit GEMMs ([`super::implicit`]) on CPUs with
+/// AVX-512: computing outputs on the padded width costs `(W + 2) / W` as much, which narrower
+/// layers (the decoder's 4×4 and 8×8) would pay more for than the im2col copy saves.
+pub(super) const IMPLICIT_MIN_WIDTH: usize = 12;
+
 /// Defines `fn $name(args)` that runs `$kernel(args)` compiled for AVX-512 (F) when the CPU has it,
 /// else for AVX2 and FMA when it has those, and as compiled for the target otherwise. `$kernel`
 /// must be `#[inline(always)]`: it is then inlined into each copy and its loops are
@@ -93,23 +98,28 @@ impl ConvGeometry {
     }
 
     /// Rows of the im2col matrix: one per input channel and kernel tap.
-    fn taps(&self) -> usize {
+    pub(super) fn taps(&self) -> usize {
         self.in_channels * 9
     }
 
     /// Output positions per image.
-    fn positions(&self) -> usize {
+    pub(super) fn positions(&self) -> usize {
         self.out_height() * self.out_width()
     }
 
     /// Values of one input image.
-    fn input_len(&self) -> usize {
+    pub(super) fn input_len(&self) -> usize {
         self.in_channels * self.height * self.width
     }
 
     /// Values of one output image.
-    fn output_len(&self) -> usize {
+    pub(super) fn output_len(&self) -> usize {
         self.out_channels * self.positions()
+    }
+
+    /// Whether the layer runs as an implicit GEMM (see [`IMPLICIT_MIN_WIDTH`]).
+    fn implicit(&self) -> bool {
+        self.stride == 1 && self.width >= IMPLICIT_MIN_WIDTH && avx512_products()
     }
 
     /// Whether the layer runs as a direct convolution (see [`DIRECT_MAX_CHANNEL_PAIRS`]).
@@ -147,8 +157,30 @@ pub struct ConvGradients {
     pub bias: Vec<f32>,
 }
 
+/// Whether the products run on the AVX-512 kernels of [`super::avx512`]: the CPU has AVX-512 F and
+/// `SHAPEPOSE_NO_AVX512` is not set.
+fn avx512_products() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f") && !avx512_disabled()
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Panics unless the `rows × cols` operand of strides `(rs, cs)` lies inside `len` values.
+fn check_operand(what: &str, (rows, cols): (usize, usize), (rs, cs): (usize, usize), len: usize) {
+    assert!(
+        rows == 0 || cols == 0 || (rows - 1) * rs + (cols - 1) * cs < len,
+        "matmul: {what} out of bounds"
+    );
+}
+
 /// `dst[m×n] = lhs[m×k] · rhs[k×n]`, `dst` row-major and contiguous, `lhs` and `rhs` given by
-/// their row and column strides (a transposed operand is just swapped strides).
+/// their row and column strides (a transposed operand is just swapped strides). With AVX-512 and
+/// `rhs`'s columns contiguous it runs [`super::avx512::product`], otherwise the `gemm` crate.
 #[allow(clippy::too_many_arguments)]
 fn matmul(
     dst: &mut [f32],
@@ -166,16 +198,19 @@ fn matmul(
         dst[..m * n].fill(0.0);
         return;
     }
-    let last = |rows: usize, cols: usize, rs: usize, cs: usize| (rows - 1) * rs + (cols - 1) * cs;
-    assert!(
-        last(m, k, lhs_rs, lhs_cs) < lhs.len(),
-        "matmul: lhs out of bounds"
-    );
-    assert!(
-        last(k, n, rhs_rs, rhs_cs) < rhs.len(),
-        "matmul: rhs out of bounds"
-    );
-    // SAFETY: the asserts above keep every element the strides address inside the three slices,
+    check_operand("lhs", (m, k), (lhs_rs, lhs_cs), lhs.len());
+    check_operand("rhs", (k, n), (rhs_rs, rhs_cs), rhs.len());
+    #[cfg(target_arch = "x86_64")]
+    if rhs_cs == 1 && avx512_products() {
+        // SAFETY: AVX-512 F was detected, and the checks above keep every addressed element
+        // inside the slices.
+        let rows = strided(k, rhs_rs);
+        unsafe {
+            super::avx512::product((m, n, k), lhs, (lhs_rs, lhs_cs), rhs, &rows, dst, n);
+        }
+        return;
+    }
+    // SAFETY: the checks above keep every element the strides address inside the three slices,
     // and `dst` is borrowed mutably, so it aliases neither operand.
     unsafe {
         gemm::gemm(
@@ -202,111 +237,141 @@ fn matmul(
     }
 }
 
-/// Output indices `lo..hi` whose input index `o·stride + tap − 1` lies inside `0..size`.
-fn valid_outputs(tap: usize, size: usize, outputs: usize, stride: usize) -> (usize, usize) {
-    let lo = if tap == 0 { 1 } else { 0 };
-    let hi = (size + 1 - tap).div_ceil(stride).min(outputs);
-    (lo.min(hi), hi)
+/// Where `rows` rows of stride `stride` start.
+fn strided(rows: usize, stride: usize) -> Vec<usize> {
+    (0..rows).map(|i| i * stride).collect()
 }
 
-/// Where the outputs `lo..hi` of kernel column `kx` read in one input row, when the row is laid
-/// out for stride `s`: as it is for stride 1, split into its even then its odd samples for
-/// stride 2 (see [`deinterleave`]), so that both are one contiguous copy. `None` for larger
-/// strides, which gather sample by sample.
-fn tap_range(kx: usize, (lo, hi): (usize, usize), s: usize, w: usize) -> Option<Range<usize>> {
-    match s {
-        1 => Some(lo + kx - 1..hi + kx - 1),
-        2 => {
-            // Output x reads input 2x + kx − 1: odd sample x − 1, even sample x, odd sample x.
-            let odd = w.div_ceil(2);
-            Some(match kx {
-                0 => odd + lo - 1..odd + hi - 1,
-                1 => lo..hi,
-                _ => odd + lo..odd + hi,
-            })
-        }
-        _ => None,
-    }
-}
-
-multiversion! {
-    /// Splits each `w`-sample row of `plane` into its even samples followed by its odd ones.
-    fn deinterleave(plane: &[f32], w: usize, out: &mut [f32]) => deinterleave_kernel
-}
-
-#[inline(always)]
-fn deinterleave_kernel(plane: &[f32], w: usize, out: &mut [f32]) {
-    for (source, target) in plane.chunks(w).zip(out.chunks_mut(w)) {
-        let (even, odd) = target.split_at_mut(w.div_ceil(2));
-        for ((e, o), pair) in even
-            .iter_mut()
-            .zip(odd.iter_mut())
-            .zip(source.chunks_exact(2))
-        {
-            *e = pair[0];
-            *o = pair[1];
-        }
-        if w % 2 == 1 {
-            even[w / 2] = source[w - 1];
-        }
-    }
-}
-
-multiversion! {
-    /// The adjoint of [`deinterleave`]: adds rows laid out even-then-odd back onto `plane`.
-    fn interleave_add(split: &[f32], w: usize, plane: &mut [f32]) => interleave_add_kernel
-}
-
-#[inline(always)]
-fn interleave_add_kernel(split: &[f32], w: usize, plane: &mut [f32]) {
-    for (source, target) in split.chunks(w).zip(plane.chunks_mut(w)) {
-        let (even, odd) = source.split_at(w.div_ceil(2));
-        for ((e, o), pair) in even.iter().zip(odd).zip(target.chunks_exact_mut(2)) {
-            pair[0] += e;
-            pair[1] += o;
-        }
-        if w % 2 == 1 {
-            target[w - 1] += even[w / 2];
-        }
-    }
-}
-
-/// One kernel tap's share of an im2col row: outputs `lo..hi` of each output row read input
-/// samples (the rest lie in the padding), at `range` of the input row when [`tap_range`] gives
-/// one.
-struct TapRun {
-    kx: usize,
-    lo: usize,
-    hi: usize,
-    range: Option<Range<usize>>,
-}
-
-/// Visits the runs of image `g`, channel `c` in an im2col matrix of `columns` columns, one per
-/// kernel tap and output row: `visit(start, input_row, tap)` with the run's `OW` entries at
-/// `col[start..]` and the offset of the input row they read in the channel's plane (`None` when
-/// that row lies in the padding). The one traversal [`im2col`] and [`col2im`] share.
-fn for_each_run(
-    geometry: &ConvGeometry,
-    columns: usize,
-    (g, c): (usize, usize),
-    mut visit: impl FnMut(usize, Option<usize>, &TapRun),
+/// `dst[m×n] = a[m×k] · b[n×k]ᵀ`, the dot products of the rows of `a` (row stride `a_rs`) with
+/// the rows of `b` (row stride `b_rs`), all contiguous: [`super::avx512::product_transposed`] with
+/// AVX-512; otherwise `dstᵀ = b · aᵀ` in the `gemm` crate (whose kernels measured faster with
+/// the many-rowed operand on the left) and a transpose.
+fn matmul_transposed(
+    dst: &mut [f32],
+    (m, n, k): (usize, usize, usize),
+    a: &[f32],
+    a_rs: usize,
+    b: &[f32],
+    b_rs: usize,
 ) {
-    let (h, w, s) = (geometry.height, geometry.width, geometry.stride);
-    let (oh, ow) = (geometry.out_height(), geometry.out_width());
-    for ky in 0..3 {
-        for kx in 0..3 {
-            let (lo, hi) = valid_outputs(kx, w, ow, s);
-            let tap = TapRun {
-                kx,
-                lo,
-                hi,
-                range: tap_range(kx, (lo, hi), s, w),
-            };
-            let row_start = (c * 9 + ky * 3 + kx) * columns + g * geometry.positions();
-            for oy in 0..oh {
-                let iy = oy * s + ky;
-                let input_row = (iy != 0 && iy <= h).then(|| (iy - 1) * w);
-                visit(row_start + oy * ow, input_row, &tap);
+    assert!(dst.len() >= m * n, "matmul: destination too small");
+    if m == 0 || n == 0 {
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if k > 0 && avx512_products() {
+        check_operand("lhs", (m, k), (a_rs, 1), a.len());
+        check_operand("rhs", (n, k), (b_rs, 1), b.len());
+        // SAFETY: AVX-512 F was detected, and the checks above keep every addressed element
+        // inside the slices.
+        let (a_rows, b_rows) = (strided(m, a_rs), strided(n, b_rs));
+        unsafe { super::avx512::product_transposed(k, (a, &a_rows), (b, &b_rows), dst, n) };
+        return;
+    }
+    let mut transposed = vec![0.0; n * m];
+    matmul(&mut transposed, (n, m, k), b, (b_rs, 1), a, (1, a_rs));
+    for (j, row) in transposed.chunks(m).enumerate() {
+        for (i, v) in row.iter().enumerate() {
+            dst[i * n + j] = *v;
+        }
+    }
+}
+
+/// How one input plane with its zero border of padding 1 is laid out so that every kernel tap
+/// reads each output row's samples as one contiguous run: `(H + 2) × (W + 2)` as it is for stride
+/// 1; for stride 2 each padded row split into its even then its odd samples (output `x` reads
+/// padded sample `2x + kx`: even `x`, odd `x`, even `x + 1`); larger strides gather sample by
+/// sample from the plain layout.
+#[derive(Debug, Clone, Copy)]
+struct PaddedLayout {
+    /// Values per padded row, `W + 2`.
+    width: usize,
+    stride: usize,
+}
+
+impl PaddedLayout {
+    /// Where padded sample `x` of a row lies in the row's layout.
+    fn position(&self, x: usize) -> usize {
+        match self.stride {
+            2 if x.is_multiple_of(2) => x / 2,
+            2 => self.width.div_ceil(2) + x / 2,
+            _ => x,
+        }
+    }
+
+    /// Visits the runs of the taps of one plane: `visit(tap, oy, run)` with `run` the range of
+    /// the padded plane that output row `oy` reads for kernel tap `tap = ky·3 + kx`: its `OW`
+    /// samples for strides 1 and 2, its first sample (then every `stride`-th) for larger ones.
+    fn runs(&self, geometry: &ConvGeometry, mut visit: impl FnMut(usize, usize, Range<usize>)) {
+        let (oh, ow, s) = (geometry.out_height(), geometry.out_width(), self.stride);
+        for ky in 0..3 {
+            for kx in 0..3 {
+                let start = match (s, kx) {
+                    (2, 0) => 0,
+                    (2, 1) => self.width.div_ceil(2),
+                    (2, _) => 1,
+                    _ => kx,
+                };
+                for oy in 0..oh {
+                    let row = (oy * s + ky) * self.width + start;
+                    visit(ky * 3 + kx, oy, row..row + ow);
+                }
+            }
+        }
+    }
+}
+
+/// One padded input plane in its [`PaddedLayout`], the scratch space of [`im2col`] and
+/// [`col2im`].
+struct PaddedPlane {
+    layout: PaddedLayout,
+    values: Vec<f32>,
+}
+
+impl PaddedPlane {
+    /// A zeroed plane for inputs of `geometry`.
+    fn new(geometry: &ConvGeometry) -> Self {
+        let width = geometry.width + 2;
+        Self {
+            layout: PaddedLayout {
+                width,
+                stride: geometry.stride,
+            },
+            values: vec![0.0; (geometry.height + 2) * width],
+        }
+    }
+
+    /// Copies `plane` `[H, W]` into the interior (the border stays zero).
+    fn fill(&mut self, plane: &[f32], w: usize) {
+        let layout = self.layout;
+        for (y, source) in plane.chunks(w).enumerate() {
+            let row = &mut self.values[(y + 1) * layout.width..][..layout.width];
+            if layout.stride == 2 {
+                // Padded sample x + 1 holds input x: the even inputs are the odd padded samples.
+                let (even, odd) = row.split_at_mut(layout.width.div_ceil(2));
+                for ((pair, o), e) in source.chunks(2).zip(odd).zip(&mut even[1..]) {
+                    *o = pair[0];
+                    if let Some(&v) = pair.get(1) {
+                        *e = v;
+                    }
+                }
+            } else {
+                row[1..=w].copy_from_slice(source);
+            }
+        }
+    }
+
+    /// Adds the interior onto `plane` `[H, W]` (the adjoint of [`PaddedPlane::fill`]).
+    fn add_interior_to(&self, plane: &mut [f32], w: usize) {
+        let layout = self.layout;
+        for (y, target) in plane.chunks_mut(w).enumerate() {
+            let row = &self.values[(y + 1) * layout.width..][..layout.width];
+            if layout.stride == 2 {
+                for (x, t) in target.iter_mut().enumerate() {
+                    *t += row[layout.position(x + 1)];
+                }
+            } else {
+                target.iter_mut().zip(&row[1..]).for_each(|(t, v)| *t += v);
             }
         }
     }
@@ -314,13 +379,13 @@ fn for_each_run(
 
 /// Writes the im2col matrix of `images` consecutive images into `col`, `[taps, images·positions]`:
 /// row `c·9 + ky·3 + kx`, column `g·positions + oy·OW + ox` holds input `(g, c, oy·s+ky−1,
-/// ox·s+kx−1)`, zero outside the image. `split` is scratch space for stride-2 planes.
+/// ox·s+kx−1)`, zero outside the image. `padded` is scratch space.
 fn im2col(
     x: &[f32],
     geometry: &ConvGeometry,
     images: usize,
     col: &mut [f32],
-    split: &mut Vec<f32>,
+    padded: &mut PaddedPlane,
 ) {
     let (h, w, s, ow) = (
         geometry.height,
@@ -328,31 +393,20 @@ fn im2col(
         geometry.stride,
         geometry.out_width(),
     );
-    let columns = images * geometry.positions();
+    let (columns, positions) = (images * geometry.positions(), geometry.positions());
     for g in 0..images {
         let image = &x[g * geometry.input_len()..][..geometry.input_len()];
         for c in 0..geometry.in_channels {
-            let mut plane = &image[c * h * w..][..h * w];
-            if s == 2 {
-                split.resize(h * w, 0.0);
-                deinterleave(plane, w, split);
-                plane = split;
-            }
-            for_each_run(geometry, columns, (g, c), |start, input_row, tap| {
+            padded.fill(&image[c * h * w..][..h * w], w);
+            let source = &padded.values;
+            padded.layout.runs(geometry, |tap, oy, run| {
+                let start = (c * 9 + tap) * columns + g * positions + oy * ow;
                 let out = &mut col[start..][..ow];
-                let Some(row) = input_row else {
-                    out.fill(0.0);
-                    return;
-                };
-                let source = &plane[row..][..w];
-                out[..tap.lo].fill(0.0);
-                out[tap.hi..].fill(0.0);
-                match &tap.range {
-                    Some(range) => out[tap.lo..tap.hi].copy_from_slice(&source[range.clone()]),
-                    None => {
-                        for (ox, value) in out[tap.lo..tap.hi].iter_mut().enumerate() {
-                            *value = source[(tap.lo + ox) * s + tap.kx - 1];
-                        }
+                if s <= 2 {
+                    out.copy_from_slice(&source[run]);
+                } else {
+                    for (ox, value) in out.iter_mut().enumerate() {
+                        *value = source[run.start + ox * s];
                     }
                 }
             });
@@ -361,49 +415,40 @@ fn im2col(
 }
 
 /// The adjoint of [`im2col`]: adds each column entry back onto the input position it was read
-/// from (`dx` must start at zero). `split` is scratch space for stride-2 planes.
+/// from. `padded` is scratch space.
 fn col2im(
     col: &[f32],
     geometry: &ConvGeometry,
     images: usize,
     dx: &mut [f32],
-    split: &mut Vec<f32>,
+    padded: &mut PaddedPlane,
 ) {
-    let (h, w, s) = (geometry.height, geometry.width, geometry.stride);
-    let columns = images * geometry.positions();
+    let (h, w, s, ow) = (
+        geometry.height,
+        geometry.width,
+        geometry.stride,
+        geometry.out_width(),
+    );
+    let (columns, positions) = (images * geometry.positions(), geometry.positions());
     for g in 0..images {
         let image = &mut dx[g * geometry.input_len()..][..geometry.input_len()];
         for c in 0..geometry.in_channels {
-            let plane = &mut image[c * h * w..][..h * w];
-            let target_plane: &mut [f32] = if s == 2 {
-                split.clear();
-                split.resize(h * w, 0.0);
-                split
-            } else {
-                plane
-            };
-            for_each_run(geometry, columns, (g, c), |start, input_row, tap| {
-                let Some(row) = input_row else {
-                    return;
-                };
-                let values = &col[start + tap.lo..start + tap.hi];
-                let target = &mut target_plane[row..][..w];
-                match &tap.range {
-                    Some(range) => {
-                        for (t, v) in target[range.clone()].iter_mut().zip(values) {
-                            *t += v;
-                        }
+            padded.values.fill(0.0);
+            let (layout, target) = (padded.layout, &mut padded.values);
+            layout.runs(geometry, |tap, oy, run| {
+                let start = (c * 9 + tap) * columns + g * positions + oy * ow;
+                let values = &col[start..][..ow];
+                if s <= 2 {
+                    for (t, v) in target[run].iter_mut().zip(values) {
+                        *t += v;
                     }
-                    None => {
-                        for (ox, v) in values.iter().enumerate() {
-                            target[(tap.lo + ox) * s + tap.kx - 1] += v;
-                        }
+                } else {
+                    for (ox, v) in values.iter().enumerate() {
+                        target[run.start + ox * s] += v;
                     }
                 }
             });
-            if s == 2 {
-                interleave_add(split, w, &mut image[c * h * w..][..h * w]);
-            }
+            padded.add_interior_to(&mut image[c * h * w..][..h * w], w);
         }
     }
 }
@@ -428,6 +473,10 @@ pub fn conv3x3_forward(
     bias: &[f32],
     geometry: ConvGeometry,
 ) -> Vec<f32> {
+    #[cfg(target_arch = "x86_64")]
+    if geometry.implicit() {
+        return super::implicit::forward(x, weight, bias, geometry);
+    }
     if geometry.direct() {
         direct_forward(x, weight, Some(bias), geometry)
     } else {
@@ -444,6 +493,10 @@ pub fn conv3x3_backward(
     geometry: ConvGeometry,
     input_gradient: bool,
 ) -> ConvGradients {
+    #[cfg(target_arch = "x86_64")]
+    if geometry.implicit() {
+        return super::implicit::backward(x, weight, grad, geometry, input_gradient);
+    }
     if geometry.direct() {
         direct_backward(x, weight, grad, geometry, input_gradient)
     } else {
@@ -460,12 +513,12 @@ fn gemm_forward(x: &[f32], weight: &[f32], bias: &[f32], geometry: ConvGeometry)
     out.par_chunks_mut(group * output_len)
         .zip(x.par_chunks(group * input_len))
         .for_each_init(
-            || (Vec::new(), Vec::new(), Vec::new()),
-            |(col, product, split), (out, x)| {
+            || (Vec::new(), Vec::new(), PaddedPlane::new(&geometry)),
+            |(col, product, padded), (out, x)| {
                 let images = x.len() / input_len;
                 let columns = images * positions;
                 col.resize(taps * columns, 0.0);
-                im2col(x, &geometry, images, col, split);
+                im2col(x, &geometry, images, col, padded);
                 // out[co, columns] = W[co, taps] · col[taps, columns].
                 let project = |dst: &mut [f32]| {
                     matmul(
@@ -505,7 +558,7 @@ fn gemm_backward(
     let group = geometry.images_per_group();
     // One group of images: its weight and bias gradients, and when asked for, its share of the
     // input gradient `dx`.
-    let per_group = |(col, gathered, split): &mut (Vec<f32>, Vec<f32>, Vec<f32>),
+    let per_group = |(col, gathered, padded): &mut (Vec<f32>, Vec<f32>, PaddedPlane),
                      x: &[f32],
                      grad: &[f32],
                      dx: Option<&mut [f32]>| {
@@ -523,25 +576,17 @@ fn gemm_backward(
             .map(|row| row.iter().sum())
             .collect();
         col.resize(taps * columns, 0.0);
-        im2col(x, &geometry, images, col, split);
-        // dWᵀ[taps, co] = col[taps, columns] · Gᵀ[columns, co]: the product with the many-rowed
-        // operand on the left suits the GEMM's kernels (measured faster than dW = G · colᵀ, whose
-        // left operand has only `co` rows), then transposed.
-        let mut transposed = vec![0.0; taps * co];
-        matmul(
-            &mut transposed,
-            (taps, co, columns),
-            col,
-            (columns, 1),
-            grad_matrix,
-            (1, columns),
-        );
+        im2col(x, &geometry, images, col, padded);
+        // dW[co, taps] = G[co, columns] · col[taps, columns]ᵀ, a dot product per weight.
         let mut weight_grad = vec![0.0; co * taps];
-        for (t, row) in transposed.chunks(co).enumerate() {
-            for (o, v) in row.iter().enumerate() {
-                weight_grad[o * taps + t] = *v;
-            }
-        }
+        matmul_transposed(
+            &mut weight_grad,
+            (co, taps, columns),
+            grad_matrix,
+            columns,
+            col,
+            columns,
+        );
         if let Some(dx) = dx {
             // dcol[taps, columns] = Wᵀ[taps, co] · G[co, columns], then back to pixels.
             matmul(
@@ -552,11 +597,11 @@ fn gemm_backward(
                 grad_matrix,
                 (columns, 1),
             );
-            col2im(col, &geometry, images, dx, split);
+            col2im(col, &geometry, images, dx, padded);
         }
         (weight_grad, bias_grad)
     };
-    let scratch = || (Vec::new(), Vec::new(), Vec::new());
+    let scratch = || (Vec::new(), Vec::new(), PaddedPlane::new(&geometry));
     let groups = || {
         x.par_chunks(group * input_len)
             .zip(grad.par_chunks(group * output_len))
@@ -703,7 +748,7 @@ fn direct_weight_grad_kernel(x: &[f32], grad: &[f32], g: &ConvGeometry, dw: &mut
 
 /// The kernel of a stride-1 convolution's input gradient: `[in, out, 3, 3]`, each 3×3 kernel
 /// rotated by half a turn.
-fn flipped_transpose(weight: &[f32], g: &ConvGeometry) -> Vec<f32> {
+pub(super) fn flipped_transpose(weight: &[f32], g: &ConvGeometry) -> Vec<f32> {
     let (ci, co) = (g.in_channels, g.out_channels);
     let mut flipped = vec![0.0; weight.len()];
     for o in 0..co {
@@ -766,7 +811,7 @@ fn direct_backward(
 /// another in batch order, never in a tree that rayon's work stealing shapes: float addition is not
 /// associative, and a split that varied from run to run made training with one seed differ in the
 /// fourth digit of its loss after a few steps.
-fn add_gradients(
+pub(super) fn add_gradients(
     (mut dw, mut db): (Vec<f32>, Vec<f32>),
     (w, b): (Vec<f32>, Vec<f32>),
 ) -> (Vec<f32>, Vec<f32>) {
@@ -1022,6 +1067,9 @@ mod tests {
             g(9, 6, 2, 2, 5, 2),
             g(2, 16, 6, 6, 12, 1),
             g(3, 2, 1, 4, 3, 1),
+            // Wide enough for the implicit GEMM on AVX-512: not square, seven output channels (a
+            // full panel of six and one more), nine input channels (dot tiles with tails).
+            g(2, 9, 12, 14, 7, 1),
         ]
     }
 

@@ -10,7 +10,11 @@
 //! own backward step in burn's autograph; anywhere else (the wgpu device) they run burn's own
 //! operations, so model code calls them unconditionally and the same model runs on every device.
 
+#[cfg(target_arch = "x86_64")]
+pub mod avx512;
 pub mod host;
+#[cfg(target_arch = "x86_64")]
+mod implicit;
 
 use burn::nn::conv::Conv2d;
 use burn::nn::{LeakyRelu, PaddingConfig2d};

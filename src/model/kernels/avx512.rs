@@ -1,0 +1,214 @@
+//! Matrix products in AVX-512 for the convolution kernels of [`super::host`], on x86-64 CPUs that
+//! have it (checked at run time by the caller).
+//!
+//! The `gemm` crate picks its widest kernels at run time too, but on a stable compiler those stop
+//! at AVX2 + FMA: on this project's development CPU it reached 45–50 GFLOP/s per core on the
+//! convolutions' products, about half of what eight-lane FMA allows and a quarter of sixteen-lane.
+//! The two products here are the shapes the convolutions need and nothing else:
+//!
+//! - [`product`]: `C = A · B` with `B`'s rows contiguous (the forward pass `W · col`, and the
+//!   input gradient `Wᵀ · G`). `A` is packed into panels of up to [`ROWS`] rows; each step of the
+//!   inner loop loads 64 columns of one row of `B` and adds them, times one broadcast entry of
+//!   `A`, into 4 × rows accumulators held in registers.
+//! - [`product_transposed`]: `C = A · Bᵀ` with both operands' rows contiguous (the weight
+//!   gradient `G · colᵀ`, a sum over positions): 4 × 6 dot products at a time, sixteen positions
+//!   per step, reduced at the end.
+//!
+//! Both add in one fixed order whatever the alignment or the thread, so results are reproducible
+//! bit for bit (a resumed training run must follow the uninterrupted one exactly). Column and
+//! position tails use masked loads and stores, so any size works.
+
+use std::arch::x86_64::*;
+
+/// Rows of `A` per panel of [`product`]: 6 × 4 accumulators, 4 loads of `B` and a broadcast
+/// fill 29 of the 32 vector registers.
+pub const ROWS: usize = 6;
+
+/// Columns of `B` per strip of [`product`]: four 16-lane vectors.
+const STRIP: usize = 64;
+
+/// The mask of the first `n` of 16 lanes (`n` ≥ 16 gives all of them).
+#[inline(always)]
+fn lanes(n: usize) -> __mmask16 {
+    if n >= 16 {
+        0xFFFF
+    } else {
+        ((1u32 << n) - 1) as __mmask16
+    }
+}
+
+/// `C[m×n] = A[m×k] · B[k×n]`, `C` of row stride `c_rs` (contiguous columns), `A` given by its
+/// row and column strides, `B` by where each of its `k` rows starts (`b_rows`; contiguous
+/// columns). Rows anywhere make it an implicit im2col: row `(c, ky, kx)` of a convolution's
+/// im2col matrix is just the padded input plane `c` shifted by `(ky, kx)`.
+///
+/// # Safety
+/// The CPU must have AVX-512 F, and every element the sizes, strides and row starts address must
+/// lie inside the slices (the caller checks both).
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+pub unsafe fn product(
+    (m, n, k): (usize, usize, usize),
+    a: &[f32],
+    (a_rs, a_cs): (usize, usize),
+    b: &[f32],
+    b_rows: &[usize],
+    c: &mut [f32],
+    c_rs: usize,
+) {
+    // Panels of A: packed[panel][k][ROWS], rows past `m` zero.
+    let panels = m.div_ceil(ROWS);
+    let mut packed = vec![0.0f32; panels * k * ROWS];
+    for (p, panel) in packed.chunks_mut(k * ROWS).enumerate() {
+        for i in 0..ROWS.min(m - p * ROWS) {
+            let row = (p * ROWS + i) * a_rs;
+            for kk in 0..k {
+                panel[kk * ROWS + i] = a[row + kk * a_cs];
+            }
+        }
+    }
+    for j in (0..n).step_by(STRIP) {
+        let width = STRIP.min(n - j);
+        let masks = [0, 16, 32, 48].map(|v| lanes(width.saturating_sub(v)));
+        for (p, panel) in packed.chunks(k * ROWS).enumerate() {
+            let rows = ROWS.min(m - p * ROWS);
+            // SAFETY: the strip's columns `j..j + width` and the panel's rows lie inside `B` and
+            // `C` (caller's contract); masked lanes are neither read nor written.
+            unsafe {
+                let b = b.as_ptr().add(j);
+                let c = c.as_mut_ptr().add(p * ROWS * c_rs + j);
+                let panel = panel.as_ptr();
+                match rows {
+                    6 => strip_kernel::<6>(panel, b, b_rows, masks, c, c_rs),
+                    5 => strip_kernel::<5>(panel, b, b_rows, masks, c, c_rs),
+                    4 => strip_kernel::<4>(panel, b, b_rows, masks, c, c_rs),
+                    3 => strip_kernel::<3>(panel, b, b_rows, masks, c, c_rs),
+                    2 => strip_kernel::<2>(panel, b, b_rows, masks, c, c_rs),
+                    _ => strip_kernel::<1>(panel, b, b_rows, masks, c, c_rs),
+                }
+            }
+        }
+    }
+}
+
+/// `R` rows × one strip of [`product`]: `c[i][0..64] = Σₖ panel[k][i] · b[k][0..64]`, lanes
+/// outside `masks` untouched.
+#[inline(always)]
+unsafe fn strip_kernel<const R: usize>(
+    panel: *const f32,
+    b: *const f32,
+    b_rows: &[usize],
+    masks: [__mmask16; 4],
+    c: *mut f32,
+    c_rs: usize,
+) {
+    // SAFETY (whole body): pointers as promised by `product`.
+    unsafe {
+        let mut acc = [[_mm512_setzero_ps(); 4]; R];
+        for (kk, &start) in b_rows.iter().enumerate() {
+            let row = b.add(start);
+            // Loops, not closures: a closure does not inherit this function's target features.
+            let mut bv = [_mm512_setzero_ps(); 4];
+            for v in 0..4 {
+                bv[v] = _mm512_maskz_loadu_ps(masks[v], row.add(16 * v));
+            }
+            let a = panel.add(kk * ROWS);
+            for (i, acc) in acc.iter_mut().enumerate() {
+                let av = _mm512_set1_ps(*a.add(i));
+                for v in 0..4 {
+                    acc[v] = _mm512_fmadd_ps(av, bv[v], acc[v]);
+                }
+            }
+        }
+        for (i, acc) in acc.iter().enumerate() {
+            let row = c.add(i * c_rs);
+            for v in 0..4 {
+                _mm512_mask_storeu_ps(row.add(16 * v), masks[v], acc[v]);
+            }
+        }
+    }
+}
+
+/// Rows of `A` and of `B` per tile of [`product_transposed`].
+const TILE: (usize, usize) = (TILE_ROWS, TILE_COLUMNS);
+const TILE_ROWS: usize = 4;
+const TILE_COLUMNS: usize = 4;
+
+/// `C[m×n] = A[m×k] · B[n×k]ᵀ`: `C[i][j]` is the dot product of the `k` contiguous values of
+/// row `i` of `A` (starting at `a[a_rows[i]]`) and of row `j` of `B` (at `b[b_rows[j]]`); `C`
+/// has row stride `c_rs`. With rows anywhere, `B` can be an implicit im2col matrix (see
+/// [`product`]).
+///
+/// # Safety
+/// As for [`product`].
+#[target_feature(enable = "avx512f")]
+pub unsafe fn product_transposed(
+    k: usize,
+    (a, a_rows): (&[f32], &[usize]),
+    (b, b_rows): (&[f32], &[usize]),
+    c: &mut [f32],
+    c_rs: usize,
+) {
+    let (m, n) = (a_rows.len(), b_rows.len());
+    if m == 0 || n == 0 {
+        return;
+    }
+    let (tr, tc) = TILE;
+    for i in (0..m).step_by(tr) {
+        // Rows past the end repeat the last one; their sums are not stored.
+        let rows: [usize; TILE_ROWS] = std::array::from_fn(|r| (i + r).min(m - 1));
+        for j in (0..n).step_by(tc) {
+            let columns: [usize; TILE_COLUMNS] = std::array::from_fn(|s| (j + s).min(n - 1));
+            // SAFETY: every row index is below `m` or `n`, and each row holds `k` values
+            // (caller's contract).
+            let sums = unsafe {
+                dot_tile(
+                    k,
+                    rows.map(|r| a.as_ptr().add(a_rows[r])),
+                    columns.map(|s| b.as_ptr().add(b_rows[s])),
+                )
+            };
+            for (r, sums) in sums.iter().enumerate().take(m - i) {
+                for (s, sum) in sums.iter().enumerate().take(n - j) {
+                    c[(i + r) * c_rs + j + s] = *sum;
+                }
+            }
+        }
+    }
+}
+
+/// The 4 × 6 dot products of `k` values between the rows `a` and the rows `b`. Not inlined: on its
+/// own the register allocator keeps all 24 accumulators in registers.
+#[target_feature(enable = "avx512f")]
+#[inline(never)]
+unsafe fn dot_tile(
+    k: usize,
+    a: [*const f32; TILE_ROWS],
+    b: [*const f32; TILE_COLUMNS],
+) -> [[f32; TILE_COLUMNS]; TILE_ROWS] {
+    // SAFETY (whole body): each pointer addresses `k` readable values.
+    unsafe {
+        let mut acc = [[_mm512_setzero_ps(); TILE_COLUMNS]; TILE_ROWS];
+        for start in (0..k).step_by(16) {
+            let mask = lanes(k - start);
+            // Loops, not closures: a closure does not inherit this function's target features.
+            let mut av = [_mm512_setzero_ps(); TILE_ROWS];
+            for r in 0..TILE_ROWS {
+                av[r] = _mm512_maskz_loadu_ps(mask, a[r].add(start));
+            }
+            for s in 0..TILE_COLUMNS {
+                let bv = _mm512_maskz_loadu_ps(mask, b[s].add(start));
+                for r in 0..TILE_ROWS {
+                    acc[r][s] = _mm512_fmadd_ps(av[r], bv, acc[r][s]);
+                }
+            }
+        }
+        let mut sums = [[0.0; TILE_COLUMNS]; TILE_ROWS];
+        for r in 0..TILE_ROWS {
+            for s in 0..TILE_COLUMNS {
+                sums[r][s] = _mm512_reduce_add_ps(acc[r][s]);
+            }
+        }
+        sums
+    }
+}
