@@ -23,9 +23,11 @@ const TARGET_COLUMNS: usize = 256;
 const DIRECT_MAX_CHANNEL_PAIRS: usize = 32;
 
 /// Stride-1 layers at least this wide run as implicit GEMMs ([`super::implicit`]) on CPUs with
-/// AVX-512: computing outputs on the padded width costs `(W + 2) / W` as much, which narrower
-/// layers (the decoder's 4×4 and 8×8) would pay more for than the im2col copy saves.
-pub(super) const IMPLICIT_MIN_WIDTH: usize = 12;
+/// AVX-512: computing outputs on the padded grid costs `(H + 1)(W + 2) / HW` as much, which the
+/// decoder's 4×4 layer (2.2 times) pays more for in its backward pass than the im2col copy saves
+/// (measured: forward 3.0 → 2.5 ms, backward 7.4 → 8.3 ms); its 8×8 layer gains both ways (3.0 →
+/// 2.1, 7.2 → 5.3 ms).
+pub(super) const IMPLICIT_MIN_WIDTH: usize = 8;
 
 /// Defines `fn $name(args)` that runs `$kernel(args)` compiled for AVX-512 (F) when the CPU has it,
 /// else for AVX2 and FMA when it has those, and as compiled for the target otherwise. `$kernel`
@@ -139,7 +141,7 @@ impl ConvGeometry {
 
     /// Images per unit of work: enough that a product has about [`TARGET_COLUMNS`] columns, few
     /// enough that every thread of the pool gets a group.
-    fn images_per_group(&self) -> usize {
+    pub(super) fn images_per_group(&self) -> usize {
         let wanted = TARGET_COLUMNS.div_ceil(self.positions());
         let fair_share = self.batch.div_ceil(rayon::current_num_threads().max(1));
         wanted.clamp(1, fair_share.max(1))
@@ -1070,6 +1072,8 @@ mod tests {
             // Wide enough for the implicit GEMM on AVX-512: not square, seven output channels (a
             // full panel of six and one more), nine input channels (dot tiles with tails).
             g(2, 9, 12, 14, 7, 1),
+            // Implicit GEMM on stacks of three and two images.
+            g(5, 3, 8, 9, 4, 1),
         ]
     }
 
@@ -1125,6 +1129,14 @@ mod tests {
             stride: 1,
         };
         assert!(layer(4, 3).direct() && layer(8, 4).direct() && !layer(16, 8).direct());
+        // With AVX-512, layers 8 or more wide (the test cases 15×15, 12×14 and 8×9 above) run as
+        // implicit GEMMs; narrower ones (4×4, 6×6) and other CPUs keep the paths above.
+        assert_eq!(layer(4, 3).implicit(), avx512_products());
+        let narrow = ConvGeometry {
+            width: 6,
+            ..layer(16, 12)
+        };
+        assert!(!narrow.implicit());
     }
 
     /// The backward pass is checked as an adjoint: for random `r`, `⟨r, conv(x)⟩` is linear in

@@ -1,13 +1,14 @@
 //! Stride-1 3×3 convolutions as implicit GEMMs on AVX-512 (see [`super::avx512`]): no im2col
 //! matrix is written.
 //!
-//! Each image's channels are copied once into zero-bordered planes `(H + 2) × (W + 2)` (plus two
-//! values of slack). The outputs are computed on the padded width: output `(y, x)` becomes column
-//! `q = y·(W + 2) + x`, of which the last two of each row are discarded. Kernel tap `(c, ky, kx)`
-//! then reads, for every column `q`, padded value `q + ky·(W + 2) + kx` of plane `c`: row
-//! `(c, ky, kx)` of the im2col matrix is a contiguous run of the padded planes, which the
-//! products read in place. The price is computing `(W + 2) / W` as many outputs, so it is used for
-//! layers at least [`super::host::IMPLICIT_MIN_WIDTH`] wide (in the models: 15 to 120).
+//! A group of images is copied once into zero-bordered planes, one per channel, the images stacked
+//! one above the other with one zero row between them (see [`Padded`]). The outputs are computed
+//! on that padded grid: output `(y, x)` of the first image becomes column `q = y·(W + 2) + x`, and
+//! the columns that fall on the border are discarded. Kernel tap `(c, ky, kx)` then reads, for
+//! every column `q`, padded value `q + ky·(W + 2) + kx` of plane `c`: row `(c, ky, kx)` of the
+//! im2col matrix is a contiguous run of the padded planes, which the products read in place. The
+//! price is computing about `(H + 1)(W + 2) / HW` as many outputs, so it is used for layers at
+//! least [`super::host::IMPLICIT_MIN_WIDTH`] wide (in the models: 8 to 120).
 //!
 //! The backward pass reuses the layout: the input gradient is the forward pass of the transposed
 //! layer (flipped kernel) on the padded output gradient, and the weight gradient the dot products
@@ -19,36 +20,48 @@ use rayon::prelude::*;
 use super::avx512;
 use super::host::{ConvGeometry, ConvGradients, add_gradients, flipped_transpose};
 
-/// The padded layout of one image's planes.
+/// The padded layout of a group of images: per channel, the images' planes stacked one above the
+/// other, one zero row between neighbours (the bottom border of one is the top border of the
+/// next), a zero column on either side, and two values of slack.
 #[derive(Debug, Clone, Copy)]
 struct Padded {
     /// Values per padded row, `W + 2`.
     width: usize,
-    /// Values per padded plane, `(H + 2)·(W + 2) + 2` (the slack is read by the last tap of the
-    /// last discarded column).
+    /// Rows per image in the stack, `H + 1` (its rows and the zero row below them).
+    pitch: usize,
+    /// Values per padded channel, `(G·(H + 1) + 1)·(W + 2) + 2` (the slack is read by the last
+    /// tap of the last discarded column).
     plane: usize,
-    /// Columns of the padded-width outputs, `H·(W + 2)`.
+    /// Columns of the padded-width outputs, `(G·(H + 1) − 1)·(W + 2)`: output `(g, y, x)` is
+    /// column `(g·(H + 1) + y)·(W + 2) + x`, the rest discarded (no row after the last image).
     grid: usize,
+    /// Images in the group.
+    images: usize,
 }
 
 impl Padded {
-    fn of(g: &ConvGeometry) -> Self {
-        let width = g.width + 2;
+    fn of(g: &ConvGeometry, images: usize) -> Self {
+        let (width, pitch) = (g.width + 2, g.height + 1);
         Self {
             width,
-            plane: (g.height + 2) * width + 2,
-            grid: g.height * width,
+            pitch,
+            plane: (images * pitch + 1) * width + 2,
+            grid: (images * pitch - 1) * width,
+            images,
         }
     }
 
-    /// Copies `channels` planes `[H, W]` of `image` into `padded`, zero around them.
-    fn fill(&self, image: &[f32], (h, w): (usize, usize), padded: &mut Vec<f32>) {
-        let channels = image.len() / (h * w);
+    /// Copies the group's `images` `[G, channels, H, W]` into `padded`, zero around them.
+    fn fill(&self, images: &[f32], (h, w): (usize, usize), padded: &mut Vec<f32>) {
+        let channels = images.len() / (self.images * h * w);
         padded.clear();
         padded.resize(channels * self.plane, 0.0);
-        for (plane, source) in padded.chunks_mut(self.plane).zip(image.chunks(h * w)) {
+        for (i, source) in images.chunks(h * w).enumerate() {
+            let (image, c) = (i / channels, i % channels);
+            let plane = &mut padded[c * self.plane..][..self.plane];
             for (y, row) in source.chunks(w).enumerate() {
-                plane[(y + 1) * self.width + 1..][..w].copy_from_slice(row);
+                let at = (image * self.pitch + y + 1) * self.width + 1;
+                plane[at..][..w].copy_from_slice(row);
             }
         }
     }
@@ -60,8 +73,8 @@ impl Padded {
             .collect()
     }
 
-    /// `out[r][y][x] = grid[r][y·(W + 2) + x] + offset(r)`: the kept columns of padded-width
-    /// outputs.
+    /// `out[g][r][y][x] = grid[r][(g·(H + 1) + y)·(W + 2) + x] + offset(r)`: the kept columns of
+    /// padded-width outputs of `rows` channels, back in image order.
     fn crop(
         &self,
         grid: &[f32],
@@ -69,12 +82,11 @@ impl Padded {
         out: &mut [f32],
         offset: impl Fn(usize) -> f32,
     ) {
-        for (r, (plane, source)) in out
-            .chunks_mut(h * w)
-            .zip(grid.chunks(self.grid))
-            .enumerate()
-        {
+        let rows = grid.len() / self.grid;
+        for (i, plane) in out.chunks_mut(h * w).enumerate() {
+            let (image, r) = (i / rows, i % rows);
             let b = offset(r);
+            let source = &grid[r * self.grid + image * self.pitch * self.width..];
             for (row, source) in plane.chunks_mut(w).zip(source.chunks(self.width)) {
                 for (t, v) in row.iter_mut().zip(source) {
                     *t = v + b;
@@ -116,16 +128,17 @@ fn dots(
 
 /// The forward pass: `x` `[batch, in, H, W]` → `[batch, out, H, W]`.
 pub fn forward(x: &[f32], weight: &[f32], bias: &[f32], g: ConvGeometry) -> Vec<f32> {
-    let padded = Padded::of(&g);
-    let rows = padded.tap_rows(g.in_channels);
+    let group = g.images_per_group();
     let mut out = vec![0.0; g.batch * g.output_len()];
-    out.par_chunks_mut(g.output_len())
-        .zip(x.par_chunks(g.input_len()))
+    out.par_chunks_mut(group * g.output_len())
+        .zip(x.par_chunks(group * g.input_len()))
         .for_each_init(
             || (Vec::new(), Vec::new()),
             |(planes, grid), (out, x)| {
+                let padded = Padded::of(&g, x.len() / g.input_len());
                 padded.fill(x, (g.height, g.width), planes);
                 grid.resize(g.out_channels * padded.grid, 0.0);
+                let rows = padded.tap_rows(g.in_channels);
                 product(grid, weight, (planes, &rows), padded.grid);
                 padded.crop(grid, (g.height, g.width), out, |o| bias[o]);
             },
@@ -142,56 +155,60 @@ pub fn backward(
     g: ConvGeometry,
     input_gradient: bool,
 ) -> ConvGradients {
-    let padded = Padded::of(&g);
-    let (co, taps) = (g.out_channels, g.taps());
-    let input_rows = padded.tap_rows(g.in_channels);
-    let grad_rows = padded.tap_rows(co);
-    // The output gradient's kept columns, read from its padded planes: column q is padded value
-    // q + W + 3 (row y + 1, sample x + 1); the discarded columns land on the zero border.
-    let kept: Vec<usize> = (0..co)
-        .map(|o| o * padded.plane + padded.width + 1)
-        .collect();
+    let (co, taps, group) = (g.out_channels, g.taps(), g.images_per_group());
     let flipped = flipped_transpose(weight, &g);
     let mut dx = if input_gradient {
         vec![0.0; g.batch * g.input_len()]
     } else {
         Vec::new()
     };
-    let per_image =
+    let per_group =
         |(planes, grad_planes, grid, dw): &mut (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>),
          x: &[f32],
          grad: &[f32],
          dx: Option<&mut [f32]>| {
+            let padded = Padded::of(&g, x.len() / g.input_len());
             padded.fill(x, (g.height, g.width), planes);
             padded.fill(grad, (g.height, g.width), grad_planes);
-            dw.resize(co * taps, 0.0);
-            dots(dw, padded.grid, (grad_planes, &kept), (planes, &input_rows));
-            let db: Vec<f32> = grad
-                .chunks(g.positions())
-                .map(|plane| plane.iter().sum())
+            // The output gradient's kept columns, read from its padded planes: column q is padded
+            // value q + W + 3 (one row down, one sample right); the discarded columns land on zeros.
+            let kept: Vec<usize> = (0..co)
+                .map(|o| o * padded.plane + padded.width + 1)
                 .collect();
+            dw.resize(co * taps, 0.0);
+            dots(
+                dw,
+                padded.grid,
+                (grad_planes, &kept),
+                (planes, &padded.tap_rows(g.in_channels)),
+            );
+            let mut db = vec![0.0; co];
+            for (i, plane) in grad.chunks(g.positions()).enumerate() {
+                db[i % co] += plane.iter().sum::<f32>();
+            }
             if let Some(dx) = dx {
                 grid.resize(g.in_channels * padded.grid, 0.0);
-                product(grid, &flipped, (grad_planes, &grad_rows), padded.grid);
+                let rows = padded.tap_rows(co);
+                product(grid, &flipped, (grad_planes, &rows), padded.grid);
                 padded.crop(grid, (g.height, g.width), dx, |_| 0.0);
             }
             (dw.clone(), db)
         };
     let scratch = || (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    let images = || {
-        x.par_chunks(g.input_len())
-            .zip(grad.par_chunks(g.output_len()))
+    let groups = || {
+        x.par_chunks(group * g.input_len())
+            .zip(grad.par_chunks(group * g.output_len()))
     };
     let partials: Vec<(Vec<f32>, Vec<f32>)> = if input_gradient {
-        images()
-            .zip(dx.par_chunks_mut(g.input_len()))
+        groups()
+            .zip(dx.par_chunks_mut(group * g.input_len()))
             .map_init(scratch, |s, ((x, grad), dx)| {
-                per_image(s, x, grad, Some(dx))
+                per_group(s, x, grad, Some(dx))
             })
             .collect()
     } else {
-        images()
-            .map_init(scratch, |s, (x, grad)| per_image(s, x, grad, None))
+        groups()
+            .map_init(scratch, |s, (x, grad)| per_group(s, x, grad, None))
             .collect()
     };
     let (weight, bias) = partials
