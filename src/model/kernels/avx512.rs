@@ -1,10 +1,10 @@
 //! Matrix products in AVX-512 for the convolution kernels of [`super::host`], on x86-64 CPUs that
 //! have it (checked at run time by the caller).
 //!
-//! The `gemm` crate picks its widest kernels at run time too, but on a stable compiler those stop
-//! at AVX2 + FMA: on this project's development CPU it reached 45–50 GFLOP/s per core on the
-//! convolutions' products, about half of what eight-lane FMA allows and a quarter of sixteen-lane.
-//! The two products here are the shapes the convolutions need and nothing else:
+//! The `gemm` crate picks its widest kernels at run time too, but as this crate builds it (without
+//! its `x86-v4` feature, which measured no faster) those stop at AVX2 + FMA: on the development
+//! CPU it reached 45–50 GFLOP/s per core on the convolutions' products, where these reach 80–120.
+//! They are the two shapes the convolutions need and nothing else:
 //!
 //! - [`product`]: `C = A · B` with `B`'s rows contiguous (the forward pass `W · col`, and the
 //!   input gradient `Wᵀ · G`). `A` is packed into panels of up to [`ROWS`] rows; each step of the

@@ -417,7 +417,8 @@ fn im2col(
 }
 
 /// The adjoint of [`im2col`]: adds each column entry back onto the input position it was read
-/// from. `padded` is scratch space.
+/// from. `padded` is scratch space of its own: the sums land on its border too, which an
+/// [`im2col`] plane must keep at zero.
 fn col2im(
     col: &[f32],
     geometry: &ConvGeometry,
@@ -560,50 +561,54 @@ fn gemm_backward(
     let group = geometry.images_per_group();
     // One group of images: its weight and bias gradients, and when asked for, its share of the
     // input gradient `dx`.
-    let per_group = |(col, gathered, padded): &mut (Vec<f32>, Vec<f32>, PaddedPlane),
-                     x: &[f32],
-                     grad: &[f32],
-                     dx: Option<&mut [f32]>| {
-        let images = x.len() / input_len;
-        let columns = images * positions;
-        let grad_matrix: &[f32] = if images == 1 {
-            grad
-        } else {
-            gathered.resize(co * columns, 0.0);
-            swap_outer_axes(grad, (images, co), positions, gathered);
-            gathered
-        };
-        let bias_grad: Vec<f32> = grad_matrix
-            .chunks(columns)
-            .map(|row| row.iter().sum())
-            .collect();
-        col.resize(taps * columns, 0.0);
-        im2col(x, &geometry, images, col, padded);
-        // dW[co, taps] = G[co, columns] · col[taps, columns]ᵀ, a dot product per weight.
-        let mut weight_grad = vec![0.0; co * taps];
-        matmul_transposed(
-            &mut weight_grad,
-            (co, taps, columns),
-            grad_matrix,
-            columns,
-            col,
-            columns,
-        );
-        if let Some(dx) = dx {
-            // dcol[taps, columns] = Wᵀ[taps, co] · G[co, columns], then back to pixels.
-            matmul(
-                col,
-                (taps, columns, co),
-                weight,
-                (1, taps),
+    let per_group =
+        |(col, gathered, padded, sums): &mut (Vec<f32>, Vec<f32>, PaddedPlane, PaddedPlane),
+         x: &[f32],
+         grad: &[f32],
+         dx: Option<&mut [f32]>| {
+            let images = x.len() / input_len;
+            let columns = images * positions;
+            let grad_matrix: &[f32] = if images == 1 {
+                grad
+            } else {
+                gathered.resize(co * columns, 0.0);
+                swap_outer_axes(grad, (images, co), positions, gathered);
+                gathered
+            };
+            let bias_grad: Vec<f32> = grad_matrix
+                .chunks(columns)
+                .map(|row| row.iter().sum())
+                .collect();
+            col.resize(taps * columns, 0.0);
+            im2col(x, &geometry, images, col, padded);
+            // dW[co, taps] = G[co, columns] · col[taps, columns]ᵀ, a dot product per weight.
+            let mut weight_grad = vec![0.0; co * taps];
+            matmul_transposed(
+                &mut weight_grad,
+                (co, taps, columns),
                 grad_matrix,
-                (columns, 1),
+                columns,
+                col,
+                columns,
             );
-            col2im(col, &geometry, images, dx, padded);
-        }
-        (weight_grad, bias_grad)
+            if let Some(dx) = dx {
+                // dcol[taps, columns] = Wᵀ[taps, co] · G[co, columns], then back to pixels.
+                matmul(
+                    col,
+                    (taps, columns, co),
+                    weight,
+                    (1, taps),
+                    grad_matrix,
+                    (columns, 1),
+                );
+                col2im(col, &geometry, images, dx, sums);
+            }
+            (weight_grad, bias_grad)
+        };
+    let scratch = || {
+        let plane = || PaddedPlane::new(&geometry);
+        (Vec::new(), Vec::new(), plane(), plane())
     };
-    let scratch = || (Vec::new(), Vec::new(), PaddedPlane::new(&geometry));
     let groups = || {
         x.par_chunks(group * input_len)
             .zip(grad.par_chunks(group * output_len))
@@ -1188,6 +1193,57 @@ mod tests {
                 .collect();
             assert_close(&grads.bias, &bias, &format!("bias {g_name}"));
             assert!(backward(&x, &w, &r, g, false).input.is_none());
+        }
+    }
+
+    /// A batch split into many groups of images (more than one per thread) must give what the
+    /// images give one at a time: the input gradient image by image and the sum of the weight and
+    /// bias gradients. (Scratch space one group leaves dirty for the next shows only when rayon
+    /// hands a thread several groups, which it does not always do at this size; the training
+    /// test `the_same_seed_gives_the_same_curve_bit_for_bit` caught such a bug at batch 32.)
+    #[test]
+    fn a_batch_of_many_groups_gives_the_gradients_of_its_images() {
+        let g = |in_channels, width, out_channels, stride| ConvGeometry {
+            batch: 7,
+            in_channels,
+            height: width,
+            width,
+            out_channels,
+            stride,
+        };
+        // Stride 2 and stride 1 on im2col (positions ≥ 256: one image per group), the implicit
+        // GEMM (with AVX-512) and the direct convolution.
+        for g in [
+            g(2, 33, 3, 2),
+            g(3, 4, 5, 1),
+            g(2, 17, 3, 1),
+            g(2, 16, 2, 1),
+        ] {
+            assert!(g.batch > 2 * g.images_per_group() || g.positions() < TARGET_COLUMNS);
+            let x = values(g.batch * g.input_len(), 11);
+            let w = values(g.out_channels * g.taps(), 12);
+            let r = values(g.batch * g.output_len(), 13);
+            let batched = conv3x3_backward(&x, &w, &r, g, true);
+            let one = ConvGeometry { batch: 1, ..g };
+            let mut weight = vec![0.0; w.len()];
+            let mut bias = vec![0.0; g.out_channels];
+            let mut input = Vec::new();
+            for (x, r) in x.chunks(g.input_len()).zip(r.chunks(g.output_len())) {
+                let single = conv3x3_backward(x, &w, r, one, true);
+                weight
+                    .iter_mut()
+                    .zip(&single.weight)
+                    .for_each(|(a, v)| *a += v);
+                bias.iter_mut().zip(&single.bias).for_each(|(a, v)| *a += v);
+                input.extend(single.input.unwrap());
+            }
+            assert_close(&batched.weight, &weight, &format!("weight {g:?}"));
+            assert_close(&batched.bias, &bias, &format!("bias {g:?}"));
+            assert_close(
+                batched.input.as_deref().unwrap(),
+                &input,
+                &format!("input {g:?}"),
+            );
         }
     }
 
