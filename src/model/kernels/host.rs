@@ -1,12 +1,14 @@
 //! The CPU kernels behind [`super`], on plain contiguous `f32` slices in NCHW order: 3×3
-//! convolution with padding 1, forward and backward, as im2col + GEMM or, for stride-1 layers with
-//! few channels, as a direct convolution; bilinear resizing with half-pixel centres, forward and
-//! adjoint; LeakyReLU and its derivative in place.
+//! convolution with padding 1, forward and backward, as an implicit GEMM ([`super::implicit`], on
+//! CPUs with AVX-512, stride-1 layers at least [`IMPLICIT_MIN_WIDTH`] wide), as im2col + GEMM, or,
+//! for stride-1 layers with few channels on other CPUs, as a direct convolution; bilinear resizing
+//! with half-pixel centres, forward and adjoint; LeakyReLU and its derivative in place.
 //!
 //! Work is split over groups of whole images (convolution) or whole planes (resizing) on rayon's
-//! pool. Each group's matrix products run single-threaded in the `gemm` crate, which picks the
-//! widest SIMD the CPU has at run time; the other loops are written to auto-vectorise and compiled
-//! a second time for AVX2 + FMA (`multiversion!`), picked at run time the same way.
+//! pool. Each group's matrix products run single-threaded, on the AVX-512 kernels of
+//! [`super::avx512`] where the CPU has them and in the `gemm` crate otherwise; the other loops are
+//! written to auto-vectorise and compiled again for AVX-512 and for AVX2 + FMA (`multiversion!`),
+//! picked at run time the same way.
 
 use rayon::prelude::*;
 use std::ops::Range;
