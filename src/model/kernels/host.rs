@@ -558,7 +558,7 @@ fn gemm_backward(
     geometry: ConvGeometry,
     input_gradient: bool,
 ) -> ConvGradients {
-    let (input_len, output_len) = (geometry.input_len(), geometry.output_len());
+    let input_len = geometry.input_len();
     let (co, taps, positions) = (geometry.out_channels, geometry.taps(), geometry.positions());
     let group = geometry.images_per_group();
     // One group of images: its weight and bias gradients, and when asked for, its share of the
@@ -611,40 +611,61 @@ fn gemm_backward(
         let plane = || PaddedPlane::new(&geometry);
         (Vec::new(), Vec::new(), plane(), plane())
     };
+    grouped_gradients(
+        (x, grad),
+        &geometry,
+        group,
+        input_gradient,
+        scratch,
+        per_group,
+    )
+}
+
+/// Runs `per_group(scratch, x, grad, dx)` on rayon's pool for each group of `group` images and
+/// sums the groups' (weight, bias) gradients in batch order (see [`add_gradients`]). The input
+/// gradient is allocated, and each group handed its share, only when `input_gradient`: freed
+/// memory the process keeps is not fresh zero pages, so a zeroed buffer costs a pass over it.
+pub(super) fn grouped_gradients<S>(
+    (x, grad): (&[f32], &[f32]),
+    g: &ConvGeometry,
+    group: usize,
+    input_gradient: bool,
+    scratch: impl Fn() -> S + Sync + Send,
+    per_group: impl Fn(&mut S, &[f32], &[f32], Option<&mut [f32]>) -> (Vec<f32>, Vec<f32>) + Sync + Send,
+) -> ConvGradients {
+    let (input_len, output_len) = (g.input_len(), g.output_len());
     let groups = || {
         x.par_chunks(group * input_len)
             .zip(grad.par_chunks(group * output_len))
     };
-    // Allocated only when asked for: freed memory the process keeps is not fresh zero pages, so a
-    // zeroed buffer costs a pass over it.
     let mut dx = if input_gradient {
-        vec![0.0; geometry.batch * input_len]
+        vec![0.0; g.batch * input_len]
     } else {
         Vec::new()
     };
     let partials: Vec<(Vec<f32>, Vec<f32>)> = if input_gradient {
         groups()
             .zip(dx.par_chunks_mut(group * input_len))
-            .map_init(scratch, |s, ((x, grad), dx)| {
+            .map_init(&scratch, |s, ((x, grad), dx)| {
                 per_group(s, x, grad, Some(dx))
             })
             .collect()
     } else {
         groups()
-            .map_init(scratch, |s, (x, grad)| per_group(s, x, grad, None))
+            .map_init(&scratch, |s, (x, grad)| per_group(s, x, grad, None))
             .collect()
     };
-    let (weight_grad, bias_grad) = partials
-        .into_iter()
-        .fold((vec![0.0; co * taps], vec![0.0; co]), add_gradients);
-    // Computing a stride-1 layer's input gradient as the forward pass of the transposed layer
-    // (flipped kernel) measured faster, but a resumed run then departed from an uninterrupted
-    // one in the last bits, for a reason not found yet; the scatter stays.
-    let input = input_gradient.then_some(dx);
+    let (weight, bias) = partials.into_iter().fold(
+        (
+            vec![0.0; g.out_channels * g.taps()],
+            vec![0.0; g.out_channels],
+        ),
+        add_gradients,
+    );
     ConvGradients {
-        input,
-        weight: weight_grad,
-        bias: bias_grad,
+        input: input_gradient.then_some(dx),
+        weight,
+        bias,
     }
 }
 

@@ -18,7 +18,7 @@
 use rayon::prelude::*;
 
 use super::avx512;
-use super::host::{ConvGeometry, ConvGradients, add_gradients, flipped_transpose};
+use super::host::{ConvGeometry, ConvGradients, flipped_transpose, grouped_gradients};
 
 /// The padded layout of a group of images: per channel, the images' planes stacked one above the
 /// other, one zero row between neighbours (the bottom border of one is the top border of the
@@ -157,66 +157,37 @@ pub fn backward(
 ) -> ConvGradients {
     let (co, taps, group) = (g.out_channels, g.taps(), g.images_per_group());
     let flipped = flipped_transpose(weight, &g);
-    let mut dx = if input_gradient {
-        vec![0.0; g.batch * g.input_len()]
-    } else {
-        Vec::new()
+    let per_group = |(planes, grad_planes, grid): &mut (Vec<f32>, Vec<f32>, Vec<f32>),
+                     x: &[f32],
+                     grad: &[f32],
+                     dx: Option<&mut [f32]>| {
+        let padded = Padded::of(&g, x.len() / g.input_len());
+        padded.fill(x, (g.height, g.width), planes);
+        padded.fill(grad, (g.height, g.width), grad_planes);
+        // The output gradient's kept columns, read from its padded planes: column q is padded
+        // value q + W + 3 (one row down, one sample right); the discarded columns land on zeros.
+        let kept: Vec<usize> = (0..co)
+            .map(|o| o * padded.plane + padded.width + 1)
+            .collect();
+        let mut dw = vec![0.0; co * taps];
+        dots(
+            &mut dw,
+            padded.grid,
+            (grad_planes, &kept),
+            (planes, &padded.tap_rows(g.in_channels)),
+        );
+        let mut db = vec![0.0; co];
+        for (i, plane) in grad.chunks(g.positions()).enumerate() {
+            db[i % co] += plane.iter().sum::<f32>();
+        }
+        if let Some(dx) = dx {
+            grid.resize(g.in_channels * padded.grid, 0.0);
+            let rows = padded.tap_rows(co);
+            product(grid, &flipped, (grad_planes, &rows), padded.grid);
+            padded.crop(grid, (g.height, g.width), dx, |_| 0.0);
+        }
+        (dw, db)
     };
-    let per_group =
-        |(planes, grad_planes, grid, dw): &mut (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>),
-         x: &[f32],
-         grad: &[f32],
-         dx: Option<&mut [f32]>| {
-            let padded = Padded::of(&g, x.len() / g.input_len());
-            padded.fill(x, (g.height, g.width), planes);
-            padded.fill(grad, (g.height, g.width), grad_planes);
-            // The output gradient's kept columns, read from its padded planes: column q is padded
-            // value q + W + 3 (one row down, one sample right); the discarded columns land on zeros.
-            let kept: Vec<usize> = (0..co)
-                .map(|o| o * padded.plane + padded.width + 1)
-                .collect();
-            dw.resize(co * taps, 0.0);
-            dots(
-                dw,
-                padded.grid,
-                (grad_planes, &kept),
-                (planes, &padded.tap_rows(g.in_channels)),
-            );
-            let mut db = vec![0.0; co];
-            for (i, plane) in grad.chunks(g.positions()).enumerate() {
-                db[i % co] += plane.iter().sum::<f32>();
-            }
-            if let Some(dx) = dx {
-                grid.resize(g.in_channels * padded.grid, 0.0);
-                let rows = padded.tap_rows(co);
-                product(grid, &flipped, (grad_planes, &rows), padded.grid);
-                padded.crop(grid, (g.height, g.width), dx, |_| 0.0);
-            }
-            (dw.clone(), db)
-        };
-    let scratch = || (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    let groups = || {
-        x.par_chunks(group * g.input_len())
-            .zip(grad.par_chunks(group * g.output_len()))
-    };
-    let partials: Vec<(Vec<f32>, Vec<f32>)> = if input_gradient {
-        groups()
-            .zip(dx.par_chunks_mut(group * g.input_len()))
-            .map_init(scratch, |s, ((x, grad), dx)| {
-                per_group(s, x, grad, Some(dx))
-            })
-            .collect()
-    } else {
-        groups()
-            .map_init(scratch, |s, (x, grad)| per_group(s, x, grad, None))
-            .collect()
-    };
-    let (weight, bias) = partials
-        .into_iter()
-        .fold((vec![0.0; co * taps], vec![0.0; co]), add_gradients);
-    ConvGradients {
-        input: input_gradient.then_some(dx),
-        weight,
-        bias,
-    }
+    let scratch = || (Vec::new(), Vec::new(), Vec::new());
+    grouped_gradients((x, grad), &g, group, input_gradient, scratch, per_group)
 }
