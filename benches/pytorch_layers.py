@@ -1,6 +1,7 @@
-"""The PyTorch twin of `shapepose bench train --profile`'s per-layer table: each convolution (with
-its LeakyReLU, as the models fuse it) and each bilinear upsampling of the encoder and decoder alone,
-at 128 images (a VAEsp step at batch 32), forward and backward ms, median of 7 after 2 warm-ups.
+"""The PyTorch twin of `shapepose bench train --profile`'s per-layer table: each convolution of the
+encoder (with its LeakyReLU) and each block of the decoder (bilinear upsampling, convolution,
+LeakyReLU but for the last) alone, at 128 images (a VAEsp step at batch 32), forward and backward
+ms, median of 7 after 2 warm-ups.
 
     python3 benches/pytorch_layers.py                  # channels-last (oneDNN), PyTorch's fastest fp32
     python3 benches/pytorch_layers.py --nchw           # PyTorch's default layout
@@ -14,14 +15,12 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 SLOPE = 0.01
-CONVS = [  # name, in, out, input side, stride
-    ("encoder conv 1", 3, 4, 120, 2), ("encoder conv 2", 4, 8, 60, 2), ("encoder conv 3", 8, 16, 30, 2),
-    ("encoder conv 4", 16, 32, 15, 2), ("encoder conv 5", 32, 64, 8, 2), ("encoder conv 6", 64, 128, 4, 2),
-    ("decoder conv 1", 128, 64, 4, 1), ("decoder conv 2", 64, 32, 8, 1), ("decoder conv 3", 32, 16, 15, 1),
-    ("decoder conv 4", 16, 8, 30, 1), ("decoder conv 5", 8, 4, 60, 1), ("decoder conv 6", 4, 3, 120, 1),
+ENCODER = [  # in, out, input side (stride 2)
+    (3, 4, 120), (4, 8, 60), (8, 16, 30), (16, 32, 15), (32, 64, 8), (64, 128, 4),
 ]
-UPSAMPLES = [("decoder upsample 1", 128, 2, 4), ("decoder upsample 2", 64, 4, 8), ("decoder upsample 3", 32, 8, 15),
-             ("decoder upsample 4", 16, 15, 30), ("decoder upsample 5", 8, 30, 60), ("decoder upsample 6", 4, 60, 120)]
+DECODER = [  # in, out, input side, upsampled side (stride 1)
+    (128, 64, 2, 4), (64, 32, 4, 8), (32, 16, 8, 15), (16, 8, 15, 30), (8, 4, 30, 60), (4, 3, 60, 120),
+]
 
 
 def median_ms(f, repeats=7, warmup=2):
@@ -55,16 +54,21 @@ def main():
         total[1] += fb - f
         print(f"  {name:<44} {f:6.1f} / {fb - f:7.1f}")
 
-    for name, ci, co, side, stride in CONVS:
-        conv = nn.Conv2d(ci, co, 3, stride=stride, padding=1).to(memory_format=layout)
+    for k, (ci, co, side) in enumerate(ENCODER):
+        conv = nn.Conv2d(ci, co, 3, stride=2, padding=1).to(memory_format=layout)
         # The encoder's first layer reads images, which need no gradient.
-        x = torch.rand(n, ci, side, side).contiguous(memory_format=layout).requires_grad_(name != "encoder conv 1")
-        activated = name != "decoder conv 6"
-        report(f"{name}: {ci}→{co} @ {side}", lambda: F.leaky_relu(conv(x), SLOPE) if activated else conv(x))
-    for name, c, source, target in UPSAMPLES:
-        x = torch.rand(n, c, source, source).contiguous(memory_format=layout).requires_grad_()
-        report(f"{name}: {c} ch {source}→{target}",
-               lambda: F.interpolate(x, size=(target, target), mode="bilinear", align_corners=False))
+        x = torch.rand(n, ci, side, side).contiguous(memory_format=layout).requires_grad_(k > 0)
+        report(f"encoder conv {k + 1}: {ci}→{co} @ {side}→{(side + 1) // 2}", lambda: F.leaky_relu(conv(x), SLOPE))
+    for k, (ci, co, source, target) in enumerate(DECODER):
+        conv = nn.Conv2d(ci, co, 3, padding=1).to(memory_format=layout)
+        x = torch.rand(n, ci, source, source).contiguous(memory_format=layout).requires_grad_()
+        activated = k < len(DECODER) - 1
+
+        def block():
+            y = conv(F.interpolate(x, size=(target, target), mode="bilinear", align_corners=False))
+            return F.leaky_relu(y, SLOPE) if activated else y
+
+        report(f"decoder block {k + 1}: {ci}→{co} @ {source}→{target}", block)
     print(f"  {'total':<44} {total[0]:6.1f} / {total[1]:7.1f}")
 
 

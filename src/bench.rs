@@ -237,12 +237,13 @@ pub struct LayerTime {
     pub name: String,
     /// Forward milliseconds (median).
     pub forward_ms: f64,
-    /// Backward milliseconds (median): gradients of the input and of the weights.
+    /// Backward milliseconds (median): gradients of the weights and of the input (but for the
+    /// encoder's first layer, whose input is the image, as in a training step).
     pub backward_ms: f64,
 }
 
-/// Times each convolution, upsampling and activation of the encoder and decoder alone, at the
-/// shapes a step of `model` at `batch` runs them (`images` rows), so the largest share can be
+/// Times each convolution of the encoder and each block of the decoder (upsampling, convolution,
+/// activation) alone, at the shapes a step runs them (`images` rows), so the largest share can be
 /// found and attacked.
 pub fn profile_layers(
     images: usize,
@@ -255,7 +256,7 @@ pub fn profile_layers(
     use burn::tensor::Distribution;
 
     use crate::model::encoder_sizes;
-    use crate::model::kernels::{conv3x3, conv3x3_leaky_relu, resize_bilinear};
+    use crate::model::kernels::{conv3x3_leaky_relu, resize_conv3x3};
 
     let (device, _) = device.open(true)?;
     let channels = [3usize, 4, 8, 16, 32, 64, 128];
@@ -265,14 +266,17 @@ pub fn profile_layers(
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
+    // The encoder's first layer reads the image, which needs no gradient (as in a step).
     let time = |name: String,
                 shape: [usize; 4],
+                input_gradient: bool,
                 layer: &dyn Fn(Tensor<4>) -> Tensor<4>|
      -> Result<LayerTime> {
         let mut forward = Vec::new();
         let mut backward = Vec::new();
         for i in 0..repeats + 1 {
-            let x = Tensor::<4>::random(shape, Distribution::Default, &device).require_grad();
+            let x = Tensor::<4>::random(shape, Distribution::Default, &device);
+            let x = if input_gradient { x.require_grad() } else { x };
             device.sync().map_err(|e| anyhow::anyhow!("{e:?}"))?;
             let start = Instant::now();
             let y = layer(x.clone());
@@ -306,33 +310,29 @@ pub fn profile_layers(
             channels[k + 1],
             sizes[k]
         );
-        out.push(time(name, [images, channels[k], side, side], &|x| {
-            conv3x3_leaky_relu(&conv, x, &activation)
-        })?);
+        out.push(time(
+            name,
+            [images, channels[k], side, side],
+            k > 0,
+            &|x| conv3x3_leaky_relu(&conv, x, &activation),
+        )?);
         side = sizes[k];
     }
     let mut up: Vec<usize> = sizes.iter().rev().skip(1).copied().collect();
     up.push(120);
     let mut side = 2;
     for (k, &to) in up.iter().enumerate() {
-        // The decoder mirrors the encoder's channels and ends on three (RGB).
+        // The decoder mirrors the encoder's channels and ends on three (RGB); all but the last
+        // block carry the LeakyReLU. A block is timed whole, as the model runs it (fused on the
+        // CPU, see `kernels::resize_conv3x3`).
         let (cin, cout) = (channels[6 - k], if k == 5 { 3 } else { channels[5 - k] });
-        out.push(time(
-            format!("decoder upsample {}: {cin} ch {side}→{to}", k + 1),
-            [images, cin, side, side],
-            &|x| resize_bilinear(x, [to, to]),
-        )?);
         let conv = Conv2dConfig::new([cin, cout], [3, 3])
             .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
             .init(&device);
-        // All but the last convolution carry the LeakyReLU, fused as in the model.
-        let name = format!("decoder conv {}: {cin}→{cout} @ {to}", k + 1);
-        out.push(time(name, [images, cin, to, to], &|x| {
-            if k < 5 {
-                conv3x3_leaky_relu(&conv, x, &activation)
-            } else {
-                conv3x3(&conv, x)
-            }
+        let name = format!("decoder block {}: {cin}→{cout} @ {side}→{to}", k + 1);
+        let activation = (k < 5).then_some(&activation);
+        out.push(time(name, [images, cin, side, side], true, &|x| {
+            resize_conv3x3(&conv, x, [to, to], activation)
         })?);
         side = to;
     }

@@ -241,12 +241,8 @@ impl ConvDecoder {
         ]);
         let last = self.convs.len() - 1;
         for (i, (conv, &size)) in self.convs.iter().zip(&self.sizes).enumerate() {
-            let upsampled = kernels::resize_bilinear(x, [size, size]);
-            x = if i < last {
-                kernels::conv3x3_leaky_relu(conv, upsampled, &self.activation)
-            } else {
-                kernels::conv3x3(conv, upsampled)
-            };
+            let activation = (i < last).then_some(&self.activation);
+            x = kernels::resize_conv3x3(conv, x, [size, size], activation);
         }
         x
     }

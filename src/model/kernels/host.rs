@@ -122,7 +122,7 @@ impl ConvGeometry {
     }
 
     /// Whether the layer runs as an implicit GEMM (see [`IMPLICIT_MIN_WIDTH`]).
-    fn implicit(&self) -> bool {
+    pub(super) fn implicit(&self) -> bool {
         self.stride == 1 && self.width >= IMPLICIT_MIN_WIDTH && avx512_products()
     }
 
@@ -163,7 +163,7 @@ pub struct ConvGradients {
 
 /// Whether the products run on the AVX-512 kernels of [`super::avx512`]: the CPU has AVX-512 F and
 /// `SHAPEPOSE_NO_AVX512` is not set.
-fn avx512_products() -> bool {
+pub(super) fn avx512_products() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         std::arch::is_x86_feature_detected!("avx512f") && !avx512_disabled()
@@ -611,49 +611,39 @@ fn gemm_backward(
         let plane = || PaddedPlane::new(&geometry);
         (Vec::new(), Vec::new(), plane(), plane())
     };
+    let groups = x
+        .par_chunks(group * input_len)
+        .zip(grad.par_chunks(group * geometry.output_len()));
     grouped_gradients(
-        (x, grad),
+        groups,
         &geometry,
-        group,
-        input_gradient,
+        input_gradient.then_some((geometry.batch * input_len, group * input_len)),
         scratch,
-        per_group,
+        |s, (x, grad), dx| per_group(s, x, grad, dx),
     )
 }
 
-/// Runs `per_group(scratch, x, grad, dx)` on rayon's pool for each group of `group` images and
-/// sums the groups' (weight, bias) gradients in batch order (see [`add_gradients`]). The input
-/// gradient is allocated, and each group handed its share, only when `input_gradient`: freed
-/// memory the process keeps is not fresh zero pages, so a zeroed buffer costs a pass over it.
-pub(super) fn grouped_gradients<S>(
-    (x, grad): (&[f32], &[f32]),
+/// Runs `per_group(scratch, group, dx)` on rayon's pool for each item of `groups` (what one group
+/// of images reads) and sums the groups' (weight, bias) gradients in batch order (see
+/// [`add_gradients`]). `input_gradient` is `(values, per group)`: the input gradient is allocated
+/// (zeroed), and each group handed its share, only when it is asked for: freed memory the process
+/// keeps is not fresh zero pages, so a zeroed buffer costs a pass over it.
+pub(super) fn grouped_gradients<S, T: Send>(
+    groups: impl IndexedParallelIterator<Item = T>,
     g: &ConvGeometry,
-    group: usize,
-    input_gradient: bool,
+    input_gradient: Option<(usize, usize)>,
     scratch: impl Fn() -> S + Sync + Send,
-    per_group: impl Fn(&mut S, &[f32], &[f32], Option<&mut [f32]>) -> (Vec<f32>, Vec<f32>) + Sync + Send,
+    per_group: impl Fn(&mut S, T, Option<&mut [f32]>) -> (Vec<f32>, Vec<f32>) + Sync + Send,
 ) -> ConvGradients {
-    let (input_len, output_len) = (g.input_len(), g.output_len());
-    let groups = || {
-        x.par_chunks(group * input_len)
-            .zip(grad.par_chunks(group * output_len))
-    };
-    let mut dx = if input_gradient {
-        vec![0.0; g.batch * input_len]
-    } else {
-        Vec::new()
-    };
-    let partials: Vec<(Vec<f32>, Vec<f32>)> = if input_gradient {
-        groups()
-            .zip(dx.par_chunks_mut(group * input_len))
-            .map_init(&scratch, |s, ((x, grad), dx)| {
-                per_group(s, x, grad, Some(dx))
-            })
-            .collect()
-    } else {
-        groups()
-            .map_init(&scratch, |s, (x, grad)| per_group(s, x, grad, None))
-            .collect()
+    let mut dx = input_gradient.map(|(values, _)| vec![0.0; values]);
+    let partials: Vec<(Vec<f32>, Vec<f32>)> = match (&mut dx, input_gradient) {
+        (Some(dx), Some((_, per_group_values))) => groups
+            .zip(dx.par_chunks_mut(per_group_values))
+            .map_init(&scratch, |s, (group, dx)| per_group(s, group, Some(dx)))
+            .collect(),
+        _ => groups
+            .map_init(&scratch, |s, group| per_group(s, group, None))
+            .collect(),
     };
     let (weight, bias) = partials.into_iter().fold(
         (
@@ -663,7 +653,7 @@ pub(super) fn grouped_gradients<S>(
         add_gradients,
     );
     ConvGradients {
-        input: input_gradient.then_some(dx),
+        input: dx,
         weight,
         bias,
     }
@@ -910,8 +900,10 @@ fn planes_per_task(plane_len: usize) -> usize {
 }
 
 multiversion! {
-    /// One plane of [`resize_forward`]: `x` `[H, W]` → `widened` `[H, W']` → `out` `[H', W']`.
-    fn resize_plane(x: &[f32], w: usize, widened: &mut [f32], out: &mut [f32], rows: &[Tap], columns: &[Tap]) => resize_plane_kernel
+    /// One plane of [`resize_forward`]: `x` `[H, W]` → `widened` `[H, W']` → `out` `[H', W']`,
+    /// output row `y` at `out[y·pitch..]` (`pitch` is `W'` for a plain plane, more for a padded
+    /// one).
+    pub(super) fn resize_plane(x: &[f32], w: usize, widened: &mut [f32], out: (&mut [f32], usize), rows: &[Tap], columns: &[Tap]) => resize_plane_kernel
 }
 
 #[inline(always)]
@@ -919,7 +911,7 @@ fn resize_plane_kernel(
     x: &[f32],
     w: usize,
     widened: &mut [f32],
-    out: &mut [f32],
+    (out, pitch): (&mut [f32], usize),
     rows: &[Tap],
     columns: &[Tap],
 ) {
@@ -929,7 +921,8 @@ fn resize_plane_kernel(
             *t = source[tap.lower] + tap.weight * (source[tap.upper] - source[tap.lower]);
         }
     }
-    for (target, tap) in out.chunks_mut(ow).zip(rows) {
+    for (y, tap) in rows.iter().enumerate() {
+        let target = &mut out[y * pitch..][..ow];
         let lower = &widened[tap.lower * ow..][..ow];
         let upper = &widened[tap.upper * ow..][..ow];
         for ((t, a), b) in target.iter_mut().zip(lower).zip(upper) {
@@ -939,14 +932,14 @@ fn resize_plane_kernel(
 }
 
 multiversion! {
-    /// One plane of [`resize_backward`]: `grad` `[H', W']` → `widened` `[H, W']` (zeroed) →
-    /// added onto `dx` `[H, W]`.
-    fn resize_plane_adjoint(grad: &[f32], widened: &mut [f32], dx: &mut [f32], w: usize, rows: &[Tap], columns: &[Tap]) => resize_plane_adjoint_kernel
+    /// One plane of [`resize_backward`]: `grad` `[H', W']` (row `y` at `grad[y·pitch..]`) →
+    /// `widened` `[H, W']` (zeroed) → added onto `dx` `[H, W]`.
+    pub(super) fn resize_plane_adjoint(grad: (&[f32], usize), widened: &mut [f32], dx: &mut [f32], w: usize, rows: &[Tap], columns: &[Tap]) => resize_plane_adjoint_kernel
 }
 
 #[inline(always)]
 fn resize_plane_adjoint_kernel(
-    grad: &[f32],
+    (grad, pitch): (&[f32], usize),
     widened: &mut [f32],
     dx: &mut [f32],
     w: usize,
@@ -954,7 +947,8 @@ fn resize_plane_adjoint_kernel(
     columns: &[Tap],
 ) {
     let ow = columns.len();
-    for (source, tap) in grad.chunks(ow).zip(rows) {
+    for (y, tap) in rows.iter().enumerate() {
+        let source = &grad[y * pitch..][..ow];
         let lower_weight = 1.0 - tap.weight;
         for (t, g) in widened[tap.lower * ow..][..ow].iter_mut().zip(source) {
             *t += lower_weight * g;
@@ -982,7 +976,7 @@ pub fn resize_forward(x: &[f32], from: [usize; 2], to: [usize; 2]) -> Vec<f32> {
         .with_min_len(planes_per_task(oh * ow))
         .for_each_init(Vec::new, |widened: &mut Vec<f32>, (out, x)| {
             widened.resize(h * ow, 0.0);
-            resize_plane(x, w, widened, out, &rows, &columns);
+            resize_plane(x, w, widened, (out, ow), &rows, &columns);
         });
     out
 }
@@ -999,7 +993,7 @@ pub fn resize_backward(grad: &[f32], from: [usize; 2], to: [usize; 2]) -> Vec<f3
         .for_each_init(Vec::new, |widened: &mut Vec<f32>, (dx, grad)| {
             widened.clear();
             widened.resize(h * ow, 0.0);
-            resize_plane_adjoint(grad, widened, dx, w, &rows, &columns);
+            resize_plane_adjoint((grad, ow), widened, dx, w, &rows, &columns);
         });
     dx
 }
@@ -1267,6 +1261,68 @@ mod tests {
                 &input,
                 &format!("input {g:?}"),
             );
+        }
+    }
+
+    /// The fused resize + convolution (+ LeakyReLU) of the decoder's blocks gives its parts one
+    /// after the other, forward and backward: non-square sizes, up- and downsampling, channel
+    /// counts with tails, several groups of stacked images, with and without the input gradient.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn a_resized_convolution_is_its_resize_then_its_convolution() {
+        use super::super::implicit::{resized_backward, resized_forward};
+        if !avx512_products() {
+            return;
+        }
+        let g = |batch, in_channels, height, width, out_channels| ConvGeometry {
+            batch,
+            in_channels,
+            height,
+            width,
+            out_channels,
+            stride: 1,
+        };
+        for (from, g) in [
+            ([4, 5], g(3, 5, 8, 9, 7)),
+            ([8, 8], g(9, 9, 15, 15, 4)),
+            ([30, 30], g(2, 2, 60, 60, 3)),
+            ([20, 9], g(4, 3, 12, 14, 2)),
+        ] {
+            let to = [g.height, g.width];
+            let x = values(g.batch * g.in_channels * from[0] * from[1], 21);
+            let (w, b) = (
+                values(g.out_channels * g.taps(), 22),
+                values(g.out_channels, 23),
+            );
+            let grad = values(g.batch * g.output_len(), 24);
+            let resized = resize_forward(&x, from, to);
+            for slope in [None, Some(0.1)] {
+                let what = format!("{from:?} → {g:?}, slope {slope:?}");
+                let (ours, inputs) = resized_forward(&x, from, (&w, &b), g, slope);
+                let mut expected = conv3x3_forward(&resized, &w, &b, g);
+                if let Some(slope) = slope {
+                    leaky_relu(&mut expected, slope);
+                }
+                assert_close(&ours, &expected, &format!("output of {what}"));
+                // The activation's derivative from our output's signs on both sides.
+                let mut masked = grad.clone();
+                if let Some(slope) = slope {
+                    leaky_relu_backward(&mut masked, &ours, slope);
+                }
+                let parts = conv3x3_backward(&resized, &w, &masked, g, true);
+                let input = resize_backward(&parts.input.unwrap(), from, to);
+                let activation = slope.map(|s| (&ours[..], s));
+                for input_gradient in [true, false] {
+                    let fused =
+                        resized_backward(&inputs, from, &w, (&grad, activation), g, input_gradient);
+                    assert_close(&fused.weight, &parts.weight, &format!("weight of {what}"));
+                    assert_close(&fused.bias, &parts.bias, &format!("bias of {what}"));
+                    match fused.input {
+                        Some(ours) => assert_close(&ours, &input, &format!("input of {what}")),
+                        None => assert!(!input_gradient, "no input gradient for {what}"),
+                    }
+                }
+            }
         }
     }
 

@@ -18,7 +18,10 @@
 use rayon::prelude::*;
 
 use super::avx512;
-use super::host::{ConvGeometry, ConvGradients, flipped_transpose, grouped_gradients};
+use super::host::{
+    ConvGeometry, ConvGradients, flipped_transpose, grouped_gradients, leaky_relu,
+    leaky_relu_backward, linear_taps, resize_plane, resize_plane_adjoint,
+};
 
 /// The padded layout of a group of images: per channel, the images' planes stacked one above the
 /// other, one zero row between neighbours (the bottom border of one is the top border of the
@@ -51,19 +54,40 @@ impl Padded {
         }
     }
 
+    /// Sets `padded` to the group's zeroed planes of `channels` channels and has `write(i,
+    /// interior)` fill in image `i / channels`, channel `i % channels` (`i` in `[G, channels]`
+    /// order): `interior` starts at the image's first value, its rows `W + 2` apart.
+    fn fill_with(
+        &self,
+        channels: usize,
+        padded: &mut Vec<f32>,
+        mut write: impl FnMut(usize, &mut [f32]),
+    ) {
+        padded.clear();
+        padded.resize(channels * self.plane, 0.0);
+        for i in 0..self.images * channels {
+            let (image, c) = (i / channels, i % channels);
+            let plane = &mut padded[c * self.plane..][..self.plane];
+            write(i, &mut plane[(image * self.pitch + 1) * self.width + 1..]);
+        }
+    }
+
     /// Copies the group's `images` `[G, channels, H, W]` into `padded`, zero around them.
     fn fill(&self, images: &[f32], (h, w): (usize, usize), padded: &mut Vec<f32>) {
         let channels = images.len() / (self.images * h * w);
-        padded.clear();
-        padded.resize(channels * self.plane, 0.0);
-        for (i, source) in images.chunks(h * w).enumerate() {
-            let (image, c) = (i / channels, i % channels);
-            let plane = &mut padded[c * self.plane..][..self.plane];
-            for (y, row) in source.chunks(w).enumerate() {
-                let at = (image * self.pitch + y + 1) * self.width + 1;
-                plane[at..][..w].copy_from_slice(row);
+        self.fill_with(channels, padded, |i, interior| {
+            let source = &images[i * h * w..][..h * w];
+            for (row, target) in source.chunks(w).zip(interior.chunks_mut(self.width)) {
+                target[..w].copy_from_slice(row);
             }
-        }
+        });
+    }
+
+    /// Where the kept columns of row `r` of a padded-width grid of `rows` rows start for image
+    /// `i` of `[G, rows]`: output row `y` of that plane is `W` values at `start + y·(W + 2)`.
+    fn kept(&self, i: usize, rows: usize) -> usize {
+        let (image, r) = (i / rows, i % rows);
+        r * self.grid + image * self.pitch * self.width
     }
 
     /// Where row `(c, ky, kx)` of the implicit im2col matrix of `channels` padded planes starts.
@@ -84,9 +108,8 @@ impl Padded {
     ) {
         let rows = grid.len() / self.grid;
         for (i, plane) in out.chunks_mut(h * w).enumerate() {
-            let (image, r) = (i / rows, i % rows);
-            let b = offset(r);
-            let source = &grid[r * self.grid + image * self.pitch * self.width..];
+            let b = offset(i % rows);
+            let source = &grid[self.kept(i, rows)..];
             for (row, source) in plane.chunks_mut(w).zip(source.chunks(self.width)) {
                 for (t, v) in row.iter_mut().zip(source) {
                     *t = v + b;
@@ -137,13 +160,26 @@ pub fn forward(x: &[f32], weight: &[f32], bias: &[f32], g: ConvGeometry) -> Vec<
             |(planes, grid), (out, x)| {
                 let padded = Padded::of(&g, x.len() / g.input_len());
                 padded.fill(x, (g.height, g.width), planes);
-                grid.resize(g.out_channels * padded.grid, 0.0);
-                let rows = padded.tap_rows(g.in_channels);
-                product(grid, weight, (planes, &rows), padded.grid);
-                padded.crop(grid, (g.height, g.width), out, |o| bias[o]);
+                convolve(&padded, &g, weight, bias, planes, grid, out);
             },
         );
     out
+}
+
+/// One group's outputs `out` `[G, out, H, W]` from its padded input `planes` (`grid` is scratch).
+fn convolve(
+    padded: &Padded,
+    g: &ConvGeometry,
+    weight: &[f32],
+    bias: &[f32],
+    planes: &[f32],
+    grid: &mut Vec<f32>,
+    out: &mut [f32],
+) {
+    grid.resize(g.out_channels * padded.grid, 0.0);
+    let rows = padded.tap_rows(g.in_channels);
+    product(grid, weight, (planes, &rows), padded.grid);
+    padded.crop(grid, (g.height, g.width), out, |o| bias[o]);
 }
 
 /// The backward pass: gradients of the input (when asked for), the weights and the bias given the
@@ -155,39 +191,208 @@ pub fn backward(
     g: ConvGeometry,
     input_gradient: bool,
 ) -> ConvGradients {
-    let (co, taps, group) = (g.out_channels, g.taps(), g.images_per_group());
+    let group = g.images_per_group();
     let flipped = flipped_transpose(weight, &g);
     let per_group = |(planes, grad_planes, grid): &mut (Vec<f32>, Vec<f32>, Vec<f32>),
-                     x: &[f32],
-                     grad: &[f32],
+                     (x, grad): (&[f32], &[f32]),
                      dx: Option<&mut [f32]>| {
         let padded = Padded::of(&g, x.len() / g.input_len());
         padded.fill(x, (g.height, g.width), planes);
         padded.fill(grad, (g.height, g.width), grad_planes);
-        // The output gradient's kept columns, read from its padded planes: column q is padded
-        // value q + W + 3 (one row down, one sample right); the discarded columns land on zeros.
-        let kept: Vec<usize> = (0..co)
-            .map(|o| o * padded.plane + padded.width + 1)
-            .collect();
-        let mut dw = vec![0.0; co * taps];
-        dots(
-            &mut dw,
-            padded.grid,
-            (grad_planes, &kept),
-            (planes, &padded.tap_rows(g.in_channels)),
-        );
-        let mut db = vec![0.0; co];
-        for (i, plane) in grad.chunks(g.positions()).enumerate() {
-            db[i % co] += plane.iter().sum::<f32>();
-        }
+        let gradients = parameter_gradients(&padded, &g, planes, grad_planes);
         if let Some(dx) = dx {
-            grid.resize(g.in_channels * padded.grid, 0.0);
-            let rows = padded.tap_rows(co);
-            product(grid, &flipped, (grad_planes, &rows), padded.grid);
+            input_gradient_grid(&padded, &g, &flipped, grad_planes, grid);
             padded.crop(grid, (g.height, g.width), dx, |_| 0.0);
         }
-        (dw, db)
+        gradients
     };
     let scratch = || (Vec::new(), Vec::new(), Vec::new());
-    grouped_gradients((x, grad), &g, group, input_gradient, scratch, per_group)
+    let groups = x
+        .par_chunks(group * g.input_len())
+        .zip(grad.par_chunks(group * g.output_len()));
+    grouped_gradients(
+        groups,
+        &g,
+        input_gradient.then_some((g.batch * g.input_len(), group * g.input_len())),
+        scratch,
+        per_group,
+    )
+}
+
+/// One group's weight gradient `[out, taps]` and bias gradient `[out]` from its padded input
+/// `planes` and padded output gradient `grad_planes`: dot products of the gradient's kept columns
+/// with the implicit im2col rows, and the gradient's sums.
+fn parameter_gradients(
+    padded: &Padded,
+    g: &ConvGeometry,
+    planes: &[f32],
+    grad_planes: &[f32],
+) -> (Vec<f32>, Vec<f32>) {
+    let co = g.out_channels;
+    // The output gradient's kept columns, read from its padded planes: column q is padded value
+    // q + W + 3 (one row down, one sample right); the discarded columns land on zeros.
+    let kept: Vec<usize> = (0..co)
+        .map(|o| o * padded.plane + padded.width + 1)
+        .collect();
+    let mut dw = vec![0.0; co * g.taps()];
+    dots(
+        &mut dw,
+        padded.grid,
+        (grad_planes, &kept),
+        (planes, &padded.tap_rows(g.in_channels)),
+    );
+    let db = grad_planes
+        .chunks(padded.plane)
+        .map(|plane| plane.iter().sum())
+        .collect();
+    (dw, db)
+}
+
+/// The input gradient of one group on the padded-width grid, `grid` `[in, grid]` (read it with
+/// [`Padded::crop`] or [`Padded::kept`]): the transposed layer's forward pass on the padded output
+/// gradient, `flipped` being [`flipped_transpose`] of the weights.
+fn input_gradient_grid(
+    padded: &Padded,
+    g: &ConvGeometry,
+    flipped: &[f32],
+    grad_planes: &[f32],
+    grid: &mut Vec<f32>,
+) {
+    grid.resize(g.in_channels * padded.grid, 0.0);
+    let rows = padded.tap_rows(g.out_channels);
+    product(grid, flipped, (grad_planes, &rows), padded.grid);
+}
+
+/// The padded input planes of [`resized_forward`], one buffer per group of images in batch order,
+/// kept for [`resized_backward`] in place of the resized images.
+#[derive(Clone)]
+pub struct PaddedInputs {
+    images_per_group: usize,
+    groups: Vec<Vec<f32>>,
+}
+
+impl std::fmt::Debug for PaddedInputs {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PaddedInputs")
+            .field("images_per_group", &self.images_per_group)
+            .field("groups", &self.groups.len())
+            .finish()
+    }
+}
+
+/// Bilinear resizing of `x` `[batch, in, from]` to the layer's input size (half-pixel centres,
+/// as [`super::host::resize_forward`]), then the convolution and, with `slope`, a LeakyReLU: the
+/// resized images are written straight into each group's padded planes, which are returned for
+/// the backward pass, and never exist as images of their own.
+pub fn resized_forward(
+    x: &[f32],
+    from: [usize; 2],
+    (weight, bias): (&[f32], &[f32]),
+    g: ConvGeometry,
+    slope: Option<f32>,
+) -> (Vec<f32>, PaddedInputs) {
+    let group = g.images_per_group();
+    let (rows, columns) = (
+        linear_taps(from[0], g.height),
+        linear_taps(from[1], g.width),
+    );
+    let source_len = from[0] * from[1];
+    let mut out = vec![0.0; g.batch * g.output_len()];
+    let groups = out
+        .par_chunks_mut(group * g.output_len())
+        .zip(x.par_chunks(group * g.in_channels * source_len))
+        .map_init(
+            || (Vec::new(), Vec::new()),
+            |(grid, widened), (out, x)| {
+                let padded = Padded::of(&g, out.len() / g.output_len());
+                widened.resize(from[0] * g.width, 0.0);
+                let mut planes = Vec::new();
+                padded.fill_with(g.in_channels, &mut planes, |i, interior| {
+                    let source = &x[i * source_len..][..source_len];
+                    let target = (interior, padded.width);
+                    resize_plane(source, from[1], widened, target, &rows, &columns);
+                });
+                convolve(&padded, &g, weight, bias, &planes, grid, out);
+                if let Some(slope) = slope {
+                    leaky_relu(out, slope);
+                }
+                planes
+            },
+        )
+        .collect();
+    let inputs = PaddedInputs {
+        images_per_group: group,
+        groups,
+    };
+    (out, inputs)
+}
+
+/// The backward pass of [`resized_forward`] from its padded `inputs` and the output gradient
+/// `grad`; `activation` is the forward pass's output and slope when it ended in a LeakyReLU. The
+/// input gradient, `[batch, in, from]` (when asked for), is resized back (the adjoint) straight
+/// from the padded grid.
+pub fn resized_backward(
+    inputs: &PaddedInputs,
+    from: [usize; 2],
+    weight: &[f32],
+    (grad, activation): (&[f32], Option<(&[f32], f32)>),
+    g: ConvGeometry,
+    input_gradient: bool,
+) -> ConvGradients {
+    let (group, co, positions) = (inputs.images_per_group, g.out_channels, g.positions());
+    let (output, slope) = activation.map_or((grad, None), |(output, s)| (output, Some(s)));
+    assert!(
+        grad.len() == g.batch * g.output_len()
+            && output.len() == grad.len()
+            && inputs.groups.len() == g.batch.div_ceil(group),
+        "resized convolution backward: gradient or inputs do not match the layer"
+    );
+    let flipped = flipped_transpose(weight, &g);
+    let (rows, columns) = (
+        linear_taps(from[0], g.height),
+        linear_taps(from[1], g.width),
+    );
+    let source_len = from[0] * from[1];
+    let per_group = |(grad_planes, grid, widened): &mut (Vec<f32>, Vec<f32>, Vec<f32>),
+                     ((planes, grad), output): ((&Vec<f32>, &[f32]), &[f32]),
+                     dx: Option<&mut [f32]>| {
+        let padded = Padded::of(&g, grad.len() / g.output_len());
+        let w = g.width;
+        padded.fill_with(co, grad_planes, |i, interior| {
+            let grad = grad[i * positions..][..positions].chunks(w);
+            let output = output[i * positions..][..positions].chunks(w);
+            for ((row, output), target) in grad.zip(output).zip(interior.chunks_mut(padded.width)) {
+                let target = &mut target[..w];
+                target.copy_from_slice(row);
+                if let Some(slope) = slope {
+                    leaky_relu_backward(target, output, slope);
+                }
+            }
+        });
+        let gradients = parameter_gradients(&padded, &g, planes, grad_planes);
+        if let Some(dx) = dx {
+            input_gradient_grid(&padded, &g, &flipped, grad_planes, grid);
+            for (i, dx) in dx.chunks_mut(source_len).enumerate() {
+                widened.clear();
+                widened.resize(from[0] * g.width, 0.0);
+                let source = (&grid[padded.kept(i, g.in_channels)..], padded.width);
+                resize_plane_adjoint(source, widened, dx, from[1], &rows, &columns);
+            }
+        }
+        gradients
+    };
+    let scratch = || (Vec::new(), Vec::new(), Vec::new());
+    let groups = inputs
+        .groups
+        .par_iter()
+        .zip(grad.par_chunks(group * g.output_len()))
+        .zip(output.par_chunks(group * g.output_len()));
+    let dx_len = g.in_channels * source_len;
+    grouped_gradients(
+        groups,
+        &g,
+        input_gradient.then_some((g.batch * dx_len, group * dx_len)),
+        scratch,
+        per_group,
+    )
 }

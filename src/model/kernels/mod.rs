@@ -15,6 +15,8 @@ pub mod avx512;
 pub mod host;
 #[cfg(target_arch = "x86_64")]
 mod implicit;
+#[cfg(target_arch = "x86_64")]
+mod resized;
 
 use burn::nn::conv::Conv2d;
 use burn::nn::{LeakyRelu, PaddingConfig2d};
@@ -51,9 +53,35 @@ pub fn conv3x3_leaky_relu(conv: &Conv2d, x: Tensor<4>, activation: &LeakyRelu) -
     fused_conv3x3(conv, &x, Some(slope)).unwrap_or_else(|| activation.forward(conv.forward(x)))
 }
 
-/// The convolution of `conv` on `x`, followed by a LeakyReLU of negative slope `slope` if given,
-/// on the CPU kernels; `None` when they do not apply (layer shape or device).
-fn fused_conv3x3(conv: &Conv2d, x: &Tensor<4>, slope: Option<f32>) -> Option<Tensor<4>> {
+/// One block of the decoder: `conv3x3(resize_bilinear(x, size))` through `conv`, followed by
+/// `activation` if given.
+///
+/// On the CPU, where the convolution runs as an implicit GEMM (AVX-512, layers at least
+/// [`host::IMPLICIT_MIN_WIDTH`] wide), the two are one step: the resized images are written
+/// straight into the convolution's padded planes and kept there for the backward pass, whose input
+/// gradient is resized back straight from the padded grid, so neither the resized batch nor its
+/// gradient is ever written out. Elsewhere it is the two functions one after the other.
+pub fn resize_conv3x3(
+    conv: &Conv2d,
+    x: Tensor<4>,
+    size: [usize; 2],
+    activation: Option<&LeakyRelu>,
+) -> Tensor<4> {
+    #[cfg(target_arch = "x86_64")]
+    if let Some(y) = resized::fused(conv, &x, size, activation.map(|a| a.negative_slope as f32)) {
+        return y;
+    }
+    let resized = resize_bilinear(x, size);
+    match activation {
+        Some(activation) => conv3x3_leaky_relu(conv, resized, activation),
+        None => conv3x3(conv, resized),
+    }
+}
+
+/// The weight and bias of `conv` when the CPU kernels can run it on `x`: a 3×3, padding-1,
+/// bias-carrying, ungrouped convolution with the same stride along both axes, whose input channels
+/// match `x`'s f32 values; `None` otherwise.
+fn kernel_parameters(conv: &Conv2d, x: &Tensor<4>) -> Option<(Tensor<4>, Tensor<1>)> {
     let fast_shape = conv.kernel_size == [3, 3]
         && conv.dilation == [1, 1]
         && conv.groups == 1
@@ -66,9 +94,33 @@ fn fused_conv3x3(conv: &Conv2d, x: &Tensor<4>, slope: Option<f32>) -> Option<Ten
     let (weight, bias) = (conv.weight.val(), bias.val());
     let [_, in_channels, _, _] = x.dims();
     let [out_channels, weight_in, _, _] = weight.dims();
-    if weight_in != in_channels || bias.dims() != [out_channels] {
-        return None;
+    (weight_in == in_channels && bias.dims() == [out_channels]).then_some((weight, bias))
+}
+
+/// Registers a convolution's `gradients` for those of its parents (input, weight, bias) that
+/// want them (the nodes given).
+fn register_gradients(
+    grads: &mut Gradients,
+    [input, weight_node, bias]: [Option<NodeId>; 3],
+    gradients: host::ConvGradients,
+    (input_shape, weight_shape): (burn_backend::Shape, burn_backend::Shape),
+) {
+    if let (Some(node), Some(values)) = (input, gradients.input) {
+        grads.register::<Flex>(node, flex_tensor(values, input_shape));
     }
+    if let Some(node) = weight_node {
+        grads.register::<Flex>(node, flex_tensor(gradients.weight, weight_shape));
+    }
+    if let Some(node) = bias {
+        let channels = gradients.bias.len();
+        grads.register::<Flex>(node, flex_tensor(gradients.bias, [channels]));
+    }
+}
+
+/// The convolution of `conv` on `x`, followed by a LeakyReLU of negative slope `slope` if given,
+/// on the CPU kernels; `None` when they do not apply (layer shape or device).
+fn fused_conv3x3(conv: &Conv2d, x: &Tensor<4>, slope: Option<f32>) -> Option<Tensor<4>> {
+    let (weight, bias) = kernel_parameters(conv, x)?;
     let layer = Layer {
         stride: conv.stride[0],
         slope,
@@ -244,18 +296,8 @@ impl Backward<Flex, 3> for Conv3x3Backward {
             geometry,
             input_node.is_some(),
         );
-        if let (Some(node), Some(input)) = (input_node, gradients.input) {
-            grads.register::<Flex>(node.id, flex_tensor(input, x.shape()));
-        }
-        if let Some(node) = weight_node {
-            grads.register::<Flex>(node.id, flex_tensor(gradients.weight, weight.shape()));
-        }
-        if let Some(node) = bias_node {
-            grads.register::<Flex>(
-                node.id,
-                flex_tensor(gradients.bias, [geometry.out_channels]),
-            );
-        }
+        let nodes = [input_node, weight_node, bias_node].map(|node| node.map(|n| n.id));
+        register_gradients(grads, nodes, gradients, (x.shape(), weight.shape()));
     }
 }
 
@@ -430,15 +472,7 @@ mod tests {
                 Distribution::Default,
                 &device,
             );
-            let gradients = |output: Tensor<4>| {
-                let grads = (output * weights.clone()).sum().backward();
-                let bias = layer.bias.as_ref().expect("bias").val();
-                [
-                    host_values(x.grad(&grads).expect("input gradient")),
-                    host_values(layer.weight.val().grad(&grads).expect("weight gradient")),
-                    host_values(bias.grad(&grads).expect("bias gradient")),
-                ]
-            };
+            let gradients = |output| gradients_of(&layer, &x, &weights, output);
             for activation in [None, Some(&relu)] {
                 let ours = gradients(fused(&layer, x.clone(), activation));
                 let burns = gradients(burns(&layer, x.clone(), activation));
@@ -450,6 +484,109 @@ mod tests {
                         burns,
                         &format!("{what} of {channels:?} {activation:?}"),
                     );
+                }
+            }
+        }
+    }
+
+    /// The gradients of `Σ output · weights` for `x`, `layer`'s weight and its bias.
+    fn gradients_of(
+        layer: &Conv2d,
+        x: &Tensor<4>,
+        weights: &Tensor<4>,
+        output: Tensor<4>,
+    ) -> [Vec<f32>; 3] {
+        let grads = (output * weights.clone()).sum().backward();
+        let bias = layer.bias.as_ref().expect("bias").val();
+        [
+            host_values(x.grad(&grads).expect("input gradient")),
+            host_values(layer.weight.val().grad(&grads).expect("weight gradient")),
+            host_values(bias.grad(&grads).expect("bias gradient")),
+        ]
+    }
+
+    /// burn's bilinear resizing (PyTorch's half-pixel centres) then `layer` and `activation`.
+    fn burns_block(
+        layer: &Conv2d,
+        x: Tensor<4>,
+        size: [usize; 2],
+        activation: Option<&LeakyRelu>,
+    ) -> Tensor<4> {
+        let options = InterpolateOptions::new(InterpolateMode::Bilinear)
+            .with_align_corners(false)
+            .with_output_size(size);
+        burns(layer, interpolate(x, options), activation)
+    }
+
+    /// A decoder block, fused or not, gives burn's resize, convolution and activation: forward on
+    /// the plain device, and the gradients of the input, the weights and the bias on both
+    /// autodiff devices (burn has no bilinear backward there, so its resize is the matrix form,
+    /// itself checked against `interpolate` above).
+    #[test]
+    fn a_resized_convolution_matches_burns_layers() {
+        let relu = LeakyReluConfig::new().with_negative_slope(0.1).init();
+        // 4×4 outputs run on im2col (not fused); the others fuse on AVX-512.
+        let cases = [
+            ([8, 4], [2, 2], 4),
+            ([4, 7], [4, 4], 8),
+            ([5, 3], [8, 9], 15),
+        ];
+        let device = Device::flex();
+        for (channels, from, side) in cases {
+            let layer = conv(channels, 1, &device);
+            let x = Tensor::<4>::random(
+                [3, channels[0], from[0], from[1]],
+                Distribution::Default,
+                &device,
+            )
+            .sub_scalar(0.5);
+            let fused = resized::fused(&layer, &x, [side, side], None);
+            assert_eq!(
+                fused.is_some(),
+                side >= 8 && host::avx512_products(),
+                "{channels:?} at {side}"
+            );
+            for activation in [None, Some(&relu)] {
+                assert_close(
+                    host_values(resize_conv3x3(&layer, x.clone(), [side, side], activation)),
+                    host_values(burns_block(&layer, x.clone(), [side, side], activation)),
+                    &format!("{channels:?} {from:?}→{side} {activation:?}"),
+                );
+            }
+        }
+        for device in [
+            Device::flex().autodiff(),
+            Device::flex().autodiff().gradient_checkpointing(),
+        ] {
+            for (channels, from, side) in cases {
+                let layer = conv(channels, 1, &device);
+                let x = Tensor::<4>::random(
+                    [2, channels[0], from[0], from[1]],
+                    Distribution::Default,
+                    &device,
+                )
+                .sub_scalar(0.5)
+                .require_grad();
+                let weights = Tensor::<4>::random(
+                    [2, channels[1], side, side],
+                    Distribution::Default,
+                    &device,
+                );
+                let gradients = |output| gradients_of(&layer, &x, &weights, output);
+                for activation in [None, Some(&relu)] {
+                    let ours =
+                        gradients(resize_conv3x3(&layer, x.clone(), [side, side], activation));
+                    let resized = resize_by_products(x.clone(), [side, side]);
+                    let burns = gradients(burns(&layer, resized, activation));
+                    for ((ours, burns), what) in
+                        ours.into_iter().zip(burns).zip(["input", "weight", "bias"])
+                    {
+                        assert_close(
+                            ours,
+                            burns,
+                            &format!("{what} of {channels:?} {from:?}→{side} {activation:?}"),
+                        );
+                    }
                 }
             }
         }
