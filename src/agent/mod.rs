@@ -547,7 +547,7 @@ impl Agent {
             let decoded = with_model!(self, m => m.decode_latent(now.mean.clone().repeat_dim(0, n), self.rows7(&poses)));
             let sse = host(image_sse(
                 to_image(decoded),
-                target.clone().repeat_dim(0, n),
+                &[target.clone().repeat_dim(0, n)],
             ))?;
             efe.extend(sse.into_iter().map(|s| 0.5 * s + constant));
         }

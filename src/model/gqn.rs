@@ -57,9 +57,11 @@ impl GenerativeModel for Gqn {
             Tensor::cat(vec![batch.first_pose.clone(), batch.next_pose.clone()], 0),
         );
         let device = posterior.mean.device();
+        // One pass scores both halves: rows 0..b against the current views, b..2b the next.
+        let sse = image_sse(decoded, &[batch.first.clone(), batch.next.clone()]);
         Objective {
-            reconstruction_sse: image_sse(decoded.clone().narrow(0, 0, b), batch.first.clone()),
-            prediction_sse: image_sse(decoded.narrow(0, b, b), batch.next.clone()),
+            reconstruction_sse: sse.clone().narrow(0, 0, b),
+            prediction_sse: sse.narrow(0, b, b),
             kl_prior: posterior.kl_to_standard_normal().mean(),
             kl_transition: Tensor::zeros([1], &device),
         }

@@ -333,15 +333,7 @@ impl LatentLayout {
     }
 }
 
-/// Per-image sums of squared errors between `output` and `target`, `[N]`.
-pub fn image_sse(output: Tensor<4>, target: Tensor<4>) -> Tensor<1> {
-    let n = output.dims()[0];
-    (output - target)
-        .square()
-        .reshape([n as i32, -1])
-        .sum_dim(1)
-        .squeeze_dim::<1>(1)
-}
+pub use kernels::image_sse;
 
 /// The trainable parameter count of `kind` built from `config`.
 pub fn parameter_count(kind: ModelKind, config: &ModelConfig, device: &Device) -> usize {

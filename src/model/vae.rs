@@ -47,9 +47,11 @@ impl GenerativeModel for Vae {
         let decoded = self
             .decoder
             .forward(Tensor::cat(vec![state, next_state], 0));
+        // One pass scores both halves: rows 0..b against the current views, b..2b the next.
+        let sse = image_sse(decoded, &[batch.first.clone(), batch.next.clone()]);
         Objective {
-            reconstruction_sse: image_sse(decoded.clone().narrow(0, 0, b), batch.first.clone()),
-            prediction_sse: image_sse(decoded.narrow(0, b, b), batch.next.clone()),
+            reconstruction_sse: sse.clone().narrow(0, 0, b),
+            prediction_sse: sse.narrow(0, b, b),
             kl_prior: current.kl_to_standard_normal().mean(),
             kl_transition: next.kl_to(&predicted).mean(),
         }

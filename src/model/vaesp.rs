@@ -92,22 +92,25 @@ impl Vaesp {
         let (reconstruction_shapes, first_targets) = if swap {
             (
                 Tensor::cat(vec![shape_b, shape_a], 0),
-                Tensor::cat(vec![partner_first, batch.first.clone()], 0),
+                [partner_first, batch.first.clone()],
             )
         } else {
-            (
-                shapes.clone(),
-                Tensor::cat(vec![batch.first.clone(), partner_first], 0),
-            )
+            (shapes.clone(), [batch.first.clone(), partner_first])
         };
         let decoded = self.decode(
             Tensor::cat(vec![reconstruction_shapes, shapes], 0),
             Tensor::cat(vec![poses, next_poses], 0),
         );
-        let next_targets = Tensor::cat(vec![batch.next.clone(), partner_next], 0);
+        // One pass scores all four quarters: rows 0..2b against the first views' targets, 2b..4b
+        // against the next views.
+        let [first_a, first_b] = first_targets;
+        let sse = image_sse(
+            decoded,
+            &[first_a, first_b, batch.next.clone(), partner_next],
+        );
         Objective {
-            reconstruction_sse: image_sse(decoded.clone().narrow(0, 0, 2 * b), first_targets),
-            prediction_sse: image_sse(decoded.narrow(0, 2 * b, 2 * b), next_targets),
+            reconstruction_sse: sse.clone().narrow(0, 0, 2 * b),
+            prediction_sse: sse.narrow(0, 2 * b, 2 * b),
             kl_prior: (current.shape.kl_to_standard_normal()
                 + current.pose.kl_to_standard_normal())
             .mean(),
@@ -256,7 +259,7 @@ mod tests {
         // 1 = B) against `target`.
         let scored = |shape: usize, pose: usize, target: &Tensor<4>| {
             let decoded = model.decode(rows(&shapes, shape), rows(&poses, pose));
-            values(image_sse(decoded, target.clone()))
+            values(image_sse(decoded, std::slice::from_ref(target)))
         };
         let close = |x: &[f32], y: &[f32]| {
             x.iter()

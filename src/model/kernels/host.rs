@@ -577,10 +577,7 @@ fn gemm_backward(
                 swap_outer_axes(grad, (images, co), positions, gathered);
                 gathered
             };
-            let bias_grad: Vec<f32> = grad_matrix
-                .chunks(columns)
-                .map(|row| row.iter().sum())
-                .collect();
+            let bias_grad: Vec<f32> = grad_matrix.chunks(columns).map(sum).collect();
             col.resize(taps * columns, 0.0);
             im2col(x, &geometry, images, col, padded);
             // dW[co, taps] = G[co, columns] · col[taps, columns]ᵀ, a dot product per weight.
@@ -683,6 +680,77 @@ fn add_row_taps(row: &mut [f32], src: &[f32], k: &[f32]) {
 /// The dot product of two equally long slices, in eight independent lanes so that it vectorises
 /// (a single running sum would force one addition after another).
 #[inline(always)]
+/// The sum of `values` in sixteen running lanes (vectorised, where a plain `iter().sum()` adds one
+/// value at a time), in a fixed order.
+pub(super) fn sum(values: &[f32]) -> f32 {
+    let mut lanes = [0.0f32; 16];
+    let chunks = values.chunks_exact(16);
+    let tail: f32 = chunks.remainder().iter().sum();
+    for chunk in chunks {
+        for lane in 0..16 {
+            lanes[lane] += chunk[lane];
+        }
+    }
+    lanes.iter().sum::<f32>() + tail
+}
+
+/// `Σ (a − b)²` in sixteen running lanes, in a fixed order (see [`sum`]).
+fn squared_distance(a: &[f32], b: &[f32]) -> f32 {
+    let mut lanes = [0.0f32; 16];
+    let (a_chunks, b_chunks) = (a.chunks_exact(16), b.chunks_exact(16));
+    let tail: f32 = a_chunks
+        .remainder()
+        .iter()
+        .zip(b_chunks.remainder())
+        .map(|(x, y)| (x - y) * (x - y))
+        .sum();
+    for (x, y) in a_chunks.zip(b_chunks) {
+        for lane in 0..16 {
+            let d = x[lane] - y[lane];
+            lanes[lane] += d * d;
+        }
+    }
+    lanes.iter().sum::<f32>() + tail
+}
+
+/// Sums of squared differences per image: `sse[i] = Σ_j (output[i][j] − targets[i][j])²` for
+/// `output` `[N, len]` and `targets` its `N` target rows (which may lie in different buffers).
+pub fn sse_forward(output: &[f32], targets: &[&[f32]]) -> Vec<f32> {
+    let len = output.len() / targets.len().max(1);
+    output
+        .par_chunks(len)
+        .zip(targets.par_iter())
+        .map(|(output, target)| squared_distance(output, target))
+        .collect()
+}
+
+multiversion! {
+    /// One image's gradient of its squared error: `dst = scale · (output − target)`.
+    fn scaled_difference(output: &[f32], target: &[f32], scale: f32, dst: &mut [f32]) => scaled_difference_kernel
+}
+
+#[inline(always)]
+fn scaled_difference_kernel(output: &[f32], target: &[f32], scale: f32, dst: &mut [f32]) {
+    for ((d, o), t) in dst.iter_mut().zip(output).zip(target) {
+        *d = scale * (o - t);
+    }
+}
+
+/// The gradient of [`sse_forward`] for `output` given the gradient `grad` `[N]` of the sums:
+/// `2 · (output[i] − targets[i]) · grad[i]`.
+pub fn sse_backward(output: &[f32], targets: &[&[f32]], grad: &[f32]) -> Vec<f32> {
+    let len = output.len() / targets.len().max(1);
+    let mut gradient = vec![0.0; output.len()];
+    gradient
+        .par_chunks_mut(len)
+        .zip(output.par_chunks(len))
+        .zip(targets.par_iter().zip(grad))
+        .for_each(|((dst, output), (target, g))| {
+            scaled_difference(output, target, 2.0 * g, dst);
+        });
+    gradient
+}
+
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     let mut lanes = [0.0f32; 8];
     let (a_chunks, b_chunks) = (a.chunks_exact(8), b.chunks_exact(8));
@@ -811,7 +879,7 @@ fn direct_backward(
             for (x, grad) in x.chunks(g.input_len()).zip(grad.chunks(g.output_len())) {
                 direct_weight_grad(x, grad, &g, &mut dw);
                 for (b, plane) in db.iter_mut().zip(grad.chunks(positions)) {
-                    *b += plane.iter().sum::<f32>();
+                    *b += sum(plane);
                 }
             }
             (dw, db)
@@ -849,6 +917,29 @@ multiversion! {
 fn leaky_relu_kernel(values: &mut [f32], slope: f32) {
     for v in values {
         *v = if *v > 0.0 { *v } else { *v * slope };
+    }
+}
+
+multiversion! {
+    /// A plane of gradients `[H, W]` times the LeakyReLU's derivative (read off its `output`, as
+    /// [`leaky_relu_backward`]; a slope of 1 copies), written into rows `pitch` apart (a padded
+    /// plane's interior).
+    pub(super) fn leaky_relu_backward_into(grad: &[f32], output: &[f32], w: usize, target: (&mut [f32], usize), slope: f32) => leaky_relu_backward_into_kernel
+}
+
+#[inline(always)]
+fn leaky_relu_backward_into_kernel(
+    grad: &[f32],
+    output: &[f32],
+    w: usize,
+    (target, pitch): (&mut [f32], usize),
+    slope: f32,
+) {
+    for (y, (grad, output)) in grad.chunks(w).zip(output.chunks(w)).enumerate() {
+        let target = &mut target[y * pitch..][..w];
+        for ((t, g), o) in target.iter_mut().zip(grad).zip(output) {
+            *t = if *o > 0.0 { *g } else { *g * slope };
+        }
     }
 }
 

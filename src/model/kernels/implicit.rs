@@ -20,7 +20,7 @@ use rayon::prelude::*;
 use super::avx512;
 use super::host::{
     ConvGeometry, ConvGradients, flipped_transpose, grouped_gradients, leaky_relu,
-    leaky_relu_backward, linear_taps, resize_plane, resize_plane_adjoint,
+    leaky_relu_backward_into, linear_taps, resize_plane, resize_plane_adjoint, sum,
 };
 
 /// The padded layout of a group of images: per channel, the images' planes stacked one above the
@@ -241,10 +241,7 @@ fn parameter_gradients(
         (grad_planes, &kept),
         (planes, &padded.tap_rows(g.in_channels)),
     );
-    let db = grad_planes
-        .chunks(padded.plane)
-        .map(|plane| plane.iter().sum())
-        .collect();
+    let db = grad_planes.chunks(padded.plane).map(sum).collect();
     (dw, db)
 }
 
@@ -340,7 +337,8 @@ pub fn resized_backward(
     input_gradient: bool,
 ) -> ConvGradients {
     let (group, co, positions) = (inputs.images_per_group, g.out_channels, g.positions());
-    let (output, slope) = activation.map_or((grad, None), |(output, s)| (output, Some(s)));
+    // Without an activation the derivative is one: a slope of one on any output copies.
+    let (output, slope) = activation.unwrap_or((grad, 1.0));
     assert!(
         grad.len() == g.batch * g.output_len()
             && output.len() == grad.len()
@@ -357,17 +355,11 @@ pub fn resized_backward(
                      ((planes, grad), output): ((&Vec<f32>, &[f32]), &[f32]),
                      dx: Option<&mut [f32]>| {
         let padded = Padded::of(&g, grad.len() / g.output_len());
-        let w = g.width;
         padded.fill_with(co, grad_planes, |i, interior| {
-            let grad = grad[i * positions..][..positions].chunks(w);
-            let output = output[i * positions..][..positions].chunks(w);
-            for ((row, output), target) in grad.zip(output).zip(interior.chunks_mut(padded.width)) {
-                let target = &mut target[..w];
-                target.copy_from_slice(row);
-                if let Some(slope) = slope {
-                    leaky_relu_backward(target, output, slope);
-                }
-            }
+            let (grad, output) = (&grad[i * positions..], &output[i * positions..]);
+            let (grad, output) = (&grad[..positions], &output[..positions]);
+            let target = (interior, padded.width);
+            leaky_relu_backward_into(grad, output, g.width, target, slope);
         });
         let gradients = parameter_gradients(&padded, &g, planes, grad_planes);
         if let Some(dx) = dx {

@@ -169,6 +169,105 @@ pub fn resize_bilinear(x: Tensor<4>, size: [usize; 2]) -> Tensor<4> {
     resize_by_products(x, size)
 }
 
+/// Per-image sums of squared errors, `[N]`, between `output` `[N, C, H, W]` and the images of
+/// `targets` stacked in order (as many images as `output` has, of its size), so that one call
+/// scores a decoder pass whose rows have targets in several batches.
+///
+/// On the Flex CPU device, with targets that need no gradient (observed images), it is one pass
+/// over the images forward and one backward (`2 · (output − target) · g`), instead of burn's
+/// difference, square and sum and their backward passes, each over the whole batch; elsewhere it
+/// is those operations on the concatenated targets.
+pub fn image_sse(output: Tensor<4>, targets: &[Tensor<4>]) -> Tensor<1> {
+    let [n, c, h, w] = output.dims();
+    let stacked: usize = targets.iter().map(|t| t.dims()[0]).sum();
+    let fast = output.dtype() == DType::F32
+        && stacked == n
+        && targets
+            .iter()
+            .all(|t| t.dtype() == DType::F32 && t.dims()[1..] == [c, h, w] && !t.is_require_grad());
+    if fast {
+        let sse = sse_tracked::<NoCheckpointing>(&output, targets)
+            .or_else(|| sse_tracked::<BalancedCheckpointing>(&output, targets))
+            .or_else(|| {
+                let output = on::<Flex, 4>(&output)?;
+                let targets: Option<Vec<_>> = targets.iter().map(on::<Flex, 4>).collect();
+                Some(Tensor::from_primitive::<Flex>(sse_forward(
+                    &output, &targets?,
+                )))
+            });
+        if let Some(sse) = sse {
+            return sse;
+        }
+    }
+    (output - Tensor::cat(targets.to_vec(), 0))
+        .square()
+        .reshape([n as i32, -1])
+        .sum_dim(1)
+        .squeeze_dim::<1>(1)
+}
+
+/// The target rows of [`image_sse`], one slice per image, borrowed from `targets`' values.
+fn target_rows<'a>(targets: &'a [Cow<'a, [f32]>], len: usize) -> Vec<&'a [f32]> {
+    targets.iter().flat_map(|t| t.chunks(len)).collect()
+}
+
+fn sse_forward(output: &FlexTensor, targets: &[FlexTensor]) -> FlexTensor {
+    let n = output.shape().dims::<4>()[0];
+    let output = values(output);
+    let targets: Vec<_> = targets.iter().map(values).collect();
+    let rows = target_rows(&targets, output.len() / n);
+    flex_tensor(host::sse_forward(&output, &rows), [n])
+}
+
+/// The backward step of [`image_sse`] on the autodiff Flex device: the parent is the output; the
+/// state holds the output and the targets.
+#[derive(Debug)]
+struct SseBackward;
+
+impl Backward<Flex, 1> for SseBackward {
+    type State = (FlexTensor, Vec<FlexTensor>);
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let [output_node] = ops.parents;
+        let grad = grads.consume::<Flex>(&ops.node);
+        if let Some(node) = output_node {
+            let (output, targets) = ops.state;
+            let shape = output.shape();
+            let output = values(&output);
+            let targets: Vec<_> = targets.iter().map(values).collect();
+            let rows = target_rows(&targets, output.len() / shape.dims::<4>()[0]);
+            let gradient = host::sse_backward(&output, &rows, &values(&grad));
+            grads.register::<Flex>(node.id, flex_tensor(gradient, shape));
+        }
+    }
+}
+
+/// [`image_sse`] on the autodiff Flex device with checkpointing strategy `C`, or `None` when the
+/// tensors are not there.
+fn sse_tracked<C: CheckpointStrategy>(
+    output: &Tensor<4>,
+    targets: &[Tensor<4>],
+) -> Option<Tensor<1>>
+where
+    DispatchTensor: DispatchKindConversion<Autodiff<Flex, C>>,
+{
+    let output = on::<Autodiff<Flex, C>, 4>(output)?;
+    let targets: Vec<FlexTensor> = targets
+        .iter()
+        .map(|t| Some(on::<Autodiff<Flex, C>, 4>(t)?.primitive().clone()))
+        .collect::<Option<_>>()?;
+    let sse = sse_forward(output.primitive(), &targets);
+    let sse = match SseBackward
+        .prepare::<C>([output.node()])
+        .compute_bound()
+        .stateful()
+    {
+        OpsKind::Tracked(prep) => prep.finish((output.primitive().clone(), targets), sse),
+        OpsKind::UnTracked(prep) => prep.finish(sse),
+    };
+    Some(Tensor::from_primitive::<Autodiff<Flex, C>>(sse))
+}
+
 /// The `[to, from]` matrix of 1-D linear interpolation from `from` to `to` samples with half-pixel
 /// centres (the matrix form of [`host::linear_taps`]).
 pub fn interpolation_matrix(from: usize, to: usize) -> Vec<f32> {
@@ -589,6 +688,63 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    /// burn's squared errors per image, the definition [`image_sse`] must match.
+    fn burns_sse(output: Tensor<4>, target: Tensor<4>) -> Tensor<1> {
+        let n = output.dims()[0];
+        (output - target)
+            .square()
+            .reshape([n as i32, -1])
+            .sum_dim(1)
+            .squeeze_dim::<1>(1)
+    }
+
+    /// The fused squared errors give burn's per image, with targets stacked from several batches
+    /// in order, and burn's gradient for the output on both autodiff devices; a target that wants
+    /// a gradient too takes burn's path and gets it.
+    #[test]
+    fn image_sse_matches_burns_difference_square_and_sum() {
+        let device = Device::flex();
+        let image = |n| Tensor::<4>::random([n, 3, 9, 11], Distribution::Default, &device);
+        let (output, first, second) = (image(5), image(2), image(3));
+        let stacked = Tensor::cat(vec![first.clone(), second.clone()], 0);
+        assert_close(
+            host_values(image_sse(output.clone(), &[first.clone(), second.clone()])),
+            host_values(burns_sse(output.clone(), stacked.clone())),
+            "forward",
+        );
+        // The order of the targets is the order of the rows they score.
+        let swapped = host_values(image_sse(output.clone(), &[second.clone(), first.clone()]));
+        assert!(swapped != host_values(burns_sse(output, stacked)));
+        for device in [
+            Device::flex().autodiff(),
+            Device::flex().autodiff().gradient_checkpointing(),
+        ] {
+            let image = |n| Tensor::<4>::random([n, 3, 9, 11], Distribution::Default, &device);
+            let (output, first, second) = (image(5).require_grad(), image(2), image(3));
+            let weights = Tensor::<1>::random([5], Distribution::Default, &device);
+            let gradient = |sse: Tensor<1>| {
+                let grads = (sse * weights.clone()).sum().backward();
+                host_values(output.grad(&grads).expect("output gradient"))
+            };
+            let targets = [first.clone(), second.clone()];
+            let ours = gradient(image_sse(output.clone(), &targets));
+            let stacked = Tensor::cat(targets.to_vec(), 0);
+            assert_close(
+                ours,
+                gradient(burns_sse(output.clone(), stacked)),
+                "gradient",
+            );
+            let tracked = first.require_grad();
+            let grads = image_sse(output.clone(), &[tracked.clone(), second])
+                .sum()
+                .backward();
+            assert!(
+                tracked.grad(&grads).is_some(),
+                "a tracked target's gradient"
+            );
         }
     }
 
