@@ -325,23 +325,51 @@ impl PaddedLayout {
     }
 }
 
+/// Layers whose outputs are at most this wide gather their im2col rows through a table of
+/// indices ([`PaddedPlane::gather`]) instead of copying one run per output row: a run of a few
+/// values costs more to set up than to copy. In the models that is the encoder's 4×4 and 2×2
+/// outputs and the decoder's 4×4 layer (measured at 128 images: forward 0.87 → 0.70, 0.87 → 0.63
+/// and 2.97 → 2.27 ms, backward 1.96 → 1.58, 1.87 → 1.37 and 6.88 → 5.44 ms); at 8 wide it made
+/// no difference and at 15 it was slower (1.03 → 1.15 ms forward).
+const GATHER_MAX_WIDTH: usize = 4;
+
 /// One padded input plane in its [`PaddedLayout`], the scratch space of [`im2col`] and
 /// [`col2im`].
 struct PaddedPlane {
     layout: PaddedLayout,
     values: Vec<f32>,
+    /// For outputs at most [`GATHER_MAX_WIDTH`] wide: `[9, positions]`, where in the plane each
+    /// tap of each output position reads.
+    gather: Option<Vec<usize>>,
 }
 
 impl PaddedPlane {
     /// A zeroed plane for inputs of `geometry`.
     fn new(geometry: &ConvGeometry) -> Self {
         let width = geometry.width + 2;
+        let layout = PaddedLayout {
+            width,
+            stride: geometry.stride,
+        };
+        let (ow, positions) = (geometry.out_width(), geometry.positions());
+        let step = if geometry.stride <= 2 {
+            1
+        } else {
+            geometry.stride
+        };
+        let gather = (ow <= GATHER_MAX_WIDTH).then(|| {
+            let mut table = vec![0; 9 * positions];
+            layout.runs(geometry, |tap, oy, run| {
+                for ox in 0..ow {
+                    table[tap * positions + oy * ow + ox] = run.start + ox * step;
+                }
+            });
+            table
+        });
         Self {
-            layout: PaddedLayout {
-                width,
-                stride: geometry.stride,
-            },
+            layout,
             values: vec![0.0; (geometry.height + 2) * width],
+            gather,
         }
     }
 
@@ -403,6 +431,15 @@ fn im2col(
         for c in 0..geometry.in_channels {
             padded.fill(&image[c * h * w..][..h * w], w);
             let source = &padded.values;
+            if let Some(table) = &padded.gather {
+                for (tap, table) in table.chunks(positions).enumerate() {
+                    let start = (c * 9 + tap) * columns + g * positions;
+                    for (value, &at) in col[start..][..positions].iter_mut().zip(table) {
+                        *value = source[at];
+                    }
+                }
+                continue;
+            }
             padded.layout.runs(geometry, |tap, oy, run| {
                 let start = (c * 9 + tap) * columns + g * positions + oy * ow;
                 let out = &mut col[start..][..ow];
@@ -440,6 +477,16 @@ fn col2im(
         for c in 0..geometry.in_channels {
             padded.values.fill(0.0);
             let (layout, target) = (padded.layout, &mut padded.values);
+            if let Some(table) = &padded.gather {
+                for (tap, table) in table.chunks(positions).enumerate() {
+                    let start = (c * 9 + tap) * columns + g * positions;
+                    for (value, &at) in col[start..][..positions].iter().zip(table) {
+                        target[at] += value;
+                    }
+                }
+                padded.add_interior_to(&mut image[c * h * w..][..h * w], w);
+                continue;
+            }
             layout.runs(geometry, |tap, oy, run| {
                 let start = (c * 9 + tap) * columns + g * positions + oy * ow;
                 let values = &col[start..][..ow];
@@ -1180,6 +1227,8 @@ mod tests {
             g(4, 16, 4, 4, 8, 1),
             g(1, 2, 7, 5, 3, 2),
             g(9, 6, 2, 2, 5, 2),
+            // Stride 2 onto 4×4 outputs from a non-square input: gathered im2col rows.
+            g(2, 5, 8, 7, 6, 2),
             g(2, 16, 6, 6, 12, 1),
             g(3, 2, 1, 4, 3, 1),
             // Wide enough for the implicit GEMM on AVX-512: not square, seven output channels (a
