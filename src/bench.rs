@@ -176,8 +176,11 @@ fn train_steps<M: crate::model::GenerativeModel>(
     let geco = Geco::new(&config.geco);
     let mut times = [Vec::new(), Vec::new(), Vec::new(), Vec::new()];
     for i in 0..options.warmup + options.steps {
+        // The trainer moves each rendered batch into its tensors; the copy this loop needs to
+        // reuse one batch is made before the clock starts.
+        let step_batch = batch.clone();
         let start = Instant::now();
-        let observations = batch.to_observations(&device);
+        let observations = step_batch.into_observations(&device);
         let mut noise = Noise::for_step(0, i as u64, &device);
         let loss = geco_loss(&model.objective(&observations, &mut noise), &geco);
         let value: Vec<f32> = loss

@@ -154,23 +154,28 @@ impl HostBatch {
         out
     }
 
-    /// The batch as tensors on `device`.
-    pub fn to_observations(&self, device: &Device) -> Observations {
+    /// The batch as tensors on `device`, moving its images into them (no copy on the CPU).
+    pub fn into_observations(self, device: &Device) -> Observations {
         let b = self.len();
-        let images = |data: &[f32]| {
-            Tensor::<4>::from_data(TensorData::new(data.to_vec(), [b, 3, 120, 120]), device)
+        let images = |data: Vec<f32>| {
+            Tensor::<4>::from_data(TensorData::new(data, [b, 3, 120, 120]), device)
         };
         let vectors =
             |data: Vec<f32>| Tensor::<2>::from_data(TensorData::new(data, [b, POSE_LEN]), device);
         let [first_pose, next_pose, action] = self.poses_and_actions();
         Observations {
-            first: images(&self.first),
-            next: images(&self.next),
+            first: images(self.first),
+            next: images(self.next),
             first_pose: vectors(first_pose),
             next_pose: vectors(next_pose),
             action: vectors(action),
-            partner: self.partner.as_ref().map(|(f, n)| (images(f), images(n))),
+            partner: self.partner.map(|(f, n)| (images(f), images(n))),
         }
+    }
+
+    /// The batch as tensors on `device`, keeping it (a copy of its images).
+    pub fn to_observations(&self, device: &Device) -> Observations {
+        self.clone().into_observations(device)
     }
 }
 

@@ -62,7 +62,7 @@ impl HeldOutBatch {
         };
         let batch = BatchRenderer::new(&source, gpu)?.render(0, plan_batch(&source, 0))?;
         Ok(Self {
-            observations: batch.to_observations(device),
+            observations: batch.into_observations(device),
             seed: source.seed,
             device: device.clone(),
         })

@@ -339,7 +339,7 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
         let started = Instant::now();
         let (batch, waited) = prefetcher.next_batch()?;
         debug_assert_eq!(batch.step, state.step);
-        let observations = batch.to_observations(&device);
+        let observations = batch.into_observations(&device);
         let mut noise = Noise::for_step(config.seed, state.step, &device);
         let objective = model.objective(&observations, &mut noise);
         let terms = ObjectiveValues::read(&objective)?;
