@@ -294,15 +294,6 @@ struct PaddedLayout {
 }
 
 impl PaddedLayout {
-    /// Where padded sample `x` of a row lies in the row's layout.
-    fn position(&self, x: usize) -> usize {
-        match self.stride {
-            2 if x.is_multiple_of(2) => x / 2,
-            2 => self.width.div_ceil(2) + x / 2,
-            _ => x,
-        }
-    }
-
     /// Visits the runs of the taps of one plane: `visit(tap, oy, run)` with `run` the range of
     /// the padded plane that output row `oy` reads for kernel tap `tap = ky·3 + kx`: its `OW`
     /// samples for strides 1 and 2, its first sample (then every `stride`-th) for larger ones.
@@ -381,12 +372,7 @@ impl PaddedPlane {
             if layout.stride == 2 {
                 // Padded sample x + 1 holds input x: the even inputs are the odd padded samples.
                 let (even, odd) = row.split_at_mut(layout.width.div_ceil(2));
-                for ((pair, o), e) in source.chunks(2).zip(odd).zip(&mut even[1..]) {
-                    *o = pair[0];
-                    if let Some(&v) = pair.get(1) {
-                        *e = v;
-                    }
-                }
+                deinterleave(source, &mut odd[..w.div_ceil(2)], &mut even[1..=w / 2]);
             } else {
                 row[1..=w].copy_from_slice(source);
             }
@@ -399,13 +385,48 @@ impl PaddedPlane {
         for (y, target) in plane.chunks_mut(w).enumerate() {
             let row = &self.values[(y + 1) * layout.width..][..layout.width];
             if layout.stride == 2 {
-                for (x, t) in target.iter_mut().enumerate() {
-                    *t += row[layout.position(x + 1)];
-                }
+                let (even, odd) = row.split_at(layout.width.div_ceil(2));
+                add_interleaved(target, &odd[..w.div_ceil(2)], &even[1..=w / 2]);
             } else {
                 target.iter_mut().zip(&row[1..]).for_each(|(t, v)| *t += v);
             }
         }
+    }
+}
+
+multiversion! {
+    /// `even[i] = source[2i]`, `odd[i] = source[2i + 1]` (`even` holds the extra sample of an
+    /// odd length).
+    fn deinterleave(source: &[f32], even: &mut [f32], odd: &mut [f32]) => deinterleave_kernel
+}
+
+#[inline(always)]
+fn deinterleave_kernel(source: &[f32], even: &mut [f32], odd: &mut [f32]) {
+    let pairs = odd.len();
+    let chunks = source[..2 * pairs].chunks_exact(2);
+    for (pair, (e, o)) in chunks.zip(even[..pairs].iter_mut().zip(odd.iter_mut())) {
+        *e = pair[0];
+        *o = pair[1];
+    }
+    if even.len() > pairs {
+        even[pairs] = source[2 * pairs];
+    }
+}
+
+multiversion! {
+    /// The adjoint of [`deinterleave`]: `target[2i] += even[i]`, `target[2i + 1] += odd[i]`.
+    fn add_interleaved(target: &mut [f32], even: &[f32], odd: &[f32]) => add_interleaved_kernel
+}
+
+#[inline(always)]
+fn add_interleaved_kernel(target: &mut [f32], even: &[f32], odd: &[f32]) {
+    let pairs = odd.len();
+    for (pair, (e, o)) in target.chunks_exact_mut(2).zip(even.iter().zip(odd)) {
+        pair[0] += e;
+        pair[1] += o;
+    }
+    if even.len() > pairs {
+        target[2 * pairs] += even[pairs];
     }
 }
 
