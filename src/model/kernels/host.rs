@@ -1076,9 +1076,7 @@ fn resize_plane_kernel(
 ) {
     let ow = columns.len();
     for (source, target) in x.chunks(w).zip(widened.chunks_mut(ow)) {
-        for (t, tap) in target.iter_mut().zip(columns) {
-            *t = source[tap.lower] + tap.weight * (source[tap.upper] - source[tap.lower]);
-        }
+        widen_row(source, target, columns);
     }
     for (y, tap) in rows.iter().enumerate() {
         let target = &mut out[y * pitch..][..ow];
@@ -1117,11 +1115,57 @@ fn resize_plane_adjoint_kernel(
         }
     }
     for (source, target) in widened.chunks(ow).zip(dx.chunks_mut(w)) {
+        add_widened_row_adjoint(source, target, columns);
+    }
+}
+
+/// One row of a resize along its width: `target[j]` blends the two samples of `source` that tap
+/// `j` reads. Doubling (the decoder's 2→4, 4→8, 15→30, 30→60, 60→120) has fixed taps, 0.25 and
+/// 0.75 of the neighbours on either side, and runs as one vectorised pass instead of a gather per
+/// sample.
+#[inline(always)]
+fn widen_row(source: &[f32], target: &mut [f32], columns: &[Tap]) {
+    let n = source.len();
+    if target.len() != 2 * n || n < 3 {
+        for (t, tap) in target.iter_mut().zip(columns) {
+            *t = source[tap.lower] + tap.weight * (source[tap.upper] - source[tap.lower]);
+        }
+        return;
+    }
+    target[0] = source[0];
+    target[1] = source[0] + 0.25 * (source[1] - source[0]);
+    let neighbours = source[..n - 2]
+        .iter()
+        .zip(&source[1..n - 1])
+        .zip(&source[2..]);
+    for (pair, ((a, b), c)) in target[2..2 * n - 2].chunks_exact_mut(2).zip(neighbours) {
+        pair[0] = a + 0.75 * (b - a);
+        pair[1] = b + 0.25 * (c - b);
+    }
+    target[2 * n - 2] = source[n - 2] + 0.75 * (source[n - 1] - source[n - 2]);
+    target[2 * n - 1] = source[n - 1];
+}
+
+/// The adjoint of [`widen_row`]: adds onto `target` each input sample's share of the gradient
+/// `source` of the widened row (doubling gathers each sample's four outputs in one pass).
+#[inline(always)]
+fn add_widened_row_adjoint(source: &[f32], target: &mut [f32], columns: &[Tap]) {
+    let n = target.len();
+    if source.len() != 2 * n || n < 3 {
         for (g, tap) in source.iter().zip(columns) {
             target[tap.lower] += (1.0 - tap.weight) * g;
             target[tap.upper] += tap.weight * g;
         }
+        return;
     }
+    target[0] += source[0] + 0.75 * source[1] + 0.25 * source[2];
+    // Interior sample i is read by outputs 2i − 1 (0.25), 2i, 2i + 1 (0.75) and 2i + 2 (0.25).
+    let before = source[1..2 * n - 3].chunks_exact(2);
+    let after = source[3..2 * n - 1].chunks_exact(2);
+    for (t, (p, q)) in target[1..n - 1].iter_mut().zip(before.zip(after)) {
+        *t += 0.25 * p[0] + 0.75 * p[1] + 0.75 * q[0] + 0.25 * q[1];
+    }
+    target[n - 1] += 0.25 * source[2 * n - 3] + 0.75 * source[2 * n - 2] + source[2 * n - 1];
 }
 
 /// Bilinear resizing of `planes` planes of `from` `[H, W]` to `to` `[H', W']`: rows first
@@ -1484,6 +1528,31 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    /// Doubling a row (fixed taps, one vectorised pass) gives the generic blend of its taps, and
+    /// its adjoint the generic scatter, for the decoder's widths and the smallest that take it.
+    #[test]
+    fn doubling_a_row_is_the_generic_resize() {
+        for n in [3, 4, 15, 30, 60] {
+            let (source, columns) = (values(n, 31), linear_taps(n, 2 * n));
+            let mut doubled = vec![0.0; 2 * n];
+            widen_row(&source, &mut doubled, &columns);
+            for (j, (value, tap)) in doubled.iter().zip(&columns).enumerate() {
+                let blend =
+                    source[tap.lower] + tap.weight * (source[tap.upper] - source[tap.lower]);
+                assert!((value - blend).abs() <= 1e-6, "{n} → {}: sample {j}", 2 * n);
+            }
+            let grad = values(2 * n, 32);
+            let mut ours = values(n, 33);
+            let mut scattered = ours.clone();
+            add_widened_row_adjoint(&grad, &mut ours, &columns);
+            for (g, tap) in grad.iter().zip(&columns) {
+                scattered[tap.lower] += (1.0 - tap.weight) * g;
+                scattered[tap.upper] += tap.weight * g;
+            }
+            assert_close(&ours, &scattered, &format!("adjoint of {n} → {}", 2 * n));
         }
     }
 
