@@ -43,9 +43,9 @@ fn lanes(n: usize) -> __mmask16 {
 /// im2col matrix is just the padded input plane `c` shifted by `(ky, kx)`.
 ///
 /// # Safety
-/// The CPU must have AVX-512 F, and every element the sizes, strides and row starts address must
-/// lie inside the slices (the caller checks both).
-#[target_feature(enable = "avx512f")]
+/// The CPU must have AVX-512 F and VL, and every element the sizes, strides and row starts
+/// address must lie inside the slices (the caller checks both).
+#[target_feature(enable = "avx512f,avx512vl")]
 #[allow(clippy::too_many_arguments)]
 pub unsafe fn product(
     (m, n, k): (usize, usize, usize),
@@ -132,7 +132,7 @@ unsafe fn strip_kernel<const R: usize>(
 /// Rows of `A` and of `B` per tile of [`product_transposed`].
 const TILE: (usize, usize) = (TILE_ROWS, TILE_COLUMNS);
 const TILE_ROWS: usize = 4;
-const TILE_COLUMNS: usize = 4;
+const TILE_COLUMNS: usize = 6;
 
 /// `C[m×n] = A[m×k] · B[n×k]ᵀ`: `C[i][j]` is the dot product of the `k` contiguous values of
 /// row `i` of `A` (starting at `a[a_rows[i]]`) and of row `j` of `B` (at `b[b_rows[j]]`); `C`
@@ -141,7 +141,7 @@ const TILE_COLUMNS: usize = 4;
 ///
 /// # Safety
 /// As for [`product`].
-#[target_feature(enable = "avx512f")]
+#[target_feature(enable = "avx512f,avx512vl")]
 pub unsafe fn product_transposed(
     k: usize,
     (a, a_rows): (&[f32], &[usize]),
@@ -179,7 +179,7 @@ pub unsafe fn product_transposed(
 
 /// The 4 × 6 dot products of `k` values between the rows `a` and the rows `b`. Not inlined: on its
 /// own the register allocator keeps all 24 accumulators in registers.
-#[target_feature(enable = "avx512f")]
+#[target_feature(enable = "avx512f,avx512vl")]
 #[inline(never)]
 unsafe fn dot_tile(
     k: usize,

@@ -42,7 +42,7 @@ macro_rules! multiversion {
         $vis fn $name($($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
             {
-                #[target_feature(enable = "avx512f,avx2,fma")]
+                #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
                 fn widest($($arg: $ty),*) {
                     $kernel($($arg),*)
                 }
@@ -50,7 +50,7 @@ macro_rules! multiversion {
                 fn wide($($arg: $ty),*) {
                     $kernel($($arg),*)
                 }
-                if std::arch::is_x86_feature_detected!("avx512f") && !$crate::model::kernels::host::avx512_disabled() {
+                if $crate::model::kernels::host::avx512_enabled() {
                     // SAFETY: the features `widest` is compiled for were just detected on this CPU.
                     return unsafe { widest($($arg),*) };
                 }
@@ -123,7 +123,7 @@ impl ConvGeometry {
 
     /// Whether the layer runs as an implicit GEMM (see [`IMPLICIT_MIN_WIDTH`]).
     pub(super) fn implicit(&self) -> bool {
-        self.stride == 1 && self.width >= IMPLICIT_MIN_WIDTH && avx512_products()
+        self.stride == 1 && self.width >= IMPLICIT_MIN_WIDTH && avx512_enabled()
     }
 
     /// Whether the layer runs as a direct convolution (see [`DIRECT_MAX_CHANNEL_PAIRS`]).
@@ -161,12 +161,16 @@ pub struct ConvGradients {
     pub bias: Vec<f32>,
 }
 
-/// Whether the products run on the AVX-512 kernels of [`super::avx512`]: the CPU has AVX-512 F and
-/// `SHAPEPOSE_NO_AVX512` is not set.
-pub(super) fn avx512_products() -> bool {
+/// Whether the kernels take their AVX-512 paths (the products of [`super::avx512`], the widest
+/// copies of the loops): the CPU has AVX-512 F and VL (every AVX-512 CPU since Skylake-SP; VL
+/// lets the compiler zero all 32 vector registers, where without it a kernel's accumulators
+/// compete for 16 and spill) and `SHAPEPOSE_NO_AVX512` is not set.
+pub(super) fn avx512_enabled() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        std::arch::is_x86_feature_detected!("avx512f") && !avx512_disabled()
+        std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512vl")
+            && !avx512_disabled()
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -205,8 +209,8 @@ fn matmul(
     check_operand("lhs", (m, k), (lhs_rs, lhs_cs), lhs.len());
     check_operand("rhs", (k, n), (rhs_rs, rhs_cs), rhs.len());
     #[cfg(target_arch = "x86_64")]
-    if rhs_cs == 1 && avx512_products() {
-        // SAFETY: AVX-512 F was detected, and the checks above keep every addressed element
+    if rhs_cs == 1 && avx512_enabled() {
+        // SAFETY: AVX-512 F and VL were detected, and the checks above keep every addressed element
         // inside the slices.
         let rows = strided(k, rhs_rs);
         unsafe {
@@ -263,10 +267,10 @@ fn matmul_transposed(
         return;
     }
     #[cfg(target_arch = "x86_64")]
-    if k > 0 && avx512_products() {
+    if k > 0 && avx512_enabled() {
         check_operand("lhs", (m, k), (a_rs, 1), a.len());
         check_operand("rhs", (n, k), (b_rs, 1), b.len());
-        // SAFETY: AVX-512 F was detected, and the checks above keep every addressed element
+        // SAFETY: AVX-512 F and VL were detected, and the checks above keep every addressed element
         // inside the slices.
         let (a_rows, b_rows) = (strided(m, a_rs), strided(n, b_rs));
         unsafe { super::avx512::product_transposed(k, (a, &a_rows), (b, &b_rows), dst, n) };
@@ -1358,7 +1362,7 @@ mod tests {
         assert!(layer(4, 3).direct() && layer(8, 4).direct() && !layer(16, 8).direct());
         // With AVX-512, layers 8 or more wide (the test cases 15×15, 12×14 and 8×9 above) run as
         // implicit GEMMs; narrower ones (4×4, 6×6) and other CPUs keep the paths above.
-        assert_eq!(layer(4, 3).implicit(), avx512_products());
+        assert_eq!(layer(4, 3).implicit(), avx512_enabled());
         let narrow = ConvGeometry {
             width: 6,
             ..layer(16, 12)
@@ -1476,7 +1480,7 @@ mod tests {
     #[test]
     fn a_resized_convolution_is_its_resize_then_its_convolution() {
         use super::super::implicit::{resized_backward, resized_forward};
-        if !avx512_products() {
+        if !avx512_enabled() {
             return;
         }
         let g = |batch, in_channels, height, width, out_channels| ConvGeometry {

@@ -127,7 +127,7 @@ fn product(dst: &mut [f32], a: &[f32], (b, rows): (&[f32], &[usize]), grid: usiz
         a.len() == m * k && dst.len() >= m * grid && rows.iter().all(|&r| r + grid <= b.len()),
         "implicit product: operands out of bounds"
     );
-    // SAFETY: only called when `super::host` found AVX-512 F (`ConvGeometry::implicit`), and the
+    // SAFETY: only called when `super::host` found AVX-512 F and VL (`ConvGeometry::implicit`), and the
     // assert keeps every addressed element inside the slices.
     unsafe { avx512::product((m, grid, k), a, (k, 1), b, rows, dst, grid) };
 }

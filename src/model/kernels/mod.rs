@@ -642,7 +642,7 @@ mod tests {
             let fused = resized::fused(&layer, &x, [side, side], None);
             assert_eq!(
                 fused.is_some(),
-                side >= 8 && host::avx512_products(),
+                side >= 8 && host::avx512_enabled(),
                 "{channels:?} at {side}"
             );
             for activation in [None, Some(&relu)] {
