@@ -1498,14 +1498,16 @@ mod tests {
             ([20, 9], g(4, 3, 12, 14, 2)),
         ] {
             let to = [g.height, g.width];
-            let x = values(g.batch * g.in_channels * from[0] * from[1], 21);
             let (w, b) = (
                 values(g.out_channels * g.taps(), 22),
                 values(g.out_channels, 23),
             );
             let grad = values(g.batch * g.output_len(), 24);
-            let resized = resize_forward(&x, from, to);
-            for slope in [None, Some(0.1)] {
+            // Other images for the second pass, which reuses the first one's padded planes
+            // (spare once dropped): every interior must be rewritten.
+            for (seed, slope) in [(21, None), (25, Some(0.1))] {
+                let x = values(g.batch * g.in_channels * from[0] * from[1], seed);
+                let resized = resize_forward(&x, from, to);
                 let what = format!("{from:?} → {g:?}, slope {slope:?}");
                 let (ours, inputs) = resized_forward(&x, from, (&w, &b), g, slope);
                 let mut expected = conv3x3_forward(&resized, &w, &b, g);

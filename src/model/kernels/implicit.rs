@@ -26,7 +26,7 @@ use super::host::{
 /// The padded layout of a group of images: per channel, the images' planes stacked one above the
 /// other, one zero row between neighbours (the bottom border of one is the top border of the
 /// next), a zero column on either side, and two values of slack.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 struct Padded {
     /// Values per padded row, `W + 2`.
     width: usize,
@@ -54,17 +54,15 @@ impl Padded {
         }
     }
 
-    /// Sets `padded` to the group's zeroed planes of `channels` channels and has `write(i,
-    /// interior)` fill in image `i / channels`, channel `i % channels` (`i` in `[G, channels]`
-    /// order): `interior` starts at the image's first value, its rows `W + 2` apart.
-    fn fill_with(
+    /// Has `write(i, interior)` fill in image `i / channels`, channel `i % channels` (`i` in
+    /// `[G, channels]` order) of the planes `padded`, whose borders are zero: `interior` starts at
+    /// the image's first value, its rows `W + 2` apart. Every interior value must be written.
+    fn write_interiors(
         &self,
         channels: usize,
-        padded: &mut Vec<f32>,
+        padded: &mut [f32],
         mut write: impl FnMut(usize, &mut [f32]),
     ) {
-        padded.clear();
-        padded.resize(channels * self.plane, 0.0);
         for i in 0..self.images * channels {
             let (image, c) = (i / channels, i % channels);
             let plane = &mut padded[c * self.plane..][..self.plane];
@@ -72,15 +70,20 @@ impl Padded {
         }
     }
 
-    /// Copies the group's `images` `[G, channels, H, W]` into `padded`, zero around them.
-    fn fill(&self, images: &[f32], (h, w): (usize, usize), padded: &mut Vec<f32>) {
+    /// Copies the group's `images` `[G, channels, H, W]` into `scratch`, zero around them.
+    fn fill<'a>(
+        &self,
+        images: &[f32],
+        (h, w): (usize, usize),
+        scratch: &'a mut PlaneScratch,
+    ) -> &'a [f32] {
         let channels = images.len() / (self.images * h * w);
-        self.fill_with(channels, padded, |i, interior| {
+        scratch.fill_with(self, channels, |i, interior| {
             let source = &images[i * h * w..][..h * w];
             for (row, target) in source.chunks(w).zip(interior.chunks_mut(self.width)) {
                 target[..w].copy_from_slice(row);
             }
-        });
+        })
     }
 
     /// Where the kept columns of row `r` of a padded-width grid of `rows` rows start for image
@@ -116,6 +119,35 @@ impl Padded {
                 }
             }
         }
+    }
+}
+
+/// Scratch space for a group's padded planes that remembers the layout it last held: only
+/// interiors are ever written, so its borders are then still zero, and refilling it in the same
+/// layout (the next group of a layer, nearly always) writes the interiors alone instead of
+/// zeroing the whole buffer first.
+#[derive(Default)]
+struct PlaneScratch {
+    layout: Option<(Padded, usize)>,
+    values: Vec<f32>,
+}
+
+impl PlaneScratch {
+    /// The planes of `channels` channels in `padded`'s layout, zero but for the interiors that
+    /// `write` fills in (see [`Padded::write_interiors`]).
+    fn fill_with(
+        &mut self,
+        padded: &Padded,
+        channels: usize,
+        write: impl FnMut(usize, &mut [f32]),
+    ) -> &[f32] {
+        if self.layout != Some((*padded, channels)) {
+            self.values.clear();
+            self.values.resize(channels * padded.plane, 0.0);
+            self.layout = Some((*padded, channels));
+        }
+        padded.write_interiors(channels, &mut self.values, write);
+        &self.values
     }
 }
 
@@ -156,10 +188,10 @@ pub fn forward(x: &[f32], weight: &[f32], bias: &[f32], g: ConvGeometry) -> Vec<
     out.par_chunks_mut(group * g.output_len())
         .zip(x.par_chunks(group * g.input_len()))
         .for_each_init(
-            || (Vec::new(), Vec::new()),
-            |(planes, grid), (out, x)| {
+            || (PlaneScratch::default(), Vec::new()),
+            |(scratch, grid), (out, x)| {
                 let padded = Padded::of(&g, x.len() / g.input_len());
-                padded.fill(x, (g.height, g.width), planes);
+                let planes = padded.fill(x, (g.height, g.width), scratch);
                 convolve(&padded, &g, weight, bias, planes, grid, out);
             },
         );
@@ -193,12 +225,12 @@ pub fn backward(
 ) -> ConvGradients {
     let group = g.images_per_group();
     let flipped = flipped_transpose(weight, &g);
-    let per_group = |(planes, grad_planes, grid): &mut (Vec<f32>, Vec<f32>, Vec<f32>),
+    let per_group = |(planes, grad_planes, grid): &mut (PlaneScratch, PlaneScratch, Vec<f32>),
                      (x, grad): (&[f32], &[f32]),
                      dx: Option<&mut [f32]>| {
         let padded = Padded::of(&g, x.len() / g.input_len());
-        padded.fill(x, (g.height, g.width), planes);
-        padded.fill(grad, (g.height, g.width), grad_planes);
+        let planes = padded.fill(x, (g.height, g.width), planes);
+        let grad_planes = padded.fill(grad, (g.height, g.width), grad_planes);
         let gradients = parameter_gradients(&padded, &g, planes, grad_planes);
         if let Some(dx) = dx {
             input_gradient_grid(&padded, &g, &flipped, grad_planes, grid);
@@ -206,7 +238,7 @@ pub fn backward(
         }
         gradients
     };
-    let scratch = || (Vec::new(), Vec::new(), Vec::new());
+    let scratch = || (PlaneScratch::default(), PlaneScratch::default(), Vec::new());
     let groups = x
         .par_chunks(group * g.input_len())
         .zip(grad.par_chunks(group * g.output_len()));
@@ -261,19 +293,57 @@ fn input_gradient_grid(
 }
 
 /// The padded input planes of [`resized_forward`], one buffer per group of images in batch order,
-/// kept for [`resized_backward`] in place of the resized images.
-#[derive(Clone)]
+/// kept for [`resized_backward`] in place of the resized images. Dropped, it hands its buffers to
+/// [`SPARE_PLANES`].
 pub struct PaddedInputs {
     images_per_group: usize,
-    groups: Vec<Vec<f32>>,
+    channels: usize,
+    groups: Vec<(Padded, Vec<f32>)>,
 }
 
 impl std::fmt::Debug for PaddedInputs {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("PaddedInputs")
             .field("images_per_group", &self.images_per_group)
+            .field("channels", &self.channels)
             .field("groups", &self.groups.len())
             .finish()
+    }
+}
+
+impl Drop for PaddedInputs {
+    fn drop(&mut self) {
+        let mut spare = SPARE_PLANES.lock().unwrap_or_else(|e| e.into_inner());
+        for (padded, planes) in self.groups.drain(..) {
+            if spare.len() == SPARE_PLANES_MAX {
+                spare.remove(0);
+            }
+            spare.push(((padded, self.channels), planes));
+        }
+    }
+}
+
+/// Padded planes of earlier [`resized_forward`] passes, by layout (and channels), for later passes
+/// of the same layout: only interiors are ever written, so their borders are still zero and a pass
+/// that takes one writes the interiors alone, where a new buffer costs a zeroing pass over memory
+/// the cache no longer holds. A training step hands back all it took when its graph is dropped.
+static SPARE_PLANES: std::sync::Mutex<Vec<((Padded, usize), Vec<f32>)>> =
+    std::sync::Mutex::new(Vec::new());
+
+/// At most this many spare buffers are kept, the oldest dropped first (a VAEsp step at batch 32
+/// uses about 500).
+const SPARE_PLANES_MAX: usize = 1024;
+
+/// Zeroed planes of `channels` channels in `padded`'s layout: a spare one (zero borders, stale
+/// interiors to be overwritten) if there is one, else new.
+fn planes_for(padded: Padded, channels: usize) -> Vec<f32> {
+    let mut spare = SPARE_PLANES.lock().unwrap_or_else(|e| e.into_inner());
+    match spare
+        .iter()
+        .rposition(|(key, _)| *key == (padded, channels))
+    {
+        Some(at) => spare.swap_remove(at).1,
+        None => vec![0.0; channels * padded.plane],
     }
 }
 
@@ -303,8 +373,8 @@ pub fn resized_forward(
             |(grid, widened), (out, x)| {
                 let padded = Padded::of(&g, out.len() / g.output_len());
                 widened.resize(from[0] * g.width, 0.0);
-                let mut planes = Vec::new();
-                padded.fill_with(g.in_channels, &mut planes, |i, interior| {
+                let mut planes = planes_for(padded, g.in_channels);
+                padded.write_interiors(g.in_channels, &mut planes, |i, interior| {
                     let source = &x[i * source_len..][..source_len];
                     let target = (interior, padded.width);
                     resize_plane(source, from[1], widened, target, &rows, &columns);
@@ -313,12 +383,13 @@ pub fn resized_forward(
                 if let Some(slope) = slope {
                     leaky_relu(out, slope);
                 }
-                planes
+                (padded, planes)
             },
         )
         .collect();
     let inputs = PaddedInputs {
         images_per_group: group,
+        channels: g.in_channels,
         groups,
     };
     (out, inputs)
@@ -351,29 +422,30 @@ pub fn resized_backward(
         linear_taps(from[1], g.width),
     );
     let source_len = from[0] * from[1];
-    let per_group = |(grad_planes, grid, widened): &mut (Vec<f32>, Vec<f32>, Vec<f32>),
-                     ((planes, grad), output): ((&Vec<f32>, &[f32]), &[f32]),
-                     dx: Option<&mut [f32]>| {
-        let padded = Padded::of(&g, grad.len() / g.output_len());
-        padded.fill_with(co, grad_planes, |i, interior| {
-            let (grad, output) = (&grad[i * positions..], &output[i * positions..]);
-            let (grad, output) = (&grad[..positions], &output[..positions]);
-            let target = (interior, padded.width);
-            leaky_relu_backward_into(grad, output, g.width, target, slope);
-        });
-        let gradients = parameter_gradients(&padded, &g, planes, grad_planes);
-        if let Some(dx) = dx {
-            input_gradient_grid(&padded, &g, &flipped, grad_planes, grid);
-            for (i, dx) in dx.chunks_mut(source_len).enumerate() {
-                widened.clear();
-                widened.resize(from[0] * g.width, 0.0);
-                let source = (&grid[padded.kept(i, g.in_channels)..], padded.width);
-                resize_plane_adjoint(source, widened, dx, from[1], &rows, &columns);
+    let per_group =
+        |(grad_planes, grid, widened): &mut (PlaneScratch, Vec<f32>, Vec<f32>),
+         (((padded, planes), grad), output): ((&(Padded, Vec<f32>), &[f32]), &[f32]),
+         dx: Option<&mut [f32]>| {
+            let padded = *padded;
+            let grad_planes = grad_planes.fill_with(&padded, co, |i, interior| {
+                let (grad, output) = (&grad[i * positions..], &output[i * positions..]);
+                let (grad, output) = (&grad[..positions], &output[..positions]);
+                let target = (interior, padded.width);
+                leaky_relu_backward_into(grad, output, g.width, target, slope);
+            });
+            let gradients = parameter_gradients(&padded, &g, planes, grad_planes);
+            if let Some(dx) = dx {
+                input_gradient_grid(&padded, &g, &flipped, grad_planes, grid);
+                for (i, dx) in dx.chunks_mut(source_len).enumerate() {
+                    widened.clear();
+                    widened.resize(from[0] * g.width, 0.0);
+                    let source = (&grid[padded.kept(i, g.in_channels)..], padded.width);
+                    resize_plane_adjoint(source, widened, dx, from[1], &rows, &columns);
+                }
             }
-        }
-        gradients
-    };
-    let scratch = || (Vec::new(), Vec::new(), Vec::new());
+            gradients
+        };
+    let scratch = || (PlaneScratch::default(), Vec::new(), Vec::new());
     let groups = inputs
         .groups
         .par_iter()
