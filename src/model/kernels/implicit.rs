@@ -298,8 +298,11 @@ fn input_gradient_grid(
 pub struct PaddedInputs {
     images_per_group: usize,
     channels: usize,
-    groups: Vec<(Padded, Vec<f32>)>,
+    groups: Vec<GroupPlanes>,
 }
+
+/// One group's padded planes and their layout.
+type GroupPlanes = (Padded, Vec<f32>);
 
 impl std::fmt::Debug for PaddedInputs {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -318,7 +321,7 @@ impl Drop for PaddedInputs {
             if spare.len() == SPARE_PLANES_MAX {
                 spare.remove(0);
             }
-            spare.push(((padded, self.channels), planes));
+            spare.push((self.channels, (padded, planes)));
         }
     }
 }
@@ -327,7 +330,7 @@ impl Drop for PaddedInputs {
 /// of the same layout: only interiors are ever written, so their borders are still zero and a pass
 /// that takes one writes the interiors alone, where a new buffer costs a zeroing pass over memory
 /// the cache no longer holds. A training step hands back all it took when its graph is dropped.
-static SPARE_PLANES: std::sync::Mutex<Vec<((Padded, usize), Vec<f32>)>> =
+static SPARE_PLANES: std::sync::Mutex<Vec<(usize, GroupPlanes)>> =
     std::sync::Mutex::new(Vec::new());
 
 /// At most this many spare buffers are kept, the oldest dropped first (a VAEsp step at batch 32
@@ -338,11 +341,9 @@ const SPARE_PLANES_MAX: usize = 1024;
 /// interiors to be overwritten) if there is one, else new.
 fn planes_for(padded: Padded, channels: usize) -> Vec<f32> {
     let mut spare = SPARE_PLANES.lock().unwrap_or_else(|e| e.into_inner());
-    match spare
-        .iter()
-        .rposition(|(key, _)| *key == (padded, channels))
-    {
-        Some(at) => spare.swap_remove(at).1,
+    let matches = |(c, (layout, _)): &(usize, GroupPlanes)| *c == channels && *layout == padded;
+    match spare.iter().rposition(matches) {
+        Some(at) => spare.swap_remove(at).1.1,
         None => vec![0.0; channels * padded.plane],
     }
 }
@@ -422,29 +423,28 @@ pub fn resized_backward(
         linear_taps(from[1], g.width),
     );
     let source_len = from[0] * from[1];
-    let per_group =
-        |(grad_planes, grid, widened): &mut (PlaneScratch, Vec<f32>, Vec<f32>),
-         (((padded, planes), grad), output): ((&(Padded, Vec<f32>), &[f32]), &[f32]),
-         dx: Option<&mut [f32]>| {
-            let padded = *padded;
-            let grad_planes = grad_planes.fill_with(&padded, co, |i, interior| {
-                let (grad, output) = (&grad[i * positions..], &output[i * positions..]);
-                let (grad, output) = (&grad[..positions], &output[..positions]);
-                let target = (interior, padded.width);
-                leaky_relu_backward_into(grad, output, g.width, target, slope);
-            });
-            let gradients = parameter_gradients(&padded, &g, planes, grad_planes);
-            if let Some(dx) = dx {
-                input_gradient_grid(&padded, &g, &flipped, grad_planes, grid);
-                for (i, dx) in dx.chunks_mut(source_len).enumerate() {
-                    widened.clear();
-                    widened.resize(from[0] * g.width, 0.0);
-                    let source = (&grid[padded.kept(i, g.in_channels)..], padded.width);
-                    resize_plane_adjoint(source, widened, dx, from[1], &rows, &columns);
-                }
+    let per_group = |(grad_planes, grid, widened): &mut (PlaneScratch, Vec<f32>, Vec<f32>),
+                     (((padded, planes), grad), output): ((&GroupPlanes, &[f32]), &[f32]),
+                     dx: Option<&mut [f32]>| {
+        let padded = *padded;
+        let grad_planes = grad_planes.fill_with(&padded, co, |i, interior| {
+            let (grad, output) = (&grad[i * positions..], &output[i * positions..]);
+            let (grad, output) = (&grad[..positions], &output[..positions]);
+            let target = (interior, padded.width);
+            leaky_relu_backward_into(grad, output, g.width, target, slope);
+        });
+        let gradients = parameter_gradients(&padded, &g, planes, grad_planes);
+        if let Some(dx) = dx {
+            input_gradient_grid(&padded, &g, &flipped, grad_planes, grid);
+            for (i, dx) in dx.chunks_mut(source_len).enumerate() {
+                widened.clear();
+                widened.resize(from[0] * g.width, 0.0);
+                let source = (&grid[padded.kept(i, g.in_channels)..], padded.width);
+                resize_plane_adjoint(source, widened, dx, from[1], &rows, &columns);
             }
-            gradients
-        };
+        }
+        gradients
+    };
     let scratch = || (PlaneScratch::default(), Vec::new(), Vec::new());
     let groups = inputs
         .groups
