@@ -317,6 +317,17 @@ fn values(t: &FlexTensor) -> Cow<'_, [f32]> {
     }
 }
 
+/// A Flex tensor's values to change in place: its own buffer when it is contiguous, starts at the
+/// buffer's start, spans all of it and nothing else holds it; `None` otherwise.
+fn unique_values(t: &mut FlexTensor) -> Option<&mut [f32]> {
+    let len = t.shape().num_elements();
+    if !t.is_contiguous() || t.layout().start_offset() != 0 {
+        return None;
+    }
+    t.try_storage_mut::<f32>()
+        .filter(|values| values.len() == len)
+}
+
 /// A contiguous Flex tensor of `shape` holding `values`.
 fn flex_tensor(values: Vec<f32>, shape: impl Into<burn_backend::Shape>) -> FlexTensor {
     FlexTensor::from_data(TensorData::new(values, shape.into()))
@@ -379,15 +390,21 @@ impl Backward<Flex, 3> for Conv3x3Backward {
         checkpointer: &mut Checkpointer,
     ) {
         let [input_node, weight_node, bias_node] = ops.parents;
-        let grad = grads.consume::<Flex>(&ops.node);
+        let mut grad = grads.consume::<Flex>(&ops.node);
         let (input_id, weight_id, layer, output) = ops.state;
         let x: FlexTensor = checkpointer.retrieve_node_output(input_id);
         let weight: FlexTensor = checkpointer.retrieve_node_output(weight_id);
         let geometry = geometry(&x, &weight, layer.stride);
-        let mut grad = values(&grad);
         if let (Some(slope), Some(output)) = (layer.slope, &output) {
-            host::leaky_relu_backward(grad.to_mut(), &values(output), slope);
+            // The activation's derivative in place: in the gradient's own buffer when nothing
+            // else holds it (as a step's gradients are), else in a copy.
+            if unique_values(&mut grad).is_none() {
+                grad = flex_tensor(values(&grad).into_owned(), grad.shape());
+            }
+            let values_in_place = unique_values(&mut grad).expect("a tensor just copied is unique");
+            host::leaky_relu_backward(values_in_place, &values(output), slope);
         }
+        let grad = values(&grad);
         let gradients = host::conv3x3_backward(
             &values(&x),
             &values(&weight),
@@ -746,6 +763,25 @@ mod tests {
                 "a tracked target's gradient"
             );
         }
+    }
+
+    /// Only a tensor whose buffer is its own, whole and in order is changed in place (the
+    /// backward step copies any other before applying the activation's derivative).
+    #[test]
+    fn only_an_unshared_contiguous_tensor_is_changed_in_place() {
+        let mut t = flex_tensor(vec![1.0; 6], [2, 3]);
+        assert_eq!(unique_values(&mut t).map(|v| v.len()), Some(6));
+        let shared = t.clone();
+        assert!(unique_values(&mut t).is_none(), "shared");
+        drop(shared);
+        assert!(unique_values(&mut t).is_some());
+        let mut transposed = flex_tensor(vec![1.0; 6], [2, 3]).transpose(0, 1);
+        assert!(unique_values(&mut transposed).is_none(), "strided");
+        let mut row = flex_tensor(vec![1.0; 6], [2, 3]).narrow(0, 1, 1);
+        assert!(
+            unique_values(&mut row).is_none(),
+            "a view of part of a buffer"
+        );
     }
 
     #[test]
