@@ -31,8 +31,9 @@ const DIRECT_MAX_CHANNEL_PAIRS: usize = 32;
 /// 2.1, 7.2 → 5.3 ms).
 pub(super) const IMPLICIT_MIN_WIDTH: usize = 8;
 
-/// Defines `fn $name(args)` that runs `$kernel(args)` compiled for AVX-512 (F) when the CPU has it,
-/// else for AVX2 and FMA when it has those, and as compiled for the target otherwise. `$kernel`
+/// Defines `fn $name(args)` that runs `$kernel(args)` compiled for AVX-512 (F and VL, see
+/// [`avx512_enabled`]) when the CPU has it and `SHAPEPOSE_NO_AVX512` is not set, else for AVX2 and
+/// FMA when it has those, and as compiled for the target otherwise. `$kernel`
 /// must be `#[inline(always)]`: it is then inlined into each copy and its loops are
 /// auto-vectorised with that copy's registers (16 or 8 lanes), while the binary still runs on any
 /// x86-64 and on other architectures (the checks are cached flag reads).
@@ -749,9 +750,6 @@ fn add_row_taps(row: &mut [f32], src: &[f32], k: &[f32]) {
     }
 }
 
-/// The dot product of two equally long slices, in eight independent lanes so that it vectorises
-/// (a single running sum would force one addition after another).
-#[inline(always)]
 /// The sum of `values` in sixteen running lanes (vectorised, where a plain `iter().sum()` adds one
 /// value at a time), in a fixed order.
 pub(super) fn sum(values: &[f32]) -> f32 {
@@ -823,6 +821,9 @@ pub fn sse_backward(output: &[f32], targets: &[&[f32]], grad: &[f32]) -> Vec<f32
     gradient
 }
 
+/// The dot product of two equally long slices, in eight independent lanes so that it vectorises
+/// (a single running sum would force one addition after another).
+#[inline(always)]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     let mut lanes = [0.0f32; 8];
     let (a_chunks, b_chunks) = (a.chunks_exact(8), b.chunks_exact(8));
@@ -1126,11 +1127,11 @@ fn resize_plane_adjoint_kernel(
 /// One row of a resize along its width: `target[j]` blends the two samples of `source` that tap
 /// `j` reads. Doubling (the decoder's 2→4, 4→8, 15→30, 30→60, 60→120) has fixed taps, 0.25 and
 /// 0.75 of the neighbours on either side, and runs as one vectorised pass instead of a gather per
-/// sample.
+/// sample, each computed with the generic blend's own expression (bit for bit).
 #[inline(always)]
 fn widen_row(source: &[f32], target: &mut [f32], columns: &[Tap]) {
     let n = source.len();
-    if target.len() != 2 * n || n < 3 {
+    if target.len() != 2 * n || n < 2 {
         for (t, tap) in target.iter_mut().zip(columns) {
             *t = source[tap.lower] + tap.weight * (source[tap.upper] - source[tap.lower]);
         }
@@ -1155,7 +1156,7 @@ fn widen_row(source: &[f32], target: &mut [f32], columns: &[Tap]) {
 #[inline(always)]
 fn add_widened_row_adjoint(source: &[f32], target: &mut [f32], columns: &[Tap]) {
     let n = target.len();
-    if source.len() != 2 * n || n < 3 {
+    if source.len() != 2 * n || n < 2 {
         for (g, tap) in source.iter().zip(columns) {
             target[tap.lower] += (1.0 - tap.weight) * g;
             target[tap.upper] += tap.weight * g;
@@ -1528,27 +1529,27 @@ mod tests {
                         resized_backward(&inputs, from, &w, (&grad, activation), g, input_gradient);
                     assert_close(&fused.weight, &parts.weight, &format!("weight of {what}"));
                     assert_close(&fused.bias, &parts.bias, &format!("bias of {what}"));
-                    match fused.input {
-                        Some(ours) => assert_close(&ours, &input, &format!("input of {what}")),
-                        None => assert!(!input_gradient, "no input gradient for {what}"),
+                    assert_eq!(fused.input.is_some(), input_gradient, "{what}");
+                    if let Some(ours) = fused.input {
+                        assert_close(&ours, &input, &format!("input of {what}"));
                     }
                 }
             }
         }
     }
 
-    /// Doubling a row (fixed taps, one vectorised pass) gives the generic blend of its taps, and
-    /// its adjoint the generic scatter, for the decoder's widths and the smallest that take it.
+    /// Doubling a row (fixed taps, one vectorised pass) gives the generic blend of its taps bit
+    /// for bit, and its adjoint the generic scatter, for the decoder's widths and the smallest.
     #[test]
     fn doubling_a_row_is_the_generic_resize() {
-        for n in [3, 4, 15, 30, 60] {
+        for n in [2, 3, 4, 15, 30, 60] {
             let (source, columns) = (values(n, 31), linear_taps(n, 2 * n));
             let mut doubled = vec![0.0; 2 * n];
             widen_row(&source, &mut doubled, &columns);
             for (j, (value, tap)) in doubled.iter().zip(&columns).enumerate() {
                 let blend =
                     source[tap.lower] + tap.weight * (source[tap.upper] - source[tap.lower]);
-                assert!((value - blend).abs() <= 1e-6, "{n} → {}: sample {j}", 2 * n);
+                assert_eq!(*value, blend, "{n} → {}: sample {j}", 2 * n);
             }
             let grad = values(2 * n, 32);
             let mut ours = values(n, 33);

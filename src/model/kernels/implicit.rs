@@ -19,7 +19,7 @@ use rayon::prelude::*;
 
 use super::avx512;
 use super::host::{
-    ConvGeometry, ConvGradients, flipped_transpose, grouped_gradients, leaky_relu,
+    ConvGeometry, ConvGradients, avx512_enabled, flipped_transpose, grouped_gradients, leaky_relu,
     leaky_relu_backward_into, linear_taps, resize_plane, resize_plane_adjoint, sum,
 };
 
@@ -159,8 +159,9 @@ fn product(dst: &mut [f32], a: &[f32], (b, rows): (&[f32], &[usize]), grid: usiz
         a.len() == m * k && dst.len() >= m * grid && rows.iter().all(|&r| r + grid <= b.len()),
         "implicit product: operands out of bounds"
     );
-    // SAFETY: only called when `super::host` found AVX-512 F and VL (`ConvGeometry::implicit`), and the
-    // assert keeps every addressed element inside the slices.
+    assert!(avx512_enabled(), "implicit product without AVX-512");
+    // SAFETY: the CPU has AVX-512 F and VL (asserted), and the first assert keeps every addressed
+    // element inside the slices.
     unsafe { avx512::product((m, grid, k), a, (k, 1), b, rows, dst, grid) };
 }
 
@@ -177,6 +178,7 @@ fn dots(
             && b_rows.iter().all(|&r| r + len <= b.len()),
         "implicit dot products: operands out of bounds"
     );
+    assert!(avx512_enabled(), "implicit dot products without AVX-512");
     // SAFETY: as in `product`.
     unsafe { avx512::product_transposed(len, (a, a_rows), (b, b_rows), dst, b_rows.len()) };
 }

@@ -171,20 +171,25 @@ pub fn resize_bilinear(x: Tensor<4>, size: [usize; 2]) -> Tensor<4> {
 
 /// Per-image sums of squared errors, `[N]`, between `output` `[N, C, H, W]` and the images of
 /// `targets` stacked in order (as many images as `output` has, of its size), so that one call
-/// scores a decoder pass whose rows have targets in several batches.
+/// scores a decoder pass whose rows have targets in several batches. The targets are constants,
+/// observed images: the gradient flows to `output` only, whatever the targets are tracked for.
 ///
-/// On the Flex CPU device, with targets that need no gradient (observed images), it is one pass
-/// over the images forward and one backward (`2 · (output − target) · g`), instead of burn's
-/// difference, square and sum and their backward passes, each over the whole batch; elsewhere it
-/// is those operations on the concatenated targets.
+/// On the Flex CPU device it is one pass over the images forward and one backward
+/// (`2 · (output − target) · g`), instead of burn's difference, square and sum and their backward
+/// passes, each over the whole batch; elsewhere it is those operations on the concatenated,
+/// detached targets.
 pub fn image_sse(output: Tensor<4>, targets: &[Tensor<4>]) -> Tensor<1> {
     let [n, c, h, w] = output.dims();
+    if n == 0 || targets.is_empty() {
+        return Tensor::zeros([n], &output.device());
+    }
     let stacked: usize = targets.iter().map(|t| t.dims()[0]).sum();
     let fast = output.dtype() == DType::F32
         && stacked == n
+        && c * h * w > 0
         && targets
             .iter()
-            .all(|t| t.dtype() == DType::F32 && t.dims()[1..] == [c, h, w] && !t.is_require_grad());
+            .all(|t| t.dtype() == DType::F32 && t.dims()[1..] == [c, h, w]);
     if fast {
         let sse = sse_tracked::<NoCheckpointing>(&output, targets)
             .or_else(|| sse_tracked::<BalancedCheckpointing>(&output, targets))
@@ -199,7 +204,7 @@ pub fn image_sse(output: Tensor<4>, targets: &[Tensor<4>]) -> Tensor<1> {
             return sse;
         }
     }
-    (output - Tensor::cat(targets.to_vec(), 0))
+    (output - Tensor::cat(targets.to_vec(), 0).detach())
         .square()
         .reshape([n as i32, -1])
         .sum_dim(1)
@@ -719,8 +724,9 @@ mod tests {
     }
 
     /// The fused squared errors give burn's per image, with targets stacked from several batches
-    /// in order, and burn's gradient for the output on both autodiff devices; a target that wants
-    /// a gradient too takes burn's path and gets it.
+    /// in order, and burn's gradient for the output on both autodiff devices; targets are
+    /// constants, tracked or not (a leaf that wants a gradient, or one computed from such a leaf,
+    /// gets none).
     #[test]
     fn image_sse_matches_burns_difference_square_and_sum() {
         let device = Device::flex();
@@ -754,14 +760,17 @@ mod tests {
                 gradient(burns_sse(output.clone(), stacked)),
                 "gradient",
             );
-            let tracked = first.require_grad();
-            let grads = image_sse(output.clone(), &[tracked.clone(), second])
+            let leaf = first.require_grad();
+            let computed = leaf.clone() * 2.0;
+            let grads = image_sse(output.clone(), &[computed, second.clone()])
                 .sum()
                 .backward();
-            assert!(
-                tracked.grad(&grads).is_some(),
-                "a tracked target's gradient"
-            );
+            assert!(leaf.grad(&grads).is_none(), "a computed target's leaf");
+            let grads = image_sse(output.clone(), &[leaf.clone(), second])
+                .sum()
+                .backward();
+            assert!(leaf.grad(&grads).is_none(), "a tracked target");
+            assert!(output.grad(&grads).is_some(), "the output");
         }
     }
 
