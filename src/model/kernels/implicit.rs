@@ -319,11 +319,8 @@ impl std::fmt::Debug for PaddedInputs {
 impl Drop for PaddedInputs {
     fn drop(&mut self) {
         let mut spare = SPARE_PLANES.lock().unwrap_or_else(|e| e.into_inner());
-        for (padded, planes) in self.groups.drain(..) {
-            if spare.len() == SPARE_PLANES_MAX {
-                spare.remove(0);
-            }
-            spare.push((self.channels, (padded, planes)));
+        for planes in self.groups.drain(..) {
+            spare.put(self.channels, planes);
         }
     }
 }
@@ -332,22 +329,65 @@ impl Drop for PaddedInputs {
 /// of the same layout: only interiors are ever written, so their borders are still zero and a pass
 /// that takes one writes the interiors alone, where a new buffer costs a zeroing pass over memory
 /// the cache no longer holds. A training step hands back all it took when its graph is dropped.
-static SPARE_PLANES: std::sync::Mutex<Vec<(usize, GroupPlanes)>> =
-    std::sync::Mutex::new(Vec::new());
+static SPARE_PLANES: std::sync::Mutex<SparePlanes> =
+    std::sync::Mutex::new(SparePlanes::new(SPARE_PLANES_MAX_VALUES));
 
-/// At most this many spare buffers are kept, the oldest dropped first (a VAEsp step at batch 32
-/// uses about 500).
-const SPARE_PLANES_MAX: usize = 1024;
+/// At most this many values (128 MiB) wait in spare buffers, the oldest dropped first: a VAEsp
+/// step at batch 32 hands back about 500 buffers, 60 MB.
+const SPARE_PLANES_MAX_VALUES: usize = 32 << 20;
+
+/// The spare buffers, oldest first, with their channel counts, how many values they hold and how
+/// many they may.
+struct SparePlanes {
+    buffers: std::collections::VecDeque<(usize, GroupPlanes)>,
+    values: usize,
+    budget: usize,
+}
+
+impl SparePlanes {
+    const fn new(budget: usize) -> Self {
+        Self {
+            buffers: std::collections::VecDeque::new(),
+            values: 0,
+            budget,
+        }
+    }
+
+    /// Keeps `planes` of `channels` channels, dropping the oldest buffers to stay in budget (a
+    /// buffer larger than the whole budget is not kept).
+    fn put(&mut self, channels: usize, planes: GroupPlanes) {
+        let len = planes.1.len();
+        if len > self.budget {
+            return;
+        }
+        while self.values + len > self.budget {
+            let Some((_, (_, oldest))) = self.buffers.pop_front() else {
+                break;
+            };
+            self.values -= oldest.len();
+        }
+        self.values += len;
+        self.buffers.push_back((channels, planes));
+    }
+
+    /// The newest buffer of `channels` channels in `padded`'s layout, if one waits.
+    fn take(&mut self, padded: Padded, channels: usize) -> Option<Vec<f32>> {
+        let matches = |(c, (layout, _)): &(usize, GroupPlanes)| *c == channels && *layout == padded;
+        let at = self.buffers.iter().rposition(matches)?;
+        let (_, (_, planes)) = self.buffers.remove(at)?;
+        self.values -= planes.len();
+        Some(planes)
+    }
+}
 
 /// Zeroed planes of `channels` channels in `padded`'s layout: a spare one (zero borders, stale
 /// interiors to be overwritten) if there is one, else new.
 fn planes_for(padded: Padded, channels: usize) -> Vec<f32> {
-    let mut spare = SPARE_PLANES.lock().unwrap_or_else(|e| e.into_inner());
-    let matches = |(c, (layout, _)): &(usize, GroupPlanes)| *c == channels && *layout == padded;
-    match spare.iter().rposition(matches) {
-        Some(at) => spare.swap_remove(at).1.1,
-        None => vec![0.0; channels * padded.plane],
-    }
+    let spare = SPARE_PLANES
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .take(padded, channels);
+    spare.unwrap_or_else(|| vec![0.0; channels * padded.plane])
 }
 
 /// Bilinear resizing of `x` `[batch, in, from]` to the layer's input size (half-pixel centres,
@@ -461,4 +501,41 @@ pub fn resized_backward(
         scratch,
         per_group,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Spare planes come back only for their own layout and channel count, newest first, and
+    /// never hold more values than their budget.
+    #[test]
+    fn spare_planes_stay_in_budget_and_hand_back_their_own_layout() {
+        let layout = |side| {
+            let g = ConvGeometry {
+                batch: 1,
+                in_channels: 1,
+                height: side,
+                width: side,
+                out_channels: 1,
+                stride: 1,
+            };
+            Padded::of(&g, 1)
+        };
+        let (small, large) = (layout(8), layout(16));
+        let mut spare = SparePlanes::new(3 * large.plane);
+        spare.put(2, (small, vec![1.0; 2 * small.plane]));
+        spare.put(2, (small, vec![2.0; 2 * small.plane]));
+        assert!(spare.take(small, 3).is_none(), "another channel count");
+        assert!(spare.take(large, 2).is_none(), "another layout");
+        assert_eq!(spare.take(small, 2).map(|p| p[0]), Some(2.0), "the newest");
+        assert_eq!(spare.values, 2 * small.plane);
+        // Past the budget the oldest go first; a buffer over the whole budget is not kept.
+        spare.put(1, (large, vec![3.0; large.plane]));
+        spare.put(1, (large, vec![4.0; 2 * large.plane]));
+        assert!(spare.values <= spare.budget);
+        assert!(spare.take(small, 2).is_none(), "the oldest was dropped");
+        spare.put(1, (large, vec![5.0; 4 * large.plane]));
+        assert!(spare.values <= spare.budget && spare.buffers.len() == 2);
+    }
 }
