@@ -638,8 +638,7 @@ fn gemm_backward(
     // input gradient `dx`.
     let per_group =
         |(col, gathered, padded, sums): &mut (Vec<f32>, Vec<f32>, PaddedPlane, PaddedPlane),
-         x: &[f32],
-         grad: &[f32],
+         (x, grad): (&[f32], &[f32]),
          dx: Option<&mut [f32]>| {
             let images = x.len() / input_len;
             let columns = images * positions;
@@ -681,16 +680,34 @@ fn gemm_backward(
         let plane = || PaddedPlane::new(&geometry);
         (Vec::new(), Vec::new(), plane(), plane())
     };
+    image_group_gradients(
+        (x, grad),
+        &geometry,
+        group,
+        input_gradient,
+        scratch,
+        per_group,
+    )
+}
+
+/// [`grouped_gradients`] over groups of `group` whole images: each is handed its images of `x`,
+/// their output gradient in `grad` and, when `input_gradient`, its share of the input gradient.
+pub(super) fn image_group_gradients<S>(
+    (x, grad): (&[f32], &[f32]),
+    g: &ConvGeometry,
+    group: usize,
+    input_gradient: bool,
+    scratch: impl Fn() -> S + Sync + Send,
+    per_group: impl Fn(&mut S, (&[f32], &[f32]), Option<&mut [f32]>) -> (Vec<f32>, Vec<f32>)
+    + Sync
+    + Send,
+) -> ConvGradients {
+    let input_len = g.input_len();
     let groups = x
         .par_chunks(group * input_len)
-        .zip(grad.par_chunks(group * geometry.output_len()));
-    grouped_gradients(
-        groups,
-        &geometry,
-        input_gradient.then_some((geometry.batch * input_len, group * input_len)),
-        scratch,
-        |s, (x, grad), dx| per_group(s, x, grad, dx),
-    )
+        .zip(grad.par_chunks(group * g.output_len()));
+    let dx = input_gradient.then_some((g.batch * input_len, group * input_len));
+    grouped_gradients(groups, g, dx, scratch, per_group)
 }
 
 /// Runs `per_group(scratch, group, dx)` on rayon's pool for each item of `groups` (what one group

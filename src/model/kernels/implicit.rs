@@ -19,8 +19,9 @@ use rayon::prelude::*;
 
 use super::avx512;
 use super::host::{
-    ConvGeometry, ConvGradients, avx512_enabled, flipped_transpose, grouped_gradients, leaky_relu,
-    leaky_relu_backward_into, linear_taps, resize_plane, resize_plane_adjoint, sum,
+    ConvGeometry, ConvGradients, avx512_enabled, flipped_transpose, grouped_gradients,
+    image_group_gradients, leaky_relu, leaky_relu_backward_into, linear_taps, resize_plane,
+    resize_plane_adjoint, sum,
 };
 
 /// The padded layout of a group of images: per channel, the images' planes stacked one above the
@@ -241,16 +242,7 @@ pub fn backward(
         gradients
     };
     let scratch = || (PlaneScratch::default(), PlaneScratch::default(), Vec::new());
-    let groups = x
-        .par_chunks(group * g.input_len())
-        .zip(grad.par_chunks(group * g.output_len()));
-    grouped_gradients(
-        groups,
-        &g,
-        input_gradient.then_some((g.batch * g.input_len(), group * g.input_len())),
-        scratch,
-        per_group,
-    )
+    image_group_gradients((x, grad), &g, group, input_gradient, scratch, per_group)
 }
 
 /// One group's weight gradient `[out, taps]` and bias gradient `[out]` from its padded input

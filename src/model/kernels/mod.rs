@@ -597,15 +597,7 @@ mod tests {
             for activation in [None, Some(&relu)] {
                 let ours = gradients(fused(&layer, x.clone(), activation));
                 let burns = gradients(burns(&layer, x.clone(), activation));
-                for ((ours, burns), what) in
-                    ours.into_iter().zip(burns).zip(["input", "weight", "bias"])
-                {
-                    assert_close(
-                        ours,
-                        burns,
-                        &format!("{what} of {channels:?} {activation:?}"),
-                    );
-                }
+                assert_gradients_close(ours, burns, &format!("{channels:?} {activation:?}"));
             }
         }
     }
@@ -624,6 +616,13 @@ mod tests {
             host_values(layer.weight.val().grad(&grads).expect("weight gradient")),
             host_values(bias.grad(&grads).expect("bias gradient")),
         ]
+    }
+
+    /// [`gradients_of`] two ways agree: input, weight and bias.
+    fn assert_gradients_close(ours: [Vec<f32>; 3], burns: [Vec<f32>; 3], case: &str) {
+        for ((ours, burns), what) in ours.into_iter().zip(burns).zip(["input", "weight", "bias"]) {
+            assert_close(ours, burns, &format!("{what} of {case}"));
+        }
     }
 
     /// burn's bilinear resizing (PyTorch's half-pixel centres) then `layer` and `activation`.
@@ -699,15 +698,8 @@ mod tests {
                         gradients(resize_conv3x3(&layer, x.clone(), [side, side], activation));
                     let resized = resize_by_products(x.clone(), [side, side]);
                     let burns = gradients(burns(&layer, resized, activation));
-                    for ((ours, burns), what) in
-                        ours.into_iter().zip(burns).zip(["input", "weight", "bias"])
-                    {
-                        assert_close(
-                            ours,
-                            burns,
-                            &format!("{what} of {channels:?} {from:?}→{side} {activation:?}"),
-                        );
-                    }
+                    let case = format!("{channels:?} {from:?}→{side} {activation:?}");
+                    assert_gradients_close(ours, burns, &case);
                 }
             }
         }
