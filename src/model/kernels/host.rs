@@ -1,12 +1,13 @@
 //! The CPU kernels behind [`super`], on plain contiguous `f32` slices in NCHW order: 3×3
 //! convolution with padding 1, forward and backward, as an implicit GEMM ([`super::implicit`], on
-//! CPUs with AVX-512, stride-1 layers at least [`IMPLICIT_MIN_WIDTH`] wide), as im2col + GEMM, or,
-//! for stride-1 layers with few channels on other CPUs, as a direct convolution; bilinear resizing
-//! with half-pixel centres, forward and adjoint; LeakyReLU and its derivative in place.
+//! x86-64 CPUs with AVX2 or AVX-512, stride-1 layers at least [`IMPLICIT_MIN_WIDTH`] wide), as
+//! im2col + GEMM, or, for stride-1 layers with few channels on other CPUs, as a direct
+//! convolution; bilinear resizing with half-pixel centres, forward and adjoint; LeakyReLU and its
+//! derivative in place.
 //!
 //! Work is split over groups of whole images (convolution) or whole planes (resizing) on rayon's
-//! pool. Each group's matrix products run single-threaded, on the AVX-512 kernels of
-//! [`super::avx512`] where the CPU has them and in the `gemm` crate otherwise; the other loops are
+//! pool. Each group's matrix products run single-threaded, on the kernels of [`super::avx512`] or
+//! [`super::avx2`] (see [`products`]) and in the `gemm` crate otherwise; the other loops are
 //! written to auto-vectorise and compiled again for AVX-512 and for AVX2 + FMA (`multiversion!`),
 //! picked at run time the same way.
 
@@ -25,10 +26,10 @@ const TARGET_COLUMNS: usize = 256;
 const DIRECT_MAX_CHANNEL_PAIRS: usize = 32;
 
 /// Stride-1 layers at least this wide run as implicit GEMMs ([`super::implicit`]) on CPUs with
-/// AVX-512: computing outputs on the padded grid costs `(H + 1)(W + 2) / HW` as much, which the
-/// decoder's 4×4 layer (2.2 times) pays more for in its backward pass than the im2col copy saves
-/// (measured: forward 3.0 → 2.5 ms, backward 7.4 → 8.3 ms); its 8×8 layer gains both ways (3.0 →
-/// 2.1, 7.2 → 5.3 ms).
+/// hand-written [`products`]: computing outputs on the padded grid costs `(H + 1)(W + 2) / HW` as
+/// much, which the decoder's 4×4 layer (2.2 times) pays more for in its backward pass than the
+/// im2col copy saves (measured with AVX-512: forward 3.0 → 2.5 ms, backward 7.4 → 8.3 ms); its
+/// 8×8 layer gains both ways (3.0 → 2.1, 7.2 → 5.3 ms).
 pub(super) const IMPLICIT_MIN_WIDTH: usize = 8;
 
 /// Defines `fn $name(args)` that runs `$kernel(args)` compiled for AVX-512 (F and VL, see
@@ -72,6 +73,96 @@ macro_rules! multiversion {
 pub fn avx512_disabled() -> bool {
     static DISABLED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *DISABLED.get_or_init(|| std::env::var_os("SHAPEPOSE_NO_AVX512").is_some())
+}
+
+/// Whether `SHAPEPOSE_PORTABLE_PRODUCTS` is set: the matrix products then run in the `gemm` crate
+/// and no layer runs as an implicit GEMM, as on a CPU without AVX2 (to compare, and to test that
+/// path on any machine).
+pub fn portable_products() -> bool {
+    static PORTABLE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *PORTABLE.get_or_init(|| std::env::var_os("SHAPEPOSE_PORTABLE_PRODUCTS").is_some())
+}
+
+/// The hand-written matrix products the kernels run on this CPU.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Products {
+    /// [`super::avx512`]: the CPU has AVX-512 F and VL (see [`avx512_enabled`]).
+    Avx512,
+    /// [`super::avx2`]: the CPU has AVX2 and FMA but AVX-512 is absent or disabled.
+    Avx2,
+}
+
+/// Which hand-written products this CPU runs: `None` without AVX2 + FMA, off x86-64, or with
+/// `SHAPEPOSE_PORTABLE_PRODUCTS` set (the `gemm` crate and im2col then do all the work).
+pub(super) fn products() -> Option<Products> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if portable_products() {
+            None
+        } else if avx512_enabled() {
+            Some(Products::Avx512)
+        } else if std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma")
+        {
+            Some(Products::Avx2)
+        } else {
+            None
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        None
+    }
+}
+
+/// `C[m×n] = A[m×k] · B[k×n]` on the hand-written `products` (see [`super::avx512::product`] for
+/// the operands).
+///
+/// # Safety
+/// `products` must come from [`products`] (the CPU has its features), and every element the sizes,
+/// strides and row starts address must lie inside the slices.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn hand_product(
+    products: Products,
+    sizes: (usize, usize, usize),
+    a: &[f32],
+    a_strides: (usize, usize),
+    b: &[f32],
+    b_rows: &[usize],
+    c: &mut [f32],
+    c_rs: usize,
+) {
+    // SAFETY: the caller's contract is each kernel's.
+    unsafe {
+        match products {
+            Products::Avx512 => super::avx512::product(sizes, a, a_strides, b, b_rows, c, c_rs),
+            Products::Avx2 => super::avx2::product(sizes, a, a_strides, b, b_rows, c, c_rs),
+        }
+    }
+}
+
+/// `C[m×n] = A[m×k] · B[n×k]ᵀ` on the hand-written `products` (see
+/// [`super::avx512::product_transposed`]).
+///
+/// # Safety
+/// As for [`hand_product`].
+#[cfg(target_arch = "x86_64")]
+pub(super) unsafe fn hand_product_transposed(
+    products: Products,
+    k: usize,
+    a: (&[f32], &[usize]),
+    b: (&[f32], &[usize]),
+    c: &mut [f32],
+    c_rs: usize,
+) {
+    // SAFETY: the caller's contract is each kernel's.
+    unsafe {
+        match products {
+            Products::Avx512 => super::avx512::product_transposed(k, a, b, c, c_rs),
+            Products::Avx2 => super::avx2::product_transposed(k, a, b, c, c_rs),
+        }
+    }
 }
 
 /// The shape of one 3×3, padding-1 convolution of a batch.
@@ -124,7 +215,7 @@ impl ConvGeometry {
 
     /// Whether the layer runs as an implicit GEMM (see [`IMPLICIT_MIN_WIDTH`]).
     pub(super) fn implicit(&self) -> bool {
-        self.stride == 1 && self.width >= IMPLICIT_MIN_WIDTH && avx512_enabled()
+        self.stride == 1 && self.width >= IMPLICIT_MIN_WIDTH && products().is_some()
     }
 
     /// Whether the layer runs as a direct convolution (see [`DIRECT_MAX_CHANNEL_PAIRS`]).
@@ -188,8 +279,8 @@ fn check_operand(what: &str, (rows, cols): (usize, usize), (rs, cs): (usize, usi
 }
 
 /// `dst[m×n] = lhs[m×k] · rhs[k×n]`, `dst` row-major and contiguous, `lhs` and `rhs` given by
-/// their row and column strides (a transposed operand is just swapped strides). With AVX-512 and
-/// `rhs`'s columns contiguous it runs [`super::avx512::product`], otherwise the `gemm` crate.
+/// their row and column strides (a transposed operand is just swapped strides). With hand-written
+/// [`products`] and `rhs`'s columns contiguous it runs those, otherwise the `gemm` crate.
 #[allow(clippy::too_many_arguments)]
 fn matmul(
     dst: &mut [f32],
@@ -210,12 +301,21 @@ fn matmul(
     check_operand("lhs", (m, k), (lhs_rs, lhs_cs), lhs.len());
     check_operand("rhs", (k, n), (rhs_rs, rhs_cs), rhs.len());
     #[cfg(target_arch = "x86_64")]
-    if rhs_cs == 1 && avx512_enabled() {
-        // SAFETY: AVX-512 F and VL were detected, and the checks above keep every addressed element
-        // inside the slices.
+    if let (1, Some(products)) = (rhs_cs, products()) {
+        // SAFETY: the products' features were detected, and the checks above keep every addressed
+        // element inside the slices.
         let rows = strided(k, rhs_rs);
         unsafe {
-            super::avx512::product((m, n, k), lhs, (lhs_rs, lhs_cs), rhs, &rows, dst, n);
+            hand_product(
+                products,
+                (m, n, k),
+                lhs,
+                (lhs_rs, lhs_cs),
+                rhs,
+                &rows,
+                dst,
+                n,
+            );
         }
         return;
     }
@@ -252,9 +352,9 @@ fn strided(rows: usize, stride: usize) -> Vec<usize> {
 }
 
 /// `dst[m×n] = a[m×k] · b[n×k]ᵀ`, the dot products of the rows of `a` (row stride `a_rs`) with
-/// the rows of `b` (row stride `b_rs`), all contiguous: [`super::avx512::product_transposed`] with
-/// AVX-512; otherwise `dstᵀ = b · aᵀ` in the `gemm` crate (whose kernels measured faster with
-/// the many-rowed operand on the left) and a transpose.
+/// the rows of `b` (row stride `b_rs`), all contiguous: the hand-written [`products`]' transposed
+/// product where there are some; otherwise `dstᵀ = b · aᵀ` in the `gemm` crate (whose kernels
+/// measured faster with the many-rowed operand on the left) and a transpose.
 fn matmul_transposed(
     dst: &mut [f32],
     (m, n, k): (usize, usize, usize),
@@ -268,13 +368,15 @@ fn matmul_transposed(
         return;
     }
     #[cfg(target_arch = "x86_64")]
-    if k > 0 && avx512_enabled() {
+    if let (true, Some(products)) = (k > 0, products()) {
         check_operand("lhs", (m, k), (a_rs, 1), a.len());
         check_operand("rhs", (n, k), (b_rs, 1), b.len());
-        // SAFETY: AVX-512 F and VL were detected, and the checks above keep every addressed element
-        // inside the slices.
+        // SAFETY: the products' features were detected, and the checks above keep every addressed
+        // element inside the slices.
         let (a_rows, b_rows) = (strided(m, a_rs), strided(n, b_rs));
-        unsafe { super::avx512::product_transposed(k, (a, &a_rows), (b, &b_rows), dst, n) };
+        unsafe {
+            hand_product_transposed(products, k, (a, &a_rows), (b, &b_rows), dst, n);
+        }
         return;
     }
     let mut transposed = vec![0.0; n * m];
@@ -1231,26 +1333,34 @@ mod tests {
     /// again in a child process told to take the AVX2 copies, so both instruction sets are checked
     /// against the definitions.
     #[test]
-    fn the_avx2_copies_pass_the_same_tests() {
+    fn the_avx2_and_portable_paths_pass_the_same_tests() {
+        // Every kernel test again in a child process on each slower path this CPU can take: the
+        // AVX2 copies and products (on an AVX-512 CPU), and the `gemm` crate with im2col only.
         #[cfg(target_arch = "x86_64")]
         let has_avx512 = std::arch::is_x86_feature_detected!("avx512f");
         #[cfg(not(target_arch = "x86_64"))]
         let has_avx512 = false;
-        if !has_avx512 || avx512_disabled() {
-            return; // These tests already ran on the AVX2 (or portable) copies.
+        let mut paths = Vec::new();
+        if has_avx512 && !avx512_disabled() {
+            paths.push("SHAPEPOSE_NO_AVX512");
         }
-        let out = std::process::Command::new(std::env::current_exe().unwrap())
-            .args(["--test-threads", "1", "model::kernels::host::tests::"])
-            .args(["--skip", "the_avx2_copies_pass_the_same_tests"])
-            .env("SHAPEPOSE_NO_AVX512", "1")
-            .output()
-            .unwrap();
-        let stdout = String::from_utf8_lossy(&out.stdout);
-        assert!(out.status.success(), "on the AVX2 copies:\n{stdout}");
-        assert!(
-            stdout.contains("convolution_gradients_are_the_adjoint_of_the_forward_pass ... ok"),
-            "{stdout}"
-        );
+        if products().is_some() {
+            paths.push("SHAPEPOSE_PORTABLE_PRODUCTS");
+        }
+        for variable in paths {
+            let out = std::process::Command::new(std::env::current_exe().unwrap())
+                .args(["--test-threads", "1", "model::kernels::"])
+                .args(["--skip", "the_avx2_and_portable_paths_pass_the_same_tests"])
+                .env(variable, "1")
+                .output()
+                .unwrap();
+            let stdout = String::from_utf8_lossy(&out.stdout);
+            assert!(out.status.success(), "with {variable}:\n{stdout}");
+            assert!(
+                stdout.contains("convolution_gradients_are_the_adjoint_of_the_forward_pass ... ok"),
+                "{stdout}"
+            );
+        }
     }
 
     /// Direct six-loop convolution, the definition the fast kernel must agree with.
@@ -1378,9 +1488,10 @@ mod tests {
             stride: 1,
         };
         assert!(layer(4, 3).direct() && layer(8, 4).direct() && !layer(16, 8).direct());
-        // With AVX-512, layers 8 or more wide (the test cases 15×15, 12×14 and 8×9 above) run as
-        // implicit GEMMs; narrower ones (4×4, 6×6) and other CPUs keep the paths above.
-        assert_eq!(layer(4, 3).implicit(), avx512_enabled());
+        // With hand-written products (AVX2 or AVX-512), layers 8 or more wide (the test cases
+        // 15×15, 12×14 and 8×9 above) run as implicit GEMMs; narrower ones (4×4, 6×6) and other
+        // CPUs keep the paths above.
+        assert_eq!(layer(4, 3).implicit(), products().is_some());
         let narrow = ConvGeometry {
             width: 6,
             ..layer(16, 12)
@@ -1498,7 +1609,7 @@ mod tests {
     #[test]
     fn a_resized_convolution_is_its_resize_then_its_convolution() {
         use super::super::implicit::{resized_backward, resized_forward};
-        if !avx512_enabled() {
+        if products().is_none() {
             return;
         }
         let g = |batch, in_channels, height, width, out_channels| ConvGeometry {

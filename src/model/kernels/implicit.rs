@@ -1,5 +1,5 @@
-//! Stride-1 3×3 convolutions as implicit GEMMs on AVX-512 (see [`super::avx512`]): no im2col
-//! matrix is written.
+//! Stride-1 3×3 convolutions as implicit GEMMs on the hand-written products of AVX-512 or AVX2
+//! (see [`super::avx512`], [`super::avx2`]): no im2col matrix is written.
 //!
 //! A group of images is copied once into zero-bordered planes, one per channel, the images stacked
 //! one above the other with one zero row between them (see [`Padded`]). The outputs are computed
@@ -17,11 +17,10 @@
 
 use rayon::prelude::*;
 
-use super::avx512;
 use super::host::{
-    ConvGeometry, ConvGradients, avx512_enabled, flipped_transpose, grouped_gradients,
-    image_group_gradients, leaky_relu, leaky_relu_backward_into, linear_taps, resize_plane,
-    resize_plane_adjoint, sum,
+    ConvGeometry, ConvGradients, flipped_transpose, grouped_gradients, hand_product,
+    hand_product_transposed, image_group_gradients, leaky_relu, leaky_relu_backward_into,
+    linear_taps, products, resize_plane, resize_plane_adjoint, sum,
 };
 
 /// The padded layout of a group of images: per channel, the images' planes stacked one above the
@@ -160,10 +159,10 @@ fn product(dst: &mut [f32], a: &[f32], (b, rows): (&[f32], &[usize]), grid: usiz
         a.len() == m * k && dst.len() >= m * grid && rows.iter().all(|&r| r + grid <= b.len()),
         "implicit product: operands out of bounds"
     );
-    assert!(avx512_enabled(), "implicit product without AVX-512");
-    // SAFETY: the CPU has AVX-512 F and VL (asserted), and the first assert keeps every addressed
+    let products = products().expect("an implicit product needs the hand-written products");
+    // SAFETY: `products` was detected on this CPU, and the first assert keeps every addressed
     // element inside the slices.
-    unsafe { avx512::product((m, grid, k), a, (k, 1), b, rows, dst, grid) };
+    unsafe { hand_product(products, (m, grid, k), a, (k, 1), b, rows, dst, grid) };
 }
 
 /// `dst[i][j] = ⟨a from a_rows[i], b from b_rows[j]⟩` over `len` values.
@@ -179,9 +178,9 @@ fn dots(
             && b_rows.iter().all(|&r| r + len <= b.len()),
         "implicit dot products: operands out of bounds"
     );
-    assert!(avx512_enabled(), "implicit dot products without AVX-512");
+    let products = products().expect("implicit dot products need the hand-written products");
     // SAFETY: as in `product`.
-    unsafe { avx512::product_transposed(len, (a, a_rows), (b, b_rows), dst, b_rows.len()) };
+    unsafe { hand_product_transposed(products, len, (a, a_rows), (b, b_rows), dst, b_rows.len()) };
 }
 
 /// The forward pass: `x` `[batch, in, H, W]` → `[batch, out, H, W]`.

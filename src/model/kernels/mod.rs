@@ -11,6 +11,7 @@
 //! operations, so model code calls them unconditionally and the same model runs on every device.
 
 #[cfg(target_arch = "x86_64")]
+pub mod avx2;
 pub mod avx512;
 pub mod host;
 #[cfg(target_arch = "x86_64")]
@@ -663,7 +664,7 @@ mod tests {
             let fused = resized::fused(&layer, &x, [side, side], None);
             assert_eq!(
                 fused.is_some(),
-                side >= 8 && host::avx512_enabled(),
+                side >= 8 && host::products().is_some(),
                 "{channels:?} at {side}"
             );
             for activation in [None, Some(&relu)] {

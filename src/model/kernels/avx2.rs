@@ -1,0 +1,237 @@
+//! The matrix products of [`super::avx512`] in AVX2 + FMA, for x86-64 CPUs without AVX-512 (AMD
+//! before Zen 4, Intel client CPUs; checked at run time by the caller).
+//!
+//! Same two shapes, same contracts, same fixed order of additions (bit-reproducible runs), sized
+//! for 16 vector registers of 8 lanes instead of 32 of 16:
+//!
+//! - [`product`]: `C = A · B` with `B`'s rows anywhere (an implicit im2col): panels of [`ROWS`]
+//!   rows of `A`, each step loading 16 columns of one row of `B` into 2 registers and adding them,
+//!   times one broadcast entry of `A`, into 6 × 2 accumulators.
+//! - [`product_transposed`]: `C = A · Bᵀ` over contiguous rows: 3 × 4 dot products at a time,
+//!   eight positions per step, reduced at the end.
+//!
+//! With these the stride-1 layers run as implicit GEMMs on AVX2 too, instead of building the
+//! nine-times-larger im2col matrix for the `gemm` crate. Tails use masked loads and stores.
+
+use std::arch::x86_64::*;
+
+/// Rows of `A` per panel of [`product`]: 6 × 2 accumulators, 2 loads of `B` and a broadcast fill
+/// 15 of the 16 vector registers.
+const ROWS: usize = 6;
+
+/// Columns of `B` per strip of [`product`]: two 8-lane vectors.
+const STRIP: usize = 16;
+
+/// The load/store mask of the first `n` of 8 lanes (`n` ≥ 8 gives all of them).
+#[target_feature(enable = "avx2,fma")]
+fn lanes(n: usize) -> __m256i {
+    let n = n.min(8) as i32;
+    _mm256_cmpgt_epi32(
+        _mm256_set1_epi32(n),
+        _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+    )
+}
+
+/// `C[m×n] = A[m×k] · B[k×n]`, as [`super::avx512::product`]: `C` of row stride `c_rs`, `A` given
+/// by its row and column strides, `B` by where each of its `k` rows starts (`b_rows`, contiguous
+/// columns).
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA, and every element the sizes, strides and row starts address
+/// must lie inside the slices (the caller checks both).
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+pub unsafe fn product(
+    (m, n, k): (usize, usize, usize),
+    a: &[f32],
+    (a_rs, a_cs): (usize, usize),
+    b: &[f32],
+    b_rows: &[usize],
+    c: &mut [f32],
+    c_rs: usize,
+) {
+    // Panels of A: packed[panel][k][ROWS], rows past `m` zero.
+    let panels = m.div_ceil(ROWS);
+    let mut packed = vec![0.0f32; panels * k * ROWS];
+    for (p, panel) in packed.chunks_mut(k * ROWS).enumerate() {
+        for i in 0..ROWS.min(m - p * ROWS) {
+            let row = (p * ROWS + i) * a_rs;
+            for kk in 0..k {
+                panel[kk * ROWS + i] = a[row + kk * a_cs];
+            }
+        }
+    }
+    for j in (0..n).step_by(STRIP) {
+        let width = STRIP.min(n - j);
+        let masks = [lanes(width), lanes(width.saturating_sub(8))];
+        for (p, panel) in packed.chunks(k * ROWS).enumerate() {
+            let rows = ROWS.min(m - p * ROWS);
+            // SAFETY: the strip's columns `j..j + width` and the panel's rows lie inside `B` and
+            // `C` (caller's contract); masked lanes are neither read nor written.
+            unsafe {
+                let b = b.as_ptr().add(j);
+                let c = c.as_mut_ptr().add(p * ROWS * c_rs + j);
+                let panel = panel.as_ptr();
+                let full = width == STRIP;
+                match (rows, full) {
+                    (6, true) => strip_kernel::<6, true>(panel, b, b_rows, masks, c, c_rs),
+                    (6, false) => strip_kernel::<6, false>(panel, b, b_rows, masks, c, c_rs),
+                    (5, _) => strip_kernel::<5, false>(panel, b, b_rows, masks, c, c_rs),
+                    (4, _) => strip_kernel::<4, false>(panel, b, b_rows, masks, c, c_rs),
+                    (3, _) => strip_kernel::<3, false>(panel, b, b_rows, masks, c, c_rs),
+                    (2, _) => strip_kernel::<2, false>(panel, b, b_rows, masks, c, c_rs),
+                    _ => strip_kernel::<1, false>(panel, b, b_rows, masks, c, c_rs),
+                }
+            }
+        }
+    }
+}
+
+/// `R` rows × one strip of [`product`]: `c[i][0..16] = Σₖ panel[k][i] · b[k][0..16]`; with
+/// `FULL` every lane is read and written, otherwise only those of `masks`.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn strip_kernel<const R: usize, const FULL: bool>(
+    panel: *const f32,
+    b: *const f32,
+    b_rows: &[usize],
+    masks: [__m256i; 2],
+    c: *mut f32,
+    c_rs: usize,
+) {
+    // SAFETY (whole body): pointers as promised by `product`.
+    unsafe {
+        let mut acc = [[_mm256_setzero_ps(); 2]; R];
+        for (kk, &start) in b_rows.iter().enumerate() {
+            let row = b.add(start);
+            // Loops, not closures: a closure does not inherit this function's target features.
+            let mut bv = [_mm256_setzero_ps(); 2];
+            for v in 0..2 {
+                bv[v] = if FULL {
+                    _mm256_loadu_ps(row.add(8 * v))
+                } else {
+                    _mm256_maskload_ps(row.add(8 * v), masks[v])
+                };
+            }
+            let a = panel.add(kk * ROWS);
+            for (i, acc) in acc.iter_mut().enumerate() {
+                let av = _mm256_broadcast_ss(&*a.add(i));
+                for v in 0..2 {
+                    acc[v] = _mm256_fmadd_ps(av, bv[v], acc[v]);
+                }
+            }
+        }
+        for (i, acc) in acc.iter().enumerate() {
+            let row = c.add(i * c_rs);
+            for v in 0..2 {
+                if FULL {
+                    _mm256_storeu_ps(row.add(8 * v), acc[v]);
+                } else {
+                    _mm256_maskstore_ps(row.add(8 * v), masks[v], acc[v]);
+                }
+            }
+        }
+    }
+}
+
+/// Rows of `A` and of `B` per tile of [`product_transposed`]: 12 accumulators, 3 loads of `A`
+/// and one of `B` fill the 16 registers.
+const TILE_ROWS: usize = 3;
+const TILE_COLUMNS: usize = 4;
+
+/// `C[m×n] = A[m×k] · B[n×k]ᵀ`, as [`super::avx512::product_transposed`]: `C[i][j]` is the dot
+/// product of the `k` contiguous values from `a[a_rows[i]]` and from `b[b_rows[j]]`; `C` has row
+/// stride `c_rs`.
+///
+/// # Safety
+/// As for [`product`].
+#[target_feature(enable = "avx2,fma")]
+pub unsafe fn product_transposed(
+    k: usize,
+    (a, a_rows): (&[f32], &[usize]),
+    (b, b_rows): (&[f32], &[usize]),
+    c: &mut [f32],
+    c_rs: usize,
+) {
+    let (m, n) = (a_rows.len(), b_rows.len());
+    if m == 0 || n == 0 {
+        return;
+    }
+    for i in (0..m).step_by(TILE_ROWS) {
+        // Rows past the end repeat the last one; their sums are not stored.
+        let rows: [usize; TILE_ROWS] = std::array::from_fn(|r| (i + r).min(m - 1));
+        for j in (0..n).step_by(TILE_COLUMNS) {
+            let columns: [usize; TILE_COLUMNS] = std::array::from_fn(|s| (j + s).min(n - 1));
+            // SAFETY: every row index is below `m` or `n`, and each row holds `k` values
+            // (caller's contract).
+            let sums = unsafe {
+                dot_tile(
+                    k,
+                    rows.map(|r| a.as_ptr().add(a_rows[r])),
+                    columns.map(|s| b.as_ptr().add(b_rows[s])),
+                )
+            };
+            for (r, sums) in sums.iter().enumerate().take(m - i) {
+                for (s, sum) in sums.iter().enumerate().take(n - j) {
+                    c[(i + r) * c_rs + j + s] = *sum;
+                }
+            }
+        }
+    }
+}
+
+/// The sum of the eight lanes of `v`, in a fixed order.
+#[target_feature(enable = "avx2,fma")]
+fn lane_sum(v: __m256) -> f32 {
+    let halves = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+    let pairs = _mm_add_ps(halves, _mm_movehl_ps(halves, halves));
+    _mm_cvtss_f32(_mm_add_ss(pairs, _mm_shuffle_ps::<0b01>(pairs, pairs)))
+}
+
+/// The 3 × 4 dot products of `k` values between the rows `a` and the rows `b`. Not inlined, so
+/// that the register allocator keeps the 12 accumulators in registers.
+#[target_feature(enable = "avx2,fma")]
+#[inline(never)]
+unsafe fn dot_tile(
+    k: usize,
+    a: [*const f32; TILE_ROWS],
+    b: [*const f32; TILE_COLUMNS],
+) -> [[f32; TILE_COLUMNS]; TILE_ROWS] {
+    // SAFETY (whole body): each pointer addresses `k` readable values.
+    unsafe {
+        let mut acc = [[_mm256_setzero_ps(); TILE_COLUMNS]; TILE_ROWS];
+        let whole = k - k % 8;
+        for start in (0..whole).step_by(8) {
+            let mut av = [_mm256_setzero_ps(); TILE_ROWS];
+            for r in 0..TILE_ROWS {
+                av[r] = _mm256_loadu_ps(a[r].add(start));
+            }
+            for s in 0..TILE_COLUMNS {
+                let bv = _mm256_loadu_ps(b[s].add(start));
+                for r in 0..TILE_ROWS {
+                    acc[r][s] = _mm256_fmadd_ps(av[r], bv, acc[r][s]);
+                }
+            }
+        }
+        if whole < k {
+            let mask = lanes(k - whole);
+            let mut av = [_mm256_setzero_ps(); TILE_ROWS];
+            for r in 0..TILE_ROWS {
+                av[r] = _mm256_maskload_ps(a[r].add(whole), mask);
+            }
+            for s in 0..TILE_COLUMNS {
+                let bv = _mm256_maskload_ps(b[s].add(whole), mask);
+                for r in 0..TILE_ROWS {
+                    acc[r][s] = _mm256_fmadd_ps(av[r], bv, acc[r][s]);
+                }
+            }
+        }
+        let mut sums = [[0.0; TILE_COLUMNS]; TILE_ROWS];
+        for r in 0..TILE_ROWS {
+            for s in 0..TILE_COLUMNS {
+                sums[r][s] = lane_sum(acc[r][s]);
+            }
+        }
+        sums
+    }
+}
