@@ -126,7 +126,7 @@ pub struct ScheduleConfig {
     /// Steps of linear warm-up from `learning_rate / warmup_steps` to `learning_rate` (0: none).
     #[serde(default)]
     pub warmup_steps: u64,
-    /// Steps between evaluations of the model on a fixed batch of held-out test instances (0:
+    /// Steps between evaluations of the model on a fixed batch of held-out validation instances (0:
     /// never, also what a config without the key means, so runs from before it resume as they
     /// were); a multiple of `log_every`. The best checkpoint by that error is kept as `best.ckpt`.
     #[serde(default)]
@@ -179,7 +179,13 @@ pub struct DataConfig {
     /// [`MAX_INSTANCES`] of them (every one is built and uploaded before training starts). With
     /// [`meshes`](Self::meshes), positions in its list of training models instead.
     pub train_instances: [u64; 2],
-    /// Test instance ids `[first, end)`, for the pictures and evaluation; must not overlap training.
+    /// Validation instance ids `[first, end)` of the procedural generator: unseen objects for the
+    /// held-out curve, `best.ckpt` and the run's pictures, so that nothing but the evaluation
+    /// touches the test instances. Must overlap neither training nor test; a config without the
+    /// key gets `[2000, 2032)`. Unused with [`meshes`](Self::meshes).
+    #[serde(default = "default_validation_instances")]
+    pub validation_instances: [u64; 2],
+    /// Test instance ids `[first, end)`, for the evaluation only; must not overlap training.
     /// At most [`MAX_INSTANCES`] of them. With [`meshes`](Self::meshes), positions in its list of
     /// test models (a list of its own, so no overlap is possible).
     pub test_instances: [u64; 2],
@@ -231,6 +237,10 @@ pub enum MeshFiles {
         #[serde(default = "default_triangle_budget")]
         triangle_budget: usize,
     },
+}
+
+fn default_validation_instances() -> [u64; 2] {
+    [2000, 2032]
 }
 
 fn default_triangle_budget() -> usize {
@@ -296,6 +306,7 @@ impl TrainConfig {
             },
             data: DataConfig {
                 train_instances: [0, 15],
+                validation_instances: default_validation_instances(),
                 test_instances: [1000, 1050],
                 azimuth: ranges.azimuth,
                 elevation: ranges.elevation,
@@ -413,6 +424,7 @@ impl TrainConfig {
         let d = &self.data;
         for (key, [lo, hi]) in [
             ("data.train_instances", d.train_instances),
+            ("data.validation_instances", d.validation_instances),
             ("data.test_instances", d.test_instances),
         ] {
             if lo >= hi {
@@ -432,15 +444,38 @@ impl TrainConfig {
                 );
             }
         }
-        let [a, b] = d.train_instances;
-        let [c, e] = d.test_instances;
-        if d.meshes.is_none() && a < e && c < b {
-            return invalid(
-                "data.test_instances",
-                format!(
-                    "[{c}, {e}) overlaps data.train_instances [{a}, {b}): test instances must be unseen"
+        let overlap = |[a, b]: [u64; 2], [c, e]: [u64; 2]| a < e && c < b;
+        if d.meshes.is_none() {
+            for (key, range, other_key, other) in [
+                (
+                    "data.test_instances",
+                    d.test_instances,
+                    "data.train_instances",
+                    d.train_instances,
                 ),
-            );
+                (
+                    "data.validation_instances",
+                    d.validation_instances,
+                    "data.train_instances",
+                    d.train_instances,
+                ),
+                (
+                    "data.validation_instances",
+                    d.validation_instances,
+                    "data.test_instances",
+                    d.test_instances,
+                ),
+            ] {
+                if overlap(range, other) {
+                    let ([c, e], [a, b]) = (range, other);
+                    return invalid(
+                        key,
+                        format!(
+                            "[{c}, {e}) overlaps {other_key} [{a}, {b}): validation and test instances must be unseen and distinct"
+                        ),
+                    );
+                }
+            }
         }
         let bounds = [
             ("data.azimuth", d.azimuth, -360.0, 360.0),
@@ -726,7 +761,22 @@ mod tests {
         let mut config = TrainConfig::for_category(Category::Can);
         config.data.train_instances = [0, MAX_INSTANCES];
         config.data.test_instances = [MAX_INSTANCES, 2 * MAX_INSTANCES];
+        config.data.validation_instances = [2 * MAX_INSTANCES, 2 * MAX_INSTANCES + 32];
         config.validate().unwrap();
+
+        // Validation instances must be unseen and kept apart from the test instances.
+        for (range, other) in [
+            ([10, 20], "data.train_instances"),
+            ([150_000, 150_010], "data.test_instances"),
+        ] {
+            let mut overlapping = config.clone();
+            overlapping.data.validation_instances = range;
+            let err = overlapping.validate().unwrap_err().to_string();
+            assert!(
+                err.contains("`data.validation_instances`") && err.contains(other),
+                "{err}"
+            );
+        }
 
         let mut too_many = config.clone();
         too_many.data.train_instances = [0, MAX_INSTANCES + 1];

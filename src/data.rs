@@ -326,6 +326,7 @@ mod tests {
             objects: Arc::new(MeshLibrary::procedural(
                 crate::mesh::procedural::Category::Can,
                 [0, 15],
+                [2000, 2032],
                 [1000, 1050],
             )),
             split: Split::Train,

@@ -14,12 +14,15 @@ use super::procedural::{self, Category};
 use super::{Mesh, MeshError, shapenet};
 use crate::config::{MeshFiles, TrainConfig};
 
-/// Which of a run's two object sets.
+/// Which of a run's three object sets.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Split {
     /// The objects the model is trained on (`data.train_instances`).
     Train,
-    /// The unseen objects of its pictures and evaluation (`data.test_instances`).
+    /// Unseen objects that steer training: the held-out curve, `best.ckpt` and the run's pictures
+    /// (`data.validation_instances`; procedural runs only, empty for meshes on disk).
+    Validation,
+    /// The unseen objects of the evaluation (`data.test_instances`), touched by nothing else.
     Test,
 }
 
@@ -27,6 +30,7 @@ impl Split {
     fn key(self) -> &'static str {
         match self {
             Split::Train => "data.train_instances",
+            Split::Validation => "data.validation_instances",
             Split::Test => "data.test_instances",
         }
     }
@@ -43,33 +47,43 @@ enum Objects {
     },
 }
 
-/// The training and test objects of a run.
+/// The training, validation and test objects of a run.
 #[derive(Debug, Clone)]
 pub struct MeshLibrary {
     category: Category,
     train: Objects,
+    validation: Objects,
     test: Objects,
 }
 
 impl MeshLibrary {
-    /// The procedural instances `train` and `test` (`[first, end)` each) of `category`.
-    pub fn procedural(category: Category, train: [u64; 2], test: [u64; 2]) -> Self {
+    /// The procedural instances `train`, `validation` and `test` (`[first, end)` each) of
+    /// `category`.
+    pub fn procedural(
+        category: Category,
+        train: [u64; 2],
+        validation: [u64; 2],
+        test: [u64; 2],
+    ) -> Self {
         Self {
             category,
             train: Objects::Procedural(train),
+            validation: Objects::Procedural(validation),
             test: Objects::Procedural(test),
         }
     }
 
     /// The objects `config` names: with `[data.meshes]`, the listed models on disk, of which
     /// `data.train_instances` / `data.test_instances` pick positions `[first, end)` (every picked
-    /// model is loaded now); without it, the procedural instances of those ids.
+    /// model is loaded now; such a run has no validation objects); without it, the procedural
+    /// instances of those ids and of `data.validation_instances`.
     pub fn open(config: &TrainConfig) -> Result<Self, MeshError> {
         let data = &config.data;
         let Some(files) = &data.meshes else {
             return Ok(Self::procedural(
                 config.category,
                 data.train_instances,
+                data.validation_instances,
                 data.test_instances,
             ));
         };
@@ -96,6 +110,10 @@ impl MeshLibrary {
         Ok(Self {
             category,
             train: load(Split::Train, data.train_instances)?,
+            validation: Objects::Loaded {
+                first: 0,
+                models: Vec::new(),
+            },
             test: load(Split::Test, data.test_instances)?,
         })
     }
@@ -108,8 +126,15 @@ impl MeshLibrary {
     fn objects(&self, split: Split) -> &Objects {
         match split {
             Split::Train => &self.train,
+            Split::Validation => &self.validation,
             Split::Test => &self.test,
         }
+    }
+
+    /// Whether `split` has no objects (the validation split of meshes on disk).
+    pub fn is_empty(&self, split: Split) -> bool {
+        let [lo, hi] = self.ids(split);
+        lo == hi
     }
 
     /// The instance ids `[first, end)` of `split`.
@@ -157,9 +182,9 @@ impl MeshFiles {
     fn describe(&self, split: Split) -> String {
         match (self, split) {
             (MeshFiles::ShapeNet { .. }, Split::Train) => "data.meshes.train_ids".into(),
-            (MeshFiles::ShapeNet { .. }, Split::Test) => "data.meshes.test_ids".into(),
+            (MeshFiles::ShapeNet { .. }, _) => "data.meshes.test_ids".into(),
             (MeshFiles::Folders { train, .. }, Split::Train) => train.display().to_string(),
-            (MeshFiles::Folders { test, .. }, Split::Test) => test.display().to_string(),
+            (MeshFiles::Folders { test, .. }, _) => test.display().to_string(),
         }
     }
 

@@ -1,6 +1,7 @@
-//! The held-out error of a run: a fixed batch of samples of the *test* instances (never trained
-//! on), scored every `train.held_out_every` steps, so that a run shows how it generalises while it
-//! trains and keeps its best checkpoint by that error (`best.ckpt`) beside the latest.
+//! The held-out error of a run: a fixed batch of samples of the *validation* instances (never
+//! trained on, and not the test instances, which only the evaluation touches), scored every
+//! `train.held_out_every` steps, so that a run shows how it generalises while it trains and keeps
+//! its best checkpoint by that error (`best.ckpt`) beside the latest.
 
 use std::sync::Arc;
 
@@ -18,6 +19,16 @@ use crate::render::{GpuContext, VIEW_LEN};
 /// Mixed into the run's seed for the held-out batch's viewpoints and noise, so they are not the
 /// training stream's.
 const HELD_OUT_STREAM: u64 = 0x6865_6c64_6f75_7400;
+
+/// What the held-out batch draws from: the validation split, its own seed, its own size.
+fn held_out_source(config: &TrainConfig, kind: ModelKind, objects: Arc<MeshLibrary>) -> DataSource {
+    DataSource {
+        split: Split::Validation,
+        batch_size: config.train.held_out_samples,
+        seed: config.seed ^ HELD_OUT_STREAM,
+        ..DataSource::for_run(config, kind, objects)
+    }
+}
 
 /// One held-out evaluation.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -45,8 +56,9 @@ pub struct HeldOutBatch {
 }
 
 impl HeldOutBatch {
-    /// Renders `config.train.held_out_samples` samples of the test split of `objects` (for a model
-    /// of `kind`: VAEsp samples carry their partner) onto `device` (a device without autodiff).
+    /// Renders `config.train.held_out_samples` samples of the validation split of `objects` (for a
+    /// model of `kind`: VAEsp samples carry their partner) onto `device` (a device without
+    /// autodiff).
     pub fn render(
         config: &TrainConfig,
         kind: ModelKind,
@@ -54,12 +66,7 @@ impl HeldOutBatch {
         gpu: Option<GpuContext>,
         device: &Device,
     ) -> Result<Self> {
-        let source = DataSource {
-            split: Split::Test,
-            batch_size: config.train.held_out_samples,
-            seed: config.seed ^ HELD_OUT_STREAM,
-            ..DataSource::for_run(config, kind, objects)
-        };
+        let source = held_out_source(config, kind, objects);
         let batch = BatchRenderer::new(&source, gpu)?.render(0, plan_batch(&source, 0))?;
         Ok(Self {
             observations: batch.into_observations(device),
@@ -77,5 +84,30 @@ impl HeldOutBatch {
             mse: terms.mean_sse() / VIEW_LEN as f64,
             kl: terms.kl(),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::plan_batch;
+    use crate::mesh::procedural::Category;
+
+    #[test]
+    fn the_held_out_batch_never_touches_the_test_instances() {
+        // Only the evaluation may see the test split: the held-out curve and best.ckpt draw from
+        // the validation instances, partners included.
+        let mut config = TrainConfig::for_category(Category::Mug);
+        config.train.held_out_samples = 512;
+        let objects = Arc::new(MeshLibrary::open(&config).unwrap());
+        let source = held_out_source(&config, ModelKind::Vaesp, objects);
+        let [lo, hi] = config.data.validation_instances;
+        let [test_lo, test_hi] = config.data.test_instances;
+        for plan in plan_batch(&source, 0) {
+            for id in [plan.instance, plan.partner.unwrap()] {
+                assert!((lo..hi).contains(&id), "instance {id}");
+                assert!(!(test_lo..test_hi).contains(&id), "test instance {id}");
+            }
+        }
     }
 }

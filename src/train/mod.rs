@@ -292,7 +292,13 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
         out.display()
     );
 
-    let held_out = (config.train.held_out_every > 0)
+    let has_validation = !objects.is_empty(crate::mesh::library::Split::Validation);
+    if config.train.held_out_every > 0 && !has_validation {
+        tracing::warn!(
+            "no validation objects (a run on meshes on disk has none): the held-out evaluation is off"
+        );
+    }
+    let held_out = (config.train.held_out_every > 0 && has_validation)
         .then(|| {
             HeldOutBatch::render(
                 &config,

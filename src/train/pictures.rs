@@ -25,11 +25,17 @@ pub fn reconstruction_sheet<M: GenerativeModel>(
     count: usize,
 ) -> Result<RgbImage> {
     let renderer = open_renderer(config.data.msaa, gpu)?;
-    let [lo, hi] = objects.ids(Split::Test);
+    // Unseen validation objects; a run on meshes on disk has none, and shows training objects.
+    let split = if objects.is_empty(Split::Validation) {
+        Split::Train
+    } else {
+        Split::Validation
+    };
+    let [lo, hi] = objects.ids(split);
     let ids: Vec<u64> = (0..count as u64).map(|i| lo + i % (hi - lo)).collect();
     let meshes = ids
         .iter()
-        .map(|&id| renderer.upload(&objects.mesh(Split::Test, id)))
+        .map(|&id| renderer.upload(&objects.mesh(split, id)))
         .collect::<Result<Vec<_>, _>>()?;
     // Fresh test poses, not the training stream.
     let mut sampler =
