@@ -360,7 +360,7 @@ pub struct PlanBench {
 /// change the cost), after one untimed plan.
 pub fn plan(
     model: crate::model::ModelKind,
-    candidates: usize,
+    options: &crate::agent::PlanOptions,
     repeats: usize,
     device: crate::model::ComputeDevice,
 ) -> Result<PlanBench> {
@@ -374,16 +374,12 @@ pub fn plan(
     let (start, goal) = (sampler.sample().pose(), sampler.sample().pose());
     let observation = renderer.render_poses(&mesh, &[start])?;
     let preferred = renderer.render_poses(&mesh, &[goal])?;
-    let options = crate::agent::PlanOptions {
-        candidates,
-        ..Default::default()
-    };
-    agent.plan(&observation, &start, &preferred, &options)?;
+    agent.plan(&observation, &start, &preferred, options)?;
     let mut times: Vec<f64> = (0..repeats)
         .map(|i| {
             let options = crate::agent::PlanOptions {
                 seed: i as u64,
-                ..options
+                ..*options
             };
             agent
                 .plan(&observation, &start, &preferred, &options)
@@ -395,7 +391,7 @@ pub fn plan(
     Ok(PlanBench {
         median_seconds: median,
         min_seconds: times[0],
-        candidates_per_second: candidates as f64 / median,
+        candidates_per_second: options.candidates as f64 / median,
         threads: rayon::current_num_threads(),
     })
 }

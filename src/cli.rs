@@ -306,6 +306,8 @@ struct EvalArgs {
     /// Views per set of the disentanglement experiment.
     #[arg(long, default_value_t = Protocol::default().latent_views)]
     latent_views: usize,
+    #[command(flatten)]
+    planner: PlannerArgs,
     /// Seed of every draw.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -366,12 +368,27 @@ struct ReachArgs {
     /// Seed of the candidates.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    #[command(flatten)]
+    planner: PlannerArgs,
     /// Write the rendered and imagined views and a strip of the trajectory here.
     #[arg(long)]
     out: Option<PathBuf>,
     /// cpu (burn flex) or wgpu.
     #[arg(long, default_value = "cpu")]
     device: ComputeDevice,
+}
+
+/// How a plan searches and scores its candidates (reach and eval).
+#[derive(Args)]
+struct PlannerArgs {
+    /// Rounds of cross-entropy refinement after each plan's uniform draw of candidates (0: the
+    /// paper's single uniform draw).
+    #[arg(long, default_value_t = crate::agent::DEFAULT_REFINE_ROUNDS)]
+    refine_rounds: usize,
+    /// Latents drawn from each candidate's predicted belief to estimate its expected free energy
+    /// by Monte Carlo (0: the closed form of the expectation).
+    #[arg(long, default_value_t = 0)]
+    samples: usize,
 }
 
 #[derive(Args)]
@@ -458,6 +475,8 @@ enum BenchCommand {
         /// Timed plans.
         #[arg(long, default_value_t = 20)]
         repeats: usize,
+        #[command(flatten)]
+        planner: PlannerArgs,
         /// cpu (burn flex) or wgpu.
         #[arg(long, default_value = "cpu")]
         device: ComputeDevice,
@@ -665,12 +684,21 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     model,
                     candidates,
                     repeats,
+                    planner,
                     device,
                 },
         } => {
-            let report = bench::plan(model, candidates, repeats, device)?;
+            let options = crate::agent::PlanOptions {
+                candidates,
+                refine_rounds: planner.refine_rounds,
+                samples: planner.samples,
+                ..Default::default()
+            };
+            let report = bench::plan(model, &options, repeats, device)?;
             println!(
-                "plan {model} over {candidates} candidates on {device:?} ({} threads): {:.2} ms median, {:.2} ms min, {:.0} candidates/s ({repeats} timed plans)",
+                "plan {model} over {candidates} candidates ({} refinement rounds, {} latent samples) on {device:?} ({} threads): {:.2} ms median, {:.2} ms min, {:.0} candidates/s ({repeats} timed plans)",
+                planner.refine_rounds,
+                planner.samples,
                 report.threads,
                 report.median_seconds * 1e3,
                 report.min_seconds * 1e3,
@@ -958,6 +986,8 @@ fn eval(args: EvalArgs) -> Result<()> {
             reach_steps: args.reach_steps,
             reach_step_candidates: args.reach_step_candidates,
             latent_views: args.latent_views,
+            refine_rounds: args.planner.refine_rounds,
+            samples: args.planner.samples,
             seed: args.seed,
         },
         test_objects,
@@ -1016,6 +1046,8 @@ fn reach(args: ReachArgs) -> Result<()> {
         steps: args.steps,
         candidates: args.candidates,
         seed: args.seed,
+        refine_rounds: args.planner.refine_rounds,
+        samples: args.planner.samples,
         out: args.out,
         device: args.device,
     })?;

@@ -444,7 +444,7 @@ impl Default for PipelineTraining {
                 reach_steps: 3,
                 reach_step_candidates: 500,
                 latent_views: 30,
-                seed: 0,
+                ..crate::eval::Protocol::default()
             },
         }
     }
@@ -596,6 +596,10 @@ pub struct ReachJob {
     pub candidates: usize,
     /// Seed of the candidates.
     pub seed: u64,
+    /// Rounds of cross-entropy refinement per plan (0: the paper's uniform draw).
+    pub refine_rounds: usize,
+    /// Monte Carlo latents per candidate (0: the closed-form expected free energy).
+    pub samples: usize,
     /// Folder for the rendered and imagined views and a strip of the trajectory.
     pub out: Option<PathBuf>,
     /// Where the model runs.
@@ -656,6 +660,8 @@ pub fn reach(job: &ReachJob) -> Result<Vec<ReachStepReport>> {
     let options = crate::agent::PlanOptions {
         candidates: job.candidates,
         seed: job.seed,
+        refine_rounds: job.refine_rounds,
+        samples: job.samples,
         ..Default::default()
     };
     let trajectory = agent.reach(&scene, job.start, &preferred, job.steps, &options)?;

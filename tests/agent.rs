@@ -95,6 +95,7 @@ fn eval_writes_a_report_that_people_and_programs_can_read() {
             reach_step_candidates: 32,
             latent_views: 6,
             seed: 1,
+            ..Protocol::default()
         },
         test_objects: TestObjects::FromConfig,
         device: ComputeDevice::Cpu,
@@ -145,7 +146,36 @@ fn eval_writes_a_report_that_people_and_programs_can_read() {
         .iter()
         .map(|r| r["name"].as_str().unwrap())
         .collect();
-    assert_eq!(reach, ["vae", "gqn", "vaesp", "random", "oracle"]);
+    assert_eq!(
+        reach,
+        [
+            "vae",
+            "gqn",
+            "vaesp",
+            "vae + CEM",
+            "vaesp + CEM",
+            "random",
+            "oracle"
+        ]
+    );
+    // The nearby one-step rows: the same rows over moves of at most 60° azimuth and 30°
+    // elevation, where repeating the current view is a harder reference to beat.
+    let nearby = json["nearby"].as_array().unwrap();
+    let nearby_names: Vec<&str> = nearby.iter().map(|r| r["name"].as_str().unwrap()).collect();
+    assert_eq!(nearby_names, names);
+    let ssim_of = |rows: &[serde_json::Value], name: &str| {
+        rows.iter().find(|r| r["name"] == name).unwrap()["ssim"]["mean"]
+            .as_f64()
+            .unwrap()
+    };
+    assert!(ssim_of(nearby, "no motion") > ssim_of(rows, "no motion"));
+    // Object colour: per model and the constant guess, whose ratio to itself is 1.
+    let colour = json["colour"].as_array().unwrap();
+    let colour_names: Vec<&str> = colour.iter().map(|r| r["name"].as_str().unwrap()).collect();
+    assert_eq!(colour_names, ["vae", "gqn", "vaesp", "constant guess"]);
+    let guess = colour.last().unwrap();
+    assert_eq!(guess["ratio_to_constant_guess"].as_f64().unwrap(), 1.0);
+    assert!(guess["error"]["mean"].as_f64().unwrap() > 0.01, "{guess}");
     // The oracle picks the best candidate by the true images: nothing over the same candidates
     // does better on any task.
     let values = |name: &str| -> Vec<f64> {
@@ -426,4 +456,56 @@ fn eval_takes_its_test_objects_from_a_folder_of_obj_models() {
         empty.to_str().unwrap(),
     ]);
     assert!(err.contains("holds no OBJ models"), "{err}");
+}
+
+#[test]
+fn the_closed_loop_closes_in_on_a_preferred_view_whose_truth_is_known() {
+    // Scenes whose answer is known: the preferred image is the agent's own unseen test mug seen
+    // from a known viewpoint. Each step plans from the posterior of the view just observed; over
+    // four steps the reached view must come closer to the preferred one than the first step's,
+    // and far closer than the start.
+    let device = burn::prelude::Device::flex();
+    let renderer = common::renderer();
+    let agent = Agent::load(&shipped("mug-vaesp"), &device).unwrap();
+    let ranges = agent.config().data.viewpoint_ranges();
+    let mut sampler = ViewpointSampler::new(ranges, 21).unwrap();
+    let (mut start_mse, mut first_mse, mut last_mse) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut first_angle, mut last_angle) = (Vec::new(), Vec::new());
+    for task in 0..8u64 {
+        let mesh = renderer
+            .upload(&procedural::instance(Category::Mug, 1000 + task))
+            .unwrap();
+        let (start, goal) = (sampler.sample(), sampler.sample());
+        let preferred = renderer.render_poses(&mesh, &[goal.pose()]).unwrap();
+        let scene = shapepose::agent::Scene {
+            renderer: &renderer,
+            mesh: &mesh,
+        };
+        let options = PlanOptions {
+            candidates: 1_000,
+            seed: task,
+            ..PlanOptions::default()
+        };
+        let steps = agent.reach(&scene, start, &preferred, 4, &options).unwrap();
+        let error =
+            |view: &shapepose::render::ImageBatch| metrics::mse(view.view(0), preferred.view(0));
+        let start_view = renderer.render_poses(&mesh, &[start.pose()]).unwrap();
+        start_mse.push(error(&start_view));
+        first_mse.push(error(&steps[0].observation));
+        last_mse.push(error(&steps[3].observation));
+        first_angle.push(eval::angular_error(&steps[0].viewpoint, &goal));
+        last_angle.push(eval::angular_error(&steps[3].viewpoint, &goal));
+    }
+    let mean = |v: &[f64]| metrics::mean_std(v).0;
+    let (start, first, last) = (mean(&start_mse), mean(&first_mse), mean(&last_mse));
+    let (first_angle, last_angle) = (mean(&first_angle), mean(&last_angle));
+    eprintln!(
+        "closed loop MSE start {start:.4}, step 1 {first:.4}, step 4 {last:.4}; angle step 1 {first_angle:.1}°, step 4 {last_angle:.1}°"
+    );
+    assert!(last < first, "step 4 {last:.4} vs step 1 {first:.4}");
+    assert!(last < 0.5 * start, "step 4 {last:.4} vs start {start:.4}");
+    assert!(
+        last_angle < first_angle,
+        "{last_angle:.1}° vs {first_angle:.1}°"
+    );
 }

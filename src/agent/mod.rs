@@ -12,14 +12,26 @@
 //!
 //! **Expected free energy.** As in the paper, a candidate's EFE is the negative log probability of
 //! the latent the model predicts for it under the preferred observation's posterior (a diagonal
-//! Gaussian): `½ Σ_d [ln 2π + ln σ²_d + (μ̂_d − μ_d)² / σ²_d]`, with `μ̂` the mean of the predicted
-//! belief after the candidate's action and `μ, σ²` the preferred image's posterior. For the VAEsp
-//! only the pose columns count, since the preferred image may show another instance. The GQN's
+//! Gaussian), taken in expectation over the predicted belief `N(μ̂, σ̂²)` after the candidate's
+//! action: `½ Σ_d [ln 2π + ln σ²_d + ((μ̂_d − μ_d)² + σ̂²_d) / σ²_d]`, with `μ, σ²` the preferred
+//! image's posterior. This closed form is the default; [`PlanOptions::samples`] instead averages
+//! the density over that many latents drawn from the predicted belief (Monte Carlo, which
+//! converges to it). The paper scores the predicted mean alone, which drops the `σ̂²` term: an
+//! action whose outcome the model is unsure of then costs no more than a certain one. For the
+//! VAEsp only the pose columns count, since the preferred image may show another instance. The GQN's
 //! latent does not depend on the viewpoint, so its candidates are scored in image space: the
 //! negative log likelihood of the preferred image under the view decoded at the candidate pose,
 //! with unit variance per value (`½ SSE + ½ N ln 2π`, N = 3·120·120).
+//!
+//! **Search.** A plan scores a budget of candidate viewpoints: the paper's single uniform draw, or
+//! (the default) that draw refined by the cross-entropy method around the best candidates
+//! ([`search`]). A closed-loop [`reach`](Agent::reach) starts every step from the posterior of the
+//! view it has just observed, and seeds the step's search with staying where it is and with the
+//! previous step's best candidates, so that the loop can settle instead of jumping between
+//! independent random draws.
 
 pub mod observation;
+pub mod search;
 
 use std::path::Path;
 use std::time::Instant;
@@ -28,7 +40,7 @@ use anyhow::{Context, Result, bail, ensure};
 use burn::prelude::*;
 use serde::Serialize;
 
-use crate::camera::{Action, POSE_LEN, Pose, Viewpoint, ViewpointRanges, ViewpointSampler};
+use crate::camera::{Action, POSE_LEN, Pose, Viewpoint, ViewpointRanges};
 use crate::config::TrainConfig;
 use crate::model::{
     Gaussian, GenerativeModel, Gqn, LatentLayout, ModelKind, Vae, Vaesp, image_sse, to_image,
@@ -39,8 +51,20 @@ use crate::train::{Checkpoint, CheckpointMeta, files};
 /// Default number of candidate viewpoints a plan scores (the paper's 10,000).
 pub const DEFAULT_CANDIDATES: usize = 10_000;
 
+/// Default rounds of cross-entropy refinement after a plan's uniform draw (0 is the paper's plan).
+pub const DEFAULT_REFINE_ROUNDS: usize = 3;
+
+/// The most rounds of refinement a plan may take.
+pub const MAX_REFINE_ROUNDS: usize = 16;
+
+/// The most Monte Carlo latent samples per candidate a plan may draw.
+pub const MAX_SAMPLES: usize = 256;
+
 /// The most candidates one plan may score (memory and time stay bounded).
 pub const MAX_CANDIDATES: usize = 1_000_000;
+
+/// Best candidates a reach step hands on to the next step's search.
+const REACH_CARRIED_CANDIDATES: usize = 8;
 
 /// Candidates the GQN decodes per batch when it plans in image space.
 const GQN_PLAN_CHUNK: usize = 64;
@@ -105,10 +129,10 @@ pub struct Prediction {
     pub image: ImageBatch,
 }
 
-/// How a plan draws its candidates.
+/// How a plan draws and scores its candidates.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PlanOptions {
-    /// Number of candidate next viewpoints.
+    /// Number of candidate next viewpoints scored, over all rounds of the search.
     pub candidates: usize,
     /// Seed of the candidates.
     pub seed: u64,
@@ -116,6 +140,11 @@ pub struct PlanOptions {
     pub ranges: Option<ViewpointRanges>,
     /// How many of the best candidates the plan reports.
     pub keep_best: usize,
+    /// Rounds of cross-entropy refinement after the uniform draw (0: the paper's single draw).
+    pub refine_rounds: usize,
+    /// Latents drawn from each candidate's predicted belief to estimate its EFE (0: the closed
+    /// form of the expectation; the GQN, scored in image space, always uses its posterior mean).
+    pub samples: usize,
 }
 
 impl Default for PlanOptions {
@@ -125,7 +154,41 @@ impl Default for PlanOptions {
             seed: 0,
             ranges: None,
             keep_best: 5,
+            refine_rounds: DEFAULT_REFINE_ROUNDS,
+            samples: 0,
         }
+    }
+}
+
+impl PlanOptions {
+    /// The paper's planner: one uniform draw of `candidates`, no refinement.
+    pub fn uniform(candidates: usize, seed: u64) -> Self {
+        Self {
+            candidates,
+            seed,
+            refine_rounds: 0,
+            ..Self::default()
+        }
+    }
+
+    /// Fails unless every size is within its bounds.
+    pub fn validate(&self) -> Result<()> {
+        ensure!(
+            (1..=MAX_CANDIDATES).contains(&self.candidates),
+            "candidates must be between 1 and {MAX_CANDIDATES}, got {}",
+            self.candidates
+        );
+        ensure!(
+            self.refine_rounds <= MAX_REFINE_ROUNDS,
+            "refine rounds must be at most {MAX_REFINE_ROUNDS}, got {}",
+            self.refine_rounds
+        );
+        ensure!(
+            self.samples <= MAX_SAMPLES,
+            "samples must be at most {MAX_SAMPLES} per candidate, got {}",
+            self.samples
+        );
+        Ok(())
     }
 }
 
@@ -151,6 +214,9 @@ pub struct Plan {
     pub best: Vec<Candidate>,
     /// The view the model imagines after the chosen action.
     pub imagined: ImageBatch,
+    /// Every candidate scored, in scoring order (the uniform draw first, then each refinement
+    /// round).
+    pub candidates: Vec<Viewpoint>,
     /// The EFE of every candidate, in candidate order.
     pub efe: Vec<f32>,
     /// Seconds the plan took (encoding, scoring and imagining).
@@ -417,7 +483,8 @@ impl Agent {
     }
 
     /// Plans one action from the view `observation` taken at `current` toward the view
-    /// `preferred`: `options.candidates` seeded candidate viewpoints, each turned into the action
+    /// `preferred`: `options.candidates` candidate viewpoints (a seeded uniform draw, refined by
+    /// `options.refine_rounds` rounds of the cross-entropy method), each turned into the action
     /// that reaches it, scored by expected free energy as batches; the lowest wins.
     pub fn plan(
         &self,
@@ -426,26 +493,40 @@ impl Agent {
         preferred: &ImageBatch,
         options: &PlanOptions,
     ) -> Result<Plan> {
-        ensure!(
-            (1..=MAX_CANDIDATES).contains(&options.candidates),
-            "candidates must be between 1 and {MAX_CANDIDATES}, got {}",
-            options.candidates
-        );
+        self.plan_seeded(observation, current, preferred, options, &[])
+    }
+
+    /// [`plan`](Agent::plan) with `seeds` scored before the uniform draw (and counted in its
+    /// budget): viewpoints worth considering whatever the draw, such as where the camera is.
+    pub fn plan_seeded(
+        &self,
+        observation: &ImageBatch,
+        current: &Pose,
+        preferred: &ImageBatch,
+        options: &PlanOptions,
+        seeds: &[Viewpoint],
+    ) -> Result<Plan> {
+        let started = Instant::now();
+        options.validate()?;
         let ranges = options
             .ranges
             .unwrap_or_else(|| self.meta.config.data.viewpoint_ranges());
-        let candidates =
-            ViewpointSampler::new(ranges, options.seed)?.sample_many(options.candidates);
-        self.plan_over(
-            observation,
-            current,
-            preferred,
-            &candidates,
-            options.keep_best,
-        )
+        let (now, goal) = self.now_and_goal(observation, preferred)?;
+        let scored = search::cross_entropy(
+            &ranges,
+            options.seed,
+            options.candidates,
+            options.refine_rounds,
+            seeds,
+            |candidates| {
+                self.score_candidates(&now, &goal, current, preferred, candidates, options)
+            },
+        )?;
+        self.choose(&now, current, scored, options.keep_best, started)
     }
 
-    /// Plans over the given candidate viewpoints (see [`plan`](Agent::plan)).
+    /// Plans over the given candidate viewpoints, each scored once by the closed-form EFE (see
+    /// [`plan`](Agent::plan)).
     pub fn plan_over(
         &self,
         observation: &ImageBatch,
@@ -455,24 +536,67 @@ impl Agent {
         keep_best: usize,
     ) -> Result<Plan> {
         let started = Instant::now();
-        one_view(observation, "the observation")?;
-        one_view(preferred, "the preferred image")?;
         ensure!(
             !candidates.is_empty(),
             "a plan needs at least one candidate"
         );
-        let actions: Vec<Action> = candidates
-            .iter()
-            .map(|v| current.action_to(&v.pose()))
-            .collect();
+        let (now, goal) = self.now_and_goal(observation, preferred)?;
+        let options = PlanOptions::uniform(candidates.len(), 0);
+        let efe = self.score_candidates(&now, &goal, current, preferred, candidates, &options)?;
+        let scored = search::Scored {
+            candidates: candidates.to_vec(),
+            efe,
+        };
+        self.choose(&now, current, scored, keep_best, started)
+    }
+
+    /// The posteriors of the observation and of the preferred image (one view each).
+    fn now_and_goal(
+        &self,
+        observation: &ImageBatch,
+        preferred: &ImageBatch,
+    ) -> Result<(Gaussian, Gaussian)> {
+        one_view(observation, "the observation")?;
+        one_view(preferred, "the preferred image")?;
         let both =
             ImageBatch::from_planar([observation.as_slice(), preferred.as_slice()].concat())?;
         let posterior = self.posterior(self.images(&both));
-        let (now, goal) = (posterior.rows(0, 1), posterior.rows(1, 1));
-        let efe = match self.kind() {
-            ModelKind::Gqn => self.image_space_efe(&now, preferred, candidates)?,
-            _ => self.latent_efe(&now, &goal, &actions)?,
-        };
+        Ok((posterior.rows(0, 1), posterior.rows(1, 1)))
+    }
+
+    /// The EFE of each candidate viewpoint from the posterior `now` at `current`.
+    fn score_candidates(
+        &self,
+        now: &Gaussian,
+        goal: &Gaussian,
+        current: &Pose,
+        preferred: &ImageBatch,
+        candidates: &[Viewpoint],
+        options: &PlanOptions,
+    ) -> Result<Vec<f32>> {
+        match self.kind() {
+            ModelKind::Gqn => self.image_space_efe(now, preferred, candidates),
+            _ => {
+                let actions: Vec<Action> = candidates
+                    .iter()
+                    .map(|v| current.action_to(&v.pose()))
+                    .collect();
+                self.latent_efe(now, goal, &actions, options)
+            }
+        }
+    }
+
+    /// The plan's choice among the scored candidates: the best few by EFE and the imagined view of
+    /// the lowest.
+    fn choose(
+        &self,
+        now: &Gaussian,
+        current: &Pose,
+        scored: search::Scored,
+        keep_best: usize,
+        started: Instant,
+    ) -> Result<Plan> {
+        let search::Scored { candidates, efe } = scored;
         if efe.iter().all(|e| e.is_nan()) {
             bail!(
                 "every candidate's expected free energy is NaN: the model's outputs are not finite"
@@ -500,24 +624,32 @@ impl Agent {
             .map(|&index| Candidate {
                 index,
                 viewpoint: candidates[index],
-                action: actions[index],
+                action: current.action_to(&candidates[index].pose()),
                 efe: efe[index],
             })
             .collect();
         let chosen = best[0];
-        let imagined = self.imagine(&now, &chosen)?;
+        let imagined = self.imagine(now, &chosen)?;
         Ok(Plan {
             chosen,
             best,
             imagined,
+            candidates,
             efe,
             seconds: started.elapsed().as_secs_f64(),
         })
     }
 
-    /// EFE of each action in latent space: the negative log density of the predicted latent mean
-    /// under the preferred posterior, over the pose columns.
-    fn latent_efe(&self, now: &Gaussian, goal: &Gaussian, actions: &[Action]) -> Result<Vec<f32>> {
+    /// EFE of each action in latent space: the expected negative log density of the predicted
+    /// latent under the preferred posterior, over the pose columns (closed form, or a Monte Carlo
+    /// average over `options.samples` latents drawn with `options.seed`).
+    fn latent_efe(
+        &self,
+        now: &Gaussian,
+        goal: &Gaussian,
+        actions: &[Action],
+        options: &PlanOptions,
+    ) -> Result<Vec<f32>> {
         let k = actions.len();
         let repeated = Gaussian {
             mean: now.mean.clone().repeat_dim(0, k),
@@ -526,7 +658,13 @@ impl Agent {
         let rows: Vec<_> = actions.iter().map(Action::to_array).collect();
         let predicted = with_model!(self, m => m.predict_belief(&repeated, self.rows7(&rows)))
             .context("this model has no transition to plan with")?;
-        latent_efe_of(goal, &predicted.mean, self.layout())
+        match options.samples {
+            0 => latent_efe_of(goal, &predicted, self.layout()),
+            samples => {
+                let noise = crate::model::Noise::for_step(options.seed, k as u64, &self.device);
+                sampled_latent_efe_of(goal, &predicted, self.layout(), samples, noise)
+            }
+        }
     }
 
     /// EFE of each candidate in image space (GQN): the negative log likelihood of the preferred
@@ -590,23 +728,33 @@ impl Agent {
         keep_going: impl Fn() -> bool,
     ) -> Result<Vec<ReachStep>> {
         ensure!(steps >= 1, "a reach needs at least one step");
+        let mut viewpoint = start;
         let mut pose = start.pose();
         let mut observation = scene.observe(&[pose])?;
         let mut trajectory = Vec::with_capacity(steps);
+        let mut seeds = Vec::new();
         for step in 0..steps {
             ensure!(
                 keep_going(),
                 "the reach was cancelled after {step} of {steps} steps"
             );
-            let plan = self.plan(
+            // Staying put and the previous step's best candidates compete with the new draw, so
+            // the loop moves only where the latest observation's posterior says it gains.
+            seeds.insert(0, viewpoint);
+            let plan = self.plan_seeded(
                 &observation,
                 &pose,
                 preferred,
                 &PlanOptions {
                     seed: options.seed.wrapping_add(step as u64),
+                    keep_best: options.keep_best.max(REACH_CARRIED_CANDIDATES),
                     ..*options
                 },
+                &seeds,
             )?;
+            // The chosen one is where the camera goes: the next step seeds it as staying put.
+            seeds = plan.best.iter().skip(1).map(|c| c.viewpoint).collect();
+            viewpoint = plan.chosen.viewpoint;
             pose = pose.apply(&plan.chosen.action);
             observation = scene.observe(&[pose])?;
             trajectory.push(ReachStep {
@@ -627,18 +775,52 @@ pub fn checkpoint_file(path: &Path) -> Result<std::path::PathBuf> {
     crate::train::find_checkpoint(path, [files::MODEL, files::CHECKPOINT])
 }
 
-/// The latent-space expected free energy of predicted latent means `[K, D]` under the preferred
-/// posterior `goal` (one row): the negative log density over the layout's pose columns, `[K]`.
+/// The latent-space expected free energy of predicted beliefs `[K, D]` under the preferred
+/// posterior `goal` (one row): the expected negative log density over the layout's pose columns,
+/// in closed form, `[K]`.
 pub fn latent_efe_of(
     goal: &Gaussian,
-    predicted: &Tensor<2>,
+    predicted: &Gaussian,
     layout: LatentLayout,
 ) -> Result<Vec<f32>> {
     let columns = layout.pose_columns();
     let (start, len) = (columns.start, columns.len());
     host(
         goal.columns(start, len)
-            .neg_log_density(predicted.clone().narrow(1, start, len)),
+            .expected_neg_log_density(&predicted.columns(start, len)),
+    )
+}
+
+/// [`latent_efe_of`] estimated by Monte Carlo: the negative log density averaged over `samples`
+/// latents drawn from each predicted belief with `noise`, `[K]`.
+pub fn sampled_latent_efe_of(
+    goal: &Gaussian,
+    predicted: &Gaussian,
+    layout: LatentLayout,
+    samples: usize,
+    mut noise: crate::model::Noise,
+) -> Result<Vec<f32>> {
+    let columns = layout.pose_columns();
+    let (start, len) = (columns.start, columns.len());
+    let part = predicted.columns(start, len);
+    let k = part.mean.dims()[0];
+    // Each candidate's row repeated `samples` times, consecutively: `[K·S, P]`.
+    let spread = |t: Tensor<2>| {
+        t.unsqueeze_dim::<3>(1)
+            .repeat_dim(1, samples)
+            .reshape([k * samples, len])
+    };
+    let repeated = Gaussian {
+        mean: spread(part.mean),
+        log_var: spread(part.log_var),
+    };
+    let points = repeated.sample(noise.standard_normal(k * samples, len));
+    let density = goal.columns(start, len).neg_log_density(points);
+    host(
+        density
+            .reshape([k, samples])
+            .mean_dim(1)
+            .squeeze_dim::<1>(1),
     )
 }
 

@@ -1,4 +1,5 @@
 use super::*;
+use crate::camera::ViewpointSampler;
 use crate::mesh::procedural::Category;
 use crate::model::Noise;
 
@@ -31,7 +32,8 @@ fn gaussian(mean: Vec<f32>, log_var: Vec<f32>, rows: usize) -> Gaussian {
 fn the_candidate_whose_predicted_pose_is_the_preferred_one_has_the_lowest_efe() {
     // A hand-built VAEsp case (2 shape + 2 pose columns): the preferred pose is (1, −1). Candidate
     // 0 lands on it with a wrong shape; candidate 1 has the right shape but a pose one standard
-    // deviation off; candidate 2 is off in both. Only the pose columns count, so 0 wins.
+    // deviation off; candidate 2 is off in both. Only the pose columns count, so 0 wins. The
+    // predictions are certain (variance e^-30), so the expectation is the density at their means.
     let layout = LatentLayout::ShapePose { shape: 2, pose: 2 };
     let goal = gaussian(vec![0.5, 0.5, 1.0, -1.0], vec![0.0; 4], 1);
     let predicted = gaussian(
@@ -40,16 +42,16 @@ fn the_candidate_whose_predicted_pose_is_the_preferred_one_has_the_lowest_efe() 
             0.5, 0.5, 2.0, -1.0, //
             3.0, 3.0, 0.0, 0.0,
         ],
-        vec![0.0; 12],
+        vec![-30.0; 12],
         3,
     );
-    let efe = latent_efe_of(&goal, &predicted.mean, layout).unwrap();
+    let efe = latent_efe_of(&goal, &predicted, layout).unwrap();
     let floor = (2.0 * std::f32::consts::PI).ln(); // ½·2·ln 2π at the mean, unit variance
     assert!((efe[0] - floor).abs() < 1e-5, "{efe:?}");
     assert!((efe[1] - (floor + 0.5)).abs() < 1e-5, "{efe:?}");
     assert!(efe[2] > efe[1], "{efe:?}");
     // Over a single latent (VAE), the shape columns count too: candidate 1 then wins.
-    let single = latent_efe_of(&goal, &predicted.mean, LatentLayout::Single { dim: 4 }).unwrap();
+    let single = latent_efe_of(&goal, &predicted, LatentLayout::Single { dim: 4 }).unwrap();
     assert!(single[1] < single[0], "{single:?}");
 }
 
@@ -83,12 +85,17 @@ fn planning_over_ten_thousand_candidates_scores_every_one_and_picks_the_lowest()
         assert_eq!(plan.chosen.index, argmin, "{kind}");
         assert_eq!(plan.chosen.efe, *min);
         assert!(plan.best.windows(2).all(|w| w[0].efe <= w[1].efe));
-        // Each batched score equals the candidate scored alone, the last one included, and the
-        // action leads to the candidate's viewpoint.
-        let candidates = ViewpointSampler::new(agent.config().data.viewpoint_ranges(), 5)
+        // The first round is the paper's seeded uniform draw; the refinement rounds after it
+        // score the rest of the budget.
+        let uniform_round = 10_000 - DEFAULT_REFINE_ROUNDS * (10_000 / (DEFAULT_REFINE_ROUNDS + 1));
+        let uniform = ViewpointSampler::new(agent.config().data.viewpoint_ranges(), 5)
             .unwrap()
-            .sample_many(10_000);
-        for index in [0, 4_321, 9_999] {
+            .sample_many(uniform_round);
+        assert_eq!(&plan.candidates[..uniform_round], &uniform[..]);
+        // Each batched score equals the candidate scored alone, from either round, the last one
+        // included, and the action leads to the candidate's viewpoint.
+        let candidates = &plan.candidates;
+        for index in [0, 2_100, 4_321, 9_999] {
             let alone = agent
                 .plan_over(
                     &observation,
@@ -161,6 +168,28 @@ fn bad_plans_are_errors() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("holds 2 views; expected one"), "{err}");
+    for (options, expected) in [
+        (
+            PlanOptions {
+                refine_rounds: 99,
+                ..PlanOptions::default()
+            },
+            "refine rounds must be at most 16, got 99",
+        ),
+        (
+            PlanOptions {
+                samples: 1_000,
+                ..PlanOptions::default()
+            },
+            "samples must be at most 256 per candidate, got 1000",
+        ),
+    ] {
+        let err = agent
+            .plan(&one, &pose, &one, &options)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains(expected), "{err}");
+    }
 }
 
 #[test]
@@ -178,4 +207,62 @@ fn vaesp_prediction_keeps_the_shape_belief_and_moves_the_pose() {
     let pose = layout.pose_columns();
     assert_ne!(prediction.belief.part(pose.clone()), posterior.part(pose));
     assert_eq!(prediction.image.len(), 1);
+}
+
+#[test]
+fn sampled_efe_converges_to_the_closed_form_expectation() {
+    // Two candidates over 2 shape + 2 pose columns: one confident, one unsure, at the same mean.
+    // The closed form charges the unsure one ½ Σ σ̂²/σ² more; Monte Carlo with many latents agrees.
+    let layout = LatentLayout::ShapePose { shape: 2, pose: 2 };
+    let goal = gaussian(vec![0.0, 0.0, 1.0, -1.0], vec![0.0, 0.0, 0.5, -0.5], 1);
+    let predicted = gaussian(
+        vec![
+            5.0, 5.0, 1.5, -0.5, //
+            5.0, 5.0, 1.5, -0.5,
+        ],
+        vec![
+            0.0, 0.0, -9.0, -9.0, //
+            0.0, 0.0, 0.3, 0.7,
+        ],
+        2,
+    );
+    let closed = latent_efe_of(&goal, &predicted, layout).unwrap();
+    let spread = 0.5 * ((0.3f32 - 0.5).exp() + (0.7f32 + 0.5).exp());
+    assert!(
+        (closed[1] - closed[0] - spread).abs() < 1e-3,
+        "{closed:?}, expected a gap of {spread}"
+    );
+    let noise = Noise::for_step(7, 0, &Device::flex());
+    let sampled = sampled_latent_efe_of(&goal, &predicted, layout, 256, noise).unwrap();
+    for (s, c) in sampled.iter().zip(&closed) {
+        assert!(
+            (s - c).abs() < 0.1 * c.abs().max(1.0),
+            "{sampled:?} vs {closed:?}"
+        );
+    }
+    // An agent's plan draws its samples from the seed: the same options give the same EFE.
+    let agent = agent(ModelKind::Vaesp);
+    let views = random_views(2, 15, agent.device());
+    let one = |i: usize| ImageBatch::from_planar(views.view(i).to_vec()).unwrap();
+    let current = Viewpoint::new(0.0, 10.0, 1.6).unwrap().pose();
+    let options = PlanOptions {
+        candidates: 200,
+        samples: 8,
+        ..PlanOptions::default()
+    };
+    let a = agent.plan(&one(0), &current, &one(1), &options).unwrap();
+    let b = agent.plan(&one(0), &current, &one(1), &options).unwrap();
+    assert_eq!(a.efe, b.efe);
+    let closed = agent
+        .plan(
+            &one(0),
+            &current,
+            &one(1),
+            &PlanOptions {
+                samples: 0,
+                ..options
+            },
+        )
+        .unwrap();
+    assert_ne!(a.efe, closed.efe);
 }

@@ -21,6 +21,29 @@ pub fn masked_mse(a: &[f32], b: &[f32], mask: &[bool]) -> f64 {
     if count == 0 { 0.0 } else { sum / count as f64 }
 }
 
+/// The mean colour (red, green, blue) of a planar `[3, H, W]` view over the pixels where `mask` is
+/// set; `None` for an empty mask.
+pub fn masked_mean_colour(view: &[f32], mask: &[bool]) -> Option<[f64; 3]> {
+    assert_eq!(view.len(), 3 * mask.len(), "one mask flag per pixel");
+    let plane = mask.len();
+    let on: Vec<usize> = (0..plane).filter(|&p| mask[p]).collect();
+    if on.is_empty() {
+        return None;
+    }
+    Some(std::array::from_fn(|c| {
+        on.iter()
+            .map(|&p| f64::from(view[c * plane + p]))
+            .sum::<f64>()
+            / on.len() as f64
+    }))
+}
+
+/// The object colour error of the issue on generalisation: the mean over the three channels of
+/// `|a_c − b_c|` between two mean colours (0–1 scale).
+pub fn colour_error(a: [f64; 3], b: [f64; 3]) -> f64 {
+    a.iter().zip(&b).map(|(x, y)| (x - y).abs()).sum::<f64>() / 3.0
+}
+
 /// Pixel mean squared error of two planar images of the same length (values in `[0, 1]`).
 pub fn mse(a: &[f32], b: &[f32]) -> f64 {
     assert_eq!(a.len(), b.len(), "images of different sizes");
@@ -250,6 +273,24 @@ fn normal_upper_tail(z: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn mean_colour_and_its_error_are_over_the_masked_pixels_only() {
+        // A 2×1 image, planar: pixel 0 is (0.75, 0.25, 0.0), pixel 1 is (0.25, 0.5, 1.0).
+        let view = [0.75, 0.25, 0.25, 0.5, 0.0, 1.0];
+        assert_eq!(
+            masked_mean_colour(&view, &[true, false]),
+            Some([0.75, 0.25, 0.0])
+        );
+        assert_eq!(
+            masked_mean_colour(&view, &[true, true]),
+            Some([0.5, 0.375, 0.5])
+        );
+        assert_eq!(masked_mean_colour(&view, &[false, false]), None);
+        let error = colour_error([0.75, 0.25, 0.0], [0.5, 0.375, 0.5]);
+        assert!((error - 0.875 / 3.0).abs() < 1e-12, "{error}");
+        assert_eq!(colour_error([0.2; 3], [0.2; 3]), 0.0);
+    }
 
     #[test]
     fn masked_mse_averages_over_the_masked_pixels_only() {

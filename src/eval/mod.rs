@@ -60,6 +60,12 @@ pub struct Protocol {
     pub reach_step_candidates: usize,
     /// Views per set of the disentanglement experiment (50).
     pub latent_views: usize,
+    /// Rounds of cross-entropy refinement of the refined planner (the extra reaching rows and the
+    /// multi-step reach; the paper's rows score one uniform draw). 0: no refined rows, and the
+    /// multi-step reach plans as the paper does.
+    pub refine_rounds: usize,
+    /// Monte Carlo latents per candidate of the refined planner (0: the closed-form expectation).
+    pub samples: usize,
     /// Seed of every draw.
     pub seed: u64,
 }
@@ -73,6 +79,8 @@ impl Default for Protocol {
             reach_steps: 5,
             reach_step_candidates: 1_000,
             latent_views: 50,
+            refine_rounds: crate::agent::DEFAULT_REFINE_ROUNDS,
+            samples: 0,
             seed: 0,
         }
     }
@@ -146,6 +154,20 @@ pub struct PredictionRow {
     pub object_mse_values: Vec<f64>,
 }
 
+/// One row of the object colour table: how far the mean colour over the true object's pixels of a
+/// model's reconstruction (a prediction with no camera move) is from the truth's.
+#[derive(Debug, Clone, Serialize)]
+pub struct ColourRow {
+    /// Model name, or the reference (`constant guess`: the mean colour of the training objects).
+    pub name: String,
+    /// Mean over the three channels of `|Δ colour|`, 0–1 scale.
+    pub error: Stat,
+    /// The row's mean error over the constant guess's (below 1: better than guessing).
+    pub ratio_to_constant_guess: f64,
+    /// Per-observation error.
+    pub values: Vec<f64>,
+}
+
 /// One row of the reaching table.
 #[derive(Debug, Clone, Serialize)]
 pub struct ReachRow {
@@ -198,9 +220,15 @@ pub struct CategoryResults {
     pub test_objects: Vec<String>,
     /// The viewpoint ranges of observations, actions and candidates.
     pub ranges: ViewpointRanges,
-    /// One-step prediction rows (models, then references).
+    /// One-step prediction rows (models, then references): uniformly random next viewpoints.
     pub prediction: Vec<PredictionRow>,
-    /// Reaching rows (models, then references).
+    /// One-step prediction rows for nearby moves: the next viewpoint within ±60° azimuth and ±30°
+    /// elevation of the current one (the steps an agent takes), radius uniform.
+    pub nearby: Vec<PredictionRow>,
+    /// Object colour rows (models, then the constant guess).
+    pub colour: Vec<ColourRow>,
+    /// Reaching rows: the models with the paper's planner, the latent models with the refined
+    /// planner (`<model> + CEM`), then the references.
     pub reaching: Vec<ReachRow>,
     /// Paired tests between reaching rows.
     pub comparisons: Vec<Comparison>,
@@ -294,6 +322,35 @@ struct World {
 }
 
 impl World {
+    /// The objects on a colour renderer with `msaa` samples (the models' own), and on a depth
+    /// renderer for their silhouettes.
+    fn new(objects: Vec<(String, Mesh)>, msaa: u32) -> Result<Self> {
+        let open = |settings: RenderSettings| -> Result<(Renderer, Vec<GpuMesh>)> {
+            let renderer = Renderer::new(settings)?;
+            let meshes = objects
+                .iter()
+                .map(|(_, m)| renderer.upload(m))
+                .collect::<Result<Vec<_>, _>>()?;
+            Ok((renderer, meshes))
+        };
+        let (renderer, meshes) = open(RenderSettings {
+            msaa_samples: msaa,
+            ..RenderSettings::default()
+        })?;
+        let (depth_renderer, depth_meshes) = open(RenderSettings {
+            msaa_samples: 1,
+            output: crate::render::RenderOutput::Depth,
+            ..RenderSettings::default()
+        })?;
+        Ok(Self {
+            renderer,
+            meshes,
+            names: objects.into_iter().map(|(n, _)| n).collect(),
+            depth_renderer,
+            depth_meshes,
+        })
+    }
+
     /// Renders `(object, viewpoint)` pairs of `meshes` on `renderer`, in batches it accepts.
     fn render_on(
         renderer: &Renderer,
@@ -419,32 +476,7 @@ fn evaluate_category(
         objects.len() >= 2,
         "the reaching experiment needs at least two test objects"
     );
-    // The objects on a colour renderer with the models' own MSAA, and on a depth renderer for
-    // their silhouettes.
-    let open = |settings: RenderSettings| -> Result<(Renderer, Vec<GpuMesh>)> {
-        let renderer = Renderer::new(settings)?;
-        let meshes = objects
-            .iter()
-            .map(|(_, m)| renderer.upload(m))
-            .collect::<Result<Vec<_>, _>>()?;
-        Ok((renderer, meshes))
-    };
-    let (renderer, meshes) = open(RenderSettings {
-        msaa_samples: reference.data.msaa,
-        ..RenderSettings::default()
-    })?;
-    let (depth_renderer, depth_meshes) = open(RenderSettings {
-        msaa_samples: 1,
-        output: crate::render::RenderOutput::Depth,
-        ..RenderSettings::default()
-    })?;
-    let world = World {
-        renderer,
-        meshes,
-        names: objects.into_iter().map(|(n, _)| n).collect(),
-        depth_renderer,
-        depth_meshes,
-    };
+    let world = World::new(objects, reference.data.msaa)?;
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     tracing::info!(
         "evaluating {} {category} models ({}) on {} test objects: {} observations, {} meshes × {} candidates",
@@ -460,9 +492,19 @@ fn evaluate_category(
         protocol.candidates
     );
 
+    let training = training_reference(&library, reference.data.msaa, &ranges, protocol.seed)?;
+    let random_moves = random_moves(&world, &ranges, &protocol)?;
     let (prediction, qualitative) =
-        one_step_prediction(&agents, &world, &library, &ranges, &protocol)?;
+        one_step_prediction(&agents, &world, &random_moves, &training.mean_image)?;
     crate::render::save_png(&qualitative, &out.join("predictions.png"))?;
+    let (nearby, nearby_sheet) = one_step_prediction(
+        &agents,
+        &world,
+        &nearby_moves(&world, &ranges, &protocol)?,
+        &training.mean_image,
+    )?;
+    crate::render::save_png(&nearby_sheet, &out.join("predictions-nearby.png"))?;
+    let colour = object_colour(&agents, &world, &random_moves, training.mean_colour)?;
     let (reaching, multi_step, plan_seconds, reach_sheet) =
         reaching(&agents, &world, &ranges, &protocol)?;
     crate::render::save_png(&reach_sheet, &out.join("reaching.png"))?;
@@ -497,6 +539,8 @@ fn evaluate_category(
         test_objects: world.names.clone(),
         ranges,
         prediction,
+        nearby,
+        colour,
         reaching,
         comparisons,
         multi_step,
@@ -556,29 +600,75 @@ impl Progress {
     }
 }
 
-fn one_step_prediction(
-    agents: &[(ModelKind, Agent)],
-    world: &World,
-    library: &MeshLibrary,
-    ranges: &ViewpointRanges,
-    protocol: &Protocol,
-) -> Result<(Vec<PredictionRow>, RgbImage)> {
+/// One observation of a one-step experiment: the test object, its viewpoint and the next one.
+type Move = (usize, Viewpoint, Viewpoint);
+
+/// The paper's one-step observations: a random test object at a random viewpoint, and a uniformly
+/// random next viewpoint in the ranges.
+fn random_moves(world: &World, ranges: &ViewpointRanges, protocol: &Protocol) -> Result<Vec<Move>> {
     let mut rng = stream(protocol.seed, 1);
     let mut sampler = ViewpointSampler::new(*ranges, rng.random())?;
-    let samples: Vec<(usize, Viewpoint, Viewpoint)> = (0..protocol.observations)
+    Ok((0..protocol.observations)
         .map(|_| {
             let object = rng.random_range(0..world.meshes.len());
             (object, sampler.sample(), sampler.sample())
         })
-        .collect();
-    let firsts = world.render(&samples.iter().map(|&(o, v, _)| (o, v)).collect::<Vec<_>>())?;
-    let nexts = world.render(&samples.iter().map(|&(o, _, v)| (o, v)).collect::<Vec<_>>())?;
-    let actions: Vec<_> = samples
+        .collect())
+}
+
+/// Largest azimuth change of a nearby move, degrees.
+pub const NEARBY_AZIMUTH: f32 = 60.0;
+
+/// Largest elevation change of a nearby move, degrees.
+pub const NEARBY_ELEVATION: f32 = 30.0;
+
+/// Nearby one-step observations: a random test object at a random viewpoint, and a next viewpoint
+/// within ±[`NEARBY_AZIMUTH`] azimuth and ±[`NEARBY_ELEVATION`] elevation of it (clamped to the
+/// elevation range), radius uniform in its range.
+fn nearby_moves(world: &World, ranges: &ViewpointRanges, protocol: &Protocol) -> Result<Vec<Move>> {
+    let mut rng = stream(protocol.seed, 4);
+    let mut sampler = ViewpointSampler::new(*ranges, rng.random())?;
+    let mut offsets = ViewpointSampler::new(
+        ViewpointRanges {
+            azimuth: [-NEARBY_AZIMUTH, NEARBY_AZIMUTH],
+            elevation: [-NEARBY_ELEVATION, NEARBY_ELEVATION],
+            radius: ranges.radius,
+        },
+        rng.random(),
+    )?;
+    Ok((0..protocol.observations)
+        .map(|_| {
+            let object = rng.random_range(0..world.meshes.len());
+            let first = sampler.sample();
+            let offset = offsets.sample();
+            let [lo, hi] = ranges.elevation;
+            let next = Viewpoint {
+                azimuth: first.azimuth + offset.azimuth,
+                elevation: (first.elevation + offset.elevation).clamp(lo, hi),
+                radius: offset.radius,
+            };
+            (object, first, next)
+        })
+        .collect())
+}
+
+/// Scores each model's one-step predictions of `moves` against the rendered next views, beside
+/// the references *no motion* and the *mean training image* `mean`; with a sheet of the first
+/// eight observations.
+fn one_step_prediction(
+    agents: &[(ModelKind, Agent)],
+    world: &World,
+    moves: &[Move],
+    mean: &ImageBatch,
+) -> Result<(Vec<PredictionRow>, RgbImage)> {
+    let firsts = world.render(&moves.iter().map(|&(o, v, _)| (o, v)).collect::<Vec<_>>())?;
+    let nexts = world.render(&moves.iter().map(|&(o, _, v)| (o, v)).collect::<Vec<_>>())?;
+    let actions: Vec<_> = moves
         .iter()
         .map(|(_, a, b)| a.pose().action_to(&b.pose()))
         .collect();
-    let next_poses: Vec<Pose> = samples.iter().map(|(_, _, b)| b.pose()).collect();
-    let next_masks = world.masks(&samples.iter().map(|&(o, _, v)| (o, v)).collect::<Vec<_>>())?;
+    let next_poses: Vec<Pose> = moves.iter().map(|(_, _, b)| b.pose()).collect();
+    let next_masks = world.masks(&moves.iter().map(|&(o, _, v)| (o, v)).collect::<Vec<_>>())?;
 
     let score = |name: &str, predicted: &ImageBatch| -> PredictionRow {
         let (mut mse_values, mut ssim_values, mut object_mse_values) =
@@ -613,12 +703,11 @@ fn one_step_prediction(
         predictions.push(predicted);
     }
     rows.push(score("no motion", &firsts));
-    let mean = mean_training_image(world, library, ranges, protocol.seed)?;
     let repeated = ImageBatch::from_planar(mean.as_slice().repeat(nexts.len()))?;
     rows.push(score("mean training image", &repeated));
 
     // Qualitative: the first eight observations, as columns; rows input, truth, each model.
-    let shown = samples.len().min(8);
+    let shown = moves.len().min(8);
     let mut tiles = Vec::new();
     for batch in [&firsts, &nexts].into_iter().chain(predictions.iter()) {
         tiles.extend((0..shown).map(|i| batch.to_image(i)));
@@ -626,39 +715,105 @@ fn one_step_prediction(
     Ok((rows, crate::render::contact_sheet(&tiles, shown)))
 }
 
-/// The mean of 512 training views (training instances at random viewpoints): the best constant
-/// prediction a model could learn without looking at its input.
-fn mean_training_image(
-    world: &World,
+/// What the training objects look like on average: the best constant predictions a model could
+/// learn without looking at its input.
+struct TrainingReference {
+    /// The mean training view.
+    mean_image: ImageBatch,
+    /// The mean colour over the training objects' own pixels.
+    mean_colour: [f64; 3],
+}
+
+/// The mean of 512 training views (training instances at random viewpoints) and the mean colour
+/// over their objects' pixels.
+fn training_reference(
     library: &MeshLibrary,
+    msaa: u32,
     ranges: &ViewpointRanges,
     seed: u64,
-) -> Result<ImageBatch> {
+) -> Result<TrainingReference> {
     let [lo, hi] = library.ids(Split::Train);
+    let objects = (lo..hi)
+        .map(|id| (id.to_string(), library.mesh(Split::Train, id)))
+        .collect();
+    let world = World::new(objects, msaa)?;
     let mut rng = stream(seed, 2);
     let mut sampler = ViewpointSampler::new(*ranges, rng.random())?;
     let count = 512;
-    let meshes: Vec<Mesh> = (lo..hi).map(|id| library.mesh(Split::Train, id)).collect();
-    let uploaded = meshes
-        .iter()
-        .map(|m| world.renderer.upload(m))
-        .collect::<Result<Vec<_>, _>>()?;
-    let views: Vec<View<'_>> = (0..count)
-        .map(|_| View {
-            mesh: &uploaded[rng.random_range(0..uploaded.len())],
-            pose: sampler.sample().pose(),
-        })
+    let views: Vec<(usize, Viewpoint)> = (0..count)
+        .map(|_| (rng.random_range(0..world.meshes.len()), sampler.sample()))
         .collect();
-    let batch = world.renderer.render(&views)?;
+    let batch = world.render(&views)?;
+    let masks = world.masks(&views)?;
     let mut mean = vec![0.0f32; crate::render::VIEW_LEN];
-    for i in 0..batch.len() {
+    let (mut colour, mut lit) = ([0.0f64; 3], 0usize);
+    for (i, mask) in masks.iter().enumerate() {
         for (m, v) in mean.iter_mut().zip(batch.view(i)) {
             *m += v / count as f32;
         }
+        let plane = mask.len();
+        for p in (0..plane).filter(|&p| mask[p]) {
+            for (c, sum) in colour.iter_mut().enumerate() {
+                *sum += f64::from(batch.view(i)[c * plane + p]);
+            }
+            lit += 1;
+        }
     }
-    Ok(ImageBatch::from_planar(
-        mean.into_iter().map(|v| v.clamp(0.0, 1.0)).collect(),
-    )?)
+    ensure!(lit > 0, "no training view shows its object");
+    Ok(TrainingReference {
+        mean_image: ImageBatch::from_planar(mean.into_iter().map(|v| v.clamp(0.0, 1.0)).collect())?,
+        mean_colour: colour.map(|sum| sum / lit as f64),
+    })
+}
+
+/// The object colour experiment: each model reconstructs the first view of every move (a
+/// prediction with no camera move), and the mean colour over the true object's pixels is compared
+/// with the truth's; the reference is the training objects' mean colour, guessed for every object.
+fn object_colour(
+    agents: &[(ModelKind, Agent)],
+    world: &World,
+    moves: &[Move],
+    constant_guess: [f64; 3],
+) -> Result<Vec<ColourRow>> {
+    let views: Vec<(usize, Viewpoint)> = moves.iter().map(|&(o, v, _)| (o, v)).collect();
+    let truths = world.render(&views)?;
+    let masks = world.masks(&views)?;
+    let true_colours: Vec<Option<[f64; 3]>> = masks
+        .iter()
+        .enumerate()
+        .map(|(i, mask)| metrics::masked_mean_colour(truths.view(i), mask))
+        .collect();
+    let errors = |colour_of: &dyn Fn(usize) -> [f64; 3]| -> Vec<f64> {
+        true_colours
+            .iter()
+            .enumerate()
+            .filter_map(|(i, truth)| truth.map(|t| metrics::colour_error(colour_of(i), t)))
+            .collect()
+    };
+    let guess = errors(&|_| constant_guess);
+    let guess_mean = mean_std(&guess).0;
+    let row = |name: &str, values: Vec<f64>| {
+        let error = Stat::of(&values);
+        ColourRow {
+            name: name.to_string(),
+            ratio_to_constant_guess: error.mean / guess_mean,
+            error,
+            values,
+        }
+    };
+    let stay: Vec<Pose> = views.iter().map(|(_, v)| v.pose()).collect();
+    let zero: Vec<_> = stay.iter().map(|p| p.action_to(p)).collect();
+    let mut rows = Vec::new();
+    for (kind, agent) in agents {
+        let reconstructed = agent.predict_views(&truths, &zero, &stay)?;
+        let values = errors(&|i| {
+            metrics::masked_mean_colour(reconstructed.view(i), &masks[i])
+                .expect("only views whose mask is not empty are scored")
+        });
+        rows.push(row(kind.name(), values));
+    }
+    rows.push(row("constant guess", guess));
+    Ok(rows)
 }
 
 /// Angle between the camera directions of two viewpoints, degrees.
@@ -703,9 +858,31 @@ fn reaching(
             }
         })
         .collect();
-    let names: Vec<String> = agents.iter().map(|(k, _)| k.name().to_string()).collect();
-    let mut mse_values: Vec<Vec<f64>> = vec![Vec::new(); agents.len() + 2];
-    let mut angular: Vec<Vec<f64>> = vec![Vec::new(); agents.len() + 2];
+    // The latent models plan a second time with the refined planner over the same budget (the
+    // GQN's image-space scoring costs too much for a second pass).
+    let refined: Vec<usize> = (0..agents.len())
+        .filter(|&a| protocol.refine_rounds > 0 && agents[a].0 != ModelKind::Gqn)
+        .collect();
+    let refined_options = |a: usize, candidates: usize, seed: u64| PlanOptions {
+        candidates,
+        seed,
+        ranges: Some(*ranges),
+        keep_best: 1,
+        refine_rounds: if agents[a].0 == ModelKind::Gqn {
+            0
+        } else {
+            protocol.refine_rounds
+        },
+        samples: protocol.samples,
+    };
+    let names: Vec<String> = agents
+        .iter()
+        .map(|(k, _)| k.name().to_string())
+        .chain(refined.iter().map(|&a| refined_name(agents[a].0)))
+        .collect();
+    let (random_row, oracle_row) = (names.len(), names.len() + 1);
+    let mut mse_values: Vec<Vec<f64>> = vec![Vec::new(); names.len() + 2];
+    let mut angular: Vec<Vec<f64>> = vec![Vec::new(); names.len() + 2];
     let steps = protocol.reach_steps;
     let mut multi: Vec<Vec<Vec<(f64, f64)>>> = vec![vec![Vec::new(); steps]; agents.len()];
     let mut plan_times: Vec<Vec<f64>> = vec![Vec::new(); agents.len()];
@@ -739,12 +916,11 @@ fn reaching(
                 reached_views.push((plan.chosen.viewpoint, plan.imagined.to_image(0)));
             }
             if steps > 0 {
-                let options = PlanOptions {
-                    candidates: protocol.reach_step_candidates,
-                    seed: protocol.seed ^ (m as u64 + 1) << 40,
-                    ranges: Some(*ranges),
-                    keep_best: 1,
-                };
+                let options = refined_options(
+                    a,
+                    protocol.reach_step_candidates,
+                    protocol.seed ^ (m as u64 + 1) << 40,
+                );
                 let trajectory = agent.reach(
                     &world.scene(task.object),
                     task.start,
@@ -760,14 +936,24 @@ fn reaching(
                 }
             }
         }
+        for (r, &a) in refined.iter().enumerate() {
+            let options =
+                refined_options(a, protocol.candidates, protocol.seed ^ (m as u64 + 1) << 20);
+            let plan = agents[a]
+                .1
+                .plan(&start, &task.start.pose(), &preferred, &options)?;
+            let (e, angle) = score(&plan.chosen.viewpoint)?;
+            mse_values[agents.len() + r].push(e);
+            angular[agents.len() + r].push(angle);
+        }
         // References: a random candidate, and the best candidate judged with the true images.
         let random = candidates[rng.random_range(0..candidates.len())];
         let (e, angle) = score(&random)?;
-        mse_values[agents.len()].push(e);
-        angular[agents.len()].push(angle);
+        mse_values[random_row].push(e);
+        angular[random_row].push(angle);
         let (best, best_mse) = oracle(world, task.object, &candidates, &target)?;
-        mse_values[agents.len() + 1].push(best_mse);
-        angular[agents.len() + 1].push(angular_error(&best, &task.preferred));
+        mse_values[oracle_row].push(best_mse);
+        angular[oracle_row].push(angular_error(&best, &task.preferred));
         if m < 4 {
             // Row: preferred image, start view, then per model the reached view and its imagined view.
             sheet_tiles.push(preferred.to_image(0));
@@ -794,6 +980,7 @@ fn reaching(
         .collect();
     let multi_step = names
         .iter()
+        .take(agents.len())
         .zip(&multi)
         .filter(|_| steps > 0)
         .map(|(name, per_step)| MultiStep {
@@ -810,6 +997,7 @@ fn reaching(
         .collect();
     let plan_seconds = names
         .iter()
+        .take(agents.len())
         .zip(plan_times)
         .map(|(name, mut times)| {
             times.sort_by(f64::total_cmp);
@@ -823,6 +1011,11 @@ fn reaching(
         plan_seconds,
         crate::render::contact_sheet(&sheet_tiles, columns),
     ))
+}
+
+/// The reaching row of a model planning with the refined planner.
+pub fn refined_name(kind: ModelKind) -> String {
+    format!("{} + CEM", kind.name())
 }
 
 /// The candidate whose true render of `object` is closest (MSE) to `target`, and that MSE.

@@ -105,6 +105,29 @@ fn stat(s: &Stat, digits: usize) -> String {
     format!("{:.digits$} ± {:.digits$}", s.mean, s.std)
 }
 
+/// Appends a one-step prediction table: MSE, SSIM and object MSE per row, with the paper's
+/// numbers for `category` beside the models'.
+fn prediction_table(md: &mut String, rows: &[super::PredictionRow], category: Category) {
+    table(
+        md,
+        &["", "MSE", "SSIM", "object MSE", "paper SSIM", "paper MSE"],
+        rows.iter().map(|row| {
+            let (ps, pm) = paper(&PAPER_PREDICTION, &row.name, category)
+                .map_or(("—".into(), "—".into()), |(m, s)| {
+                    (format!("{s:.3}"), format!("{m:.3}"))
+                });
+            vec![
+                row.name.clone(),
+                stat(&row.mse, 4),
+                stat(&row.ssim, 3),
+                stat(&row.object_mse, 4),
+                ps,
+                pm,
+            ]
+        }),
+    );
+}
+
 /// Writes `report.md` and `results.json` of one category into `out`.
 pub fn write_category(out: &Path, r: &CategoryResults) -> Result<()> {
     let json = serde_json::to_string_pretty(r).context("results serialise")?;
@@ -159,30 +182,52 @@ fn category_markdown(r: &CategoryResults) -> String {
         p.seed
     );
 
-    let _ = writeln!(md, "## One-step prediction (Table 1)\n");
-    table(
-        &mut md,
-        &["", "MSE", "SSIM", "object MSE", "paper SSIM", "paper MSE"],
-        r.prediction.iter().map(|row| {
-            let (ps, pm) = paper(&PAPER_PREDICTION, &row.name, c)
-                .map_or(("—".into(), "—".into()), |(m, s)| {
-                    (format!("{s:.3}"), format!("{m:.3}"))
-                });
-            vec![
-                row.name.clone(),
-                stat(&row.mse, 4),
-                stat(&row.ssim, 3),
-                stat(&row.object_mse, 4),
-                ps,
-                pm,
-            ]
-        }),
+    let _ = writeln!(
+        md,
+        "- planner: the paper's rows score one uniform draw of candidates by the expected free energy in closed form (the expectation under the predicted belief, which the paper takes at its mean only); the `+ CEM` rows and the multi-step reach refine that draw with {} rounds of the cross-entropy method over the same budget, scoring {}\n",
+        p.refine_rounds,
+        if p.samples == 0 {
+            "by the closed form too".to_string()
+        } else {
+            format!("by Monte Carlo over {} latents per candidate", p.samples)
+        }
     );
+
+    let _ = writeln!(md, "## One-step prediction (Table 1)\n");
+    prediction_table(&mut md, &r.prediction, c);
     let _ = writeln!(
         md,
         "\nSSIM (DESIGN.md: 11×11 Gaussian window, σ 1.5) is dominated by the black background at this framing: *no motion* — offering the current view as the next — already scores high, so a model's SSIM means something only by its margin over that row. The paper's MSE column cannot be a per-pixel MSE of images in [0, 1] (it is 5–10× an all-black image's error); compare its SSIM only. *Object MSE* is the error over the object's own pixels in the true next view (its silhouette from a depth render of the same pose), where the background cannot dilute it.\n"
     );
     let _ = writeln!(md, "![one-step predictions](predictions.png)\n");
+    let _ = writeln!(
+        md,
+        "### Nearby moves (not in the paper)\n\nThe same rows when the next viewpoint is within ±{}° azimuth and ±{}° elevation of the current one, the steps an agent takes, over {} other observations. *No motion* is a stronger reference here: a model must beat it too.\n",
+        super::NEARBY_AZIMUTH,
+        super::NEARBY_ELEVATION,
+        p.observations
+    );
+    prediction_table(&mut md, &r.nearby, c);
+    let _ = writeln!(
+        md,
+        "\n![nearby one-step predictions](predictions-nearby.png)\n"
+    );
+    let _ = writeln!(
+        md,
+        "### Object colour (not in the paper)\n\nEach model reconstructs the current view of the one-step observations (a prediction with no camera move); the error is the mean over red, green and blue of the difference between the mean colours over the true object's pixels. *constant guess*: the training objects' mean colour for every object.\n"
+    );
+    table(
+        &mut md,
+        &["", "colour error", "ratio to constant guess"],
+        r.colour.iter().map(|row| {
+            vec![
+                row.name.clone(),
+                stat(&row.error, 4),
+                format!("{:.2}", row.ratio_to_constant_guess),
+            ]
+        }),
+    );
+    let _ = writeln!(md);
     let _ = writeln!(
         md,
         "Columns: the first eight test observations. Rows: input view, true next view, then each model's prediction ({}).\n",
@@ -310,6 +355,8 @@ pub fn write_summary(out: &Path, all: &[CategoryResults], seconds: f64) -> Resul
         "categories": all.iter().map(|r| serde_json::json!({
             "category": r.category,
             "prediction": r.prediction.iter().map(|row| serde_json::json!({"name": row.name, "mse": row.mse, "ssim": row.ssim, "object_mse": row.object_mse})).collect::<Vec<_>>(),
+            "nearby": r.nearby.iter().map(|row| serde_json::json!({"name": row.name, "mse": row.mse, "ssim": row.ssim, "object_mse": row.object_mse})).collect::<Vec<_>>(),
+            "colour": r.colour.iter().map(|row| serde_json::json!({"name": row.name, "error": row.error, "ratio_to_constant_guess": row.ratio_to_constant_guess})).collect::<Vec<_>>(),
             "reaching": r.reaching.iter().map(|row| serde_json::json!({"name": row.name, "mse": row.mse, "angular_error": row.angular_error})).collect::<Vec<_>>(),
             "comparisons": r.comparisons,
             "disentanglement": r.disentanglement.iter().map(|(n, d)| (n.clone(), d.score)).collect::<std::collections::BTreeMap<_, _>>(),
@@ -412,6 +459,63 @@ fn summary_markdown(all: &[CategoryResults], seconds: f64) -> String {
                     n.clone(),
                     all.iter()
                         .map(|r| cell(r, n, &|p| format!("{:.4}", p.object_mse.mean)))
+                        .collect(),
+                )
+            })
+            .collect(),
+    );
+    let nearby_names = names(
+        all.iter()
+            .map(|r| r.nearby.iter().map(|p| p.name.clone()).collect())
+            .collect(),
+    );
+    section(
+        &mut md,
+        "Nearby moves (next view within ±60° azimuth, ±30° elevation): one-step SSIM / MSE",
+        nearby_names
+            .iter()
+            .map(|n| {
+                (
+                    n.clone(),
+                    all.iter()
+                        .map(|r| {
+                            r.nearby
+                                .iter()
+                                .find(|p| &p.name == n)
+                                .map_or("—".into(), |p| {
+                                    format!("{:.3} / {:.4}", p.ssim.mean, p.mse.mean)
+                                })
+                        })
+                        .collect(),
+                )
+            })
+            .collect(),
+    );
+    let colour_names = names(
+        all.iter()
+            .map(|r| r.colour.iter().map(|p| p.name.clone()).collect())
+            .collect(),
+    );
+    section(
+        &mut md,
+        "Object colour error of reconstructions (ratio to the constant guess)",
+        colour_names
+            .iter()
+            .map(|n| {
+                (
+                    n.clone(),
+                    all.iter()
+                        .map(|r| {
+                            r.colour
+                                .iter()
+                                .find(|p| &p.name == n)
+                                .map_or("—".into(), |p| {
+                                    format!(
+                                        "{:.4} ({:.2}×)",
+                                        p.error.mean, p.ratio_to_constant_guess
+                                    )
+                                })
+                        })
                         .collect(),
                 )
             })

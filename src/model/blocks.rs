@@ -74,6 +74,26 @@ impl Gaussian {
         terms.sum_dim(1).squeeze_dim::<1>(1).mul_scalar(0.5)
     }
 
+    /// The expected negative log density under this belief of a point drawn from each row of
+    /// `predicted` `[K, D]`, summed over dimensions: `[K]`, in closed form,
+    /// `½ Σ_d [ln 2π + ln σ²_d + ((μ̂_d − μ_d)² + σ̂²_d) / σ²_d]`. It is
+    /// [`neg_log_density`](Gaussian::neg_log_density) at the predicted means plus the predicted
+    /// variance's share, so an uncertain prediction costs more than a confident one at the same
+    /// mean. Broadcasts a one-row belief as `neg_log_density` does.
+    pub fn expected_neg_log_density(&self, predicted: &Gaussian) -> Tensor<1> {
+        let [k, _] = predicted.mean.dims();
+        let log_var = if self.log_var.dims()[0] == 1 && k != 1 {
+            self.log_var.clone().repeat_dim(0, k)
+        } else {
+            self.log_var.clone()
+        };
+        let spread = (predicted.log_var.clone().exp() / log_var.exp())
+            .sum_dim(1)
+            .squeeze_dim::<1>(1)
+            .mul_scalar(0.5);
+        self.neg_log_density(predicted.mean.clone()) + spread
+    }
+
     /// Columns `start..start + len` of the belief (a part of the latent, e.g. the VAEsp's pose).
     pub fn columns(&self, start: usize, len: usize) -> Gaussian {
         Gaussian {
@@ -371,6 +391,33 @@ mod tests {
         let away = at_mean + 0.5 * (4.0 + 4.0 / 2.0);
         assert!((values[0] - at_mean).abs() < 1e-5, "{values:?}");
         assert!((values[1] - away).abs() < 1e-5, "{values:?}");
+    }
+
+    #[test]
+    fn expected_negative_log_density_adds_the_predicted_variance() {
+        // Under N(μ = 1, σ² = 2) a prediction N(μ̂ = 3, σ̂² = e) costs
+        // ½ (ln 2π + ln 2 + (4 + e) / 2); a certain prediction (σ̂² → 0) only the density at 3.
+        let goal = belief(&[1.0], &[2.0f32.ln()]);
+        let predicted = Gaussian {
+            mean: Tensor::from_data(TensorData::new(vec![3.0, 3.0], [2, 1]), &device()),
+            log_var: Tensor::from_data(TensorData::new(vec![1.0, -30.0], [2, 1]), &device()),
+        };
+        let values: Vec<f32> = goal
+            .expected_neg_log_density(&predicted)
+            .into_data()
+            .try_into_vec()
+            .unwrap();
+        let ln_2pi = (2.0 * std::f32::consts::PI).ln();
+        let at_three = 0.5 * (ln_2pi + 2.0f32.ln() + 4.0 / 2.0);
+        let expected = at_three + 0.5 * std::f32::consts::E / 2.0;
+        assert!(
+            (values[0] - expected).abs() < 1e-5,
+            "{values:?} vs {expected}"
+        );
+        assert!(
+            (values[1] - at_three).abs() < 1e-5,
+            "{values:?} vs {at_three}"
+        );
     }
 
     #[test]

@@ -217,19 +217,25 @@ impl Noise {
 
     /// A `[rows, cols]` tensor of independent standard-normal draws (Box–Muller).
     pub fn standard_normal(&mut self, rows: usize, cols: usize) -> Tensor<2> {
-        let len = rows * cols;
-        let mut values = Vec::with_capacity(len + 1);
-        while values.len() < len {
-            let u1: f64 = 1.0 - self.rng.random::<f64>();
-            let u2: f64 = self.rng.random();
-            let r = (-2.0 * u1.ln()).sqrt();
-            let theta = std::f64::consts::TAU * u2;
-            values.push((r * theta.cos()) as f32);
-            values.push((r * theta.sin()) as f32);
-        }
-        values.truncate(len);
+        let values = standard_normal_values(&mut self.rng, rows * cols);
         Tensor::from_data(TensorData::new(values, [rows, cols]), &self.device)
     }
+}
+
+/// `len` independent standard-normal draws from `rng` (Box–Muller, two per pair of uniforms): the
+/// one normal sampler of the crate, for the trainer's noise and the planner's search alike.
+pub fn standard_normal_values(rng: &mut impl Rng, len: usize) -> Vec<f32> {
+    let mut values = Vec::with_capacity(len + 1);
+    while values.len() < len {
+        let u1: f64 = 1.0 - rng.random::<f64>();
+        let u2: f64 = rng.random();
+        let r = (-2.0 * u1.ln()).sqrt();
+        let theta = std::f64::consts::TAU * u2;
+        values.push((r * theta.cos()) as f32);
+        values.push((r * theta.sin()) as f32);
+    }
+    values.truncate(len);
+    values
 }
 
 /// What the trainer, the pictures and the tests need from each of the three models.

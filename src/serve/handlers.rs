@@ -200,6 +200,7 @@ pub async fn plan(
         seed: message.seed.unwrap_or(0),
         ranges: Some(served.ranges),
         keep_best: best as usize,
+        ..PlanOptions::default()
     };
     let plan = served
         .worker
@@ -327,6 +328,7 @@ pub async fn reach(
                 seed: message.seed.unwrap_or(0),
                 ranges: Some(served.ranges),
                 keep_best: 1,
+                ..PlanOptions::default()
             },
             reply,
         })
