@@ -20,6 +20,8 @@
 
 use std::arch::x86_64::*;
 
+use super::tiling::{dot_tiles, pack_panels};
+
 /// Rows of `A` per panel of [`product`]: 6 × 4 accumulators, 4 loads of `B` and a broadcast
 /// fill 29 of the 32 vector registers.
 pub const ROWS: usize = 6;
@@ -56,17 +58,7 @@ pub unsafe fn product(
     c: &mut [f32],
     c_rs: usize,
 ) {
-    // Panels of A: packed[panel][k][ROWS], rows past `m` zero.
-    let panels = m.div_ceil(ROWS);
-    let mut packed = vec![0.0f32; panels * k * ROWS];
-    for (p, panel) in packed.chunks_mut(k * ROWS).enumerate() {
-        for i in 0..ROWS.min(m - p * ROWS) {
-            let row = (p * ROWS + i) * a_rs;
-            for kk in 0..k {
-                panel[kk * ROWS + i] = a[row + kk * a_cs];
-            }
-        }
-    }
+    let packed = pack_panels((m, k), a, (a_rs, a_cs), ROWS);
     for j in (0..n).step_by(STRIP) {
         let width = STRIP.min(n - j);
         let masks = [0, 16, 32, 48].map(|v| lanes(width.saturating_sub(v)));
@@ -130,7 +122,6 @@ unsafe fn strip_kernel<const R: usize>(
 }
 
 /// Rows of `A` and of `B` per tile of [`product_transposed`].
-const TILE: (usize, usize) = (TILE_ROWS, TILE_COLUMNS);
 const TILE_ROWS: usize = 4;
 const TILE_COLUMNS: usize = 6;
 
@@ -149,32 +140,9 @@ pub unsafe fn product_transposed(
     c: &mut [f32],
     c_rs: usize,
 ) {
-    let (m, n) = (a_rows.len(), b_rows.len());
-    if m == 0 || n == 0 {
-        return;
-    }
-    let (tr, tc) = TILE;
-    for i in (0..m).step_by(tr) {
-        // Rows past the end repeat the last one; their sums are not stored.
-        let rows: [usize; TILE_ROWS] = std::array::from_fn(|r| (i + r).min(m - 1));
-        for j in (0..n).step_by(tc) {
-            let columns: [usize; TILE_COLUMNS] = std::array::from_fn(|s| (j + s).min(n - 1));
-            // SAFETY: every row index is below `m` or `n`, and each row holds `k` values
-            // (caller's contract).
-            let sums = unsafe {
-                dot_tile(
-                    k,
-                    rows.map(|r| a.as_ptr().add(a_rows[r])),
-                    columns.map(|s| b.as_ptr().add(b_rows[s])),
-                )
-            };
-            for (r, sums) in sums.iter().enumerate().take(m - i) {
-                for (s, sum) in sums.iter().enumerate().take(n - j) {
-                    c[(i + r) * c_rs + j + s] = *sum;
-                }
-            }
-        }
-    }
+    // SAFETY: `dot_tile` needs this function's features (caller's contract), and the row
+    // starts address `k` values each (caller's contract).
+    unsafe { dot_tiles(k, (a, a_rows), (b, b_rows), c, c_rs, dot_tile) }
 }
 
 /// The 4 × 6 dot products of `k` values between the rows `a` and the rows `b`. Not inlined: on its

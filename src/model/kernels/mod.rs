@@ -12,12 +12,15 @@
 
 #[cfg(target_arch = "x86_64")]
 pub mod avx2;
+#[cfg(target_arch = "x86_64")]
 pub mod avx512;
 pub mod host;
 #[cfg(target_arch = "x86_64")]
 mod implicit;
 #[cfg(target_arch = "x86_64")]
 mod resized;
+#[cfg(target_arch = "x86_64")]
+mod tiling;
 
 use burn::nn::conv::Conv2d;
 use burn::nn::{LeakyRelu, PaddingConfig2d};
