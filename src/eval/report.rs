@@ -373,6 +373,37 @@ pub fn write_summary(out: &Path, all: &[CategoryResults], seconds: f64) -> Resul
     Ok(())
 }
 
+/// One summary row per name that any category's `rows_of` holds (in first-seen order), with one
+/// cell per category: the row of that name `format`ted, or a dash where the category lacks it.
+fn rows_by_name<T>(
+    all: &[CategoryResults],
+    rows_of: impl Fn(&CategoryResults) -> &[T],
+    name_of: impl Fn(&T) -> &str,
+    format: impl Fn(&T) -> String,
+) -> Vec<(String, Vec<String>)> {
+    let mut names: Vec<&str> = Vec::new();
+    for row in all.iter().flat_map(&rows_of) {
+        if !names.contains(&name_of(row)) {
+            names.push(name_of(row));
+        }
+    }
+    names
+        .iter()
+        .map(|&name| {
+            let cells = all
+                .iter()
+                .map(|r| {
+                    rows_of(r)
+                        .iter()
+                        .find(|row| name_of(row) == name)
+                        .map_or("—".into(), &format)
+                })
+                .collect();
+            (name.to_string(), cells)
+        })
+        .collect()
+}
+
 fn summary_markdown(all: &[CategoryResults], seconds: f64) -> String {
     let mut md = String::new();
     let _ = writeln!(md, "# Summary of the paper's experiments\n");
@@ -464,62 +495,25 @@ fn summary_markdown(all: &[CategoryResults], seconds: f64) -> String {
             })
             .collect(),
     );
-    let nearby_names = names(
-        all.iter()
-            .map(|r| r.nearby.iter().map(|p| p.name.clone()).collect())
-            .collect(),
-    );
     section(
         &mut md,
         "Nearby moves (next view within ±60° azimuth, ±30° elevation): one-step SSIM / MSE",
-        nearby_names
-            .iter()
-            .map(|n| {
-                (
-                    n.clone(),
-                    all.iter()
-                        .map(|r| {
-                            r.nearby
-                                .iter()
-                                .find(|p| &p.name == n)
-                                .map_or("—".into(), |p| {
-                                    format!("{:.3} / {:.4}", p.ssim.mean, p.mse.mean)
-                                })
-                        })
-                        .collect(),
-                )
-            })
-            .collect(),
-    );
-    let colour_names = names(
-        all.iter()
-            .map(|r| r.colour.iter().map(|p| p.name.clone()).collect())
-            .collect(),
+        rows_by_name(
+            all,
+            |r| &r.nearby,
+            |p| &p.name,
+            |p| format!("{:.3} / {:.4}", p.ssim.mean, p.mse.mean),
+        ),
     );
     section(
         &mut md,
         "Object colour error of reconstructions (ratio to the constant guess)",
-        colour_names
-            .iter()
-            .map(|n| {
-                (
-                    n.clone(),
-                    all.iter()
-                        .map(|r| {
-                            r.colour
-                                .iter()
-                                .find(|p| &p.name == n)
-                                .map_or("—".into(), |p| {
-                                    format!(
-                                        "{:.4} ({:.2}×)",
-                                        p.error.mean, p.ratio_to_constant_guess
-                                    )
-                                })
-                        })
-                        .collect(),
-                )
-            })
-            .collect(),
+        rows_by_name(
+            all,
+            |r| &r.colour,
+            |p| &p.name,
+            |p| format!("{:.4} ({:.2}×)", p.error.mean, p.ratio_to_constant_guess),
+        ),
     );
     let reach_names = names(
         all.iter()
