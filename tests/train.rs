@@ -1114,3 +1114,89 @@ fn a_run_scores_a_held_out_batch_keeps_the_best_checkpoint_and_follows_its_sched
         "{err}"
     );
 }
+
+/// Writes `mesh` as `<dir>/<name>.obj`, painted one colour `rgb` through `<name>.mtl`.
+fn write_painted_obj(mesh: &Mesh, dir: &Path, name: &str, rgb: [f32; 3]) {
+    std::fs::create_dir_all(dir).unwrap();
+    let mut text = format!("mtllib {name}.mtl\nusemtl paint\n");
+    for v in mesh.vertices() {
+        let [x, y, z] = v.position;
+        text.push_str(&format!("v {x} {y} {z}\n"));
+    }
+    for t in mesh.indices().chunks(3) {
+        text.push_str(&format!("f {} {} {}\n", t[0] + 1, t[1] + 1, t[2] + 1));
+    }
+    std::fs::write(dir.join(format!("{name}.obj")), text).unwrap();
+    let [r, g, b] = rgb;
+    std::fs::write(
+        dir.join(format!("{name}.mtl")),
+        format!("newmtl paint\nKd {r} {g} {b}\n"),
+    )
+    .unwrap();
+}
+
+#[test]
+fn a_model_trained_on_a_red_and_a_blue_can_paints_unseen_cans_their_own_colours() {
+    // The evaluation's colour row must tell a model that keeps an object's colour from one that
+    // paints every object alike. Trained on one can shape painted red and painted blue, a VAE must
+    // reconstruct an unseen can shape, painted red or blue, with well under half the colour error
+    // of the constant guess (both colours' mean for every object) — a constant-colour decoder,
+    // which that row is, fails the same bar.
+    let dir = tempfile::tempdir().unwrap();
+    let (red, blue) = ([0.85, 0.1, 0.1], [0.1, 0.2, 0.85]);
+    for (folder, shape) in [("train", 0), ("test", 1003)] {
+        let mesh = instance(Category::Can, shape);
+        let folder = dir.path().join(folder);
+        write_painted_obj(&mesh, &folder, "blue", blue);
+        write_painted_obj(&mesh, &folder, "red", red);
+    }
+    let mut config = TrainConfig::for_category(Category::Can);
+    config.data.train_instances = [0, 2];
+    config.data.test_instances = [0, 2];
+    config.data.meshes = Some(MeshFiles::Folders {
+        train: dir.path().join("train"),
+        test: dir.path().join("test"),
+        up: Default::default(),
+        triangle_budget: shapepose::mesh::DEFAULT_TRIANGLE_BUDGET,
+    });
+    config.validate().unwrap();
+    let config_path = dir.path().join("painted.toml");
+    std::fs::write(&config_path, config.to_toml()).unwrap();
+    let run_dir = dir.path().join("runs/can-vae");
+    let mut args = small_run("vae", &run_dir, 500);
+    args[2] = config_path.display().to_string();
+    run(&with_value(args, "--batch", "8"));
+
+    let report = dir.path().join("report");
+    let results = shapepose::eval::evaluate(&shapepose::eval::EvalOptions {
+        runs: dir.path().join("runs"),
+        out: report,
+        categories: vec![Category::Can],
+        protocol: shapepose::eval::Protocol {
+            observations: 24,
+            meshes: 2,
+            candidates: 16,
+            reach_steps: 0,
+            latent_views: 3,
+            ..Default::default()
+        },
+        test_objects: shapepose::eval::TestObjects::FromConfig,
+        device: ComputeDevice::Cpu,
+    })
+    .unwrap();
+    let colour = &results[0].colour;
+    let row = |name: &str| colour.iter().find(|r| r.name == name).unwrap();
+    let (model, guess) = (row("vae"), row("constant guess"));
+    eprintln!(
+        "colour error: vae {:.4} ({:.2}x), constant guess {:.4}",
+        model.error.mean, model.ratio_to_constant_guess, guess.error.mean
+    );
+    assert!(
+        guess.error.mean > 0.05,
+        "red and blue are far apart: {guess:?}"
+    );
+    assert!(
+        model.ratio_to_constant_guess < 0.5,
+        "the model's colours are no better than one guess for all: {model:?}"
+    );
+}
