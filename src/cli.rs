@@ -306,8 +306,14 @@ struct EvalArgs {
     /// Views per set of the disentanglement experiment.
     #[arg(long, default_value_t = Protocol::default().latent_views)]
     latent_views: usize,
-    #[command(flatten)]
-    planner: PlannerArgs,
+    /// Rounds of cross-entropy refinement of the `+ CEM` reaching rows and the multi-step reach
+    /// (0: neither refines, and there are no `+ CEM` rows).
+    #[arg(long, default_value_t = Protocol::default().refine_rounds)]
+    refine_rounds: usize,
+    /// Latents drawn per candidate to estimate the `+ CEM` rows' and the multi-step reach's
+    /// expected free energy by Monte Carlo (0: the closed form).
+    #[arg(long, default_value_t = 0)]
+    samples: usize,
     /// Seed of every draw.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -378,7 +384,7 @@ struct ReachArgs {
     device: ComputeDevice,
 }
 
-/// How a plan searches and scores its candidates (reach and eval).
+/// How a plan searches and scores its candidates (reach and bench plan).
 #[derive(Args)]
 struct PlannerArgs {
     /// Rounds of cross-entropy refinement after each plan's uniform draw of candidates (0: the
@@ -986,8 +992,8 @@ fn eval(args: EvalArgs) -> Result<()> {
             reach_steps: args.reach_steps,
             reach_step_candidates: args.reach_step_candidates,
             latent_views: args.latent_views,
-            refine_rounds: args.planner.refine_rounds,
-            samples: args.planner.samples,
+            refine_rounds: args.refine_rounds,
+            samples: args.samples,
             seed: args.seed,
         },
         test_objects,

@@ -23,9 +23,9 @@
 //! negative log likelihood of the preferred image under the view decoded at the candidate pose,
 //! with unit variance per value (`½ SSE + ½ N ln 2π`, N = 3·120·120).
 //!
-//! **Search.** A plan scores a budget of candidate viewpoints: the paper's single uniform draw, or
-//! (the default) that draw refined by the cross-entropy method around the best candidates
-//! ([`search`]). A closed-loop [`reach`](Agent::reach) starts every step from the posterior of the
+//! **Search.** A plan scores a budget of candidate viewpoints: the paper's single uniform draw (the
+//! default, see [`DEFAULT_REFINE_ROUNDS`]), or that draw refined by the cross-entropy method around
+//! the best candidates ([`search`]). A closed-loop [`reach`](Agent::reach) starts every step from the posterior of the
 //! view it has just observed, and seeds the step's search with staying where it is and with the
 //! previous step's best candidates, so that the loop can settle instead of jumping between
 //! independent random draws.
@@ -51,8 +51,15 @@ use crate::train::{Checkpoint, CheckpointMeta, files};
 /// Default number of candidate viewpoints a plan scores (the paper's 10,000).
 pub const DEFAULT_CANDIDATES: usize = 10_000;
 
-/// Default rounds of cross-entropy refinement after a plan's uniform draw (0 is the paper's plan).
-pub const DEFAULT_REFINE_ROUNDS: usize = 3;
+/// Default rounds of cross-entropy refinement after a plan's uniform draw: none, the paper's
+/// plan. Measured on the shipped models (`reports/`, the `+ CEM` rows): toward a view of another
+/// instance, refining [`CEM_ROUNDS`] rounds over the same 10,000 candidates found candidates of
+/// lower expected free energy that were *worse* views (bottle and bowl VAEsp, paired p < 0.05): it
+/// exploits the model's errors. Toward a view of the same object it helps (`tests/agent.rs`).
+pub const DEFAULT_REFINE_ROUNDS: usize = 0;
+
+/// Rounds of cross-entropy refinement of the evaluation's `+ CEM` rows and its multi-step reach.
+pub const CEM_ROUNDS: usize = 3;
 
 /// The most rounds of refinement a plan may take.
 pub const MAX_REFINE_ROUNDS: usize = 16;

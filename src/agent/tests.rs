@@ -69,6 +69,7 @@ fn planning_over_ten_thousand_candidates_scores_every_one_and_picks_the_lowest()
         let options = PlanOptions {
             candidates: 10_000,
             seed: 5,
+            refine_rounds: CEM_ROUNDS,
             ..PlanOptions::default()
         };
         let plan = agent
@@ -87,7 +88,7 @@ fn planning_over_ten_thousand_candidates_scores_every_one_and_picks_the_lowest()
         assert!(plan.best.windows(2).all(|w| w[0].efe <= w[1].efe));
         // The first round is the paper's seeded uniform draw; the refinement rounds after it
         // score the rest of the budget.
-        let uniform_round = 10_000 - DEFAULT_REFINE_ROUNDS * (10_000 / (DEFAULT_REFINE_ROUNDS + 1));
+        let uniform_round = 10_000 - CEM_ROUNDS * (10_000 / (CEM_ROUNDS + 1));
         let uniform = ViewpointSampler::new(agent.config().data.viewpoint_ranges(), 5)
             .unwrap()
             .sample_many(uniform_round);

@@ -79,7 +79,7 @@ impl Default for Protocol {
             reach_steps: 5,
             reach_step_candidates: 1_000,
             latent_views: 50,
-            refine_rounds: crate::agent::DEFAULT_REFINE_ROUNDS,
+            refine_rounds: crate::agent::CEM_ROUNDS,
             samples: 0,
             seed: 0,
         }
