@@ -478,7 +478,7 @@ fn the_closed_loop_closes_in_on_a_preferred_view_whose_truth_is_known() {
         let (start, goal) = (sampler.sample(), sampler.sample());
         let preferred = renderer.render_poses(&mesh, &[goal.pose()]).unwrap();
         let scene = shapepose::agent::Scene {
-            renderer: &renderer,
+            renderer,
             mesh: &mesh,
         };
         let options = PlanOptions {
