@@ -403,7 +403,7 @@ pub struct SimplifyBench {
     pub full_triangles: usize,
     /// Triangles after simplification.
     pub simplified_triangles: usize,
-    /// Per view, DESIGN.md's SSIM between the two renders.
+    /// Per view, docs/design.md's SSIM between the two renders.
     pub ssim: Vec<f64>,
     /// Per view, the share of the full render's lit pixels that the simplified one draws black.
     pub lost: Vec<f64>,

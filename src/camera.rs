@@ -1,4 +1,4 @@
-//! Camera viewpoints, 7-D poses and 7-D relative actions (DESIGN.md, "Conventions").
+//! Camera viewpoints, 7-D poses and 7-D relative actions (docs/design.md, "Conventions").
 //!
 //! * A [`Viewpoint`] is azimuth, elevation (degrees) and radius: a camera on a sphere around the
 //!   origin, looking at the origin with +Y up.
@@ -207,7 +207,7 @@ impl ViewpointSampler {
 /// Length of the 7-D pose and action vectors (`x, y, z, qx, qy, qz, qw`).
 pub const POSE_LEN: usize = 7;
 
-/// A camera pose: position and camera-to-world rotation (the 7-D layout of DESIGN.md).
+/// A camera pose: position and camera-to-world rotation (the 7-D layout of docs/design.md).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Pose {
     /// Camera position in world space.

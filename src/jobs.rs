@@ -126,7 +126,7 @@ fn intrinsics() -> serde_json::Value {
         "fx": focal, "fy": focal, "cx": centre, "cy": centre,
         "matrix": [[focal, 0.0, centre], [0.0, focal, centre], [0.0, 0.0, 1.0]],
         "near": crate::camera::NEAR_PLANE, "far": crate::camera::FAR_PLANE,
-        "axes": "camera looks down -Z with +Y up and +X right (DESIGN.md); image rows run down",
+        "axes": "camera looks down -Z with +Y up and +X right (docs/design.md); image rows run down",
     })
 }
 
@@ -752,7 +752,7 @@ pub fn predict(
     })
 }
 
-/// The MSE and SSIM (DESIGN.md's definition) of two image files, after the models' preparation
+/// The MSE and SSIM (docs/design.md's definition) of two image files, after the models' preparation
 /// (centre crop, 120×120, black background).
 pub fn compare(a: &Path, b: &Path) -> Result<(f64, f64)> {
     let (a, b) = (

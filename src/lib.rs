@@ -2,7 +2,7 @@
 //! models on those renders, and serves them, reproducing Ferraro et al., "Disentangling Shape and
 //! Pose for Object-Centric Deep Active Inference Models".
 //!
-//! The stages follow DESIGN.md, data flowing one way:
+//! The stages follow docs/design.md, data flowing one way:
 //! [`mesh`] → [`render`] (with the conventions of [`camera`]) → [`train`] → [`agent`] → service.
 //! [`jobs`] holds the command-line jobs built on them and [`bench`](mod@bench) their benchmarks.
 //!

@@ -1,4 +1,4 @@
-//! The agent stage: active inference on a trained model (DESIGN.md, "Agent").
+//! The agent stage: active inference on a trained model (docs/design.md, "The stages").
 //!
 //! An [`Agent`] holds one of the three models with its training configuration and can
 //! - [`encode`](Agent::encode) images into posterior beliefs (for the VAEsp, shape and pose parts,

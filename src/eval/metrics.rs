@@ -1,4 +1,4 @@
-//! Image errors and the statistics of the experiments: pixel MSE, SSIM (DESIGN.md's definition),
+//! Image errors and the statistics of the experiments: pixel MSE, SSIM (docs/design.md's definition),
 //! mean ± standard deviation, and the paired Wilcoxon signed-rank test.
 
 use crate::render::IMAGE_SIZE;
@@ -126,7 +126,7 @@ fn ssim_plane(a: &[f64], b: &[f64], side: usize, taps: &[f64; WINDOW]) -> f64 {
 }
 
 /// The structural similarity of two planar RGB images `[3, side, side]` (Wang et al. 2004, as
-/// DESIGN.md fixes it): 11×11 Gaussian window with σ = 1.5, K1 = 0.01, K2 = 0.03, data range 1,
+/// docs/design.md fixes it): 11×11 Gaussian window with σ = 1.5, K1 = 0.01, K2 = 0.03, data range 1,
 /// population (not sample) statistics, averaged over the windows that fit inside the image and
 /// over the three channels. Equal to scikit-image's `structural_similarity(a, b,
 /// gaussian_weights=True, sigma=1.5, use_sample_covariance=False, data_range=1,

@@ -197,7 +197,7 @@ fn category_markdown(r: &CategoryResults) -> String {
     prediction_table(&mut md, &r.prediction, c);
     let _ = writeln!(
         md,
-        "\nSSIM (DESIGN.md: 11×11 Gaussian window, σ 1.5) is dominated by the black background at this framing: *no motion* — offering the current view as the next — already scores high, so a model's SSIM means something only by its margin over that row. The paper's MSE column cannot be a per-pixel MSE of images in [0, 1] (it is 5–10× an all-black image's error); compare its SSIM only. *Object MSE* is the error over the object's own pixels in the true next view (its silhouette from a depth render of the same pose), where the background cannot dilute it.\n"
+        "\nSSIM (docs/design.md: 11×11 Gaussian window, σ 1.5) is dominated by the black background at this framing: *no motion* — offering the current view as the next — already scores high, so a model's SSIM means something only by its margin over that row. The paper's MSE column cannot be a per-pixel MSE of images in [0, 1] (it is 5–10× an all-black image's error); compare its SSIM only. *Object MSE* is the error over the object's own pixels in the true next view (its silhouette from a depth render of the same pose), where the background cannot dilute it.\n"
     );
     let _ = writeln!(md, "![one-step predictions](predictions.png)\n");
     let _ = writeln!(

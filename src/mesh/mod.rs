@@ -12,7 +12,7 @@
 //! A [`library::MeshLibrary`] hands every later stage a run's training and test objects from
 //! whichever of these its config names.
 //!
-//! Every mesh is validated on construction ([`Mesh::new`]) and can be normalised to DESIGN.md's
+//! Every mesh is validated on construction ([`Mesh::new`]) and can be normalised to docs/design.md's
 //! convention (bounding box centred on the origin, diagonal 1) with [`Mesh::normalized`].
 
 pub mod library;

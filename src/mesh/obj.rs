@@ -4,7 +4,7 @@
 //! are merged into one model. Polygons are triangulated, MTL diffuse colours (`Kd`) and diffuse
 //! textures (`map_Kd`, PNG or JPEG) are read, faces without normals get computed ones. A missing or
 //! broken MTL file or texture is a logged warning and a default material, never a failure. The
-//! result is normalised (DESIGN.md) and simplified to a triangle budget.
+//! result is normalised (docs/design.md) and simplified to a triangle budget.
 
 use std::path::{Path, PathBuf};
 use std::str::FromStr;

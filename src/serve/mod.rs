@@ -1,4 +1,4 @@
-//! The service stage (DESIGN.md, "Service"): an axum HTTP API over the agent and the renderer.
+//! The service stage (docs/design.md, "The stages"): an axum HTTP API over the agent and the renderer.
 //!
 //! `shapepose serve` loads every checkpoint under a runs folder ([`registry`]), one thread per
 //! model ([`worker`], which batches concurrent `encode` requests), and answers the contract of
