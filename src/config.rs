@@ -801,6 +801,20 @@ mod tests {
             assert_eq!(config.category, category);
             let built_in = TrainConfig::for_category(category);
             assert_eq!(config.geco.tolerance, built_in.geco.tolerance, "{category}");
+            // The generalising recipe: the same model and tolerance on 1,000 instances, longer,
+            // and apart from the validation and test instances.
+            let general = TrainConfig::load(
+                &root
+                    .join("general")
+                    .join(format!("{}.toml", category.name())),
+            )
+            .unwrap();
+            assert_eq!(general.category, category);
+            assert_eq!(general.model, config.model, "{category}");
+            assert_eq!(general.geco, config.geco, "{category}");
+            assert_eq!(general.data.train_instances, [0, 1000]);
+            assert_eq!(general.data.test_instances, config.data.test_instances);
+            assert!(general.train.steps > config.train.steps);
         }
     }
 }
