@@ -256,7 +256,7 @@ fn category_markdown(r: &CategoryResults) -> String {
     );
     let _ = writeln!(
         md,
-        "\nThe preferred image shows a different test instance; the MSE is between renders of the agent's own object at the preferred and at the reached viewpoint. *random*: a uniformly random candidate; *oracle*: the candidate whose true render is closest to the target, the best any planner over the same candidates can do. The VAE and VAEsp score candidates in latent space (the negative log density of the predicted latent under the preferred image's posterior, over the VAEsp's pose latent only); the GQN, whose latent does not depend on the viewpoint, in image space (the likelihood of the preferred image under the view it decodes at the candidate pose).\n"
+        "\nThe preferred image shows a different test instance; the MSE is between renders of the agent's own object at the preferred and at the reached viewpoint. *random*: a uniformly random candidate; *oracle*: the candidate whose true render is closest to the target, the best any planner over the same candidates can do (the `+ CEM` rows draw candidates of their own after the first round, so they could beat it). The VAE and VAEsp score candidates in latent space (the expected negative log density of the predicted latent under the preferred image's posterior, over the VAEsp's pose latent only); the GQN, whose latent does not depend on the viewpoint, in image space (the likelihood of the preferred image under the view it decodes at the candidate pose).\n"
     );
     let _ = writeln!(
         md,
