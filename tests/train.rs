@@ -1163,7 +1163,7 @@ fn a_model_trained_on_a_red_and_a_blue_can_paints_unseen_cans_their_own_colours(
     let config_path = dir.path().join("painted.toml");
     std::fs::write(&config_path, config.to_toml()).unwrap();
     let run_dir = dir.path().join("runs/can-vae");
-    let mut args = small_run("vae", &run_dir, 500);
+    let mut args = small_run("vae", &run_dir, 800);
     args[2] = config_path.display().to_string();
     run(&with_value(args, "--batch", "8"));
 
