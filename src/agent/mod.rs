@@ -609,23 +609,9 @@ impl Agent {
                 "every candidate's expected free energy is NaN: the model's outputs are not finite"
             );
         }
-        // The best few by EFE (NaN last, ties to the lower index): a selection, then a sort of
-        // those few only.
-        let key = |i: usize| {
-            if efe[i].is_nan() {
-                f32::INFINITY
-            } else {
-                efe[i]
-            }
-        };
-        let by_efe = |a: &usize, b: &usize| key(*a).total_cmp(&key(*b)).then(a.cmp(b));
-        let keep = keep_best.clamp(1, efe.len());
-        let mut order: Vec<usize> = (0..efe.len()).collect();
-        if keep < order.len() {
-            order.select_nth_unstable_by(keep - 1, by_efe);
-            order.truncate(keep);
-        }
-        order.sort_by(by_efe);
+        // The best few by EFE: a selection, then a sort of those few only.
+        let mut order = search::lowest(&efe, keep_best);
+        order.sort_by(search::by_efe(&efe));
         let best: Vec<Candidate> = order
             .iter()
             .map(|&index| Candidate {

@@ -85,9 +85,14 @@ pub fn cross_entropy(
 /// Indices of the lowest-EFE candidates (NaN last, ties to the lower index): as many as
 /// [`ELITE_FRACTION`] of a round, at least [`MIN_ELITES`].
 fn elites(efe: &[f32], per_round: usize) -> Vec<usize> {
-    let count = ((per_round as f64 * ELITE_FRACTION).ceil() as usize)
-        .max(MIN_ELITES)
-        .min(efe.len());
+    lowest(
+        efe,
+        ((per_round as f64 * ELITE_FRACTION).ceil() as usize).max(MIN_ELITES),
+    )
+}
+
+/// The order of two candidates by EFE: NaN counts as worst, ties go to the lower index.
+pub(super) fn by_efe(efe: &[f32]) -> impl Fn(&usize, &usize) -> std::cmp::Ordering + '_ {
     let key = |i: usize| {
         if efe[i].is_nan() {
             f32::INFINITY
@@ -95,11 +100,18 @@ fn elites(efe: &[f32], per_round: usize) -> Vec<usize> {
             efe[i]
         }
     };
+    move |&a, &b| key(a).total_cmp(&key(b)).then(a.cmp(&b))
+}
+
+/// Indices of the `count` (at least 1) lowest-EFE candidates by [`by_efe`], in no particular
+/// order: a selection, not a sort.
+pub(super) fn lowest(efe: &[f32], count: usize) -> Vec<usize> {
+    let count = count.clamp(1, efe.len());
     let mut order: Vec<usize> = (0..efe.len()).collect();
-    order.select_nth_unstable_by(count - 1, |&a, &b| {
-        key(a).total_cmp(&key(b)).then(a.cmp(&b))
-    });
-    order.truncate(count);
+    if count < order.len() {
+        order.select_nth_unstable_by(count - 1, by_efe(efe));
+        order.truncate(count);
+    }
     order
 }
 
