@@ -390,7 +390,7 @@ fn bad_agent_inputs_are_one_line_errors() {
     let huge = dir.path().join("huge.png");
     image::GrayImage::new(9000, 1).save(&huge).unwrap();
     let err = failure(&["compare", huge.to_str().unwrap(), huge.to_str().unwrap()]);
-    assert!(err.contains("8192"), "{err}");
+    assert!(err.contains("2048"), "{err}");
     let small = dir.path().join("small.png");
     image::RgbImage::new(7, 5).save(&small).unwrap();
     let out = succeed(&["compare", small.to_str().unwrap(), small.to_str().unwrap()]);

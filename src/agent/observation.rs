@@ -9,17 +9,23 @@ use image::{DynamicImage, Rgb, RgbImage};
 
 use crate::render::{IMAGE_SIZE, ImageBatch};
 
-/// The largest image side accepted (in pixels): larger images are refused rather than decoded
-/// into gigabytes of memory.
-pub const MAX_IMAGE_SIDE: u32 = 8192;
+/// The largest image side accepted (in pixels). The models read 120×120, so no real input needs
+/// more than a phone photo's downscaled copy; a larger image is refused from its header, before a
+/// pixel is decoded, rather than decoded into hundreds of megabytes.
+pub const MAX_IMAGE_SIDE: u32 = 2048;
 
-/// The most memory one decode may allocate (an 8192×8192 RGBA8 image; a 16-bit one that large
-/// is refused).
-pub const MAX_DECODE_BYTES: u64 = 256 << 20;
+/// The most memory one decode may allocate: a [`MAX_IMAGE_SIDE`]² image of 16-bit RGBA.
+pub const MAX_DECODE_BYTES: u64 = (MAX_IMAGE_SIDE as u64).pow(2) * 8;
 
 /// An observation from any decoded image: centre-cropped to a square, resized to 120×120,
 /// transparent pixels composited on black (the renders' background), grey levels as RGB.
 pub fn observation(image: &DynamicImage) -> Result<ImageBatch> {
+    observation_of(image.clone())
+}
+
+/// [`observation`], consuming the image: apart from the decoded image itself, only one copy of it
+/// at full size is made (in 8-bit RGB or RGBA), and the crop and resize read that copy in place.
+fn observation_of(image: DynamicImage) -> Result<ImageBatch> {
     let (width, height) = (image.width(), image.height());
     if width == 0 || height == 0 {
         bail!("the image is empty ({width}×{height}); expected an RGB or grey image");
@@ -28,41 +34,184 @@ pub fn observation(image: &DynamicImage) -> Result<ImageBatch> {
         bail!("the image is {width}×{height}; expected at most {MAX_IMAGE_SIDE} pixels a side");
     }
     let side = width.min(height);
-    let square = image.crop_imm((width - side) / 2, (height - side) / 2, side, side);
-    let rgba = square.to_rgba8();
-    let on_black = RgbImage::from_fn(side, side, |x, y| {
-        let p = rgba.get_pixel(x, y);
-        let alpha = u16::from(p[3]);
-        Rgb([0, 1, 2].map(|c| ((u16::from(p[c]) * alpha + 127) / 255) as u8))
-    });
-    let resized = if side == IMAGE_SIZE {
-        on_black
+    let (left, top) = ((width - side) / 2, (height - side) / 2);
+    let resized = if image.color().has_alpha() {
+        // Composite on black first (premultiply in place), then resize: transparent pixels add
+        // black, not their hidden colour, to the edges they are averaged into.
+        let mut rgba = image.into_rgba8();
+        for p in rgba.pixels_mut() {
+            let alpha = u16::from(p[3]);
+            for c in 0..3 {
+                p[c] = ((u16::from(p[c]) * alpha + 127) / 255) as u8;
+            }
+        }
+        let square = image::imageops::crop_imm(&rgba, left, top, side, side);
+        let rgba = resize_square(&*square);
+        RgbImage::from_fn(IMAGE_SIZE, IMAGE_SIZE, |x, y| {
+            let p = rgba.get_pixel(x, y);
+            Rgb([p[0], p[1], p[2]])
+        })
     } else {
-        image::imageops::resize(&on_black, IMAGE_SIZE, IMAGE_SIZE, FilterType::Triangle)
+        let rgb = image.into_rgb8();
+        let square = image::imageops::crop_imm(&rgb, left, top, side, side);
+        resize_square(&*square)
     };
     Ok(ImageBatch::from_images(&[resized])?)
 }
 
-/// An observation from encoded PNG or JPEG bytes (format detected from the content).
+/// A square view resized to the models' 120×120 (copied as it is when already that size).
+fn resize_square<I, P>(square: &I) -> image::ImageBuffer<P, Vec<u8>>
+where
+    I: image::GenericImageView<Pixel = P>,
+    P: image::Pixel<Subpixel = u8> + 'static,
+{
+    if square.width() == IMAGE_SIZE {
+        let mut copy = image::ImageBuffer::new(IMAGE_SIZE, IMAGE_SIZE);
+        for (x, y, p) in square.pixels() {
+            copy.put_pixel(x, y, p);
+        }
+        copy
+    } else {
+        image::imageops::resize(square, IMAGE_SIZE, IMAGE_SIZE, FilterType::Triangle)
+    }
+}
+
+/// An observation from encoded PNG or JPEG bytes (format detected from the content). The header
+/// is read first: an image over [`MAX_IMAGE_SIDE`] is refused before any pixel is decoded, and so
+/// is a JPEG that is cut short (no end-of-image marker) or whose compressed scan is too short to
+/// hold the pixels its header claims.
 pub fn observation_from_bytes(bytes: &[u8]) -> Result<ImageBatch> {
     let format = image::guess_format(bytes)
         .ok()
         .filter(|f| matches!(f, image::ImageFormat::Png | image::ImageFormat::Jpeg))
         .context("the data is not a PNG or JPEG image")?;
-    let mut reader = image::ImageReader::with_format(std::io::Cursor::new(bytes), format);
-    let mut limits = image::Limits::default();
-    limits.max_image_width = Some(MAX_IMAGE_SIDE);
-    limits.max_image_height = Some(MAX_IMAGE_SIDE);
-    limits.max_alloc = Some(MAX_DECODE_BYTES);
-    reader.limits(limits);
-    let decoded = reader.decode().map_err(|e| match e {
+    let reader = || image::ImageReader::with_format(std::io::Cursor::new(bytes), format);
+    let refused = |e: image::ImageError| match e {
         image::ImageError::Limits(_) => anyhow::anyhow!(
             "the image is too large to decode; expected at most {MAX_IMAGE_SIDE} pixels a side and {} MiB decoded",
             MAX_DECODE_BYTES >> 20
         ),
         e => anyhow::anyhow!("the {format:?} image cannot be decoded: {e}"),
-    })?;
-    observation(&decoded)
+    };
+    // The header alone: no pixel is decoded yet.
+    let (width, height) = reader().into_dimensions().map_err(refused)?;
+    if width > MAX_IMAGE_SIDE || height > MAX_IMAGE_SIDE {
+        bail!("the image is {width}×{height}; expected at most {MAX_IMAGE_SIDE} pixels a side");
+    }
+    if format == image::ImageFormat::Jpeg {
+        jpeg::check_complete(bytes, width, height)?;
+    }
+    let mut limited = reader();
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_IMAGE_SIDE);
+    limits.max_image_height = Some(MAX_IMAGE_SIDE);
+    limits.max_alloc = Some(MAX_DECODE_BYTES);
+    limited.limits(limits);
+    observation_of(limited.decode().map_err(refused)?)
+}
+
+/// Structural checks of JPEG data that the decoder does not make: it fills a missing tail with
+/// grey and answers a full-size image for a file cut anywhere after its header.
+mod jpeg {
+    use anyhow::{Result, bail};
+
+    /// The fewest compressed bits a block of 8×8 samples can take in a valid scan is about one
+    /// (a progressive DC scan, with optimised Huffman tables); a scan with fewer bytes than the
+    /// luma blocks divided by this cannot hold the image.
+    const MIN_BLOCKS_PER_SCAN_BYTE: u64 = 16;
+
+    /// `Ok` when `bytes` end with the end-of-image marker (trailing zero padding allowed) and the
+    /// data from the first scan on is long enough for a `width`×`height` image.
+    pub fn check_complete(bytes: &[u8], width: u32, height: u32) -> Result<()> {
+        let end = bytes.iter().rposition(|&b| b != 0).map_or(0, |i| i + 1);
+        if !bytes[..end].ends_with(&[0xFF, 0xD9]) {
+            bail!(
+                "the JPEG image is truncated: its data does not end with the end-of-image marker"
+            );
+        }
+        let Some(scan) = first_scan(bytes) else {
+            bail!("the JPEG image has no scan (start-of-scan marker) before its end");
+        };
+        let blocks = u64::from(width.div_ceil(8)) * u64::from(height.div_ceil(8));
+        let scan_bytes = (end - scan) as u64;
+        let needed = blocks / MIN_BLOCKS_PER_SCAN_BYTE;
+        if scan_bytes < needed {
+            bail!(
+                "the JPEG image is truncated: {width}×{height} pixels need at least {needed} bytes of compressed scan, it has {scan_bytes}"
+            );
+        }
+        Ok(())
+    }
+
+    /// The offset of the first start-of-scan marker, walking the marker segments from the
+    /// start-of-image.
+    fn first_scan(bytes: &[u8]) -> Option<usize> {
+        let mut at = 2;
+        loop {
+            while *bytes.get(at)? == 0xFF && *bytes.get(at + 1)? == 0xFF {
+                at += 1;
+            }
+            if *bytes.get(at)? != 0xFF {
+                return None;
+            }
+            let marker = *bytes.get(at + 1)?;
+            match marker {
+                0xDA => return Some(at),
+                // Markers without a length.
+                0x01 | 0xD0..=0xD7 => at += 2,
+                0xD9 => return None,
+                _ => {
+                    let length = u16::from_be_bytes([*bytes.get(at + 2)?, *bytes.get(at + 3)?]);
+                    at += 2 + usize::from(length);
+                }
+            }
+        }
+    }
+
+    #[cfg(test)]
+    mod tests {
+        use super::*;
+
+        fn jpeg(width: u32, height: u32, quality: u8) -> Vec<u8> {
+            let image = image::RgbImage::from_fn(width, height, |x, y| {
+                image::Rgb([(x * 7 % 256) as u8, (y * 3 % 256) as u8, 90])
+            });
+            let mut bytes = Vec::new();
+            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, quality)
+                .encode_image(&image)
+                .unwrap();
+            bytes
+        }
+
+        #[test]
+        fn whole_jpegs_pass_and_cut_ones_are_refused() {
+            let whole = jpeg(256, 200, 80);
+            check_complete(&whole, 256, 200).unwrap();
+            let mut padded = whole.clone();
+            padded.extend_from_slice(&[0, 0, 0]);
+            check_complete(&padded, 256, 200).unwrap();
+            let cut = &whole[..whole.len() * 2 / 3];
+            let err = check_complete(cut, 256, 200).unwrap_err().to_string();
+            assert!(err.contains("end-of-image"), "{err}");
+            // A header that claims far more pixels than the scan can hold: a flat 64² image's
+            // few hundred bytes cannot be 2048².
+            let flat = image::RgbImage::from_pixel(64, 64, image::Rgb([128, 128, 128]));
+            let mut small = Vec::new();
+            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut small, 50)
+                .encode_image(&flat)
+                .unwrap();
+            check_complete(&small, 64, 64).unwrap();
+            let err = check_complete(&small, 2048, 2048).unwrap_err().to_string();
+            assert!(err.contains("need at least"), "{err}");
+            // The smallest valid JPEG of a flat colour still passes.
+            let flat = image::RgbImage::from_pixel(2048, 2048, image::Rgb([128, 128, 128]));
+            let mut bytes = Vec::new();
+            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 10)
+                .encode_image(&flat)
+                .unwrap();
+            check_complete(&bytes, 2048, 2048).unwrap();
+        }
+    }
 }
 
 /// An observation from a PNG or JPEG file.
@@ -122,6 +271,10 @@ mod tests {
         assert!(observation_from_bytes(&png).is_err());
         let huge = DynamicImage::ImageLuma8(GrayImage::new(MAX_IMAGE_SIDE + 1, 1));
         let err = observation(&huge).unwrap_err().to_string();
-        assert!(err.contains("at most 8192"), "{err}");
+        assert!(err.contains("at most 2048"), "{err}");
+        // Refused from the header: an 8192² PNG of zeros is 33 KB of deflate, 256 MiB decoded.
+        let bomb = encode_png(&DynamicImage::ImageLuma8(GrayImage::new(8192, 8192)));
+        let err = observation_from_bytes(&bomb).unwrap_err().to_string();
+        assert!(err.contains("8192×8192") && err.contains("2048"), "{err}");
     }
 }
