@@ -18,6 +18,11 @@ use crate::model::ModelKind;
 
 const MAGIC: &[u8] = b"SHAPEPOSE-CHECKPOINT 1\n";
 
+/// The largest checkpoint file read (256 MiB): the models here are a few MB with their
+/// optimiser state, so a larger file is not one of them, and reading it whole (a sparse file of
+/// gigabytes, say) would take that much memory.
+pub const MAX_CHECKPOINT_BYTES: u64 = 256 << 20;
+
 /// A checkpoint that cannot be read or written.
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
@@ -101,13 +106,22 @@ impl Checkpoint {
         write_atomically(path, &bytes)
     }
 
-    /// Reads a checkpoint, checking its structure.
+    /// Reads a checkpoint, checking its structure; a file over [`MAX_CHECKPOINT_BYTES`] is
+    /// refused before it is read.
     pub fn load(path: &Path) -> Result<Self, CheckpointError> {
-        let bytes = fs::read(path).map_err(|cause| io_error("read", path, cause))?;
         let format = |problem: &str| CheckpointError::Format {
             path: path.display().to_string(),
             problem: problem.to_string(),
         };
+        let len = fs::metadata(path)
+            .map_err(|cause| io_error("read", path, cause))?
+            .len();
+        if len > MAX_CHECKPOINT_BYTES {
+            return Err(format(&format!(
+                "the file is {len} bytes; a checkpoint is at most {MAX_CHECKPOINT_BYTES} (the largest model's weights and optimiser state are a few MB)"
+            )));
+        }
+        let bytes = fs::read(path).map_err(|cause| io_error("read", path, cause))?;
         let mut rest = bytes
             .strip_prefix(MAGIC)
             .ok_or_else(|| format("missing the SHAPEPOSE-CHECKPOINT header"))?;

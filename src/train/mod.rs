@@ -789,6 +789,14 @@ pub(crate) fn model_from_checkpoint<M: GenerativeModel>(
             M::KIND
         );
     }
+    // A checkpoint's configuration is checked like a configuration file: the constructors assume
+    // valid sizes (six encoder channels, a positive latent), and a hand-edited or corrupt
+    // metadata section must be an error, not a panic.
+    checkpoint
+        .meta
+        .config
+        .validate()
+        .with_context(|| format!("the configuration in {} is not valid", path.display()))?;
     let model = M::init(&checkpoint.meta.config.model, device)
         .try_load_record(ModuleRecord::from_bytes(Bytes::from_bytes_vec(
             checkpoint.model,
