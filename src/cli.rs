@@ -23,6 +23,7 @@ use crate::mesh::procedural::Category;
 use crate::mesh::shapenet;
 use crate::model::{ComputeDevice, ModelKind};
 use crate::render::{MAX_VIEWS_PER_CALL, RenderSettings};
+use crate::serve::connections::ConnectionLimits;
 use crate::train::{Checkpoint, Overrides, ScheduleOverrides, TrainOptions, files as train_files};
 
 /// Headless renderer, trainer and server for object-centric deep active inference models.
@@ -186,6 +187,27 @@ struct ServeArgs {
     /// with --device wgpu; 1 on the CPU, where `bench serve` measured batching slower].
     #[arg(long)]
     max_batch: Option<usize>,
+    /// /v1 requests answered at once; more are refused with 503 and Retry-After.
+    #[arg(long, default_value_t = crate::serve::ServeOptions::default().max_in_flight)]
+    max_in_flight: usize,
+    /// Seconds a request's body may take to arrive (408 past it).
+    #[arg(long, default_value_t = crate::serve::body::DEFAULT_BODY_TIMEOUT.as_secs_f64())]
+    body_timeout: f64,
+    /// Seconds a client has to send a request's headers; an idle kept-alive connection is closed
+    /// after as long.
+    #[arg(long, default_value_t = ConnectionLimits::default().header_read_timeout.as_secs_f64())]
+    header_timeout: f64,
+    /// Connections open at once; one more is closed as soon as it is accepted.
+    #[arg(long, default_value_t = ConnectionLimits::default().max_connections)]
+    max_connections: usize,
+    /// Seconds a shutdown (SIGTERM) waits for requests in flight before it drops every
+    /// connection; keep it below the pod's termination grace period.
+    #[arg(long, default_value_t = ConnectionLimits::default().drain_timeout.as_secs_f64())]
+    drain_timeout: f64,
+    /// A file holding the bearer token every /v1 route then requires (at least 16 visible ASCII
+    /// characters; a mounted secret). Health, readiness and metrics stay open.
+    #[arg(long, env = "SHAPEPOSE_AUTH_TOKEN_FILE")]
+    auth_token_file: Option<PathBuf>,
 }
 
 impl ServeArgs {
@@ -203,9 +225,15 @@ impl ServeArgs {
             ComputeDevice::Cpu => 1,
             ComputeDevice::Wgpu => crate::serve::worker::WorkerSettings::default().max_batch,
         });
-        if max_batch == 0 || self.queue == 0 {
-            bail!("--max-batch and --queue must be at least 1");
+        if max_batch == 0 || self.queue == 0 || self.max_in_flight == 0 || self.max_connections == 0
+        {
+            bail!("--max-batch, --queue, --max-in-flight and --max-connections must be at least 1");
         }
+        let auth_token = self
+            .auth_token_file
+            .as_deref()
+            .map(crate::serve::admission::AuthToken::from_file)
+            .transpose()?;
         Ok(crate::serve::ServeOptions {
             runs: self.runs.clone(),
             address: self.addr,
@@ -216,6 +244,14 @@ impl ServeArgs {
             workers: crate::serve::worker::WorkerSettings {
                 queue: self.queue,
                 max_batch,
+            },
+            max_in_flight: self.max_in_flight,
+            body_timeout: seconds("body-timeout", self.body_timeout)?,
+            auth_token,
+            connections: ConnectionLimits {
+                header_read_timeout: seconds("header-timeout", self.header_timeout)?,
+                max_connections: self.max_connections,
+                drain_timeout: seconds("drain-timeout", self.drain_timeout)?,
             },
             ..crate::serve::ServeOptions::default()
         })
@@ -470,6 +506,10 @@ enum BenchCommand {
     /// The server under load on loopback: encode throughput and latency (with and without
     /// batching), plan latency, and a mixed run with malformed requests (status counts, memory).
     Serve(crate::serve::load::LoadOptions),
+    /// Hostile clients against the real server binary: decompression bombs, floods, slowloris,
+    /// oversized and trickled bodies, abandoned plans, SIGTERM with unfinished headers (a table
+    /// of answers, memory peaks and /healthz latency).
+    Attack(crate::serve::attack::AttackOptions),
     /// Milliseconds per planning step over K candidate viewpoints (untrained weights).
     Plan {
         /// Which model: vaesp, vae or gqn.
@@ -543,8 +583,12 @@ enum BenchCommand {
 /// Runs the command line of this process: `shapepose`'s `main`.
 pub fn main() -> ExitCode {
     ensure_runtime_dir();
-    retain_freed_memory();
     let cli = Cli::parse();
+    // The server hands freed memory back instead (see `serve::trim_heap`): a burst of large
+    // requests must not leave an idle server at its peak.
+    if !matches!(cli.command, Command::Serve(_)) {
+        retain_freed_memory();
+    }
     init_logging(cli.log_format);
     keep_default_device_on_the_cpu(&cli);
     match run(cli) {
@@ -608,22 +652,35 @@ fn retain_freed_memory() {
 }
 
 /// Mesa prints `error: XDG_RUNTIME_DIR is invalid` on every start of a process without a private
-/// runtime folder (headless machines, containers, CI). Give it one, unless one is set already.
+/// runtime folder (headless machines, containers, CI). Give it one, unless one is set already;
+/// one that is set but missing (the container's `/tmp/runtime` on an emptyDir) is created.
 fn ensure_runtime_dir() {
-    if std::env::var_os("XDG_RUNTIME_DIR").is_some() {
+    if let Some(set) = std::env::var_os("XDG_RUNTIME_DIR") {
+        let set = PathBuf::from(set);
+        if !set.exists() {
+            create_private_dir(&set);
+        }
         return;
     }
     let user = std::env::var("USER").unwrap_or_else(|_| "default".into());
     let dir = std::env::temp_dir().join(format!("shapepose-runtime-{user}"));
-    if std::fs::create_dir_all(&dir).is_ok() {
-        #[cfg(unix)]
-        {
-            use std::os::unix::fs::PermissionsExt;
-            let _ = std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o700));
-        }
+    if create_private_dir(&dir) {
         // SAFETY: called first thing in `main`, before any other thread exists.
         unsafe { std::env::set_var("XDG_RUNTIME_DIR", &dir) };
     }
+}
+
+/// Creates `dir` (and its parents) readable by this user only; whether it exists now.
+fn create_private_dir(dir: &std::path::Path) -> bool {
+    if std::fs::create_dir_all(dir).is_err() {
+        return false;
+    }
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let _ = std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700));
+    }
+    true
 }
 
 /// burn's optimiser restores its state on `Device::default()`, which with the wgpu backend compiled
@@ -721,6 +778,12 @@ fn run(cli: Cli) -> Result<ExitCode> {
             what: BenchCommand::Serve(options),
         } => {
             let report = crate::serve::load::run(&options)?;
+            print!("{report}");
+        }
+        Command::Bench {
+            what: BenchCommand::Attack(options),
+        } => {
+            let report = crate::serve::attack::run(&options)?;
             print!("{report}");
         }
         Command::Bench {

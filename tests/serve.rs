@@ -16,6 +16,7 @@ use prost::Message;
 use serde_json::{Value, json};
 use shapepose::agent::Agent;
 use shapepose::agent::observation::observation_from_bytes;
+use shapepose::camera::Viewpoint;
 use shapepose::serve::worker::WorkerSettings;
 use shapepose::serve::{ServeOptions, Server, proto};
 
@@ -1054,4 +1055,420 @@ fn text_logs_have_no_colour_codes_when_piped() {
         !stderr.contains('\u{1b}'),
         "escape codes in a piped log: {stderr:?}"
     );
+}
+
+/// A raw TCP connection to the server, for clients that misbehave below HTTP.
+fn raw(address: SocketAddr) -> std::net::TcpStream {
+    let stream = std::net::TcpStream::connect(address).unwrap();
+    stream
+        .set_read_timeout(Some(Duration::from_secs(30)))
+        .unwrap();
+    stream
+}
+
+/// Reads until the server closes the connection (or 30 s pass); what it sent, and how long it
+/// took.
+fn read_to_close(stream: &mut std::net::TcpStream) -> (String, Duration) {
+    use std::io::Read;
+    let started = Instant::now();
+    let mut received = Vec::new();
+    let mut buffer = [0u8; 4096];
+    loop {
+        match stream.read(&mut buffer) {
+            Ok(0) | Err(_) => break,
+            Ok(n) => received.extend_from_slice(&buffer[..n]),
+        }
+    }
+    (
+        String::from_utf8_lossy(&received).into_owned(),
+        started.elapsed(),
+    )
+}
+
+/// A small real JPEG of a render (its header's size fields patched by some tests).
+fn jpeg_of(png: &[u8]) -> Vec<u8> {
+    let image = image::load_from_memory(png).unwrap().to_rgb8();
+    let mut bytes = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 85)
+        .encode_image(&image)
+        .unwrap();
+    bytes
+}
+
+#[test]
+fn decompression_bombs_and_cut_jpegs_are_refused_from_their_headers() {
+    let runs = runs_with_tiny_model();
+    let (_server, http) = start(runs.path(), |_| {});
+    let view = render(&http, 1000, 30.0, 20.0);
+    let encode = |image: &[u8]| http.post_json(ENCODE, &json!({"image": base64(image)}));
+
+    // 8192² of zeros: 33 KB of PNG, 256 MiB decoded. Refused from the header, at once.
+    let mut bomb = Vec::new();
+    image::DynamicImage::ImageLuma8(image::GrayImage::new(8192, 8192))
+        .write_to(
+            &mut std::io::Cursor::new(&mut bomb),
+            image::ImageFormat::Png,
+        )
+        .unwrap();
+    let started = Instant::now();
+    let message = encode(&bomb).assert_error(400, "invalid_image");
+    assert!(
+        message.contains("8192×8192") && message.contains("2048"),
+        "{message}"
+    );
+    assert!(
+        started.elapsed() < Duration::from_secs(1),
+        "{:?}",
+        started.elapsed()
+    );
+
+    let jpeg = jpeg_of(&view);
+    assert_eq!(encode(&jpeg).status, 200);
+    // Cut 20 bytes into its scan: the decoder would fill the rest with grey and answer 200.
+    let scan = jpeg.windows(2).position(|w| w == [0xFF, 0xDA]).unwrap();
+    let message = encode(&jpeg[..scan + 20]).assert_error(400, "invalid_image");
+    assert!(message.contains("truncated"), "{message}");
+    // The same header claiming 2048² over a 120² scan.
+    let mut claims_more = jpeg.clone();
+    let sof = claims_more
+        .windows(2)
+        .position(|w| w == [0xFF, 0xC0])
+        .unwrap();
+    claims_more[sof + 5..sof + 9].copy_from_slice(&[0x08, 0x00, 0x08, 0x00]);
+    let message = encode(&claims_more).assert_error(400, "invalid_image");
+    assert!(message.contains("need at least"), "{message}");
+    // And claiming 8192²: over the side limit before anything else.
+    claims_more[sof + 5..sof + 9].copy_from_slice(&[0x20, 0x00, 0x20, 0x00]);
+    let message = encode(&claims_more).assert_error(400, "invalid_image");
+    assert!(message.contains("2048"), "{message}");
+}
+
+#[test]
+fn slow_idle_and_surplus_connections_are_closed() {
+    use std::io::Write;
+    let runs = runs_with_tiny_model();
+    let (_server, http) = start(runs.path(), |o| {
+        o.connections.header_read_timeout = Duration::from_secs(1);
+        o.connections.max_connections = 8;
+    });
+    let address = http.base.trim_start_matches("http://").parse().unwrap();
+    // Slowloris: headers begun and never finished are cut off at the header-read timeout.
+    let mut slow = raw(address);
+    slow.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")
+        .unwrap();
+    let (_, waited) = read_to_close(&mut slow);
+    assert!(
+        waited < Duration::from_secs(5),
+        "a client that never finished its headers was kept for {waited:?}"
+    );
+    // A kept-alive connection that goes quiet after its answer is closed too.
+    let mut idle = raw(address);
+    idle.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        .unwrap();
+    let (answer, waited) = read_to_close(&mut idle);
+    assert!(answer.starts_with("HTTP/1.1 200"), "{answer}");
+    assert!(waited < Duration::from_secs(5), "idle for {waited:?}");
+
+    // Eight silent connections fill the cap: a ninth is closed at once, unanswered.
+    let silent: Vec<_> = (0..8).map(|_| raw(address)).collect();
+    std::thread::sleep(Duration::from_millis(200));
+    let mut surplus = raw(address);
+    let _ = surplus.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n");
+    let (answer, waited) = read_to_close(&mut surplus);
+    assert!(answer.is_empty(), "{answer}");
+    assert!(waited < Duration::from_millis(900), "{waited:?}");
+    // Once the header timeout has closed them, the server answers again.
+    std::thread::sleep(Duration::from_millis(1500));
+    drop(silent);
+    assert_eq!(http.get("/healthz").status, 200);
+    let metrics = String::from_utf8(http.get("/metrics").body).unwrap();
+    assert!(metric_value(&metrics, "shapepose_http_connections_refused_total") >= 1.0);
+}
+
+#[test]
+fn a_shutdown_ends_at_its_deadline_though_a_client_never_finishes_its_headers() {
+    use std::io::Write;
+    let runs = runs_with_tiny_model();
+    let (server, http) = start(runs.path(), |o| {
+        o.connections.header_read_timeout = Duration::from_secs(120);
+        o.connections.drain_timeout = Duration::from_secs(1);
+    });
+    let address = http.base.trim_start_matches("http://").parse().unwrap();
+    let mut hostile: Vec<_> = (0..20).map(|_| raw(address)).collect();
+    for stream in &mut hostile {
+        stream
+            .write_all(b"POST /v1/render HTTP/1.1\r\nHost: x\r\n")
+            .unwrap();
+    }
+    assert_eq!(http.get("/healthz").status, 200);
+    let started = Instant::now();
+    server.shutdown().unwrap();
+    let took = started.elapsed();
+    assert!(
+        took < Duration::from_secs(4),
+        "the shutdown took {took:?} with 20 clients holding unfinished headers"
+    );
+    assert!(std::net::TcpStream::connect(address).is_err());
+    let (_, waited) = read_to_close(&mut hostile[0]);
+    assert!(
+        waited < Duration::from_secs(1),
+        "still open after the shutdown"
+    );
+}
+
+#[test]
+fn oversized_declared_bodies_are_refused_at_once_and_trickled_bodies_get_408() {
+    use std::io::Write;
+    let runs = runs_with_tiny_model();
+    let (_server, http) = start(runs.path(), |o| {
+        o.body_timeout = Duration::from_millis(500);
+    });
+    let address = http.base.trim_start_matches("http://").parse().unwrap();
+    let mut huge = raw(address);
+    huge.write_all(
+        format!("POST {ENCODE} HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 1000000000\r\n\r\n{{\"image\"")
+            .as_bytes(),
+    )
+    .unwrap();
+    let (answer, waited) = read_to_close(&mut huge);
+    assert!(answer.starts_with("HTTP/1.1 413"), "{answer}");
+    assert!(answer.contains("1000000000 bytes"), "{answer}");
+    assert!(waited < Duration::from_secs(2), "{waited:?}");
+
+    let mut trickle = raw(address);
+    trickle
+        .write_all(
+            format!("POST {ENCODE} HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 100\r\n\r\n{{\"ima")
+                .as_bytes(),
+        )
+        .unwrap();
+    let (answer, waited) = read_to_close(&mut trickle);
+    assert!(answer.starts_with("HTTP/1.1 408"), "{answer}");
+    assert!(answer.contains("request_timeout"), "{answer}");
+    assert!(waited < Duration::from_secs(3), "{waited:?}");
+}
+
+#[test]
+fn requests_over_the_in_flight_bound_are_shed_with_retry_after() {
+    let runs = runs_with_tiny_model();
+    let (_server, http) = start(runs.path(), |o| o.max_in_flight = 1);
+    let view = render(&http, 1000, 30.0, 20.0);
+    let long_reach = json!({"category": "can", "model": "vaesp", "instance": 1000,
+        "start": {"azimuth": 0.0, "elevation": 10.0},
+        "preferred": {"azimuth": 90.0, "elevation": 30.0}, "steps": 20, "candidates": 100000});
+    let (reach, shed) = http.runtime.block_on(async {
+        let reach = tokio::spawn(
+            http.client
+                .post(format!("{}/v1/reach", http.base))
+                .json(&long_reach)
+                .send(),
+        );
+        // The reach holds the one slot (the health route needs none).
+        let metrics = format!("{}/metrics", http.base);
+        loop {
+            let text = http
+                .client
+                .get(&metrics)
+                .send()
+                .await
+                .unwrap()
+                .text()
+                .await
+                .unwrap();
+            if metric_value(&text, "shapepose_http_requests_in_flight") >= 2.0 {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        let shed = http
+            .client
+            .post(format!("{}{ENCODE}", http.base))
+            .json(&json!({"image": base64(&view)}))
+            .send()
+            .await
+            .unwrap();
+        (reach.await.unwrap().unwrap(), shed)
+    });
+    assert_eq!(shed.status(), 503);
+    assert_eq!(shed.headers()["retry-after"], "1");
+    assert_eq!(reach.status(), 200);
+    assert_eq!(
+        http.post_json(ENCODE, &json!({"image": base64(&view)}))
+            .status,
+        200
+    );
+    let metrics = String::from_utf8(http.get("/metrics").body).unwrap();
+    assert_eq!(
+        metric_value(
+            &metrics,
+            "shapepose_http_requests_shed_total{reason=\"in_flight\"}"
+        ),
+        1.0
+    );
+}
+
+#[test]
+fn a_token_guards_every_v1_route_and_leaves_health_and_metrics_open() {
+    let runs = runs_with_tiny_model();
+    let token = "s3cret-token-0123456789";
+    let (_server, http) = start(runs.path(), |o| {
+        o.auth_token = Some(shapepose::serve::admission::AuthToken::new(token).unwrap());
+    });
+    for path in ["/healthz", "/readyz", "/metrics"] {
+        assert_eq!(http.get(path).status, 200, "{path}");
+    }
+    let models = format!("{}/v1/models", http.base);
+    let without = http.send(http.client.get(&models));
+    without.assert_error(401, "unauthorized");
+    let wrong = http.runtime.block_on(async {
+        http.client
+            .get(&models)
+            .bearer_auth("s3cret-token-0123456780")
+            .send()
+            .await
+            .unwrap()
+    });
+    assert_eq!(wrong.status(), 401);
+    assert!(
+        wrong.headers()["www-authenticate"]
+            .to_str()
+            .unwrap()
+            .contains("invalid_token")
+    );
+    let right = http.send(http.client.get(&models).bearer_auth(token));
+    assert_eq!(right.status, 200);
+    // A POST route is guarded the same way, before its body is looked at.
+    http.post_json(ENCODE, &json!({"image": "not even base64"}))
+        .assert_error(401, "unauthorized");
+
+    // Without a token, the same routes are open.
+    let (_open, open_http) = start(runs.path(), |_| {});
+    assert_eq!(open_http.get("/v1/models").status, 200);
+}
+
+#[test]
+fn bad_checkpoints_are_recorded_as_failed_and_never_stop_the_start_or_other_models() {
+    let runs = runs_with_tiny_model();
+    // Metadata that would panic the model's constructor, naming a model not served otherwise (a
+    // checkpoint shadowed by another of its model is never opened further).
+    let mut checkpoint =
+        shapepose::train::Checkpoint::load(&tiny_run().join("model.ckpt")).unwrap();
+    checkpoint.meta.config.model.encoder_channels = vec![];
+    checkpoint.meta.model = shapepose::model::ModelKind::Vae;
+    std::fs::create_dir_all(runs.path().join("no-channels")).unwrap();
+    checkpoint
+        .save(&runs.path().join("no-channels/model.ckpt"))
+        .unwrap();
+    // A sparse file of 3 GiB: refused from its size, never read.
+    std::fs::create_dir_all(runs.path().join("huge")).unwrap();
+    std::fs::File::create(runs.path().join("huge/model.ckpt"))
+        .unwrap()
+        .set_len(3 << 30)
+        .unwrap();
+    // A run folder linked in from inside the runs folder, as a volume projection does.
+    let shelf = runs.path().join("..2026_12_17");
+    train(&shelf.join("gqn-run"), "gqn", 2);
+    std::os::unix::fs::symlink(shelf.join("gqn-run"), runs.path().join("linked-gqn")).unwrap();
+
+    let started = Instant::now();
+    let (server, http) = start(runs.path(), |o| {
+        o.reload_interval = Duration::from_secs(3600)
+    });
+    assert!(started.elapsed() < Duration::from_secs(30));
+    let models = http.get("/v1/models").json();
+    let served: Vec<&str> = models["models"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m["model"].as_str().unwrap())
+        .collect();
+    assert_eq!(served, ["gqn", "vaesp"], "{models}");
+    let metrics = String::from_utf8(http.get("/metrics").body).unwrap();
+    assert_eq!(
+        metric_value(&metrics, "shapepose_model_loads_total{result=\"error\"}"),
+        2.0
+    );
+    // A later refresh neither panics nor reports them again; the good models still reload.
+    let summary = server.registry().refresh();
+    assert!(summary.failed.is_empty(), "{summary:?}");
+    std::fs::remove_file(runs.path().join("huge/model.ckpt")).unwrap();
+    // Mended, it is the VAEsp it holds, and newer than the served one: it replaces it.
+    checkpoint.meta.config.model.encoder_channels = vec![4, 8, 16, 32, 64, 128];
+    checkpoint.meta.model = shapepose::model::ModelKind::Vaesp;
+    checkpoint
+        .save(&runs.path().join("no-channels/model.ckpt"))
+        .unwrap();
+    let summary = server.registry().refresh();
+    assert_eq!(summary.failed, vec![], "{summary:?}");
+    assert_eq!(
+        summary.loaded,
+        vec![runs.path().join("no-channels/model.ckpt")],
+        "{summary:?}"
+    );
+}
+
+#[test]
+fn the_decode_route_draws_a_latent_and_one_views_shape_in_anothers_pose() {
+    let runs = runs_with_tiny_model();
+    let (_server, http) = start(runs.path(), |_| {});
+    let agent = Agent::load(tiny_run(), &burn::prelude::Device::flex()).unwrap();
+    let (a, b) = (
+        render(&http, 1000, 30.0, 20.0),
+        render(&http, 1001, 120.0, 40.0),
+    );
+    let encoded = |image: &[u8]| {
+        let answer = http.post_json(ENCODE, &json!({"image": base64(image)}));
+        assert_eq!(answer.status, 200);
+        answer.json()
+    };
+    let (ea, eb) = (encoded(&a), encoded(&b));
+    let decode = |body: Value| http.post_json("/v1/models/can/vaesp/decode", &body);
+    let pose = Viewpoint::new(0.0, 30.0, 1.6).unwrap().pose();
+    let drawn = |answer: Answer| {
+        let body = answer.json();
+        assert_eq!(answer.status, 200, "{body}");
+        let png = base64::engine::general_purpose::STANDARD
+            .decode(body["image"].as_str().unwrap())
+            .unwrap();
+        observation_from_bytes(&png).unwrap()
+    };
+    // The whole latent draws what the agent draws from it.
+    let latent = floats(&ea["posterior"]["mean"]);
+    let served = drawn(decode(json!({"latent": latent})));
+    let direct = agent.decode(&[latent.clone()], &[pose]).unwrap();
+    assert!(common::mse(&served, 0, &direct, 0) < 1e-5);
+    // A's shape in B's pose: the latent put together from the two encodes.
+    let (shape, pose_part) = (floats(&ea["shape"]["mean"]), floats(&eb["pose"]["mean"]));
+    let swapped = drawn(decode(json!({"shape": shape, "pose": pose_part})));
+    let direct = agent
+        .decode(&[[shape.clone(), pose_part.clone()].concat()], &[pose])
+        .unwrap();
+    assert!(common::mse(&swapped, 0, &direct, 0) < 1e-5);
+    assert!(
+        common::mse(&swapped, 0, &served, 0) > 0.0,
+        "the pose part changed nothing"
+    );
+
+    decode(json!({"latent": [0.5, 1.0]})).assert_error(400, "invalid_latent");
+    decode(json!({"shape": shape})).assert_error(400, "invalid_latent");
+    decode(json!({"latent": latent, "shape": shape})).assert_error(400, "invalid_latent");
+    let mut nan = latent.iter().map(|v| json!(v)).collect::<Vec<_>>();
+    nan[0] = json!("NaN");
+    let message = decode(json!({"latent": nan})).assert_error(400, "invalid_latent");
+    assert!(message.contains("NaN"), "{message}");
+
+    // Predict splits its belief as encode does.
+    let predicted = http.post_json(
+        "/v1/models/can/vaesp/predict",
+        &json!({"image": base64(&a), "action": [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]}),
+    );
+    let body = predicted.json();
+    assert_eq!(predicted.status, 200, "{body}");
+    let whole = floats(&body["belief"]["mean"]);
+    let parts = [
+        floats(&body["shape"]["mean"]),
+        floats(&body["pose"]["mean"]),
+    ]
+    .concat();
+    assert_eq!(whole, parts);
 }

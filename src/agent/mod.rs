@@ -500,11 +500,26 @@ impl Agent {
         preferred: &ImageBatch,
         options: &PlanOptions,
     ) -> Result<Plan> {
-        self.plan_seeded(observation, current, preferred, options, &[])
+        self.plan_seeded(observation, current, preferred, options, &[], &|| true)
     }
 
-    /// [`plan`](Agent::plan) with `seeds` scored before the uniform draw (and counted in its
-    /// budget): viewpoints worth considering whatever the draw, such as where the camera is.
+    /// [`plan`](Agent::plan), asking `keep_going` between batches of image-space scoring (the
+    /// GQN's slow path) and stopping with an error when it says no: a server's client that gave
+    /// up frees the model at once instead of after the whole plan.
+    pub fn plan_while(
+        &self,
+        observation: &ImageBatch,
+        current: &Pose,
+        preferred: &ImageBatch,
+        options: &PlanOptions,
+        keep_going: &dyn Fn() -> bool,
+    ) -> Result<Plan> {
+        self.plan_seeded(observation, current, preferred, options, &[], keep_going)
+    }
+
+    /// [`plan_while`](Agent::plan_while) with `seeds` scored before the uniform draw (and counted
+    /// in its budget): viewpoints worth considering whatever the draw, such as where the camera
+    /// is.
     pub fn plan_seeded(
         &self,
         observation: &ImageBatch,
@@ -512,13 +527,14 @@ impl Agent {
         preferred: &ImageBatch,
         options: &PlanOptions,
         seeds: &[Viewpoint],
+        keep_going: &dyn Fn() -> bool,
     ) -> Result<Plan> {
         let started = Instant::now();
         options.validate()?;
         let ranges = options
             .ranges
             .unwrap_or_else(|| self.meta.config.data.viewpoint_ranges());
-        let (now, goal) = self.now_and_goal(observation, preferred)?;
+        let beliefs = self.now_and_goal(observation, preferred)?;
         let scored = search::cross_entropy(
             &ranges,
             options.seed,
@@ -526,10 +542,12 @@ impl Agent {
             options.refine_rounds,
             seeds,
             |candidates| {
-                self.score_candidates(&now, &goal, current, preferred, candidates, options)
+                self.score_candidates(
+                    &beliefs, current, preferred, candidates, options, keep_going,
+                )
             },
         )?;
-        self.choose(&now, current, scored, options.keep_best, started)
+        self.choose(&beliefs.0, current, scored, options.keep_best, started)
     }
 
     /// Plans over the given candidate viewpoints, each scored once by the closed-form EFE (see
@@ -547,14 +565,15 @@ impl Agent {
             !candidates.is_empty(),
             "a plan needs at least one candidate"
         );
-        let (now, goal) = self.now_and_goal(observation, preferred)?;
+        let beliefs = self.now_and_goal(observation, preferred)?;
         let options = PlanOptions::uniform(candidates.len(), 0);
-        let efe = self.score_candidates(&now, &goal, current, preferred, candidates, &options)?;
+        let efe =
+            self.score_candidates(&beliefs, current, preferred, candidates, &options, &|| true)?;
         let scored = search::Scored {
             candidates: candidates.to_vec(),
             efe,
         };
-        self.choose(&now, current, scored, keep_best, started)
+        self.choose(&beliefs.0, current, scored, keep_best, started)
     }
 
     /// The posteriors of the observation and of the preferred image (one view each).
@@ -571,18 +590,19 @@ impl Agent {
         Ok((posterior.rows(0, 1), posterior.rows(1, 1)))
     }
 
-    /// The EFE of each candidate viewpoint from the posterior `now` at `current`.
+    /// The EFE of each candidate viewpoint from the posterior `now` at `current`, toward the
+    /// preferred posterior `goal` (`beliefs` is `(now, goal)`).
     fn score_candidates(
         &self,
-        now: &Gaussian,
-        goal: &Gaussian,
+        (now, goal): &(Gaussian, Gaussian),
         current: &Pose,
         preferred: &ImageBatch,
         candidates: &[Viewpoint],
         options: &PlanOptions,
+        keep_going: &dyn Fn() -> bool,
     ) -> Result<Vec<f32>> {
         match self.kind() {
-            ModelKind::Gqn => self.image_space_efe(now, preferred, candidates),
+            ModelKind::Gqn => self.image_space_efe(now, preferred, candidates, keep_going),
             _ => {
                 let actions: Vec<Action> = candidates
                     .iter()
@@ -662,17 +682,24 @@ impl Agent {
 
     /// EFE of each candidate in image space (GQN): the negative log likelihood of the preferred
     /// image under the view decoded at the candidate's pose (as an image, in `[0, 1]`), unit
-    /// variance per value.
+    /// variance per value. `keep_going` is asked before each batch.
     fn image_space_efe(
         &self,
         now: &Gaussian,
         preferred: &ImageBatch,
         candidates: &[Viewpoint],
+        keep_going: &dyn Fn() -> bool,
     ) -> Result<Vec<f32>> {
         let constant = 0.5 * VIEW_LEN as f32 * (2.0 * std::f32::consts::PI).ln();
         let target = self.images(preferred);
         let mut efe = Vec::with_capacity(candidates.len());
         for chunk in candidates.chunks(GQN_PLAN_CHUNK) {
+            ensure!(
+                keep_going(),
+                "the plan was cancelled after {} of {} candidates",
+                efe.len(),
+                candidates.len()
+            );
             let n = chunk.len();
             let poses: Vec<_> = chunk.iter().map(|v| v.pose().to_array()).collect();
             let decoded = with_model!(self, m => m.decode_latent(now.mean.clone().repeat_dim(0, n), self.rows7(&poses)));
@@ -744,6 +771,7 @@ impl Agent {
                     ..*options
                 },
                 &seeds,
+                &keep_going,
             )?;
             // The chosen one is where the camera goes: the next step seeds it as staying put.
             seeds = plan.best.iter().skip(1).map(|c| c.viewpoint).collect();

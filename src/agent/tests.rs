@@ -267,3 +267,32 @@ fn sampled_efe_converges_to_the_closed_form_expectation() {
         .unwrap();
     assert_ne!(a.efe, closed.efe);
 }
+
+#[test]
+fn a_gqn_plan_stops_between_batches_once_its_client_gives_up() {
+    let agent = agent(ModelKind::Gqn);
+    let device = Device::flex();
+    let (one, preferred) = (random_views(1, 1, &device), random_views(1, 2, &device));
+    let pose = Viewpoint::new(0.0, 30.0, 1.6).unwrap().pose();
+    let options = PlanOptions::uniform(10 * GQN_PLAN_CHUNK, 0);
+    let asked = std::cell::Cell::new(0);
+    // The client is gone after the third batch: the plan ends there, with an error, not after
+    // all ten.
+    let err = agent
+        .plan_while(&one, &pose, &preferred, &options, &|| {
+            asked.set(asked.get() + 1);
+            asked.get() <= 3
+        })
+        .unwrap_err()
+        .to_string();
+    assert_eq!(asked.get(), 4);
+    assert!(
+        err.contains(&format!("cancelled after {} of", 3 * GQN_PLAN_CHUNK)),
+        "{err}"
+    );
+    // A client that waits gets the whole plan.
+    let plan = agent
+        .plan_while(&one, &pose, &preferred, &options, &|| true)
+        .unwrap();
+    assert_eq!(plan.efe.len(), 10 * GQN_PLAN_CHUNK);
+}

@@ -8,10 +8,16 @@ use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 use serde::de::DeserializeOwned;
 
+use super::admission::BodyTimeout;
 use super::error::ApiError;
 
 /// The media type of the binary encoding.
 pub const PROTOBUF: &str = "application/x-protobuf";
+
+/// How long a body may take to arrive when the route's admission set no other bound (408 past
+/// it, so that a client trickling its body is told what happened rather than timed out as if the
+/// server were slow).
+pub const DEFAULT_BODY_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(20);
 
 /// Which encoding a body uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -93,8 +99,19 @@ where
                 ),
             )
         })?;
-        let bytes = Bytes::from_request(request, state)
+        let timeout = request
+            .extensions()
+            .get::<BodyTimeout>()
+            .map_or(DEFAULT_BODY_TIMEOUT, |t| t.0);
+        let bytes = tokio::time::timeout(timeout, Bytes::from_request(request, state))
             .await
+            .map_err(|_| {
+                ApiError::new(
+                    StatusCode::REQUEST_TIMEOUT,
+                    "request_timeout",
+                    format!("the body did not arrive within {} s", timeout.as_secs_f64()),
+                )
+            })?
             .map_err(|rejection| {
                 let status = rejection.status();
                 if status == StatusCode::PAYLOAD_TOO_LARGE {

@@ -23,18 +23,40 @@ use crate::mesh::procedural::Category;
 use crate::model::ModelKind;
 use crate::render::{GpuMesh, ImageBatch, Renderer};
 
-/// The most candidates a plan or reach request may ask for.
-pub const MAX_REQUEST_CANDIDATES: u32 = 100_000;
+/// The most candidates one plan of a latent-space model (the VAE, the VAEsp) may score: about
+/// 0.2 s on two cores.
+pub const MAX_LATENT_CANDIDATES: u32 = 100_000;
+
+/// The same for the GQN, which decodes an image per candidate (about 1,200 a second on two
+/// cores): about 8 s, well inside the default request timeout.
+pub const MAX_GQN_CANDIDATES: u32 = 10_000;
 
 /// The most steps a reach request may ask for.
 pub const MAX_REACH_STEPS: u32 = 20;
 
-/// The most candidates a reach may score over all its steps (20 steps of 100,000: about 3 s for
-/// the VAE and the VAEsp on two cores).
-pub const MAX_REACH_EVALUATIONS: u64 = 2_000_000;
+/// The most candidates a reach of a latent-space model may score over all its steps (20 steps of
+/// 100,000: about 3 s on two cores).
+pub const MAX_LATENT_REACH_EVALUATIONS: u64 = 2_000_000;
 
-/// The same for the GQN, which decodes an image per candidate (about 0.5 ms each on two cores).
-pub const MAX_GQN_REACH_EVALUATIONS: u64 = 100_000;
+/// The same for the GQN (about 17 s on two cores).
+pub const MAX_GQN_REACH_EVALUATIONS: u64 = 20_000;
+
+/// The most candidates one plan of a `kind` model may score, sized so that the plan ends
+/// inside the request timeout on two cores.
+pub fn max_plan_candidates(kind: ModelKind) -> u32 {
+    match kind {
+        ModelKind::Gqn => MAX_GQN_CANDIDATES,
+        ModelKind::Vae | ModelKind::Vaesp => MAX_LATENT_CANDIDATES,
+    }
+}
+
+/// The most candidates a reach of a `kind` model may score over all its steps.
+pub fn max_reach_evaluations(kind: ModelKind) -> u64 {
+    match kind {
+        ModelKind::Gqn => MAX_GQN_REACH_EVALUATIONS,
+        ModelKind::Vae | ModelKind::Vaesp => MAX_LATENT_REACH_EVALUATIONS,
+    }
+}
 
 /// The most best candidates a plan returns.
 pub const MAX_BEST: u32 = 100;
@@ -128,11 +150,7 @@ pub async fn encode(
         .worker
         .ask(|reply| Job::Encode { image, reply })
         .await?;
-    let part = |range: std::ops::Range<usize>| Some(belief_message(&belief.part(range)));
-    let (shape, pose) = match served.layout.shape_columns() {
-        Some(shape) => (part(shape), part(served.layout.pose_columns())),
-        None => (None, None),
-    };
+    let (shape, pose) = split_belief(&served, &belief);
     Ok(ApiReply {
         message: proto::EncodeResponse {
             posterior: Some(belief_message(&belief)),
@@ -164,14 +182,132 @@ pub async fn predict(
             reply,
         })
         .await?;
+    let (shape, pose) = split_belief(&served, &prediction.belief);
     Ok(ApiReply {
         message: proto::PredictResponse {
             belief: Some(belief_message(&prediction.belief)),
             image: png(&prediction.image)?,
             next_pose: current.apply(&action).to_array().to_vec(),
+            shape,
+            pose,
         },
         encoding: request.encoding,
     })
+}
+
+/// `POST /v1/models/{category}/{model}/decode`: the view a latent (or a VAEsp's shape and pose
+/// parts) draws.
+pub async fn decode(
+    State(state): State<Arc<AppState>>,
+    path: Result<Path<(String, String)>, PathRejection>,
+    request: ApiRequest<proto::DecodeRequest>,
+) -> ApiResult<proto::DecodeResponse> {
+    let served = state.model_at(path)?;
+    let message = request.message;
+    let latent = latent_of(&served, &message)?;
+    let pose = current_pose(&message.camera_pose)?;
+    let image = served
+        .worker
+        .ask(|reply| Job::Decode {
+            latent,
+            pose,
+            reply,
+        })
+        .await?;
+    Ok(ApiReply {
+        message: proto::DecodeResponse {
+            image: png(&image)?,
+        },
+        encoding: request.encoding,
+    })
+}
+
+/// The largest magnitude a latent value may have: posteriors live within a few units of zero,
+/// so anything this large is a mistake.
+const MAX_LATENT_VALUE: f32 = 1000.0;
+
+/// The latent a decode request names: its whole `latent`, or a VAEsp's `shape` and `pose` parts
+/// put together, each of the model's length and finite.
+fn latent_of(served: &ServedModel, message: &proto::DecodeRequest) -> Result<Vec<f32>, ApiError> {
+    let layout = served.layout;
+    let parts_given = !message.shape.is_empty() || !message.pose.is_empty();
+    let latent = match (message.latent.is_empty(), parts_given) {
+        (false, false) => message.latent.clone(),
+        (true, true) => {
+            let Some(shape_columns) = layout.shape_columns() else {
+                return Err(ApiError::bad_request(
+                    "invalid_latent",
+                    format!(
+                        "a {} has no shape and pose parts; give the whole latent ({} numbers)",
+                        served.kind,
+                        layout.dim()
+                    ),
+                ));
+            };
+            let pose_columns = layout.pose_columns();
+            let expect = |what: &str, values: &[f32], len: usize| {
+                if values.len() == len {
+                    Ok(())
+                } else {
+                    Err(ApiError::bad_request(
+                        "invalid_latent",
+                        format!(
+                            "{what} has {} numbers; this {} expects {len}",
+                            values.len(),
+                            served.kind
+                        ),
+                    ))
+                }
+            };
+            expect("shape", &message.shape, shape_columns.len())?;
+            expect("pose", &message.pose, pose_columns.len())?;
+            let mut latent = vec![0.0; layout.dim()];
+            latent[shape_columns].copy_from_slice(&message.shape);
+            latent[pose_columns].copy_from_slice(&message.pose);
+            latent
+        }
+        _ => {
+            return Err(ApiError::bad_request(
+                "invalid_latent",
+                "give either latent, or shape and pose (a VAEsp's parts), not both and not neither",
+            ));
+        }
+    };
+    if latent.len() != layout.dim() {
+        return Err(ApiError::bad_request(
+            "invalid_latent",
+            format!(
+                "latent has {} numbers; this {} expects {}",
+                latent.len(),
+                served.kind,
+                layout.dim()
+            ),
+        ));
+    }
+    if let Some(bad) = latent
+        .iter()
+        .find(|v| !v.is_finite() || v.abs() > MAX_LATENT_VALUE)
+    {
+        return Err(ApiError::bad_request(
+            "invalid_latent",
+            format!(
+                "the latent holds {bad}; expected finite numbers of magnitude at most {MAX_LATENT_VALUE}"
+            ),
+        ));
+    }
+    Ok(latent)
+}
+
+/// A VAEsp's belief split into its shape and pose parts (both absent for other models).
+fn split_belief(
+    served: &ServedModel,
+    belief: &Belief,
+) -> (Option<proto::Belief>, Option<proto::Belief>) {
+    let part = |range: std::ops::Range<usize>| Some(belief_message(&belief.part(range)));
+    match served.layout.shape_columns() {
+        Some(shape) => (part(shape), part(served.layout.pose_columns())),
+        None => (None, None),
+    }
 }
 
 /// `POST /v1/models/{category}/{model}/plan`.
@@ -182,7 +318,7 @@ pub async fn plan(
 ) -> ApiResult<proto::PlanResponse> {
     let served = state.model_at(path)?;
     let message = request.message;
-    let candidates = candidate_count(message.candidates)?;
+    let candidates = candidate_count(message.candidates, served.kind)?;
     let best = message.best.unwrap_or(5);
     if !(1..=MAX_BEST).contains(&best) {
         return Err(ApiError::bad_request(
@@ -291,11 +427,8 @@ pub async fn reach(
             ),
         ));
     }
-    let candidates = candidate_count(message.candidates)?;
-    let budget = match served.kind {
-        ModelKind::Gqn => MAX_GQN_REACH_EVALUATIONS,
-        _ => MAX_REACH_EVALUATIONS,
-    };
+    let candidates = candidate_count(message.candidates, served.kind)?;
+    let budget = max_reach_evaluations(served.kind);
     let evaluations = u64::from(candidates) * u64::from(message.steps);
     if evaluations > budget {
         return Err(ApiError::bad_request(
@@ -364,7 +497,7 @@ pub async fn reach(
 /// The answer for a route that does not exist.
 pub async fn no_route() -> ApiError {
     ApiError::not_found(
-        "no such route; see GET /v1/models, POST /v1/models/{category}/{model}/encode|predict|plan, \
+        "no such route; see GET /v1/models, POST /v1/models/{category}/{model}/encode|predict|plan|decode, \
          POST /v1/render, POST /v1/reach, GET /healthz, /readyz, /metrics",
     )
 }
@@ -423,8 +556,18 @@ impl AppState {
                 format!("{field} is missing: expected PNG or JPEG bytes (base64 in JSON)"),
             ));
         }
-        // The permit moves into the decode, so a client that gives up does not free its slot
-        // while its image is still being decoded.
+        // A place in the short queue, or 503 at once; then a decode slot. Both permits move into
+        // the decode, so a client that gives up does not free them while its image is still
+        // being decoded.
+        let Ok(queued) = self.decode_queue.clone().try_acquire_owned() else {
+            self.metrics
+                .shed_requests
+                .with_label_values(&[super::metrics::SHED_DECODE_QUEUE])
+                .inc();
+            return Err(ApiError::overloaded(
+                "the image decoders' queue is full; retry shortly",
+            ));
+        };
         let permit = self
             .decode_slots
             .clone()
@@ -433,7 +576,7 @@ impl AppState {
             .map_err(|_| ApiError::internal("the server is shutting down"))?;
         let field = field.to_string();
         tokio::task::spawn_blocking(move || {
-            let _permit = permit;
+            let _permits = (queued, permit);
             observation_from_bytes(&bytes)
                 .map_err(|e| ApiError::bad_request("invalid_image", format!("{field}: {e:#}")))
         })
@@ -561,12 +704,17 @@ fn current_pose(values: &[f32]) -> Result<Pose, ApiError> {
         .map_err(|e| ApiError::bad_request("invalid_pose", format!("currentPose: {e}")))
 }
 
-fn candidate_count(requested: Option<u32>) -> Result<u32, ApiError> {
+/// The request's candidate count (the agent's default when it gives none), within the limit
+/// of a `kind` model.
+fn candidate_count(requested: Option<u32>, kind: ModelKind) -> Result<u32, ApiError> {
     let candidates = requested.unwrap_or(crate::agent::DEFAULT_CANDIDATES as u32);
-    if !(1..=MAX_REQUEST_CANDIDATES).contains(&candidates) {
+    let limit = max_plan_candidates(kind);
+    if !(1..=limit).contains(&candidates) {
         return Err(ApiError::bad_request(
             "invalid_candidates",
-            format!("candidates must be between 1 and {MAX_REQUEST_CANDIDATES}, got {candidates}"),
+            format!(
+                "candidates must be between 1 and {limit} for a {kind} model, got {candidates}"
+            ),
         ));
     }
     Ok(candidates)

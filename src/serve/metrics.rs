@@ -53,6 +53,13 @@ pub struct ServiceMetrics {
     pub batch_size: HistogramVec,
     /// `shapepose_http_requests_in_flight`.
     pub in_flight: IntGauge,
+    /// `shapepose_http_connections_open`.
+    pub open_connections: IntGauge,
+    /// `shapepose_http_connections_refused_total`: connections closed at once, over the cap.
+    pub refused_connections: IntCounter,
+    /// `shapepose_http_requests_shed_total{reason}`: requests refused with 503 before any work,
+    /// because the server was at its bound (`in_flight`, `decode_queue`).
+    pub shed_requests: IntCounterVec,
 }
 
 fn build_info(registry: &Registry, component: &str) -> prometheus::Result<()> {
@@ -145,6 +152,21 @@ impl ServiceMetrics {
                 "shapepose_http_requests_in_flight",
                 "Requests being answered."
             )?),
+            open_connections: register!(IntGauge::new(
+                "shapepose_http_connections_open",
+                "HTTP connections open."
+            )?),
+            refused_connections: register!(IntCounter::new(
+                "shapepose_http_connections_refused_total",
+                "Connections closed as soon as accepted, because the cap of open connections was reached."
+            )?),
+            shed_requests: register!(IntCounterVec::new(
+                Opts::new(
+                    "shapepose_http_requests_shed_total",
+                    "Requests refused with 503 before any work, by the bound that was full (in_flight, decode_queue)."
+                ),
+                &["reason"]
+            )?),
             registry,
         }
         .with_known_labels())
@@ -155,6 +177,9 @@ impl ServiceMetrics {
     fn with_known_labels(self) -> Self {
         for result in ["ok", "error"] {
             self.model_loads.with_label_values(&[result]);
+        }
+        for reason in [SHED_IN_FLIGHT, SHED_DECODE_QUEUE] {
+            self.shed_requests.with_label_values(&[reason]);
         }
         self
     }
@@ -272,18 +297,26 @@ pub async fn observe(
     response
 }
 
-/// Counts a request in flight until dropped, also when its future is dropped half-way (a client
-/// that disconnected).
-struct InFlight<'a>(&'a IntGauge);
+/// The `reason` of a request shed because the bound on requests in flight was reached.
+pub const SHED_IN_FLIGHT: &str = "in_flight";
 
-impl<'a> InFlight<'a> {
-    fn enter(gauge: &'a IntGauge) -> Self {
+/// The `reason` of a request shed because the image decoders' queue was full.
+pub const SHED_DECODE_QUEUE: &str = "decode_queue";
+
+/// Counts something in progress (a request, a connection) on a gauge until dropped, also when
+/// its future is dropped half-way (a client that disconnected, a connection dropped at the drain
+/// deadline).
+pub struct InFlight(IntGauge);
+
+impl InFlight {
+    /// Adds one to `gauge` until the guard is dropped.
+    pub fn enter(gauge: &IntGauge) -> Self {
         gauge.inc();
-        Self(gauge)
+        Self(gauge.clone())
     }
 }
 
-impl Drop for InFlight<'_> {
+impl Drop for InFlight {
     fn drop(&mut self) {
         self.0.dec();
     }

@@ -11,16 +11,24 @@
 //! | `POST /v1/models/{category}/{model}/encode` | the posterior of an image |
 //! | `POST /v1/models/{category}/{model}/predict` | the belief and imagined view after an action |
 //! | `POST /v1/models/{category}/{model}/plan` | the action of lowest expected free energy |
+//! | `POST /v1/models/{category}/{model}/decode` | the view a latent (or a VAEsp's shape and pose) draws |
 //! | `POST /v1/render` | a PNG of a procedural instance |
 //! | `POST /v1/reach` | a closed-loop reach in the server's renderer |
 //! | `GET /metrics` | Prometheus text ([`metrics`]) |
 //!
-//! Every request is bounded: the body by a size limit (413), the handler by a timeout (503),
-//! each model's queue and the renderer's by a capacity (503 when full); errors are
-//! [`error::ApiError`]s with a JSON body, and panics become 500s. Checkpoints that appear or
-//! change under the runs folder are loaded while the server runs.
+//! Every request is bounded: its headers by a read timeout and the connections by a cap
+//! ([`connections`]), `/v1` by a bearer token when one is set and by a bound on requests in
+//! flight ([`admission`]: 401, 503 with `Retry-After`), the body by a size limit (413, at once
+//! when declared) and a read timeout (408), the handler by a timeout (503), images by a side
+//! limit and a short decode queue, each model's queue and the renderer's by a capacity (503 when
+//! full); errors are [`error::ApiError`]s with a JSON body, and panics become 500s. Checkpoints
+//! that appear or change under the runs folder are loaded while the server runs. A shutdown
+//! drains within a deadline.
 
+pub mod admission;
+pub mod attack;
 pub mod body;
+pub mod connections;
 pub mod error;
 pub mod handlers;
 pub mod load;
@@ -57,9 +65,17 @@ pub const DEFAULT_MAX_BODY_BYTES: usize = 8 * 1024 * 1024;
 const MESH_CACHE: usize = 64;
 
 /// Images decoded at once: a large image takes real memory while it is decoded (up to
-/// [`crate::agent::observation::MAX_DECODE_BYTES`] and its copies), and two cores decode two at
-/// a time anyway.
-const DECODE_SLOTS: usize = 4;
+/// [`crate::agent::observation::MAX_DECODE_BYTES`] and a copy), and two cores decode two at a
+/// time anyway.
+const DECODE_SLOTS: usize = 2;
+
+/// Images that may wait for a decode slot; one more is refused with 503 at once, so that a flood
+/// of large images queues neither memory nor latency. As many as `bench serve`'s 32 clients, so
+/// that a normal load is never refused here.
+const DECODE_QUEUE: usize = 32;
+
+/// How often freed memory is handed back to the system (see [`return_freed_memory`]).
+const TRIM_INTERVAL: Duration = Duration::from_secs(10);
 
 /// How `shapepose serve` runs.
 #[derive(Debug, Clone)]
@@ -80,6 +96,14 @@ pub struct ServeOptions {
     pub workers: WorkerSettings,
     /// Renders (and mesh uploads) that may run or wait at once before 503.
     pub render_queue: usize,
+    /// `/v1` requests answered at once; more are shed with 503 and `Retry-After`.
+    pub max_in_flight: usize,
+    /// How long a request body may take to arrive (408 past it).
+    pub body_timeout: Duration,
+    /// The bearer token `/v1` requires (none: open).
+    pub auth_token: Option<admission::AuthToken>,
+    /// Header-read timeout, connection cap and drain deadline.
+    pub connections: connections::ConnectionLimits,
 }
 
 impl Default for ServeOptions {
@@ -93,6 +117,10 @@ impl Default for ServeOptions {
             reload_interval: Duration::from_secs(2),
             workers: WorkerSettings::default(),
             render_queue: 64,
+            max_in_flight: 64,
+            body_timeout: body::DEFAULT_BODY_TIMEOUT,
+            auth_token: None,
+            connections: connections::ConnectionLimits::default(),
         }
     }
 }
@@ -103,6 +131,7 @@ pub struct AppState {
     renderer: Option<Arc<Renderer>>,
     meshes: MeshCache,
     render_slots: Arc<Semaphore>,
+    decode_queue: Arc<Semaphore>,
     decode_slots: Arc<Semaphore>,
     metrics: Arc<ServiceMetrics>,
 }
@@ -145,10 +174,14 @@ pub fn router(state: Arc<AppState>, options: &ServeOptions) -> Router {
         (state.metrics.clone(), options.request_timeout),
         metrics::observe,
     );
-    Router::new()
-        .route("/healthz", get(handlers::healthz))
-        .route("/readyz", get(handlers::readyz))
-        .route("/metrics", get(handlers::metrics))
+    let admission = Arc::new(admission::Admission {
+        token: options.auth_token.clone(),
+        max_body_bytes: options.max_body_bytes,
+        body_timeout: options.body_timeout,
+        slots: Arc::new(Semaphore::new(options.max_in_flight.max(1))),
+        metrics: state.metrics.clone(),
+    });
+    let api = Router::new()
         .route("/v1/models", get(handlers::list_models))
         .route(
             "/v1/models/{category}/{model}/encode",
@@ -159,8 +192,21 @@ pub fn router(state: Arc<AppState>, options: &ServeOptions) -> Router {
             post(handlers::predict),
         )
         .route("/v1/models/{category}/{model}/plan", post(handlers::plan))
+        .route(
+            "/v1/models/{category}/{model}/decode",
+            post(handlers::decode),
+        )
         .route("/v1/render", post(handlers::render))
         .route("/v1/reach", post(handlers::reach))
+        .route_layer(axum::middleware::from_fn_with_state(
+            admission,
+            admission::admit,
+        ));
+    Router::new()
+        .route("/healthz", get(handlers::healthz))
+        .route("/readyz", get(handlers::readyz))
+        .route("/metrics", get(handlers::metrics))
+        .merge(api)
         .method_not_allowed_fallback(handlers::wrong_method)
         // Inside the observing layer, so a panic is answered, counted and logged like any 500.
         .route_layer(tower_http::catch_panic::CatchPanicLayer::custom(
@@ -300,9 +346,14 @@ pub fn serve(
         renderer,
         meshes: MeshCache::default(),
         render_slots: Arc::new(Semaphore::new(options.render_queue.max(1))),
+        decode_queue: Arc::new(Semaphore::new(DECODE_SLOTS + DECODE_QUEUE)),
         decode_slots: Arc::new(Semaphore::new(DECODE_SLOTS)),
-        metrics,
+        metrics: metrics.clone(),
     });
+    match connections::raise_open_file_limit() {
+        Some(limit) => tracing::debug!("open files allowed: {limit}"),
+        None => tracing::warn!("cannot read the limit on open files"),
+    }
     let app = router(state, &options);
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -320,13 +371,48 @@ pub fn serve(
             registry.clone(),
             options.reload_interval,
         ));
-        let served = axum::serve(listener, app)
-            .with_graceful_shutdown(shutdown)
-            .await;
+        let trimmer = tokio::spawn(return_freed_memory(TRIM_INTERVAL));
+        let drained =
+            connections::serve_connections(listener, app, options.connections, metrics, shutdown)
+                .await;
         reloader.abort();
-        tracing::info!("the server stopped; requests in flight were answered");
-        served.context("the server failed")
+        trimmer.abort();
+        if drained.dropped == 0 {
+            tracing::info!(
+                "the server stopped after {:.1} s of draining; every request in flight was answered",
+                drained.seconds
+            );
+        } else {
+            tracing::warn!(
+                "the server stopped after {:.1} s of draining; {} of {} connections were dropped at the deadline",
+                drained.seconds,
+                drained.dropped,
+                drained.open
+            );
+        }
+        Ok(())
     })
+}
+
+/// Hands memory freed by the allocator back to the system every `interval`. A burst of large
+/// requests (images, plans) leaves glibc's heap at its peak, which it keeps for reuse otherwise;
+/// an idle server should be its usual size again. The trim runs on the blocking pool.
+async fn return_freed_memory(interval: Duration) {
+    let mut ticks = tokio::time::interval(interval);
+    ticks.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        ticks.tick().await;
+        let _ = tokio::task::spawn_blocking(trim_heap).await;
+    }
+}
+
+/// glibc's `malloc_trim`: frees the unused top of every heap and the free pages inside them.
+pub fn trim_heap() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: `malloc_trim` takes no pointers and is safe to call from any thread.
+    unsafe {
+        libc::malloc_trim(0);
+    }
 }
 
 async fn reload_periodically(registry: Arc<ModelRegistry>, interval: Duration) {

@@ -92,6 +92,8 @@ pub struct ModelRegistry {
     /// Files shadowed by another checkpoint of their model, reconsidered once a model is
     /// unloaded.
     shadowed: Mutex<HashMap<PathBuf, FileStamp>>,
+    /// Links under the root that were not followed, each logged once.
+    skipped_links: Mutex<std::collections::HashSet<PathBuf>>,
 }
 
 impl ModelRegistry {
@@ -111,6 +113,7 @@ impl ModelRegistry {
             models: RwLock::new(HashMap::new()),
             failed: Mutex::new(HashMap::new()),
             shadowed: Mutex::new(HashMap::new()),
+            skipped_links: Mutex::new(std::collections::HashSet::new()),
         }
     }
 
@@ -148,15 +151,28 @@ impl ModelRegistry {
     /// and unloads models whose file is gone. Blocking: run it off the async runtime.
     pub fn refresh(&self) -> RefreshSummary {
         let mut summary = RefreshSummary::default();
-        let files = checkpoint_files(&self.root);
-        for file in &files {
+        let found = checkpoint_files(&self.root);
+        {
+            let mut noted = locked(&self.skipped_links);
+            for (link, why) in &found.skipped_links {
+                if noted.insert(link.clone()) {
+                    tracing::warn!("not following the link {}: {why}", link.display());
+                }
+            }
+        }
+        for file in &found.files {
             let Some(stamp) = FileStamp::of(file) else {
                 continue;
             };
             if self.is_current(file, stamp) {
                 continue;
             }
-            match self.load(file, stamp) {
+            // Each file's load is isolated: a checkpoint that panics a constructor is recorded
+            // as failed like any other, and the other files are still loaded.
+            let loaded =
+                std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| self.load(file, stamp)))
+                    .unwrap_or_else(|_| Err(anyhow::anyhow!("loading it panicked")));
+            match loaded {
                 Ok(Loaded::Serving) => {
                     self.metrics.model_loads.with_label_values(&["ok"]).inc();
                     locked(&self.failed).remove(file);
@@ -348,18 +364,32 @@ pub fn layout_message(layout: LatentLayout) -> proto::LatentLayout {
     }
 }
 
+/// What a walk of the runs folder found.
+#[derive(Debug, Default, PartialEq, Eq)]
+struct Found {
+    /// The checkpoint of every run folder, sorted.
+    files: Vec<PathBuf>,
+    /// Links to folders that were not followed, and why.
+    skipped_links: Vec<(PathBuf, String)>,
+}
+
 /// The checkpoint of every run folder under `root` (its `model.ckpt`, else its
-/// `checkpoint.ckpt`), sorted.
-fn checkpoint_files(root: &Path) -> Vec<PathBuf> {
-    let mut found = Vec::new();
+/// `checkpoint.ckpt`). Links to folders are followed (a run folder linked in, a Kubernetes
+/// volume's `..data` link) unless they lead out of `root` or back to a folder already walked.
+fn checkpoint_files(root: &Path) -> Found {
+    let mut found = Found::default();
+    let Ok(canonical_root) = root.canonicalize() else {
+        return found;
+    };
+    let mut walked = std::collections::HashSet::from([canonical_root.clone()]);
     let mut folders = vec![(root.to_path_buf(), 0)];
     while let Some((folder, depth)) = folders.pop() {
         let finished = folder.join(files::MODEL);
         let training = folder.join(files::CHECKPOINT);
         if finished.is_file() {
-            found.push(finished);
+            found.files.push(finished);
         } else if training.is_file() {
-            found.push(training);
+            found.files.push(training);
         }
         if depth >= MAX_DEPTH {
             continue;
@@ -368,11 +398,87 @@ fn checkpoint_files(root: &Path) -> Vec<PathBuf> {
             continue;
         };
         for entry in entries.flatten() {
-            if entry.file_type().is_ok_and(|t| t.is_dir()) {
-                folders.push((entry.path(), depth + 1));
+            let Ok(kind) = entry.file_type() else {
+                continue;
+            };
+            let path = entry.path();
+            if kind.is_dir() {
+                // A folder already reached through a link is not searched twice.
+                if path.canonicalize().is_ok_and(|c| walked.insert(c)) {
+                    folders.push((path, depth + 1));
+                }
+            } else if kind.is_symlink() {
+                let Ok(target) = path.canonicalize() else {
+                    found
+                        .skipped_links
+                        .push((path, "it leads nowhere (a broken link)".into()));
+                    continue;
+                };
+                if !target.is_dir() {
+                    continue;
+                }
+                if !target.starts_with(&canonical_root) {
+                    found.skipped_links.push((
+                        path,
+                        format!(
+                            "it leads to {}, outside the runs folder {}",
+                            target.display(),
+                            canonical_root.display()
+                        ),
+                    ));
+                } else if walked.insert(target) {
+                    folders.push((path, depth + 1));
+                } else {
+                    found.skipped_links.push((
+                        path,
+                        "it leads to a folder already searched (a loop, or a second name for one folder)".into(),
+                    ));
+                }
             }
         }
     }
-    found.sort();
+    found.files.sort();
     found
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn linked_run_folders_are_found_and_loops_and_links_out_of_the_root_are_skipped() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("runs");
+        let elsewhere = dir.path().join("elsewhere");
+        for folder in [root.join("real"), elsewhere.join("outside")] {
+            std::fs::create_dir_all(&folder).unwrap();
+        }
+        std::fs::write(root.join("real").join(files::MODEL), b"x").unwrap();
+        std::fs::create_dir_all(root.join("..data/linked")).unwrap();
+        std::fs::write(root.join("..data/linked").join(files::CHECKPOINT), b"x").unwrap();
+        std::fs::write(elsewhere.join("outside").join(files::MODEL), b"x").unwrap();
+        let link = |target: &Path, name: &str| {
+            std::os::unix::fs::symlink(target, root.join(name)).unwrap();
+        };
+        link(&root.join("..data/linked"), "linked-run");
+        link(&elsewhere.join("outside"), "outside-run");
+        link(&root, "loop");
+        link(&dir.path().join("missing"), "broken");
+        let found = checkpoint_files(&root);
+        // The linked folder is found once, under whichever name the walk met first.
+        assert_eq!(found.files.len(), 2, "{found:?}");
+        assert!(found.files.contains(&root.join("real").join(files::MODEL)));
+        assert!(
+            found
+                .files
+                .iter()
+                .any(|f| f.ends_with(Path::new("linked").join(files::CHECKPOINT))
+                    || f.ends_with(Path::new("linked-run").join(files::CHECKPOINT))),
+            "{found:?}"
+        );
+        let skipped: HashMap<_, _> = found.skipped_links.into_iter().collect();
+        assert!(skipped[&root.join("outside-run")].contains("outside the runs folder"));
+        assert!(skipped[&root.join("loop")].contains("already searched"));
+        assert!(skipped[&root.join("broken")].contains("broken"));
+    }
 }

@@ -74,6 +74,15 @@ pub enum Job {
         /// The answer.
         reply: oneshot::Sender<Result<Plan>>,
     },
+    /// The view one latent draws.
+    Decode {
+        /// The latent (the layout's length).
+        latent: Vec<f32>,
+        /// The camera pose (the GQN's; the others ignore it).
+        pose: Pose,
+        /// The answer.
+        reply: oneshot::Sender<Result<ImageBatch>>,
+    },
     /// A closed-loop reach in the renderer.
     Reach {
         /// The object and renderer.
@@ -181,14 +190,23 @@ fn serve_jobs(
                 action,
                 reply,
             } => answer(reply, |_| agent.predict(&image, &current, &action)),
+            Job::Decode {
+                latent,
+                pose,
+                reply,
+            } => answer(reply, |_| agent.decode(&[latent], &[pose])),
             Job::Plan {
                 image,
                 preferred,
                 current,
                 options,
                 reply,
-            } => answer(reply, |_| {
-                agent.plan(&image, &current, &preferred, &options)
+            } => answer(reply, |reply| {
+                // Checked between batches of the GQN's image-space scoring: a plan whose client
+                // gave up stops early instead of keeping the model busy.
+                agent.plan_while(&image, &current, &preferred, &options, &|| {
+                    !reply.is_closed()
+                })
             }),
             Job::Reach {
                 scene,
