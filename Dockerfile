@@ -1,10 +1,10 @@
 # The shapepose image: the training job and the HTTP server, on any machine with a container
 # engine. The entrypoint is `shapepose`:
 #
-#   docker build -t shapepose .
-#   docker run --rm -v "$PWD/runs:/runs" shapepose \
+#   docker build -t shapepose:0.1.0 .
+#   docker run --rm -v "$PWD/runs:/runs" shapepose:0.1.0 \
 #       train --config config/bottle.toml --model vaesp --out /runs/bottle-vaesp --resume
-#   docker run --rm -v "$PWD/runs:/runs" -p 8080:8080 shapepose \
+#   docker run --rm -v "$PWD/runs:/runs" -p 8080:8080 shapepose:0.1.0 \
 #       serve --runs /runs --addr 0.0.0.0:8080
 #
 # Without a GPU, the renderer (and burn's wgpu backend) run on Mesa's software Vulkan (lavapipe),
@@ -34,8 +34,12 @@ COPY --from=build /usr/local/bin/shapepose /usr/local/bin/shapepose
 WORKDIR /app
 COPY config config
 COPY models models
-ENV XDG_RUNTIME_DIR=/tmp/runtime RUST_LOG=info
-RUN mkdir -m 700 /tmp/runtime
+# Not root: a numeric user, so that Kubernetes' runAsNonRoot can check it. The runs folder it
+# writes is a volume; the runtime folder is created (mode 0700) by the binary when missing, e.g.
+# on the emptyDir a read-only root filesystem needs at /tmp.
+RUN useradd --system --uid 10001 --user-group --home-dir /app --no-create-home shapepose
+ENV XDG_RUNTIME_DIR=/tmp/runtime XDG_CACHE_HOME=/tmp/cache RUST_LOG=info
+USER 10001:10001
 # 8080: the server; 9100: a training job's --metrics-addr.
 EXPOSE 8080 9100
 ENTRYPOINT ["/usr/bin/tini", "--", "shapepose"]

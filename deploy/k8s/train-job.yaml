@@ -23,6 +23,15 @@ spec:
     spec:
       restartPolicy: Never
       terminationGracePeriodSeconds: 120
+      # The trainer needs no Kubernetes API access.
+      automountServiceAccountToken: false
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        fsGroup: 10001
+        seccompProfile:
+          type: RuntimeDefault
       containers:
         - name: train
           image: shapepose
@@ -46,19 +55,38 @@ spec:
               valueFrom:
                 fieldRef:
                   fieldPath: metadata.annotations['batch.kubernetes.io/job-completion-index']
+            # The root filesystem is read-only: Mesa's runtime folder and shader cache live on
+            # the emptyDir at /tmp.
+            - name: XDG_RUNTIME_DIR
+              value: /tmp/runtime
+            - name: XDG_CACHE_HOME
+              value: /tmp/cache
           ports:
             - name: metrics
               containerPort: 9100
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            privileged: false
+            capabilities:
+              drop: ["ALL"]
+          # A VAEsp at batch 32 on the CPU peaks at about 1.1 GiB resident (measured with `ps`
+          # on the generalising can run, 2026-12-17); the GQN and the VAE take less.
           resources:
             requests:
               cpu: "2"
-              memory: 4Gi
+              memory: 1536Mi
             limits:
-              memory: 8Gi
+              memory: 3Gi
           volumeMounts:
             - name: runs
               mountPath: /runs
+            - name: tmp
+              mountPath: /tmp
       volumes:
         - name: runs
           persistentVolumeClaim:
             claimName: shapepose-runs
+        - name: tmp
+          emptyDir:
+            sizeLimit: 256Mi
