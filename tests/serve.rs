@@ -1435,7 +1435,9 @@ fn the_decode_route_draws_a_latent_and_one_views_shape_in_anothers_pose() {
     // The whole latent draws what the agent draws from it.
     let latent = floats(&ea["posterior"]["mean"]);
     let served = drawn(decode(json!({"latent": latent})));
-    let direct = agent.decode(&[latent.clone()], &[pose]).unwrap();
+    let direct = agent
+        .decode(std::slice::from_ref(&latent), &[pose])
+        .unwrap();
     assert!(common::mse(&served, 0, &direct, 0) < 1e-5);
     // A's shape in B's pose: the latent put together from the two encodes.
     let (shape, pose_part) = (floats(&ea["shape"]["mean"]), floats(&eb["pose"]["mean"]));
@@ -1471,4 +1473,152 @@ fn the_decode_route_draws_a_latent_and_one_views_shape_in_anothers_pose() {
     ]
     .concat();
     assert_eq!(whole, parts);
+}
+
+/// A view as the raw little-endian `FP32` `[1, 120, 120, 3]` (HWC) tensor the Open Inference
+/// Protocol takes.
+fn hwc_tensor(png: &[u8], path: &Path) {
+    let planar = observation_from_bytes(png).unwrap();
+    let plane = 120 * 120;
+    let view = planar.view(0);
+    let bytes: Vec<u8> = (0..plane)
+        .flat_map(|at| (0..3).map(move |c| view[c * plane + at]))
+        .flat_map(f32::to_le_bytes)
+        .collect();
+    std::fs::write(path, bytes).unwrap();
+}
+
+fn close(a: &[f32], b: &[f32], what: &str) {
+    assert_eq!(a.len(), b.len(), "{what}");
+    for (x, y) in a.iter().zip(b) {
+        assert!((x - y).abs() < 1e-4, "{what}: {a:?} vs {b:?}");
+    }
+}
+
+#[test]
+fn tritons_own_client_speaks_the_open_inference_protocol_and_gets_the_json_apis_numbers() {
+    let runs = runs_with_tiny_model();
+    let (server, http) = start(runs.path(), |_| {});
+    let (a, b) = (
+        render(&http, 1000, 30.0, 20.0),
+        render(&http, 1001, -60.0, 40.0),
+    );
+    let dir = tempfile::tempdir().unwrap();
+    hwc_tensor(&a, &dir.path().join("a.f32"));
+    hwc_tensor(&b, &dir.path().join("b.f32"));
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/clients/open_inference.py");
+    let out = Command::new("python3")
+        .arg(&script)
+        .arg(server.address().to_string())
+        .arg(dir.path().join("a.f32"))
+        .arg(dir.path().join("b.f32"))
+        .output()
+        .expect("python3 runs (scripts/setup installs it with tritonclient[http])");
+    assert!(
+        out.status.success(),
+        "the Triton client failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v2: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v2["live"], true);
+    assert_eq!(v2["ready"], true);
+    assert_eq!(v2["model_ready"], true);
+    let inputs: Vec<&str> = v2["metadata"]["inputs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|i| i["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(inputs, ["IMAGE", "PREFERRED_IMAGE", "CURRENT_POSE"]);
+
+    let rows =
+        |value: &Value| -> Vec<Vec<f32>> { value.as_array().unwrap().iter().map(floats).collect() };
+    let encode = |png: &[u8]| {
+        http.post_json(ENCODE, &json!({"image": base64(png)}))
+            .json()
+    };
+    let (ea, eb) = (encode(&a), encode(&b));
+    close(
+        &rows(&v2["encode_json"]["MEAN"])[0],
+        &floats(&ea["posterior"]["mean"]),
+        "encode",
+    );
+    close(
+        &rows(&v2["encode_json"]["LOG_VAR"])[0],
+        &floats(&ea["posterior"]["logVar"]),
+        "encode log-variance",
+    );
+    // Binary tensors, two images in one request.
+    let binary = rows(&v2["encode_binary"]["MEAN"]);
+    close(
+        &binary[0],
+        &floats(&ea["posterior"]["mean"]),
+        "binary encode, first",
+    );
+    close(
+        &binary[1],
+        &floats(&eb["posterior"]["mean"]),
+        "binary encode, second",
+    );
+
+    let action = json!([0.2, 0.0, 0.1, 0.0, 0.2588, 0.0, 0.9659]);
+    let predicted = http
+        .post_json(
+            "/v1/models/can/vaesp/predict",
+            &json!({"image": base64(&a), "action": action}),
+        )
+        .json();
+    close(
+        &rows(&v2["predict"]["MEAN"])[0],
+        &floats(&predicted["belief"]["mean"]),
+        "predict",
+    );
+    close(
+        &rows(&v2["predict"]["NEXT_POSE"])[0],
+        &floats(&predicted["nextPose"]),
+        "next pose",
+    );
+    assert_eq!(
+        v2["predict"]["IMAGE"].as_array().unwrap()[0]
+            .as_array()
+            .unwrap()
+            .len(),
+        120
+    );
+
+    let plan = http
+        .post_json(
+            "/v1/models/can/vaesp/plan",
+            &json!({"image": base64(&a), "preferredImage": base64(&b), "candidates": 500, "seed": 3}),
+        )
+        .json();
+    close(
+        &rows(&v2["plan"]["ACTION"])[0],
+        &floats(&plan["chosen"]["action"]),
+        "plan action",
+    );
+    let viewpoint = &plan["chosen"]["viewpoint"];
+    close(
+        &rows(&v2["plan"]["VIEWPOINT"])[0],
+        &[
+            viewpoint["azimuth"].as_f64().unwrap() as f32,
+            viewpoint["elevation"].as_f64().unwrap() as f32,
+            viewpoint["radius"].as_f64().unwrap() as f32,
+        ],
+        "plan viewpoint",
+    );
+    close(
+        &floats(&v2["plan"]["EFE"]),
+        &[plan["chosen"]["efe"].as_f64().unwrap() as f32],
+        "plan EFE",
+    );
+
+    let errors: Vec<&str> = v2["errors"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e.as_str().unwrap_or("no error"))
+        .collect();
+    assert!(errors[0].contains("can-vaesp-encode"), "{errors:?}");
+    assert!(errors[1].contains("[N, 120, 120, 3]"), "{errors:?}");
 }

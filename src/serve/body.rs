@@ -99,31 +99,7 @@ where
                 ),
             )
         })?;
-        let timeout = request
-            .extensions()
-            .get::<BodyTimeout>()
-            .map_or(DEFAULT_BODY_TIMEOUT, |t| t.0);
-        let bytes = tokio::time::timeout(timeout, Bytes::from_request(request, state))
-            .await
-            .map_err(|_| {
-                ApiError::new(
-                    StatusCode::REQUEST_TIMEOUT,
-                    "request_timeout",
-                    format!("the body did not arrive within {} s", timeout.as_secs_f64()),
-                )
-            })?
-            .map_err(|rejection| {
-                let status = rejection.status();
-                if status == StatusCode::PAYLOAD_TOO_LARGE {
-                    ApiError::new(
-                        status,
-                        "payload_too_large",
-                        "the body is larger than the server's limit (see --max-body-bytes)",
-                    )
-                } else {
-                    ApiError::new(status, "unreadable_body", rejection.body_text())
-                }
-            })?;
+        let bytes = read_body(request, state).await?;
         let name = std::any::type_name::<T>()
             .rsplit("::")
             .next()
@@ -144,6 +120,36 @@ where
         };
         Ok(Self { message, encoding })
     }
+}
+
+/// The whole body of `request`, within the route's [`BodyTimeout`] (408 past it) and the body
+/// limit (413).
+pub async fn read_body<S: Send + Sync>(request: Request, state: &S) -> Result<Bytes, ApiError> {
+    let timeout = request
+        .extensions()
+        .get::<BodyTimeout>()
+        .map_or(DEFAULT_BODY_TIMEOUT, |t| t.0);
+    tokio::time::timeout(timeout, Bytes::from_request(request, state))
+        .await
+        .map_err(|_| {
+            ApiError::new(
+                StatusCode::REQUEST_TIMEOUT,
+                "request_timeout",
+                format!("the body did not arrive within {} s", timeout.as_secs_f64()),
+            )
+        })?
+        .map_err(|rejection| {
+            let status = rejection.status();
+            if status == StatusCode::PAYLOAD_TOO_LARGE {
+                ApiError::new(
+                    status,
+                    "payload_too_large",
+                    "the body is larger than the server's limit (see --max-body-bytes)",
+                )
+            } else {
+                ApiError::new(status, "unreadable_body", rejection.body_text())
+            }
+        })
 }
 
 /// A contract message as an answer, in the request's encoding.

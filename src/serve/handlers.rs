@@ -331,34 +331,23 @@ pub async fn plan(
     let preferred = state
         .decode_image(message.preferred_image, "preferredImage")
         .await?;
-    let options = PlanOptions {
-        candidates: candidates as usize,
-        seed: message.seed.unwrap_or(0),
-        ranges: Some(served.ranges),
-        keep_best: best as usize,
-        ..PlanOptions::default()
-    };
-    let plan = served
-        .worker
-        .ask(|reply| Job::Plan {
-            image,
-            preferred,
-            current,
-            options,
-            reply,
-        })
+    let plan = state
+        .plan_on(
+            &served,
+            PlannedView {
+                image,
+                preferred,
+                current,
+            },
+            PlanOptions {
+                candidates: candidates as usize,
+                seed: message.seed.unwrap_or(0),
+                ranges: Some(served.ranges),
+                keep_best: best as usize,
+                ..PlanOptions::default()
+            },
+        )
         .await?;
-    let labels = [served.category.name(), served.kind.name()];
-    state
-        .metrics
-        .plan_candidates
-        .with_label_values(&labels)
-        .inc_by(u64::from(candidates));
-    state
-        .metrics
-        .plan_seconds
-        .with_label_values(&labels)
-        .inc_by(plan.seconds);
     Ok(ApiReply {
         message: proto::PlanResponse {
             chosen: Some(candidate_message(&plan.chosen)),
@@ -511,7 +500,52 @@ pub async fn wrong_method() -> ApiError {
     )
 }
 
+/// What a plan starts from: the observation, where it was taken, and the preferred view.
+pub struct PlannedView {
+    /// The observation.
+    pub image: ImageBatch,
+    /// The preferred view.
+    pub preferred: ImageBatch,
+    /// The pose the observation was taken from.
+    pub current: Pose,
+}
+
 impl AppState {
+    /// Runs one plan on `served`'s worker and counts it in the plan metrics (for `/v1` and
+    /// `/v2` alike).
+    pub async fn plan_on(
+        &self,
+        served: &ServedModel,
+        view: PlannedView,
+        options: PlanOptions,
+    ) -> Result<crate::agent::Plan, ApiError> {
+        let PlannedView {
+            image,
+            preferred,
+            current,
+        } = view;
+        let plan = served
+            .worker
+            .ask(|reply| Job::Plan {
+                image,
+                preferred,
+                current,
+                options,
+                reply,
+            })
+            .await?;
+        let labels = [served.category.name(), served.kind.name()];
+        self.metrics
+            .plan_candidates
+            .with_label_values(&labels)
+            .inc_by(options.candidates as u64);
+        self.metrics
+            .plan_seconds
+            .with_label_values(&labels)
+            .inc_by(plan.seconds);
+        Ok(plan)
+    }
+
     /// The served model named by a route's `{category}/{model}` segments, or 404 (400 for
     /// segments that are not text).
     fn model_at(
@@ -524,7 +558,7 @@ impl AppState {
     }
 
     /// The served model named by the path segments, or 404.
-    fn model(&self, category: &str, model: &str) -> Result<Arc<ServedModel>, ApiError> {
+    pub(super) fn model(&self, category: &str, model: &str) -> Result<Arc<ServedModel>, ApiError> {
         let category = parse_category(category)?;
         let kind: ModelKind = model
             .parse()
@@ -669,7 +703,11 @@ fn parse_category(name: &str) -> Result<Category, ApiError> {
 const MAX_POSE_VALUE: f32 = 1000.0;
 
 /// Exactly seven finite numbers of at most [`MAX_POSE_VALUE`], or 400 `code` naming `what`.
-fn seven(code: &'static str, what: &str, values: &[f32]) -> Result<[f32; POSE_LEN], ApiError> {
+pub(super) fn seven(
+    code: &'static str,
+    what: &str,
+    values: &[f32],
+) -> Result<[f32; POSE_LEN], ApiError> {
     let array: [f32; POSE_LEN] = values.try_into().map_err(|_| {
         ApiError::bad_request(
             code,
@@ -694,7 +732,7 @@ fn seven(code: &'static str, what: &str, values: &[f32]) -> Result<[f32; POSE_LE
 }
 
 /// The request's current pose, or the default view when it gives none.
-fn current_pose(values: &[f32]) -> Result<Pose, ApiError> {
+pub(super) fn current_pose(values: &[f32]) -> Result<Pose, ApiError> {
     if values.is_empty() {
         return Ok(Viewpoint::new(0.0, DEFAULT_ELEVATION, DEFAULT_RADIUS)
             .expect("the default viewpoint is valid")
@@ -706,7 +744,7 @@ fn current_pose(values: &[f32]) -> Result<Pose, ApiError> {
 
 /// The request's candidate count (the agent's default when it gives none), within the limit
 /// of a `kind` model.
-fn candidate_count(requested: Option<u32>, kind: ModelKind) -> Result<u32, ApiError> {
+pub(super) fn candidate_count(requested: Option<u32>, kind: ModelKind) -> Result<u32, ApiError> {
     let candidates = requested.unwrap_or(crate::agent::DEFAULT_CANDIDATES as u32);
     let limit = max_plan_candidates(kind);
     if !(1..=limit).contains(&candidates) {

@@ -15,6 +15,7 @@
 //! | `POST /v1/render` | a PNG of a procedural instance |
 //! | `POST /v1/reach` | a closed-loop reach in the server's renderer |
 //! | `GET /metrics` | Prometheus text ([`metrics`]) |
+//! | `/v2/...` | the Open Inference Protocol (KServe v2) over the same models ([`inference_protocol`]) |
 //!
 //! Every request is bounded: its headers by a read timeout and the connections by a cap
 //! ([`connections`]), `/v1` by a bearer token when one is set and by a bound on requests in
@@ -31,6 +32,7 @@ pub mod body;
 pub mod connections;
 pub mod error;
 pub mod handlers;
+pub mod inference_protocol;
 pub mod load;
 pub mod metrics;
 pub mod proto;
@@ -198,6 +200,12 @@ pub fn router(state: Arc<AppState>, options: &ServeOptions) -> Router {
         )
         .route("/v1/render", post(handlers::render))
         .route("/v1/reach", post(handlers::reach))
+        .route("/v2/models/{name}", get(inference_protocol::model_metadata))
+        .route(
+            "/v2/models/{name}/ready",
+            get(inference_protocol::model_ready),
+        )
+        .route("/v2/models/{name}/infer", post(inference_protocol::infer))
         .route_layer(axum::middleware::from_fn_with_state(
             admission,
             admission::admit,
@@ -206,6 +214,9 @@ pub fn router(state: Arc<AppState>, options: &ServeOptions) -> Router {
         .route("/healthz", get(handlers::healthz))
         .route("/readyz", get(handlers::readyz))
         .route("/metrics", get(handlers::metrics))
+        .route("/v2", get(inference_protocol::server_metadata))
+        .route("/v2/health/live", get(inference_protocol::live))
+        .route("/v2/health/ready", get(inference_protocol::ready))
         .merge(api)
         .method_not_allowed_fallback(handlers::wrong_method)
         // Inside the observing layer, so a panic is answered, counted and logged like any 500.
