@@ -323,8 +323,8 @@ fn the_image_runs_as_a_numeric_non_root_user() {
     let last_stage = dockerfile.rsplit("\nFROM ").next().unwrap();
     let user = last_stage
         .lines()
-        .filter_map(|l| l.strip_prefix("USER "))
-        .last()
+        .rev()
+        .find_map(|l| l.strip_prefix("USER "))
         .expect("the runtime stage sets a USER");
     let uid: u32 = user
         .split(':')

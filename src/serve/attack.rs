@@ -252,9 +252,10 @@ fn large_png() -> Result<Vec<u8>> {
     Ok(png)
 }
 
-fn encode_body(image: &[u8]) -> reqwest::Body {
+/// The JSON body of an encode request for `image` (built once, then shared by every send).
+fn encode_body(image: &[u8]) -> axum::body::Bytes {
     let image = base64::engine::general_purpose::STANDARD.encode(image);
-    reqwest::Body::from(json!({ "image": image }).to_string())
+    axum::body::Bytes::from(json!({ "image": image }).to_string())
 }
 
 /// Status counts of a set of answers, e.g. `400 ×64, 503 ×12`.
@@ -347,7 +348,7 @@ async fn attacks(options: &AttackOptions) -> Result<AttackReport> {
     // A flood of both bombs, with a normal client meanwhile.
     let watch = Watch::start(&target);
     let until = Instant::now() + Duration::from_secs_f64(options.flood_seconds);
-    let bombs = Arc::new([jpeg.clone(), png.clone()]);
+    let bombs = Arc::new([encode_body(&jpeg), encode_body(&png)]);
     let flooders: Vec<_> = (0..options.clients)
         .map(|i| {
             let (client, url, bombs) = (client.clone(), encode_url.clone(), bombs.clone());
@@ -358,7 +359,7 @@ async fn attacks(options: &AttackOptions) -> Result<AttackReport> {
                     let sent = client
                         .post(&url)
                         .header("content-type", "application/json")
-                        .body(encode_body(&bombs[n % 2]))
+                        .body(bombs[n % 2].clone())
                         .send()
                         .await;
                     statuses.push(sent.map_or(0, |r| r.status().as_u16()));
@@ -368,13 +369,14 @@ async fn attacks(options: &AttackOptions) -> Result<AttackReport> {
             })
         })
         .collect();
+    let view_body = encode_body(&view);
     let mut normal = Vec::new();
     while Instant::now() < until {
         let started = Instant::now();
         let status = client
             .post(&encode_url)
             .header("content-type", "application/json")
-            .body(encode_body(&view))
+            .body(view_body.clone())
             .send()
             .await
             .map_or(0, |r| r.status().as_u16());
@@ -513,8 +515,7 @@ async fn attacks(options: &AttackOptions) -> Result<AttackReport> {
 
     // 400 concurrent encodes of 7.8 MB bodies.
     let large = large_png()?;
-    let body = base64::engine::general_purpose::STANDARD.encode(&large);
-    let body = axum::body::Bytes::from(json!({ "image": body }).to_string());
+    let body = encode_body(&large);
     let watch = Watch::start(&target);
     let sends: Vec<_> = (0..400)
         .map(|_| {

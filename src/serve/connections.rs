@@ -34,7 +34,10 @@ impl Default for ConnectionLimits {
     fn default() -> Self {
         Self {
             header_read_timeout: Duration::from_secs(10),
-            max_connections: 1024,
+            // A silent connection costs a descriptor and a few KB until the header timeout
+            // closes it: far more than an attack of a thousand fits, and `serve` lowers the cap
+            // to the descriptors it may open.
+            max_connections: 10_000,
             // Below the 75 s grace period of deploy/k8s/server.yaml, and above the request
             // timeout, so a request already running is answered.
             drain_timeout: Duration::from_secs(65),

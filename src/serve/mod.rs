@@ -76,6 +76,10 @@ const DECODE_SLOTS: usize = 2;
 /// that a normal load is never refused here.
 const DECODE_QUEUE: usize = 32;
 
+/// File descriptors kept for other than connections: checkpoints, the runs folder's walk, the
+/// renderer's device, logs.
+const OTHER_DESCRIPTORS: u64 = 256;
+
 /// How often freed memory is handed back to the system (see [`return_freed_memory`]).
 const TRIM_INTERVAL: Duration = Duration::from_secs(10);
 
@@ -361,8 +365,21 @@ pub fn serve(
         decode_slots: Arc::new(Semaphore::new(DECODE_SLOTS)),
         metrics: metrics.clone(),
     });
+    let mut limits = options.connections;
     match connections::raise_open_file_limit() {
-        Some(limit) => tracing::debug!("open files allowed: {limit}"),
+        Some(files) => {
+            // Connections beyond the descriptors left over would fail to accept anyway, and
+            // the runs folder, models and renderer need some of their own.
+            let fit =
+                usize::try_from(files.saturating_sub(OTHER_DESCRIPTORS)).unwrap_or(usize::MAX);
+            if limits.max_connections > fit {
+                tracing::warn!(
+                    "at most {fit} connections: the process may open {files} files (--max-connections {})",
+                    limits.max_connections
+                );
+                limits.max_connections = fit.max(1);
+            }
+        }
         None => tracing::warn!("cannot read the limit on open files"),
     }
     let app = router(state, &options);
@@ -384,7 +401,7 @@ pub fn serve(
         ));
         let trimmer = tokio::spawn(return_freed_memory(TRIM_INTERVAL));
         let drained =
-            connections::serve_connections(listener, app, options.connections, metrics, shutdown)
+            connections::serve_connections(listener, app, limits, metrics, shutdown)
                 .await;
         reloader.abort();
         trimmer.abort();
