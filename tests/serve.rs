@@ -1388,6 +1388,20 @@ fn bad_checkpoints_are_recorded_as_failed_and_never_stop_the_start_or_other_mode
         metric_value(&metrics, "shapepose_model_loads_total{result=\"error\"}"),
         2.0
     );
+    // The linked GQN serves, within its own candidate limit (it decodes an image per candidate).
+    let view = render(&http, 1000, 30.0, 20.0);
+    let gqn_plan = |candidates: u32| {
+        http.post_json(
+            "/v1/models/can/gqn/plan",
+            &json!({"image": base64(&view), "preferredImage": base64(&view), "candidates": candidates}),
+        )
+    };
+    let message = gqn_plan(10_001).assert_error(400, "invalid_candidates");
+    assert!(
+        message.contains("between 1 and 10000 for a gqn"),
+        "{message}"
+    );
+    assert_eq!(gqn_plan(64).status, 200);
     // A later refresh neither panics nor reports them again; the good models still reload.
     let summary = server.registry().refresh();
     assert!(summary.failed.is_empty(), "{summary:?}");
@@ -1621,4 +1635,79 @@ fn tritons_own_client_speaks_the_open_inference_protocol_and_gets_the_json_apis_
         .collect();
     assert!(errors[0].contains("can-vaesp-encode"), "{errors:?}");
     assert!(errors[1].contains("[N, 120, 120, 3]"), "{errors:?}");
+}
+
+/// The resident memory of process `pid` in MiB.
+fn resident_mib(pid: u32) -> f64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    let kb: f64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .unwrap();
+    kb / 1024.0
+}
+
+#[test]
+fn an_idle_server_hands_the_memory_of_a_burst_back() {
+    let runs = runs_with_tiny_model();
+    let port = free_port();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_shapepose"))
+        .args(["serve", "--runs", runs.path().to_str().unwrap()])
+        .args(["--addr", &format!("127.0.0.1:{port}")])
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let address: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while std::net::TcpStream::connect(address).is_err() {
+        assert!(Instant::now() < deadline, "the server never listened");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let http = Http::new(address);
+    assert_eq!(http.get("/healthz").status, 200);
+    let fresh = resident_mib(child.id());
+    // A burst of 32 concurrent encodes of 1400² noise (6 MB decoded each, 7.8 MB bodies, under the
+    // 8 MiB limit): with the trainer's allocator tuning, the server stayed at its peak.
+    let mut state = 0x2545_F491_4F6C_DD1Du64;
+    let noise = image::RgbImage::from_fn(1400, 1400, |_, _| {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        let [r, g, b, ..] = state.to_le_bytes();
+        image::Rgb([r, g, b])
+    });
+    let mut png = Vec::new();
+    noise
+        .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .unwrap();
+    let body = json!({"image": base64(&png)}).to_string();
+    let answers = http.runtime.block_on(async {
+        let requests = (0..32).map(|_| {
+            http.client
+                .post(format!("{}{ENCODE}", http.base))
+                .header("content-type", "application/json")
+                .body(body.clone())
+        });
+        concurrent_answers(requests).await
+    });
+    assert!(answers.iter().any(|(status, _)| *status == 200));
+    let peak = resident_mib(child.id());
+    // The trim runs every 10 s.
+    let deadline = Instant::now() + Duration::from_secs(25);
+    let idle = loop {
+        let now = resident_mib(child.id());
+        if now <= 2.0 * fresh || Instant::now() > deadline {
+            break now;
+        }
+        std::thread::sleep(Duration::from_millis(500));
+    };
+    // SAFETY: sending a signal to a child process of this test.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    child.wait().unwrap();
+    assert!(
+        idle <= 2.0 * fresh,
+        "{fresh:.0} MiB fresh, {peak:.0} MiB after the burst, still {idle:.0} MiB idle"
+    );
 }
