@@ -1637,18 +1637,6 @@ fn tritons_own_client_speaks_the_open_inference_protocol_and_gets_the_json_apis_
     assert!(errors[1].contains("[N, 120, 120, 3]"), "{errors:?}");
 }
 
-/// The resident memory of process `pid` in MiB.
-fn resident_mib(pid: u32) -> f64 {
-    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
-    let kb: f64 = status
-        .lines()
-        .find_map(|l| l.strip_prefix("VmRSS:"))
-        .and_then(|v| v.split_whitespace().next())
-        .and_then(|v| v.parse().ok())
-        .unwrap();
-    kb / 1024.0
-}
-
 #[test]
 fn an_idle_server_hands_the_memory_of_a_burst_back() {
     let runs = runs_with_tiny_model();
@@ -1667,21 +1655,10 @@ fn an_idle_server_hands_the_memory_of_a_burst_back() {
     }
     let http = Http::new(address);
     assert_eq!(http.get("/healthz").status, 200);
-    let fresh = resident_mib(child.id());
+    let fresh = shapepose::serve::load::resident_mib_of(child.id());
     // A burst of 32 concurrent encodes of 1400² noise (6 MB decoded each, 7.8 MB bodies, under the
     // 8 MiB limit): with the trainer's allocator tuning, the server stayed at its peak.
-    let mut state = 0x2545_F491_4F6C_DD1Du64;
-    let noise = image::RgbImage::from_fn(1400, 1400, |_, _| {
-        state ^= state << 13;
-        state ^= state >> 7;
-        state ^= state << 17;
-        let [r, g, b, ..] = state.to_le_bytes();
-        image::Rgb([r, g, b])
-    });
-    let mut png = Vec::new();
-    noise
-        .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
-        .unwrap();
+    let png = shapepose::serve::attack::noise_png(1400).unwrap();
     let body = json!({"image": base64(&png)}).to_string();
     let answers = http.runtime.block_on(async {
         let requests = (0..32).map(|_| {
@@ -1693,11 +1670,11 @@ fn an_idle_server_hands_the_memory_of_a_burst_back() {
         concurrent_answers(requests).await
     });
     assert!(answers.iter().any(|(status, _)| *status == 200));
-    let peak = resident_mib(child.id());
+    let peak = shapepose::serve::load::resident_mib_of(child.id());
     // The trim runs every 10 s.
     let deadline = Instant::now() + Duration::from_secs(25);
     let idle = loop {
-        let now = resident_mib(child.id());
+        let now = shapepose::serve::load::resident_mib_of(child.id());
         if now <= 2.0 * fresh || Instant::now() > deadline {
             break now;
         }
@@ -1709,5 +1686,149 @@ fn an_idle_server_hands_the_memory_of_a_burst_back() {
     assert!(
         idle <= 2.0 * fresh,
         "{fresh:.0} MiB fresh, {peak:.0} MiB after the burst, still {idle:.0} MiB idle"
+    );
+}
+
+/// Headless Chromium (Debian's, installed by scripts/setup) on `url`, with `mode` (`--dump-dom`
+/// or a `--screenshot=` path); what it printed.
+fn chromium(mode: &str, url: &str) -> String {
+    let profile = tempfile::tempdir().unwrap();
+    let out = Command::new("chromium")
+        .args([
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-quic",
+            "--no-first-run",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            "--hide-scrollbars",
+            "--window-size=1280,2200",
+            "--virtual-time-budget=30000",
+        ])
+        .arg(format!("--user-data-dir={}", profile.path().display()))
+        .arg(mode)
+        .arg(url)
+        .output()
+        .expect("chromium runs (scripts/setup installs Debian's chromium)");
+    assert!(
+        out.status.success(),
+        "chromium failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// The text of every `<span class="{class}">` in `dom`.
+fn spans<'a>(dom: &'a str, class: &str) -> Vec<&'a str> {
+    let open = format!("<span class=\"{class}\">");
+    dom.split(&open)
+        .skip(1)
+        .map(|rest| rest.split('<').next().unwrap())
+        .collect()
+}
+
+#[test]
+fn the_page_runs_a_reach_in_a_real_browser_and_shows_the_servers_errors() {
+    let runs = runs_with_tiny_model();
+    let (_server, http) = start(runs.path(), |_| {});
+    let page = http.get("/");
+    assert_eq!(page.status, 200);
+    assert_eq!(page.content_type, "text/html; charset=utf-8");
+    for (path, kind) in [
+        ("/page/app.js", "text/javascript; charset=utf-8"),
+        ("/page/style.css", "text/css; charset=utf-8"),
+    ] {
+        let asset = http.get(path);
+        assert_eq!(
+            (asset.status, asset.content_type.as_str()),
+            (200, kind),
+            "{path}"
+        );
+    }
+
+    let url = format!(
+        "{}/?model=can/vaesp&instance=1000&start=0,10&preferred=90,30&steps=3&candidates=300&run=1&swap=1",
+        http.base
+    );
+    let dom = chromium("--dump-dom", &url);
+    for step in 1..=3 {
+        assert!(
+            dom.contains(&format!("data-step=\"{step}\"")),
+            "no step {step}: {dom}"
+        );
+    }
+    assert!(!dom.contains("data-step=\"4\""));
+    // Each step shows the rendered, the imagined and the preferred view, as real PNGs.
+    for class in ["rendered", "imagined", "goal"] {
+        let images = dom
+            .matches(&format!(
+                "class=\"{class}\" width=\"120\" height=\"120\" src=\"data:image/png;base64,iVBOR"
+            ))
+            .count();
+        assert_eq!(images, 3, "{class} images: {dom}");
+    }
+    let efe = spans(&dom, "efe");
+    assert_eq!(efe.len(), 3);
+    assert!(
+        efe.iter()
+            .all(|e| e.parse::<f32>().is_ok_and(f32::is_finite)),
+        "{efe:?}"
+    );
+    let errors = spans(&dom, "angular-error");
+    assert_eq!(errors.len(), 3);
+    for error in &errors {
+        let degrees: f32 = error.trim_end_matches('°').parse().unwrap();
+        assert!((0.0..=180.0).contains(&degrees), "{errors:?}");
+    }
+    assert_eq!(spans(&dom, "seconds").len(), 3);
+    // The swap grid drew four views through the decode route.
+    for id in ["swap-00", "swap-01", "swap-10", "swap-11"] {
+        let at = dom.find(&format!("id=\"{id}\"")).unwrap();
+        let tag = &dom[dom[..at].rfind('<').unwrap()..at + dom[at..].find('>').unwrap()];
+        assert!(tag.contains("src=\"data:image/png;base64,"), "{id}: {tag}");
+    }
+    assert!(dom.contains("id=\"error\" role=\"alert\" aria-live=\"assertive\"></p>"));
+
+    // A screenshot, as a person sees it: the views are drawn (black backgrounds with an object
+    // on them), not blank.
+    let shot = tempfile::tempdir().unwrap();
+    let path = shot.path().join("page.png");
+    chromium(&format!("--screenshot={}", path.display()), &url);
+    let screenshot = image::open(&path).unwrap().to_rgb8();
+    let (mut black, mut coloured) = (0usize, 0usize);
+    for p in screenshot.pixels() {
+        let [r, g, b] = p.0.map(i32::from);
+        if r.max(g).max(b) < 8 {
+            black += 1;
+        } else if (r - g).abs().max((g - b).abs()).max((r - b).abs()) > 24 {
+            coloured += 1;
+        }
+    }
+    // Eight rendered 120² views (start, preferred, and per step the rendered and the preferred one)
+    // are mostly black background: at least five views' worth (the page itself has none).
+    assert!(
+        black > 5 * 120 * 120,
+        "{black} black pixels: the views are missing"
+    );
+    assert!(
+        coloured > 2_000,
+        "{coloured} coloured pixels: the views are blank"
+    );
+    std::fs::copy(
+        &path,
+        Path::new(env!("CARGO_TARGET_TMPDIR")).join("page.png"),
+    )
+    .unwrap();
+
+    // A bad input on the page shows the server's own message.
+    let bad = chromium(
+        "--dump-dom",
+        &format!("{}/?model=can/vaesp&steps=0&run=1", http.base),
+    );
+    assert!(
+        bad.contains("aria-live=\"assertive\">steps must be between 1 and 20, got 0</p>"),
+        "{bad}"
     );
 }

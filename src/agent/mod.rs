@@ -265,6 +265,8 @@ pub struct ReachStep {
     pub observation: ImageBatch,
     /// The view the model imagined for the action.
     pub imagined: ImageBatch,
+    /// Seconds the step took: its plan, the move and the new observation's render.
+    pub seconds: f64,
 }
 
 impl Agent {
@@ -761,6 +763,7 @@ impl Agent {
             // Staying put and the previous step's best candidates compete with the new draw, so
             // the loop moves only where the latest observation's posterior says it gains.
             seeds.insert(0, viewpoint);
+            let started = Instant::now();
             let plan = self.plan_seeded(
                 &observation,
                 &pose,
@@ -784,6 +787,7 @@ impl Agent {
                 efe: plan.chosen.efe,
                 observation: observation.clone(),
                 imagined: plan.imagined,
+                seconds: started.elapsed().as_secs_f64(),
             });
         }
         Ok(trajectory)

@@ -19,6 +19,7 @@ use serde_json::json;
 use std::io::{Read, Write};
 use std::net::TcpStream;
 
+use super::load::resident_mib_of;
 use crate::mesh::procedural::Category;
 
 /// What `bench attack` runs (its command-line arguments).
@@ -133,20 +134,6 @@ impl Drop for Target {
     }
 }
 
-/// A process's resident memory in MiB (Linux's `/proc`; `NaN` elsewhere).
-fn resident_mib_of(pid: u32) -> f64 {
-    std::fs::read_to_string(format!("/proc/{pid}/status"))
-        .ok()
-        .and_then(|status| {
-            status
-                .lines()
-                .find(|l| l.starts_with("VmRSS:"))
-                .and_then(|l| l.split_whitespace().nth(1))
-                .and_then(|kb| kb.parse::<f64>().ok())
-        })
-        .map_or(f64::NAN, |kb| kb / 1024.0)
-}
-
 /// Samples the server's memory and health while an attack runs.
 struct Watch {
     stop: Arc<AtomicBool>,
@@ -237,10 +224,11 @@ fn png_bomb() -> Result<Vec<u8>> {
     Ok(png)
 }
 
-/// A valid PNG of random noise, large enough that its JSON body is about 7.8 MB.
-fn large_png() -> Result<Vec<u8>> {
+/// A valid PNG of `side`² pixels of seeded noise (which PNG cannot compress): 1400² is 5.9 MB, a
+/// 7.8 MB JSON body.
+pub fn noise_png(side: u32) -> Result<Vec<u8>> {
     let mut state = 0x9E37_79B9_7F4A_7C15u64;
-    let image = image::RgbImage::from_fn(1400, 1400, |_, _| {
+    let image = image::RgbImage::from_fn(side, side, |_, _| {
         state ^= state << 13;
         state ^= state >> 7;
         state ^= state << 17;
@@ -514,7 +502,7 @@ async fn attacks(options: &AttackOptions) -> Result<AttackReport> {
     );
 
     // 400 concurrent encodes of 7.8 MB bodies.
-    let large = large_png()?;
+    let large = noise_png(1400)?;
     let body = encode_body(&large);
     let watch = Watch::start(&target);
     let sends: Vec<_> = (0..400)

@@ -173,15 +173,7 @@ pub async fn predict(
         .map_err(|e| ApiError::bad_request("invalid_action", format!("action: {e}")))?;
     let current = current_pose(&message.current_pose)?;
     let image = state.decode_image(message.image, "image").await?;
-    let prediction = served
-        .worker
-        .ask(|reply| Job::Predict {
-            image,
-            current,
-            action,
-            reply,
-        })
-        .await?;
+    let prediction = state.predict_on(&served, (image, current), action).await?;
     let (shape, pose) = split_belief(&served, &prediction.belief);
     Ok(ApiReply {
         message: proto::PredictResponse {
@@ -331,22 +323,13 @@ pub async fn plan(
     let preferred = state
         .decode_image(message.preferred_image, "preferredImage")
         .await?;
+    let budget = PlanBudget {
+        candidates,
+        seed: message.seed.unwrap_or(0),
+        keep_best: best as usize,
+    };
     let plan = state
-        .plan_on(
-            &served,
-            PlannedView {
-                image,
-                preferred,
-                current,
-            },
-            PlanOptions {
-                candidates: candidates as usize,
-                seed: message.seed.unwrap_or(0),
-                ranges: Some(served.ranges),
-                keep_best: best as usize,
-                ..PlanOptions::default()
-            },
-        )
+        .plan_on(&served, (image, current), preferred, budget)
         .await?;
     Ok(ApiReply {
         message: proto::PlanResponse {
@@ -470,6 +453,8 @@ pub async fn reach(
                 efe: step.efe,
                 image: png(&step.observation)?,
                 mse: mse(&step.observation),
+                imagined_image: png(&step.imagined)?,
+                seconds: step.seconds,
             })
         })
         .collect::<Result<Vec<_>, ApiError>>()?;
@@ -500,30 +485,34 @@ pub async fn wrong_method() -> ApiError {
     )
 }
 
-/// What a plan starts from: the observation, where it was taken, and the preferred view.
-pub struct PlannedView {
-    /// The observation.
-    pub image: ImageBatch,
-    /// The preferred view.
-    pub preferred: ImageBatch,
-    /// The pose the observation was taken from.
-    pub current: Pose,
+/// How much a plan searches and what it returns.
+#[derive(Debug, Clone, Copy)]
+pub struct PlanBudget {
+    /// Candidates scored (already checked against the model's limit).
+    pub candidates: u32,
+    /// The seed of their draw.
+    pub seed: u64,
+    /// The best candidates returned.
+    pub keep_best: usize,
 }
 
 impl AppState {
-    /// Runs one plan on `served`'s worker and counts it in the plan metrics (for `/v1` and
-    /// `/v2` alike).
+    /// Runs one plan from `image` (taken at `current`) toward `preferred` on `served`'s worker,
+    /// and counts it in the plan metrics (for `/v1` and `/v2` alike).
     pub async fn plan_on(
         &self,
         served: &ServedModel,
-        view: PlannedView,
-        options: PlanOptions,
+        (image, current): (ImageBatch, Pose),
+        preferred: ImageBatch,
+        budget: PlanBudget,
     ) -> Result<crate::agent::Plan, ApiError> {
-        let PlannedView {
-            image,
-            preferred,
-            current,
-        } = view;
+        let options = PlanOptions {
+            candidates: budget.candidates as usize,
+            seed: budget.seed,
+            ranges: Some(served.ranges),
+            keep_best: budget.keep_best,
+            ..PlanOptions::default()
+        };
         let plan = served
             .worker
             .ask(|reply| Job::Plan {
@@ -538,12 +527,31 @@ impl AppState {
         self.metrics
             .plan_candidates
             .with_label_values(&labels)
-            .inc_by(options.candidates as u64);
+            .inc_by(u64::from(budget.candidates));
         self.metrics
             .plan_seconds
             .with_label_values(&labels)
             .inc_by(plan.seconds);
         Ok(plan)
+    }
+
+    /// The belief and imagined view after `action` from `image` (taken at `current`), on
+    /// `served`'s worker.
+    pub async fn predict_on(
+        &self,
+        served: &ServedModel,
+        (image, current): (ImageBatch, Pose),
+        action: Action,
+    ) -> Result<crate::agent::Prediction, ApiError> {
+        served
+            .worker
+            .ask(|reply| Job::Predict {
+                image,
+                current,
+                action,
+                reply,
+            })
+            .await
     }
 
     /// The served model named by a route's `{category}/{model}` segments, or 404 (400 for

@@ -26,10 +26,9 @@ use serde_json::{Value, json};
 use super::AppState;
 use super::body::read_body;
 use super::error::ApiError;
-use super::handlers::{self, PlannedView};
+use super::handlers::{self, PlanBudget};
 use super::registry::ServedModel;
 use super::worker::Job;
-use crate::agent::PlanOptions;
 use crate::camera::{Action, POSE_LEN};
 use crate::render::{IMAGE_SIZE, ImageBatch, VIEW_LEN};
 
@@ -485,15 +484,7 @@ pub async fn infer(
             let action =
                 Action::from_array(seven_of(&required(&mut tensors, "ACTION")?, "ACTION")?)
                     .map_err(|e| bad(format!("ACTION: {e}")))?;
-            let prediction = served
-                .worker
-                .ask(|reply| Job::Predict {
-                    image,
-                    current,
-                    action,
-                    reply,
-                })
-                .await?;
+            let prediction = state.predict_on(&served, (image, current), action).await?;
             let side = IMAGE_SIZE as usize;
             vec![
                 output("MEAN", &[1, dim], prediction.belief.mean),
@@ -517,22 +508,13 @@ pub async fn infer(
             let candidates =
                 integer(&request, "candidates")?.map(|c| u32::try_from(c).unwrap_or(u32::MAX));
             let candidates = handlers::candidate_count(candidates, served.kind)?;
+            let budget = PlanBudget {
+                candidates,
+                seed: integer(&request, "seed")?.unwrap_or(0),
+                keep_best: 1,
+            };
             let plan = state
-                .plan_on(
-                    &served,
-                    PlannedView {
-                        image,
-                        preferred,
-                        current,
-                    },
-                    PlanOptions {
-                        candidates: candidates as usize,
-                        seed: integer(&request, "seed")?.unwrap_or(0),
-                        ranges: Some(served.ranges),
-                        keep_best: 1,
-                        ..PlanOptions::default()
-                    },
-                )
+                .plan_on(&served, (image, current), preferred, budget)
                 .await?;
             let viewpoint = plan.chosen.viewpoint;
             let side = IMAGE_SIZE as usize;

@@ -195,7 +195,12 @@ async fn hammer(
 
 /// The resident memory of this process, in MiB (Linux; `NaN` elsewhere).
 fn resident_mib() -> f64 {
-    std::fs::read_to_string("/proc/self/status")
+    resident_mib_of(std::process::id())
+}
+
+/// The resident memory of process `pid`, in MiB (Linux's `/proc`; `NaN` elsewhere).
+pub fn resident_mib_of(pid: u32) -> f64 {
+    std::fs::read_to_string(format!("/proc/{pid}/status"))
         .ok()
         .and_then(|status| {
             status

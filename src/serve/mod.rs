@@ -6,6 +6,7 @@
 //!
 //! | route | answer |
 //! | --- | --- |
+//! | `GET /` | the page for people ([`page`]) |
 //! | `GET /healthz`, `GET /readyz` | liveness; readiness (models loaded, renderer up) |
 //! | `GET /v1/models` | every model's category, kind, step, parameters and latent layout |
 //! | `POST /v1/models/{category}/{model}/encode` | the posterior of an image |
@@ -35,6 +36,7 @@ pub mod handlers;
 pub mod inference_protocol;
 pub mod load;
 pub mod metrics;
+pub mod page;
 pub mod proto;
 pub mod registry;
 pub mod worker;
@@ -215,6 +217,9 @@ pub fn router(state: Arc<AppState>, options: &ServeOptions) -> Router {
             admission::admit,
         ));
     Router::new()
+        .route("/", get(page::index))
+        .route("/page/app.js", get(page::script))
+        .route("/page/style.css", get(page::style))
         .route("/healthz", get(handlers::healthz))
         .route("/readyz", get(handlers::readyz))
         .route("/metrics", get(handlers::metrics))
