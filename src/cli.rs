@@ -584,7 +584,7 @@ enum BenchCommand {
 pub fn main() -> ExitCode {
     ensure_runtime_dir();
     let cli = Cli::parse();
-    // The server hands freed memory back instead (see `serve::trim_heap`): a burst of large
+    // The server hands freed memory back instead (see `serve`'s `trim_heap`): a burst of large
     // requests must not leave an idle server at its peak.
     if !matches!(cli.command, Command::Serve(_)) {
         retain_freed_memory();

@@ -18,23 +18,18 @@ pub const MAX_IMAGE_SIDE: u32 = 2048;
 pub const MAX_DECODE_BYTES: u64 = (MAX_IMAGE_SIDE as u64).pow(2) * 8;
 
 /// An observation from any decoded image: centre-cropped to a square, resized to 120×120,
-/// transparent pixels composited on black (the renders' background), grey levels as RGB.
-pub fn observation(image: &DynamicImage) -> Result<ImageBatch> {
-    observation_of(image.clone())
-}
-
-/// [`observation`], consuming the image: apart from the decoded image itself, only one copy of it
-/// at full size is made (in 8-bit RGB or RGBA), and the crop and resize read that copy in place.
-fn observation_of(image: DynamicImage) -> Result<ImageBatch> {
+/// transparent pixels composited on black (the renders' background), grey levels as RGB. Apart
+/// from the image itself, only one copy of it at full size is made (in 8-bit RGB or RGBA), and
+/// the crop and resize read that copy in place.
+pub fn observation(image: DynamicImage) -> Result<ImageBatch> {
     let (width, height) = (image.width(), image.height());
     if width == 0 || height == 0 {
         bail!("the image is empty ({width}×{height}); expected an RGB or grey image");
     }
-    if width > MAX_IMAGE_SIDE || height > MAX_IMAGE_SIDE {
-        bail!("the image is {width}×{height}; expected at most {MAX_IMAGE_SIDE} pixels a side");
-    }
+    check_side(width, height)?;
     let side = width.min(height);
     let (left, top) = ((width - side) / 2, (height - side) / 2);
+    // `resize` copies a view that already has the models' size.
     let resized = if image.color().has_alpha() {
         // Composite on black first (premultiply in place), then resize: transparent pixels add
         // black, not their hidden colour, to the edges they are averaged into.
@@ -46,7 +41,7 @@ fn observation_of(image: DynamicImage) -> Result<ImageBatch> {
             }
         }
         let square = image::imageops::crop_imm(&rgba, left, top, side, side);
-        let rgba = resize_square(&*square);
+        let rgba = image::imageops::resize(&*square, IMAGE_SIZE, IMAGE_SIZE, FilterType::Triangle);
         RgbImage::from_fn(IMAGE_SIZE, IMAGE_SIZE, |x, y| {
             let p = rgba.get_pixel(x, y);
             Rgb([p[0], p[1], p[2]])
@@ -54,26 +49,17 @@ fn observation_of(image: DynamicImage) -> Result<ImageBatch> {
     } else {
         let rgb = image.into_rgb8();
         let square = image::imageops::crop_imm(&rgb, left, top, side, side);
-        resize_square(&*square)
+        image::imageops::resize(&*square, IMAGE_SIZE, IMAGE_SIZE, FilterType::Triangle)
     };
     Ok(ImageBatch::from_images(&[resized])?)
 }
 
-/// A square view resized to the models' 120×120 (copied as it is when already that size).
-fn resize_square<I, P>(square: &I) -> image::ImageBuffer<P, Vec<u8>>
-where
-    I: image::GenericImageView<Pixel = P>,
-    P: image::Pixel<Subpixel = u8> + 'static,
-{
-    if square.width() == IMAGE_SIZE {
-        let mut copy = image::ImageBuffer::new(IMAGE_SIZE, IMAGE_SIZE);
-        for (x, y, p) in square.pixels() {
-            copy.put_pixel(x, y, p);
-        }
-        copy
-    } else {
-        image::imageops::resize(square, IMAGE_SIZE, IMAGE_SIZE, FilterType::Triangle)
+/// `Ok` for an image of at most [`MAX_IMAGE_SIDE`] pixels a side.
+fn check_side(width: u32, height: u32) -> Result<()> {
+    if width > MAX_IMAGE_SIDE || height > MAX_IMAGE_SIDE {
+        bail!("the image is {width}×{height}; expected at most {MAX_IMAGE_SIDE} pixels a side");
     }
+    Ok(())
 }
 
 /// An observation from encoded PNG or JPEG bytes (format detected from the content). The header
@@ -95,9 +81,7 @@ pub fn observation_from_bytes(bytes: &[u8]) -> Result<ImageBatch> {
     };
     // The header alone: no pixel is decoded yet.
     let (width, height) = reader().into_dimensions().map_err(refused)?;
-    if width > MAX_IMAGE_SIDE || height > MAX_IMAGE_SIDE {
-        bail!("the image is {width}×{height}; expected at most {MAX_IMAGE_SIDE} pixels a side");
-    }
+    check_side(width, height)?;
     if format == image::ImageFormat::Jpeg {
         jpeg::check_complete(bytes, width, height)?;
     }
@@ -107,7 +91,7 @@ pub fn observation_from_bytes(bytes: &[u8]) -> Result<ImageBatch> {
     limits.max_image_height = Some(MAX_IMAGE_SIDE);
     limits.max_alloc = Some(MAX_DECODE_BYTES);
     limited.limits(limits);
-    observation_of(limited.decode().map_err(refused)?)
+    observation(limited.decode().map_err(refused)?)
 }
 
 /// Structural checks of JPEG data that the decoder does not make: it fills a missing tail with
@@ -258,7 +242,7 @@ mod tests {
     #[test]
     fn grey_images_become_rgb() {
         let image = GrayImage::from_pixel(120, 120, Luma([51]));
-        let batch = observation(&DynamicImage::ImageLuma8(image)).unwrap();
+        let batch = observation(DynamicImage::ImageLuma8(image)).unwrap();
         assert_eq!(batch.pixel(0, 7, 9), [0.2; 3]);
     }
 
@@ -270,7 +254,7 @@ mod tests {
         png.truncate(png.len() / 2);
         assert!(observation_from_bytes(&png).is_err());
         let huge = DynamicImage::ImageLuma8(GrayImage::new(MAX_IMAGE_SIDE + 1, 1));
-        let err = observation(&huge).unwrap_err().to_string();
+        let err = observation(huge).unwrap_err().to_string();
         assert!(err.contains("at most 2048"), "{err}");
         // Refused from the header: an 8192² PNG of zeros is 33 KB of deflate, 256 MiB decoded.
         let bomb = encode_png(&DynamicImage::ImageLuma8(GrayImage::new(8192, 8192)));

@@ -25,9 +25,6 @@ pub const MIN_TOKEN_LEN: usize = 16;
 /// The realm named in `WWW-Authenticate`.
 const REALM: &str = "shapepose";
 
-/// Seconds a shed client is asked to wait before it retries.
-pub const RETRY_AFTER_SECONDS: u32 = 1;
-
 /// The secret a client must send as `Authorization: Bearer <token>` on every `/v1` route.
 #[derive(Clone)]
 pub struct AuthToken(Vec<u8>);
@@ -135,22 +132,16 @@ pub async fn admit(
             .shed_requests
             .with_label_values(&[SHED_IN_FLIGHT])
             .inc();
-        return shed("the server is answering as many requests as it may at once; retry shortly");
+        return ApiError::overloaded(
+            "the server is answering as many requests as it may at once; retry shortly",
+        )
+        .into_response();
     };
     request
         .extensions_mut()
         .insert(BodyTimeout(admission.body_timeout));
     let response = next.run(request).await;
     drop(permit);
-    response
-}
-
-/// A 503 `overloaded` answer with `Retry-After`.
-pub fn shed(message: &str) -> Response {
-    let mut response = ApiError::overloaded(message).into_response();
-    response
-        .headers_mut()
-        .insert(header::RETRY_AFTER, HeaderValue::from(RETRY_AFTER_SECONDS));
     response
 }
 

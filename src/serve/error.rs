@@ -6,6 +6,12 @@ use axum::response::{IntoResponse, Response};
 
 use super::proto;
 
+/// The code of a 503 that a client may retry: a queue or bound was full.
+const OVERLOADED: &str = "overloaded";
+
+/// Seconds an overloaded answer asks its client to wait before it retries.
+pub const RETRY_AFTER_SECONDS: u32 = 1;
+
 /// An error answer: its HTTP status, a stable code, and a message for people.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ApiError {
@@ -37,9 +43,10 @@ impl ApiError {
         Self::new(StatusCode::NOT_FOUND, "not_found", message)
     }
 
-    /// 503: the work queue is full; the client may retry later.
+    /// 503: a queue or bound is full; the client may retry later (the answer says when, with
+    /// `Retry-After`).
     pub fn overloaded(message: impl Into<String>) -> Self {
-        Self::new(StatusCode::SERVICE_UNAVAILABLE, "overloaded", message)
+        Self::new(StatusCode::SERVICE_UNAVAILABLE, OVERLOADED, message)
     }
 
     /// 500: the model or renderer failed on a valid request.
@@ -75,11 +82,18 @@ impl std::error::Error for ApiError {}
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         let body = serde_json::to_vec(&self.to_proto()).expect("an error message serialises");
-        (
+        let mut response = (
             self.status,
             [(axum::http::header::CONTENT_TYPE, "application/json")],
             body,
         )
-            .into_response()
+            .into_response();
+        if self.code == OVERLOADED {
+            response.headers_mut().insert(
+                axum::http::header::RETRY_AFTER,
+                axum::http::HeaderValue::from(RETRY_AFTER_SECONDS),
+            );
+        }
+        response
     }
 }

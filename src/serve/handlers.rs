@@ -83,16 +83,7 @@ pub async fn healthz(State(state): State<Arc<AppState>>) -> ApiReply<proto::Heal
 pub async fn readyz(State(state): State<Arc<AppState>>) -> Response {
     let models = state.registry.len() as u32;
     let renderer = state.renderer.is_some();
-    let mut problems = Vec::new();
-    if models == 0 {
-        problems.push(format!(
-            "no model is loaded from {}",
-            state.registry.root().display()
-        ));
-    }
-    if !renderer {
-        problems.push("the renderer is not available".to_string());
-    }
+    let problems = state.readiness_problems();
     let ready = problems.is_empty();
     let reply = ApiReply {
         message: proto::HealthResponse {
@@ -222,9 +213,26 @@ const MAX_LATENT_VALUE: f32 = 1000.0;
 /// put together, each of the model's length and finite.
 fn latent_of(served: &ServedModel, message: &proto::DecodeRequest) -> Result<Vec<f32>, ApiError> {
     let layout = served.layout;
+    let expect = |what: &str, values: &[f32], len: usize| {
+        if values.len() == len {
+            Ok(())
+        } else {
+            Err(ApiError::bad_request(
+                "invalid_latent",
+                format!(
+                    "{what} has {} numbers; this {} expects {len}",
+                    values.len(),
+                    served.kind
+                ),
+            ))
+        }
+    };
     let parts_given = !message.shape.is_empty() || !message.pose.is_empty();
     let latent = match (message.latent.is_empty(), parts_given) {
-        (false, false) => message.latent.clone(),
+        (false, false) => {
+            expect("latent", &message.latent, layout.dim())?;
+            message.latent.clone()
+        }
         (true, true) => {
             let Some(shape_columns) = layout.shape_columns() else {
                 return Err(ApiError::bad_request(
@@ -237,20 +245,6 @@ fn latent_of(served: &ServedModel, message: &proto::DecodeRequest) -> Result<Vec
                 ));
             };
             let pose_columns = layout.pose_columns();
-            let expect = |what: &str, values: &[f32], len: usize| {
-                if values.len() == len {
-                    Ok(())
-                } else {
-                    Err(ApiError::bad_request(
-                        "invalid_latent",
-                        format!(
-                            "{what} has {} numbers; this {} expects {len}",
-                            values.len(),
-                            served.kind
-                        ),
-                    ))
-                }
-            };
             expect("shape", &message.shape, shape_columns.len())?;
             expect("pose", &message.pose, pose_columns.len())?;
             let mut latent = vec![0.0; layout.dim()];
@@ -265,28 +259,7 @@ fn latent_of(served: &ServedModel, message: &proto::DecodeRequest) -> Result<Vec
             ));
         }
     };
-    if latent.len() != layout.dim() {
-        return Err(ApiError::bad_request(
-            "invalid_latent",
-            format!(
-                "latent has {} numbers; this {} expects {}",
-                latent.len(),
-                served.kind,
-                layout.dim()
-            ),
-        ));
-    }
-    if let Some(bad) = latent
-        .iter()
-        .find(|v| !v.is_finite() || v.abs() > MAX_LATENT_VALUE)
-    {
-        return Err(ApiError::bad_request(
-            "invalid_latent",
-            format!(
-                "the latent holds {bad}; expected finite numbers of magnitude at most {MAX_LATENT_VALUE}"
-            ),
-        ));
-    }
+    bounded("invalid_latent", "the latent", &latent, MAX_LATENT_VALUE)?;
     Ok(latent)
 }
 
@@ -497,6 +470,22 @@ pub struct PlanBudget {
 }
 
 impl AppState {
+    /// Why the server is not ready to answer (`/readyz`, `/v2/health/ready`): no model loaded,
+    /// no renderer; empty when ready.
+    pub(super) fn readiness_problems(&self) -> Vec<String> {
+        let mut problems = Vec::new();
+        if self.registry.is_empty() {
+            problems.push(format!(
+                "no model is loaded from {}",
+                self.registry.root().display()
+            ));
+        }
+        if self.renderer.is_none() {
+            problems.push("the renderer is not available".to_string());
+        }
+        problems
+    }
+
     /// Runs one plan from `image` (taken at `current`) toward `preferred` on `served`'s worker,
     /// and counts it in the plan metrics (for `/v1` and `/v2` alike).
     pub async fn plan_on(
@@ -725,18 +714,20 @@ pub(super) fn seven(
             ),
         )
     })?;
-    if let Some(bad) = array
-        .iter()
-        .find(|v| !v.is_finite() || v.abs() > MAX_POSE_VALUE)
-    {
-        return Err(ApiError::bad_request(
-            code,
-            format!(
-                "{what} holds {bad}; expected finite numbers of magnitude at most {MAX_POSE_VALUE}"
-            ),
-        ));
-    }
+    bounded(code, what, &array, MAX_POSE_VALUE)?;
     Ok(array)
+}
+
+/// `Ok` when every value is finite and of magnitude at most `limit`, else 400 `code` naming
+/// `what`.
+fn bounded(code: &'static str, what: &str, values: &[f32], limit: f32) -> Result<(), ApiError> {
+    match values.iter().find(|v| !v.is_finite() || v.abs() > limit) {
+        Some(bad) => Err(ApiError::bad_request(
+            code,
+            format!("{what} holds {bad}; expected finite numbers of magnitude at most {limit}"),
+        )),
+        None => Ok(()),
+    }
 }
 
 /// The request's current pose, or the default view when it gives none.

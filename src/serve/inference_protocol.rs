@@ -98,7 +98,7 @@ pub async fn live() -> Response {
 
 /// `GET /v2/health/ready`: 200 once models are loaded and the renderer is up, else 503.
 pub async fn ready(State(state): State<Arc<AppState>>) -> Response {
-    let ready = !state.registry.is_empty() && state.renderer.is_some();
+    let ready = state.readiness_problems().is_empty();
     let status = if ready {
         StatusCode::OK
     } else {

@@ -82,7 +82,7 @@ const DECODE_QUEUE: usize = 32;
 /// renderer's device, logs.
 const OTHER_DESCRIPTORS: u64 = 256;
 
-/// How often freed memory is handed back to the system (see [`return_freed_memory`]).
+/// How often freed memory is handed back to the system (see [`trim_heap`]).
 const TRIM_INTERVAL: Duration = Duration::from_secs(10);
 
 /// How `shapepose serve` runs.
@@ -400,11 +400,17 @@ pub fn serve(
         let address = listener.local_addr()?;
         tracing::info!("serving {} models on http://{address}", registry.len());
         on_listening(address, registry.clone());
-        let reloader = tokio::spawn(reload_periodically(
-            registry.clone(),
-            options.reload_interval,
-        ));
-        let trimmer = tokio::spawn(return_freed_memory(TRIM_INTERVAL));
+        let reloader = {
+            let registry = registry.clone();
+            tokio::spawn(every(
+                options.reload_interval,
+                "a checkpoint reload (the served models are unchanged)",
+                move || {
+                    registry.refresh();
+                },
+            ))
+        };
+        let trimmer = tokio::spawn(every(TRIM_INTERVAL, "a heap trim", trim_heap));
         let drained =
             connections::serve_connections(listener, app, limits, metrics, shutdown)
                 .await;
@@ -427,40 +433,29 @@ pub fn serve(
     })
 }
 
-/// Hands memory freed by the allocator back to the system every `interval`. A burst of large
-/// requests (images, plans) leaves glibc's heap at its peak, which it keeps for reuse otherwise;
-/// an idle server should be its usual size again. The trim runs on the blocking pool.
-async fn return_freed_memory(interval: Duration) {
-    let mut ticks = tokio::time::interval(interval);
-    ticks.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    loop {
-        ticks.tick().await;
-        let _ = tokio::task::spawn_blocking(trim_heap).await;
-    }
-}
-
-/// glibc's `malloc_trim`: frees the unused top of every heap and the free pages inside them.
-pub fn trim_heap() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: `malloc_trim` takes no pointers and is safe to call from any thread.
-    unsafe {
-        libc::malloc_trim(0);
-    }
-}
-
-async fn reload_periodically(registry: Arc<ModelRegistry>, interval: Duration) {
+/// Runs `work` on the blocking pool every `interval`, the first time one interval from now (a
+/// checkpoint reload, a heap trim); a panic is logged as `what` and the next tick runs it again.
+async fn every(interval: Duration, what: &'static str, work: impl Fn() + Clone + Send + 'static) {
     let mut ticks = tokio::time::interval(interval);
     ticks.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     ticks.tick().await;
     loop {
         ticks.tick().await;
-        let registry = registry.clone();
-        if tokio::task::spawn_blocking(move || registry.refresh())
-            .await
-            .is_err()
-        {
-            tracing::error!("a checkpoint reload panicked; the served models are unchanged");
+        if tokio::task::spawn_blocking(work.clone()).await.is_err() {
+            tracing::error!("{what} panicked");
         }
+    }
+}
+
+/// Hands memory freed by the allocator back to the system (glibc's `malloc_trim`: the unused
+/// top of every heap and the free pages inside them). A burst of large requests (images, plans)
+/// leaves glibc's heap at its peak, which it keeps for reuse otherwise; an idle server should be
+/// its usual size again.
+fn trim_heap() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: `malloc_trim` takes no pointers and is safe to call from any thread.
+    unsafe {
+        libc::malloc_trim(0);
     }
 }
 
