@@ -1,12 +1,13 @@
 //! Benchmarks that print the figures the issues ask for, one line per figure.
 
+use std::fmt;
 use std::time::{Duration, Instant};
 
-use anyhow::Result;
+use anyhow::{Result, bail};
 
 use crate::camera::{ViewpointRanges, ViewpointSampler};
 use crate::mesh::procedural::{self, Category};
-use crate::render::{ImageBatch, RenderSettings, Renderer, View, describe};
+use crate::render::{ImageBatch, MAX_VIEWS_PER_CALL, RenderSettings, Renderer, View, describe};
 
 /// What `shapepose bench render` measures.
 #[derive(Debug, Clone)]
@@ -37,6 +38,8 @@ pub struct RenderBenchResult {
 /// A finished render benchmark: the figures and what they were measured on.
 #[derive(Debug, Clone)]
 pub struct RenderBench {
+    /// The mesh drawn, for people.
+    pub mesh: String,
     /// The adapter, as `name (backend, type)`.
     pub adapter: String,
     /// Triangles of the mesh drawn.
@@ -48,6 +51,15 @@ pub struct RenderBench {
 /// Renders batches of seeded random views of one mesh for `seconds` per batch size and reports
 /// views per second including read-back into host memory.
 pub fn render(options: &RenderBenchOptions) -> Result<RenderBench> {
+    if let Some(&too_big) = options.batches.iter().find(|&&b| b > MAX_VIEWS_PER_CALL) {
+        bail!("--batch {too_big} is too large; expected at most {MAX_VIEWS_PER_CALL} views");
+    }
+    if !(options.seconds.is_finite() && options.seconds > 0.0) {
+        bail!(
+            "--seconds must be a positive number, got {}",
+            options.seconds
+        );
+    }
     let renderer = Renderer::new(options.settings)?;
     let mesh = options.mesh.load()?;
     let gpu_mesh = renderer.upload(&mesh)?;
@@ -89,10 +101,31 @@ pub fn render(options: &RenderBenchOptions) -> Result<RenderBench> {
         });
     }
     Ok(RenderBench {
+        mesh: options.mesh.name(),
         adapter: describe(renderer.adapter_info()),
         triangles: mesh.triangle_count(),
         results,
     })
+}
+
+impl fmt::Display for RenderBench {
+    /// The adapter, then one line per batch size.
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(f, "adapter: {}", self.adapter)?;
+        for r in &self.results {
+            writeln!(
+                f,
+                "render {} ({} triangles) batch {:>4}: {:>8.1} views/s  {:>8.2} ms/batch  ({} batches)",
+                self.mesh,
+                self.triangles,
+                r.batch,
+                r.views_per_second,
+                r.ms_per_batch,
+                r.submissions
+            )?;
+        }
+        Ok(())
+    }
 }
 
 /// What `shapepose bench train` measures.
@@ -122,6 +155,8 @@ pub struct PhaseTimes {
 /// A finished training benchmark.
 #[derive(Debug, Clone)]
 pub struct TrainBench {
+    /// What was measured.
+    pub options: TrainBenchOptions,
     /// Trainable parameters.
     pub parameters: usize,
     /// Images through the encoder per step (2 or 4 per sample).
@@ -157,7 +192,7 @@ fn train_steps<M: crate::model::GenerativeModel>(
     use crate::config::TrainConfig;
     use crate::data::{BatchRenderer, DataSource, plan_batch};
     use crate::model::Noise;
-    use crate::train::{Geco, geco_loss};
+    use crate::model::geco::{Geco, geco_loss};
 
     anyhow::ensure!(
         options.batch > 0 && options.steps > 0,
@@ -167,7 +202,9 @@ fn train_steps<M: crate::model::GenerativeModel>(
     config.train.batch_size = options.batch;
     let (device, gpu) = options.device.open(true)?;
     device.seed(0);
-    let objects = std::sync::Arc::new(crate::mesh::library::MeshLibrary::open(&config)?);
+    let objects = std::sync::Arc::new(crate::mesh::library::MeshLibrary::open(
+        config.mesh_selection(),
+    )?);
     let source = DataSource::for_run(&config, M::KIND, objects);
     let batch = BatchRenderer::new(&source, gpu)?.render(0, plan_batch(&source, 0))?;
     let mut model = M::init(&config.model, &device);
@@ -206,6 +243,7 @@ fn train_steps<M: crate::model::GenerativeModel>(
     }
     let [forward, backward, optimizer_times, step] = times.map(|t| phase(&t));
     Ok(TrainBench {
+        options: options.clone(),
         parameters,
         images_per_step: options.batch * M::KIND.images_per_sample(),
         forward,
@@ -214,6 +252,42 @@ fn train_steps<M: crate::model::GenerativeModel>(
         step,
         threads: rayon_threads(),
     })
+}
+
+impl fmt::Display for TrainBench {
+    /// What was run, each phase's median and mean, then steps and images per second.
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let TrainBenchOptions {
+            model,
+            batch,
+            steps,
+            device,
+            ..
+        } = &self.options;
+        writeln!(
+            f,
+            "train {model} batch {batch} on {device:?} ({} threads, {} parameters, {} images/step):",
+            self.threads, self.parameters, self.images_per_step
+        )?;
+        for (name, t) in [
+            ("forward", self.forward),
+            ("backward", self.backward),
+            ("adam", self.optimizer),
+            ("step", self.step),
+        ] {
+            writeln!(
+                f,
+                "  {name:<8} {:>8.1} ms median  {:>8.1} ms mean",
+                t.median_ms, t.mean_ms
+            )?;
+        }
+        writeln!(
+            f,
+            "  {:.1} steps/s, {:.0} images/s (median step, {steps} timed steps)",
+            1e3 / self.step.median_ms,
+            self.images_per_step as f64 * 1e3 / self.step.median_ms
+        )
+    }
 }
 
 fn phase(times: &[Duration]) -> PhaseTimes {
@@ -245,6 +319,44 @@ pub struct LayerTime {
     pub backward_ms: f64,
 }
 
+/// Every layer's time in a step (`bench train --profile`).
+#[derive(Debug, Clone)]
+pub struct LayerProfile {
+    /// Images per layer call: the step's.
+    pub images: usize,
+    /// Timed runs per layer (the figures are their medians).
+    pub repeats: usize,
+    /// Each layer, in the step's order.
+    pub layers: Vec<LayerTime>,
+}
+
+impl fmt::Display for LayerProfile {
+    /// One line per layer: forward and backward milliseconds and the share of the total.
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(
+            f,
+            "per layer at {} images (median of {}; forward / backward ms):",
+            self.images, self.repeats
+        )?;
+        let total: f64 = self
+            .layers
+            .iter()
+            .map(|l| l.forward_ms + l.backward_ms)
+            .sum();
+        for l in &self.layers {
+            writeln!(
+                f,
+                "  {:<40} {:>7.1} / {:>7.1}  ({:>4.1}%)",
+                l.name,
+                l.forward_ms,
+                l.backward_ms,
+                100.0 * (l.forward_ms + l.backward_ms) / total
+            )?;
+        }
+        Ok(())
+    }
+}
+
 /// Times each convolution of the encoder and each block of the decoder (upsampling, convolution,
 /// activation) alone, at the shapes a step runs them (`images` rows), so the largest share can be
 /// found and attacked.
@@ -252,7 +364,7 @@ pub fn profile_layers(
     images: usize,
     device: crate::model::ComputeDevice,
     repeats: usize,
-) -> Result<Vec<LayerTime>> {
+) -> Result<LayerProfile> {
     use burn::nn::conv::Conv2dConfig;
     use burn::nn::{LeakyReluConfig, PaddingConfig2d};
     use burn::prelude::*;
@@ -339,12 +451,24 @@ pub fn profile_layers(
         })?);
         side = to;
     }
-    Ok(out)
+    Ok(LayerProfile {
+        images,
+        repeats,
+        layers: out,
+    })
 }
 
 /// What one `bench plan` measured: seconds per plan step.
 #[derive(Debug, Clone)]
 pub struct PlanBench {
+    /// The model planned with (untrained: weights do not change the cost).
+    pub model: crate::model::ModelKind,
+    /// How each plan drew and scored its candidates.
+    pub options: crate::agent::PlanOptions,
+    /// Timed plans.
+    pub repeats: usize,
+    /// Where the tensors lived.
+    pub device: crate::model::ComputeDevice,
     /// Median seconds of one plan (encode both images, score every candidate, imagine the
     /// chosen view).
     pub median_seconds: f64,
@@ -365,6 +489,7 @@ pub fn plan(
     device: crate::model::ComputeDevice,
 ) -> Result<PlanBench> {
     anyhow::ensure!(repeats >= 1, "--repeats must be at least 1");
+    let compute_device = device;
     let (device, _) = device.open(false)?;
     let config = crate::config::TrainConfig::for_category(Category::Can);
     let agent = crate::agent::Agent::untrained(model, config, 0, &device);
@@ -389,6 +514,10 @@ pub fn plan(
     times.sort_by(f64::total_cmp);
     let median = times[times.len() / 2];
     Ok(PlanBench {
+        model,
+        options: *options,
+        repeats,
+        device: compute_device,
         median_seconds: median,
         min_seconds: times[0],
         candidates_per_second: options.candidates as f64 / median,
@@ -396,9 +525,36 @@ pub fn plan(
     })
 }
 
+impl fmt::Display for PlanBench {
+    /// One line: what was planned, the median and fastest plan, and candidates per second.
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let crate::agent::PlanOptions {
+            candidates,
+            refine_rounds,
+            samples,
+            ..
+        } = self.options;
+        writeln!(
+            f,
+            "plan {} over {candidates} candidates ({refine_rounds} refinement rounds, {samples} latent samples) on {:?} ({} threads): {:.2} ms median, {:.2} ms min, {:.0} candidates/s ({} timed plans)",
+            self.model,
+            self.device,
+            self.threads,
+            self.median_seconds * 1e3,
+            self.min_seconds * 1e3,
+            self.candidates_per_second,
+            self.repeats
+        )
+    }
+}
+
 /// How a mesh looks simplified to its triangle budget against unsimplified (`bench simplify`).
 #[derive(Debug, Clone)]
 pub struct SimplifyBench {
+    /// The mesh file or folder.
+    pub mesh: std::path::PathBuf,
+    /// The triangle budget it was simplified to.
+    pub budget: usize,
     /// Triangles of the unsimplified mesh.
     pub full_triangles: usize,
     /// Triangles after simplification.
@@ -451,9 +607,57 @@ pub fn simplify(
         lost.push(dropped as f64 / full_lit.max(1) as f64);
     }
     Ok(SimplifyBench {
+        mesh: path.to_path_buf(),
+        budget,
         full_triangles: full.triangle_count(),
         simplified_triangles: simplified.triangle_count(),
         ssim,
         lost,
     })
+}
+
+impl SimplifyBench {
+    /// The mean SSIM over the views.
+    pub fn mean_ssim(&self) -> f64 {
+        self.ssim.iter().sum::<f64>() / self.ssim.len() as f64
+    }
+
+    /// The worst view's SSIM.
+    pub fn worst_ssim(&self) -> f64 {
+        self.ssim.iter().copied().fold(f64::INFINITY, f64::min)
+    }
+
+    /// The worst view's share of lit pixels drawn black.
+    pub fn most_lost(&self) -> f64 {
+        self.lost.iter().copied().fold(0.0, f64::max)
+    }
+
+    /// Whether simplification passes its acceptance test: mean SSIM at least 0.95 and no view
+    /// losing more than 1% of its lit pixels.
+    pub fn keeps_its_look(&self) -> bool {
+        self.mean_ssim() >= 0.95 && self.most_lost() <= 0.01
+    }
+}
+
+impl fmt::Display for SimplifyBench {
+    /// One line: triangles before and after, the mean and worst SSIM, the worst view's lit
+    /// pixels lost, and the verdict.
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(
+            f,
+            "simplify {}: {} -> {} triangles (budget {}); SSIM mean {:.4}, min {:.4}; lit pixels lost at most {:.2}% ({})",
+            self.mesh.display(),
+            self.full_triangles,
+            self.simplified_triangles,
+            self.budget,
+            self.mean_ssim(),
+            self.worst_ssim(),
+            100.0 * self.most_lost(),
+            if self.keeps_its_look() {
+                "keeps its look"
+            } else {
+                "CHANGES its look"
+            }
+        )
+    }
 }

@@ -1,6 +1,7 @@
-//! Checkpoints: model weights, optimiser state, GECO state, step, RNG state and the resolved config
-//! in one file, written atomically (a temporary file, flushed to disk, then renamed over the old
-//! one), so the latest checkpoint is never half written whenever the process dies.
+//! Checkpoints, between the trainer that writes them and the agent, evaluation and service that
+//! load their models: model weights, optimiser state, GECO state, step, RNG state and the resolved
+//! config in one file, written atomically (a temporary file, flushed to disk, then renamed over the
+//! old one), so the latest checkpoint is never half written whenever the process dies.
 //!
 //! Layout: the magic line `SHAPEPOSE-CHECKPOINT 1\n`, then three sections, each a little-endian
 //! `u64` length and its bytes: metadata (JSON), model record (burnpack), optimiser record
@@ -10,13 +11,37 @@ use std::fs::{self, File};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use anyhow::{Context, bail};
+use burn::prelude::*;
+use burn::store::ModuleRecord;
+use burn::tensor::Bytes;
 use serde::{Deserialize, Serialize};
 
-use super::geco::Geco;
 use crate::config::TrainConfig;
-use crate::model::ModelKind;
+use crate::model::geco::Geco;
+use crate::model::{GenerativeModel, ModelKind};
 
 const MAGIC: &[u8] = b"SHAPEPOSE-CHECKPOINT 1\n";
+
+/// File names inside a run folder.
+pub mod files {
+    /// The latest checkpoint (model, optimiser, GECO, step, RNG, config).
+    pub const CHECKPOINT: &str = "checkpoint.ckpt";
+    /// Final weights without optimiser state: what `models/` ships.
+    pub const MODEL: &str = "model.ckpt";
+    /// The resolved configuration.
+    pub const CONFIG: &str = "config.toml";
+    /// One JSON object per logged step.
+    pub const METRICS: &str = "metrics.jsonl";
+    /// The final metrics and run summary.
+    pub const SUMMARY: &str = "summary.json";
+    /// Inputs, reconstructions and one-step predictions on test instances.
+    pub const RECON: &str = "recon.png";
+    /// Loss terms and multiplier over steps.
+    pub const CURVES: &str = "curves.png";
+    /// Weights (without optimiser state) of the step with the lowest held-out error so far.
+    pub const BEST: &str = "best.ckpt";
+}
 
 /// The largest checkpoint file read (256 MiB): the models here are a few MB with their
 /// optimiser state, so a larger file is not one of them, and reading it whole (a sparse file of
@@ -68,7 +93,16 @@ pub struct CheckpointMeta {
     pub last_metrics: Option<serde_json::Value>,
     /// The lowest held-out error so far and its step (absent before held-out evaluation existed).
     #[serde(default)]
-    pub best_held_out: Option<super::BestHeldOut>,
+    pub best_held_out: Option<BestHeldOut>,
+}
+
+/// The best held-out evaluation of a run so far, kept in its checkpoints.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct BestHeldOut {
+    /// The step it was measured at (`best.ckpt` holds the weights of that step).
+    pub step: u64,
+    /// Its pixel MSE.
+    pub mse: f64,
 }
 
 /// The random state of a run at a step boundary.
@@ -219,6 +253,46 @@ pub fn find_checkpoint(path: &Path, names: [&str; 2]) -> anyhow::Result<PathBuf>
         })
 }
 
+/// Loads a model from a checkpoint file (`checkpoint.ckpt` or `model.ckpt`) onto `device`.
+pub fn load_model<M: GenerativeModel>(
+    path: &Path,
+    device: &Device,
+) -> anyhow::Result<(M, CheckpointMeta)> {
+    model_from_checkpoint(Checkpoint::load(path)?, path, device)
+}
+
+/// The model of kind `M` held by `checkpoint` (read from `path`, named in errors) on `device`,
+/// with the checkpoint's metadata; an error when it holds another kind, its configuration is not
+/// valid or its weights do not fit.
+pub fn model_from_checkpoint<M: GenerativeModel>(
+    checkpoint: Checkpoint,
+    path: &Path,
+    device: &Device,
+) -> anyhow::Result<(M, CheckpointMeta)> {
+    if checkpoint.meta.model != M::KIND {
+        bail!(
+            "{} holds a {} model, not {}",
+            path.display(),
+            checkpoint.meta.model,
+            M::KIND
+        );
+    }
+    // A checkpoint's configuration is checked like a configuration file: the constructors assume
+    // valid sizes (six encoder channels, a positive latent), and a hand-edited or corrupt
+    // metadata section must be an error, not a panic.
+    checkpoint
+        .meta
+        .config
+        .validate()
+        .with_context(|| format!("the configuration in {} is not valid", path.display()))?;
+    let model = M::init(&checkpoint.meta.config.model, device)
+        .try_load_record(ModuleRecord::from_bytes(Bytes::from_bytes_vec(
+            checkpoint.model,
+        ))?)
+        .with_context(|| format!("the weights in {} do not fit the model", path.display()))?;
+    Ok((model, checkpoint.meta))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -239,7 +313,7 @@ mod tests {
                 parameters: 10,
                 train_seconds: 1.5,
                 last_metrics: None,
-                best_held_out: Some(super::super::BestHeldOut { step: 7, mse: 0.25 }),
+                best_held_out: Some(BestHeldOut { step: 7, mse: 0.25 }),
             },
             model: vec![1, 2, 3],
             optimizer: vec![4, 5],

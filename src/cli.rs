@@ -3,7 +3,7 @@
 //! artefacts to the real parser: [`check_arguments`] accepts exactly what the binary accepts (the
 //! cluster manifests' container arguments, say).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicI32, Ordering};
@@ -14,6 +14,7 @@ use std::net::SocketAddr;
 
 use crate::bench::{self, RenderBenchOptions, TrainBenchOptions};
 use crate::camera::{DEFAULT_RADIUS, Viewpoint};
+use crate::checkpoint::{Checkpoint, files};
 use crate::config::TrainConfig;
 use crate::eval::{EvalOptions, Protocol, TestObjects};
 use crate::jobs::{self, MeshSource, Preferred, ReachJob, ViewChoice};
@@ -22,9 +23,9 @@ use crate::mesh::obj::{ObjOptions, UpAxis};
 use crate::mesh::procedural::Category;
 use crate::mesh::shapenet;
 use crate::model::{ComputeDevice, ModelKind};
-use crate::render::{MAX_VIEWS_PER_CALL, RenderSettings};
+use crate::render::RenderSettings;
 use crate::serve::connections::ConnectionLimits;
-use crate::train::{Checkpoint, Overrides, ScheduleOverrides, TrainOptions, files as train_files};
+use crate::train::{Overrides, ScheduleOverrides, TrainOptions};
 
 /// Headless renderer, trainer and server for object-centric deep active inference models.
 #[derive(Parser)]
@@ -96,7 +97,7 @@ enum Command {
         /// Second image.
         b: PathBuf,
     },
-    /// Serve the models under a runs folder over HTTP (see the README's "Service").
+    /// Serve the models under a runs folder over HTTP (see docs/service.md).
     Serve(ServeArgs),
     /// Measure performance.
     Bench {
@@ -671,7 +672,7 @@ fn ensure_runtime_dir() {
 }
 
 /// Creates `dir` (and its parents) readable by this user only; whether it exists now.
-fn create_private_dir(dir: &std::path::Path) -> bool {
+fn create_private_dir(dir: &Path) -> bool {
     if std::fs::create_dir_all(dir).is_err() {
         return false;
     }
@@ -708,31 +709,9 @@ fn run(cli: Cli) -> Result<ExitCode> {
             seed,
             models,
             train_steps,
-        } => {
-            for path in jobs::pipeline(&out, seed, &models)? {
-                println!("wrote {}", path.display());
-            }
-            let plan = jobs::PipelineTraining {
-                steps: train_steps,
-                ..Default::default()
-            };
-            for report in jobs::pipeline_train_and_evaluate(&out, &models, &plan)? {
-                println!("report: {}", report.display());
-            }
-        }
+        } => pipeline(&out, seed, &models, train_steps)?,
         Command::Render(args) => render(args)?,
-        Command::List { shapenet, category } => {
-            let ids = shapenet::list_models(&shapenet, category.parse()?)?;
-            if ids.is_empty() {
-                bail!(
-                    "no {category} models under {}: expected <synset>/<id>/models/model_normalized.obj",
-                    shapenet.display()
-                );
-            }
-            for id in ids {
-                println!("{id}");
-            }
-        }
+        Command::List { shapenet, category } => list(&shapenet, &category)?,
         Command::Train(args) => return train(args),
         Command::Eval(args) => eval(args)?,
         Command::Reach(args) => reach(args)?,
@@ -741,15 +720,57 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let (mse, ssim) = jobs::compare(&a, &b)?;
             println!("{}", serde_json::json!({ "mse": mse, "ssim": ssim }));
         }
-        Command::Bench {
-            what:
-                BenchCommand::Plan {
-                    model,
-                    candidates,
-                    repeats,
-                    planner,
-                    device,
-                },
+        Command::Info { dir } => info(&dir)?,
+        Command::Serve(args) => crate::serve::serve(
+            args.options()?,
+            crate::serve::termination_signal(),
+            |_, _| {},
+        )?,
+        Command::Bench { what } => run_bench(what)?,
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// The main job: renders, then trains and evaluates (see [`jobs::pipeline`]), printing what it
+/// wrote.
+fn pipeline(out: &Path, seed: u64, models: &Path, train_steps: u64) -> Result<()> {
+    for path in jobs::pipeline(out, seed, models)? {
+        println!("wrote {}", path.display());
+    }
+    let plan = jobs::PipelineTraining {
+        steps: train_steps,
+        ..Default::default()
+    };
+    for report in jobs::pipeline_train_and_evaluate(out, models, &plan)? {
+        println!("report: {}", report.display());
+    }
+    Ok(())
+}
+
+/// Prints the model ids of `category` in a ShapeNetCore v2 copy.
+fn list(shapenet: &Path, category: &str) -> Result<()> {
+    let ids = shapenet::list_models(shapenet, category.parse()?)?;
+    if ids.is_empty() {
+        bail!(
+            "no {category} models under {}: expected <synset>/<id>/models/model_normalized.obj",
+            shapenet.display()
+        );
+    }
+    for id in ids {
+        println!("{id}");
+    }
+    Ok(())
+}
+
+/// Runs one benchmark and prints its figures (each report's own `Display`).
+fn run_bench(what: BenchCommand) -> Result<()> {
+    match what {
+        BenchCommand::Plan {
+            model,
+            candidates,
+            repeats,
+            planner,
+            device,
         } => {
             let options = crate::agent::PlanOptions {
                 candidates,
@@ -757,71 +778,26 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 samples: planner.samples,
                 ..Default::default()
             };
-            let report = bench::plan(model, &options, repeats, device)?;
-            println!(
-                "plan {model} over {candidates} candidates ({} refinement rounds, {} latent samples) on {device:?} ({} threads): {:.2} ms median, {:.2} ms min, {:.0} candidates/s ({repeats} timed plans)",
-                planner.refine_rounds,
-                planner.samples,
-                report.threads,
-                report.median_seconds * 1e3,
-                report.min_seconds * 1e3,
-                report.candidates_per_second
-            );
+            print!("{}", bench::plan(model, &options, repeats, device)?);
         }
-        Command::Info { dir } => info(&dir)?,
-        Command::Serve(args) => crate::serve::serve(
-            args.options()?,
-            crate::serve::termination_signal(),
-            |_, _| {},
-        )?,
-        Command::Bench {
-            what: BenchCommand::Serve(options),
-        } => {
-            let report = crate::serve::load::run(&options)?;
-            print!("{report}");
-        }
-        Command::Bench {
-            what: BenchCommand::Attack(options),
-        } => {
-            let report = crate::serve::attack::run(&options)?;
-            print!("{report}");
-        }
-        Command::Bench {
-            what:
-                BenchCommand::Simplify {
-                    mesh,
-                    up,
-                    triangle_budget,
-                    views,
-                },
-        } => {
-            let r = bench::simplify(&mesh, up.parse::<UpAxis>()?, triangle_budget, views)?;
-            let mean = r.ssim.iter().sum::<f64>() / r.ssim.len() as f64;
-            let worst = r.ssim.iter().copied().fold(f64::INFINITY, f64::min);
-            let lost = r.lost.iter().copied().fold(0.0, f64::max);
-            println!(
-                "simplify {}: {} -> {} triangles (budget {triangle_budget}); SSIM mean {mean:.4}, min {worst:.4}; lit pixels lost at most {:.2}% ({})",
-                mesh.display(),
-                r.full_triangles,
-                r.simplified_triangles,
-                100.0 * lost,
-                if mean >= 0.95 && lost <= 0.01 {
-                    "keeps its look"
-                } else {
-                    "CHANGES its look"
-                }
-            );
-        }
-        Command::Bench {
-            what:
-                BenchCommand::Train {
-                    model,
-                    batch,
-                    steps,
-                    warmup,
-                    device,
-                    profile,
-                },
+        BenchCommand::Serve(options) => print!("{}", crate::serve::load::run(&options)?),
+        BenchCommand::Attack(options) => print!("{}", crate::serve::attack::run(&options)?),
+        BenchCommand::Simplify {
+            mesh,
+            up,
+            triangle_budget,
+            views,
+        } => print!(
+            "{}",
+            bench::simplify(&mesh, up.parse::<UpAxis>()?, triangle_budget, views)?
+        ),
+        BenchCommand::Train {
+            model,
+            batch,
+            steps,
+            warmup,
+            device,
+            profile,
         } => {
             let report = bench::train(&TrainBenchOptions {
                 model,
@@ -830,76 +806,31 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 warmup,
                 device,
             })?;
-            println!(
-                "train {model} batch {batch} on {device:?} ({} threads, {} parameters, {} images/step):",
-                report.threads, report.parameters, report.images_per_step
-            );
-            for (name, t) in [
-                ("forward", report.forward),
-                ("backward", report.backward),
-                ("adam", report.optimizer),
-                ("step", report.step),
-            ] {
-                println!(
-                    "  {name:<8} {:>8.1} ms median  {:>8.1} ms mean",
-                    t.median_ms, t.mean_ms
-                );
-            }
-            println!(
-                "  {:.1} steps/s, {:.0} images/s (median step, {steps} timed steps)",
-                1e3 / report.step.median_ms,
-                report.images_per_step as f64 * 1e3 / report.step.median_ms
-            );
+            print!("{report}");
             if profile {
-                println!(
-                    "per layer at {} images (median of 5; forward / backward ms):",
-                    report.images_per_step
+                print!(
+                    "{}",
+                    bench::profile_layers(report.images_per_step, device, 5)?
                 );
-                let layers = bench::profile_layers(report.images_per_step, device, 5)?;
-                let total: f64 = layers.iter().map(|l| l.forward_ms + l.backward_ms).sum();
-                for l in &layers {
-                    println!(
-                        "  {:<40} {:>7.1} / {:>7.1}  ({:>4.1}%)",
-                        l.name,
-                        l.forward_ms,
-                        l.backward_ms,
-                        100.0 * (l.forward_ms + l.backward_ms) / total
-                    );
-                }
             }
         }
-        Command::Bench {
-            what:
-                BenchCommand::Render {
-                    batch,
-                    category,
-                    instance,
-                    mesh,
-                    up,
-                    triangle_budget,
-                    seconds,
-                    msaa,
-                    tiles_per_side,
-                },
+        BenchCommand::Render {
+            batch,
+            category,
+            instance,
+            mesh,
+            up,
+            triangle_budget,
+            seconds,
+            msaa,
+            tiles_per_side,
         } => {
-            if let Some(&too_big) = batch.iter().find(|&&b| b > MAX_VIEWS_PER_CALL) {
-                bail!(
-                    "--batch {too_big} is too large; expected at most {MAX_VIEWS_PER_CALL} views"
-                );
-            }
-            if !(seconds.is_finite() && seconds > 0.0) {
-                bail!("--seconds must be a positive number, got {seconds}");
-            }
             let source = match mesh {
                 Some(path) => mesh_source(path, up.as_deref(), triangle_budget)?,
                 None => MeshSource::Procedural {
                     category: category.parse()?,
                     instance,
                 },
-            };
-            let name = match &source {
-                MeshSource::Obj { path, .. } => path.display().to_string(),
-                _ => format!("{category} instance {instance}"),
             };
             let options = RenderBenchOptions {
                 batches: batch,
@@ -911,17 +842,10 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     ..RenderSettings::default()
                 },
             };
-            let report = bench::render(&options)?;
-            println!("adapter: {}", report.adapter);
-            for r in &report.results {
-                println!(
-                    "render {name} ({} triangles) batch {:>4}: {:>8.1} views/s  {:>8.2} ms/batch  ({} batches)",
-                    report.triangles, r.batch, r.views_per_second, r.ms_per_batch, r.submissions
-                );
-            }
+            print!("{}", bench::render(&options)?);
         }
     }
-    Ok(ExitCode::SUCCESS)
+    Ok(())
 }
 
 /// `HOST:PORT` with HOST an IP address or a name the system resolves (`localhost:9100`).
@@ -1157,9 +1081,9 @@ fn predict(args: PredictArgs) -> Result<()> {
     Ok(())
 }
 
-fn info(dir: &std::path::Path) -> Result<()> {
+fn info(dir: &Path) -> Result<()> {
     // The training checkpoint first: it is where a run stands now.
-    let path = crate::train::find_checkpoint(dir, [train_files::CHECKPOINT, train_files::MODEL])?;
+    let path = crate::checkpoint::find_checkpoint(dir, [files::CHECKPOINT, files::MODEL])?;
     let meta = Checkpoint::load(&path)?.meta;
     let paper = meta.model.paper_parameter_count();
     println!("run:        {}", dir.display());

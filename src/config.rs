@@ -5,13 +5,12 @@
 //! reported with the dotted name of its key (`geco.tolerance`, `data.elevation`, …), so a typo
 //! never silently falls back to a default.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
 use crate::camera::{MAX_ABS_ELEVATION_DEG, MAX_RADIUS, NEAR_PLANE, ViewpointRanges};
-use crate::mesh::DEFAULT_TRIANGLE_BUDGET;
-use crate::mesh::obj::UpAxis;
+use crate::mesh::library::{MeshFiles, MeshSelection};
 use crate::mesh::procedural::Category;
 
 /// The most instance ids `data.train_instances` or `data.test_instances` may span: the trainer
@@ -204,47 +203,8 @@ pub struct DataConfig {
     pub meshes: Option<MeshFiles>,
 }
 
-/// Meshes on disk that a run trains and is evaluated on, in place of the procedural instances
-/// (the paper's ShapeNet objects, or any OBJ models). `data.train_instances` and
-/// `data.test_instances` pick positions `[first, end)` of the two lists.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "source", rename_all = "lowercase", deny_unknown_fields)]
-pub enum MeshFiles {
-    /// A ShapeNetCore v2 copy (`ROOT/<synset>/<model id>/models/model_normalized.obj`, +Y up).
-    #[serde(rename = "shapenet")]
-    ShapeNet {
-        /// The copy's root folder.
-        root: PathBuf,
-        /// Model ids (folder names) of the training objects, in order.
-        train_ids: Vec<String>,
-        /// Model ids of the test objects.
-        test_ids: Vec<String>,
-        /// Models with more triangles are simplified to about this many.
-        #[serde(default = "default_triangle_budget")]
-        triangle_budget: usize,
-    },
-    /// Two folders of OBJ models, one model per sub-folder (its `.obj` files merged) or `.obj`
-    /// file, taken in sorted order.
-    Folders {
-        /// The training models.
-        train: PathBuf,
-        /// The test models.
-        test: PathBuf,
-        /// The files' up axis (`y`, the default, or `z`).
-        #[serde(default)]
-        up: UpAxis,
-        /// Models with more triangles are simplified to about this many.
-        #[serde(default = "default_triangle_budget")]
-        triangle_budget: usize,
-    },
-}
-
 fn default_validation_instances() -> [u64; 2] {
     [2000, 2032]
-}
-
-fn default_triangle_budget() -> usize {
-    DEFAULT_TRIANGLE_BUDGET
 }
 
 impl DataConfig {
@@ -259,12 +219,29 @@ impl DataConfig {
 }
 
 impl TrainConfig {
-    /// The built-in configuration of `category`: the paper's architecture and tolerance, except
-    /// for bottles. The paper's 350 for bottles was tuned on its own renders; on ours a bottle
-    /// covers few pixels and an image that draws nothing of it is already within 350 (an MSE of
-    /// 0.0081): trained with it, the VAE's KL fell to 0.2 and λ to its floor while its error rose
-    /// to the tolerance, a model that ignores its input (measured, 4,000 × 32 steps). At 150 the
-    /// constraint stays active and the latents informative.
+    /// Which objects this run trains, steers and is evaluated on, for [`MeshLibrary::open`]
+    /// (`crate::mesh::library::MeshLibrary`).
+    ///
+    /// [`MeshLibrary::open`]: crate::mesh::library::MeshLibrary::open
+    pub fn mesh_selection(&self) -> MeshSelection<'_> {
+        MeshSelection {
+            category: self.category,
+            files: self.data.meshes.as_ref(),
+            train: self.data.train_instances,
+            validation: self.data.validation_instances,
+            test: self.data.test_instances,
+        }
+    }
+
+    /// The built-in configuration of `category`: the paper's architecture and tolerances, except
+    /// for bottles and mugs (the paper's 350 and 520, ours 150 and 300).
+    ///
+    /// The paper's 350 for bottles was tuned on its own renders; on ours a bottle covers few
+    /// pixels and an image that draws nothing of it is already within 350 (an MSE of 0.0081):
+    /// trained with it, the VAE's KL fell to 0.2 and λ to its floor while its error rose to the
+    /// tolerance, a model that ignores its input (measured, 4,000 × 32 steps). At 150 the
+    /// constraint stays active and the latents informative. The paper's 520 for mugs is 81% of the
+    /// mean training image's error here, so it barely constrains; 300 does.
     pub fn for_category(category: Category) -> Self {
         let tolerance = match category {
             Category::Bottle => 150.0,
@@ -342,9 +319,19 @@ impl TrainConfig {
         toml::to_string(self).expect("a TrainConfig always serialises")
     }
 
-    /// Checks every value against its range.
+    /// Checks every value against its range, section by section.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        let m = &self.model;
+        self.model.validate()?;
+        self.geco.validate()?;
+        self.train.validate()?;
+        self.data.validate()
+    }
+}
+
+impl ModelConfig {
+    /// Checks the `[model]` section: positive sizes, six encoder stages, a slope in [0, 1].
+    fn validate(&self) -> Result<(), ConfigError> {
+        let m = self;
         positive("model.latent_dim", m.latent_dim as f64)?;
         positive("model.shape_dim", m.shape_dim as f64)?;
         positive("model.pose_dim", m.pose_dim as f64)?;
@@ -368,8 +355,14 @@ impl TrainConfig {
         }
         positive("model.gqn_hidden", m.gqn_hidden as f64)?;
         within("model.leaky_slope", m.leaky_slope, 0.0, 1.0)?;
+        Ok(())
+    }
+}
 
-        let g = &self.geco;
+impl GecoConfig {
+    /// Checks the `[geco]` section: a positive tolerance, λ bounds in order with λ₀ between them.
+    fn validate(&self) -> Result<(), ConfigError> {
+        let g = self;
         positive("geco.tolerance", g.tolerance)?;
         positive("geco.lambda_min", g.lambda_min)?;
         if !(g.lambda_max.is_finite() && g.lambda_max >= g.lambda_min) {
@@ -389,8 +382,14 @@ impl TrainConfig {
         )?;
         within("geco.rate", g.rate, 0.0, 1.0)?;
         within("geco.smoothing", g.smoothing, 0.0, 0.9999)?;
+        Ok(())
+    }
+}
 
-        let t = &self.train;
+impl ScheduleConfig {
+    /// Checks the `[train]` section: learning rate, batch, step counts and their multiples.
+    fn validate(&self) -> Result<(), ConfigError> {
+        let t = self;
         within("train.learning_rate", t.learning_rate, 1e-7, 1.0)?;
         within("train.batch_size", t.batch_size as f64, 1.0, 512.0)?;
         positive("train.steps", t.steps as f64)?;
@@ -420,8 +419,25 @@ impl TrainConfig {
             1.0,
             512.0,
         )?;
+        Ok(())
+    }
+}
 
-        let d = &self.data;
+impl DataConfig {
+    /// Checks the `[data]` section: the instance ranges, the viewpoint ranges, rendering and the
+    /// meshes on disk.
+    fn validate(&self) -> Result<(), ConfigError> {
+        self.validate_instance_ranges()?;
+        self.validate_views()?;
+        match &self.meshes {
+            Some(meshes) => meshes.validate(),
+            None => Ok(()),
+        }
+    }
+
+    /// The three instance ranges: non-empty, not too large, and (procedural objects) disjoint.
+    fn validate_instance_ranges(&self) -> Result<(), ConfigError> {
+        let d = self;
         for (key, [lo, hi]) in [
             ("data.train_instances", d.train_instances),
             ("data.validation_instances", d.validation_instances),
@@ -477,6 +493,12 @@ impl TrainConfig {
                 }
             }
         }
+        Ok(())
+    }
+
+    /// The viewpoint ranges within the camera's bounds, MSAA and prefetch depth.
+    fn validate_views(&self) -> Result<(), ConfigError> {
+        let d = self;
         let bounds = [
             ("data.azimuth", d.azimuth, -360.0, 360.0),
             (
@@ -501,13 +523,21 @@ impl TrainConfig {
             return invalid("data.msaa", format!("must be 1 or 4, got {}", d.msaa));
         }
         within("data.prefetch", d.prefetch as f64, 1.0, 64.0)?;
-        match &d.meshes {
-            Some(MeshFiles::ShapeNet {
+        Ok(())
+    }
+}
+
+impl MeshFiles {
+    /// Checks `[data.meshes]`: listed ids or two distinct folders, test models unseen, a positive
+    /// triangle budget.
+    fn validate(&self) -> Result<(), ConfigError> {
+        match self {
+            MeshFiles::ShapeNet {
                 train_ids,
                 test_ids,
                 triangle_budget,
                 ..
-            }) => {
+            } => {
                 for (key, ids) in [
                     ("data.meshes.train_ids", train_ids),
                     ("data.meshes.test_ids", test_ids),
@@ -527,12 +557,12 @@ impl TrainConfig {
                 }
                 positive("data.meshes.triangle_budget", *triangle_budget as f64)?;
             }
-            Some(MeshFiles::Folders {
+            MeshFiles::Folders {
                 train,
                 test,
                 triangle_budget,
                 ..
-            }) => {
+            } => {
                 if train == test {
                     return invalid(
                         "data.meshes.test",
@@ -544,7 +574,6 @@ impl TrainConfig {
                 }
                 positive("data.meshes.triangle_budget", *triangle_budget as f64)?;
             }
-            None => {}
         }
         Ok(())
     }
@@ -573,6 +602,8 @@ fn within(key: &'static str, value: f64, lo: f64, hi: f64) -> Result<(), ConfigE
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::mesh::DEFAULT_TRIANGLE_BUDGET;
+    use crate::mesh::obj::UpAxis;
 
     fn default_toml() -> String {
         TrainConfig::for_category(Category::Bottle).to_toml()
@@ -815,6 +846,34 @@ mod tests {
             assert_eq!(general.data.train_instances, [0, 1000]);
             assert_eq!(general.data.test_instances, config.data.test_instances);
             assert!(general.train.steps > config.train.steps);
+        }
+    }
+
+    #[test]
+    fn the_procedural_library_generates_the_configs_instances() {
+        use crate::mesh::library::{MeshLibrary, Split};
+        use crate::mesh::procedural;
+        let config = TrainConfig::for_category(Category::Bowl);
+        let library = MeshLibrary::open(config.mesh_selection()).unwrap();
+        assert_eq!(library.ids(Split::Test), config.data.test_instances);
+        assert_eq!(
+            library.mesh(Split::Test, 1003),
+            procedural::instance(Category::Bowl, 1003)
+        );
+        assert_eq!(library.named_meshes(Split::Train)[2].0, "bowl 2");
+    }
+
+    #[test]
+    fn the_default_splits_are_the_meshes_splits() {
+        use crate::mesh::procedural::Split;
+        let (train, test) = (Split::Train.instance_ids(), Split::Test.instance_ids());
+        for category in Category::ALL {
+            // What the runs train and test on is what the splits say, and the configuration's own
+            // check (which refuses overlapping ranges) accepts it.
+            let config = TrainConfig::for_category(category);
+            assert_eq!(config.data.train_instances, [train.start, train.end]);
+            assert_eq!(config.data.test_instances, [test.start, test.end]);
+            config.validate().unwrap();
         }
     }
 }

@@ -46,6 +46,19 @@ pub enum MeshSource {
 }
 
 impl MeshSource {
+    /// The mesh for people: its path, `<category> instance <id>` or `<category> <model id>`.
+    pub fn name(&self) -> String {
+        match self {
+            MeshSource::Procedural { category, instance } => {
+                format!("{category} instance {instance}")
+            }
+            MeshSource::Obj { path, .. } => path.display().to_string(),
+            MeshSource::ShapeNet {
+                category, model_id, ..
+            } => format!("{category} {model_id}"),
+        }
+    }
+
     /// Loads or generates the mesh.
     pub fn load(&self) -> Result<Mesh> {
         Ok(match self {
@@ -533,7 +546,7 @@ fn pretrained_pictures(out: &Path, models: &Path) -> Result<Vec<PathBuf>> {
             )
         })?
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.join(crate::train::files::MODEL).is_file())
+        .filter(|p| p.join(crate::checkpoint::files::MODEL).is_file())
         .collect();
     ensure!(
         !folders.is_empty(),
@@ -545,7 +558,7 @@ fn pretrained_pictures(out: &Path, models: &Path) -> Result<Vec<PathBuf>> {
     let mut written = Vec::new();
     for folder in folders {
         let started = Instant::now();
-        let checkpoint = folder.join(crate::train::files::MODEL);
+        let checkpoint = folder.join(crate::checkpoint::files::MODEL);
         let sheet = crate::train::checkpoint_sheet(&checkpoint, 8)?;
         let name = folder
             .file_name()

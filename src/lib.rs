@@ -3,8 +3,12 @@
 //! Pose for Object-Centric Deep Active Inference Models".
 //!
 //! The stages follow docs/design.md, data flowing one way:
-//! [`mesh`] → [`render`] (with the conventions of [`camera`]) → [`train`] → [`agent`] → service.
-//! [`jobs`] holds the command-line jobs built on them and [`bench`](mod@bench) their benchmarks.
+//! [`mesh`] → [`render`] (with the conventions of [`camera`]) → [`model`] → [`data`] →
+//! [`checkpoint`] → [`train`] → [`agent`] → [`eval`] → [`serve`], each importing only what lies
+//! before it; [`config`] (a run's configuration) and [`telemetry`] (the Prometheus exposition the
+//! trainer and the server share) sit below the stages that use them, and [`plot`] (charts) below
+//! the trainer. [`jobs`] holds the command-line jobs built on them and [`bench`](mod@bench) their
+//! benchmarks.
 //!
 //! ```no_run
 //! use shapepose::camera::{ViewpointRanges, ViewpointSampler, Viewpoint};
@@ -24,6 +28,7 @@
 pub mod agent;
 pub mod bench;
 pub mod camera;
+pub mod checkpoint;
 pub mod cli;
 pub mod config;
 pub mod data;
@@ -34,4 +39,5 @@ pub mod model;
 pub mod plot;
 pub mod render;
 pub mod serve;
+pub mod telemetry;
 pub mod train;

@@ -592,8 +592,7 @@ fn concurrent_encodes_are_batched_and_answer_each_client_its_own_image() {
 
 /// The value of the series `name{labels}` in a Prometheus text exposition.
 fn metric_value(text: &str, series: &str) -> f64 {
-    shapepose::serve::metrics::sample(text, series)
-        .unwrap_or_else(|| panic!("{series} not in:\n{text}"))
+    shapepose::telemetry::sample(text, series).unwrap_or_else(|| panic!("{series} not in:\n{text}"))
 }
 
 #[test]
@@ -1352,7 +1351,7 @@ fn bad_checkpoints_are_recorded_as_failed_and_never_stop_the_start_or_other_mode
     // Metadata that would panic the model's constructor, naming a model not served otherwise (a
     // checkpoint shadowed by another of its model is never opened further).
     let mut checkpoint =
-        shapepose::train::Checkpoint::load(&tiny_run().join("model.ckpt")).unwrap();
+        shapepose::checkpoint::Checkpoint::load(&tiny_run().join("model.ckpt")).unwrap();
     checkpoint.meta.config.model.encoder_channels = vec![];
     checkpoint.meta.model = shapepose::model::ModelKind::Vae;
     std::fs::create_dir_all(runs.path().join("no-channels")).unwrap();

@@ -12,16 +12,17 @@ use std::time::{Duration, Instant};
 
 use common::{failure, shapepose, succeed};
 use shapepose::camera::Viewpoint;
-use shapepose::config::{MeshFiles, TrainConfig};
+use shapepose::checkpoint::Checkpoint;
+use shapepose::config::TrainConfig;
 use shapepose::data::{DataSource, Prefetcher, plan_batch};
 use shapepose::mesh::Mesh;
-use shapepose::mesh::library::{MeshLibrary, Split};
+use shapepose::mesh::library::{MeshFiles, MeshLibrary, Split};
 use shapepose::mesh::obj::ObjOptions;
 use shapepose::mesh::procedural::{Category, instance};
 use shapepose::mesh::shapenet;
 use shapepose::model::{ComputeDevice, ModelKind};
 use shapepose::render::{ImageBatch, RenderSettings, Renderer, VIEW_LEN};
-use shapepose::train::{Checkpoint, StepMetrics, read_metrics};
+use shapepose::train::{StepMetrics, read_metrics};
 
 fn config() -> String {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -418,7 +419,7 @@ fn a_prefetched_batch_holds_the_planned_instances_at_the_planned_viewpoints_in_o
     let mut config = TrainConfig::load(Path::new(&config())).unwrap();
     config.category = Category::Mug;
     config.train.batch_size = 3;
-    let objects = Arc::new(MeshLibrary::open(&config).unwrap());
+    let objects = Arc::new(MeshLibrary::open(config.mesh_selection()).unwrap());
     let source = DataSource::for_run(&config, ModelKind::Vaesp, objects);
     assert_prefetched_batches_match_their_plans(&source, &|id| instance(Category::Mug, id));
 }
@@ -462,7 +463,7 @@ fn a_run_configured_with_a_shapenet_folder_trains_on_those_models() {
     let test = write_shapenet_mugs(&root, &["t-a", "t-b"], 1010);
     let mut config = shapenet_config(&root, &train, &test);
     config.train.batch_size = 3;
-    let objects = Arc::new(MeshLibrary::open(&config).unwrap());
+    let objects = Arc::new(MeshLibrary::open(config.mesh_selection()).unwrap());
     assert_eq!(objects.ids(Split::Train), [0, 3]);
     let names: Vec<String> = objects
         .named_meshes(Split::Test)
@@ -1095,9 +1096,9 @@ fn a_run_scores_a_held_out_batch_keeps_the_best_checkpoint_and_follows_its_sched
     assert_eq!(best.best_held_out.map(|b| b.step), Some(best_step));
     let device = burn::prelude::Device::flex();
     let (model, _) =
-        shapepose::train::load_model::<shapepose::model::Vae>(&out.join("best.ckpt"), &device)
+        shapepose::checkpoint::load_model::<shapepose::model::Vae>(&out.join("best.ckpt"), &device)
             .unwrap();
-    let objects = Arc::new(MeshLibrary::open(&config).unwrap());
+    let objects = Arc::new(MeshLibrary::open(config.mesh_selection()).unwrap());
     let batch =
         shapepose::train::HeldOutBatch::render(&config, ModelKind::Vae, objects, None, &device)
             .unwrap();

@@ -100,8 +100,8 @@ spec:
             periodSeconds: 5
             timeoutSeconds: 2
             failureThreshold: 60
-          # Measured by `shapepose bench attack` with the twelve shipped models (README, "Service
-          # under attack"): about 0.5 GiB idle, under 1 GiB through the floods.
+          # Measured by `shapepose bench attack` with the twelve shipped models (docs/service.md,
+          # "Service under attack"): about 0.5 GiB idle, under 1 GiB through the floods.
           resources:
             requests:
               cpu: "2"

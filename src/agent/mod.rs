@@ -41,12 +41,12 @@ use burn::prelude::*;
 use serde::Serialize;
 
 use crate::camera::{Action, POSE_LEN, Pose, Viewpoint, ViewpointRanges};
+use crate::checkpoint::{Checkpoint, CheckpointMeta, RngState, files, model_from_checkpoint};
 use crate::config::TrainConfig;
 use crate::model::{
     Gaussian, GenerativeModel, Gqn, LatentLayout, ModelKind, Vae, Vaesp, image_sse, to_image,
 };
 use crate::render::{GpuMesh, IMAGE_SIZE, ImageBatch, Renderer, VIEW_LEN, View};
-use crate::train::{Checkpoint, CheckpointMeta, files};
 
 /// Default number of candidate viewpoints a plan scores (the paper's 10,000).
 pub const DEFAULT_CANDIDATES: usize = 10_000;
@@ -284,15 +284,15 @@ impl Agent {
         let kind = checkpoint.meta.model;
         let (model, meta) = match kind {
             ModelKind::Vae => {
-                let (m, meta) = crate::train::model_from_checkpoint(checkpoint, origin, device)?;
+                let (m, meta) = model_from_checkpoint(checkpoint, origin, device)?;
                 (LoadedModel::Vae(Box::new(m)), meta)
             }
             ModelKind::Gqn => {
-                let (m, meta) = crate::train::model_from_checkpoint(checkpoint, origin, device)?;
+                let (m, meta) = model_from_checkpoint(checkpoint, origin, device)?;
                 (LoadedModel::Gqn(Box::new(m)), meta)
             }
             ModelKind::Vaesp => {
-                let (m, meta) = crate::train::model_from_checkpoint(checkpoint, origin, device)?;
+                let (m, meta) = model_from_checkpoint(checkpoint, origin, device)?;
                 (LoadedModel::Vaesp(Box::new(m)), meta)
             }
         };
@@ -316,8 +316,8 @@ impl Agent {
         let meta = CheckpointMeta {
             model: kind,
             step: 0,
-            geco: crate::train::Geco::new(&config.geco),
-            rng: crate::train::RngState { seed, next_step: 0 },
+            geco: crate::model::geco::Geco::new(&config.geco),
+            rng: RngState { seed, next_step: 0 },
             parameters,
             train_seconds: 0.0,
             last_metrics: None,
@@ -797,7 +797,7 @@ impl Agent {
 /// The checkpoint file of `path`: the file itself, or a run folder's `model.ckpt` (finished
 /// runs and shipped models), else its `checkpoint.ckpt` (a run still training).
 pub fn checkpoint_file(path: &Path) -> Result<std::path::PathBuf> {
-    crate::train::find_checkpoint(path, [files::MODEL, files::CHECKPOINT])
+    crate::checkpoint::find_checkpoint(path, [files::MODEL, files::CHECKPOINT])
 }
 
 /// The latent-space expected free energy of predicted beliefs `[K, D]` under the preferred

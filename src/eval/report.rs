@@ -7,8 +7,8 @@ use std::path::Path;
 use anyhow::{Context, Result};
 
 use super::{CategoryResults, Stat};
+use crate::checkpoint::write_atomically;
 use crate::mesh::procedural::Category;
-use crate::train::write_atomically;
 
 /// The paper's Table 1 (one-step prediction): per model, (MSE, SSIM) means for bottle, bowl, can,
 /// mug. Its MSE column is on another scale than a per-pixel mean (0.47–0.71 for images in [0, 1]

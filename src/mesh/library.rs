@@ -1,5 +1,6 @@
 //! The objects of a run, by split and instance id: the procedural generator's instances, or models
-//! on disk (a ShapeNetCore v2 copy, or folders of OBJ models) named in the config's `[data.meshes]`.
+//! on disk (a ShapeNetCore v2 copy, or folders of OBJ models: [`MeshFiles`], a configuration's
+//! `[data.meshes]`), picked by a [`MeshSelection`], which the configuration builds.
 //!
 //! Every stage that needs a training or test object asks a [`MeshLibrary`] for it, so a run
 //! configured with meshes on disk trains, draws its pictures and is evaluated on those meshes
@@ -9,10 +10,66 @@
 
 use std::path::{Path, PathBuf};
 
-use super::obj::{self, ObjOptions};
+use serde::{Deserialize, Serialize};
+
+use super::obj::{self, ObjOptions, UpAxis};
 use super::procedural::{self, Category};
-use super::{Mesh, MeshError, shapenet};
-use crate::config::{MeshFiles, TrainConfig};
+use super::{DEFAULT_TRIANGLE_BUDGET, Mesh, MeshError, shapenet};
+
+/// Meshes on disk that a run trains and is evaluated on, in place of the procedural instances
+/// (the paper's ShapeNet objects, or any OBJ models). `data.train_instances` and
+/// `data.test_instances` pick positions `[first, end)` of the two lists.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "source", rename_all = "lowercase", deny_unknown_fields)]
+pub enum MeshFiles {
+    /// A ShapeNetCore v2 copy (`ROOT/<synset>/<model id>/models/model_normalized.obj`, +Y up).
+    #[serde(rename = "shapenet")]
+    ShapeNet {
+        /// The copy's root folder.
+        root: PathBuf,
+        /// Model ids (folder names) of the training objects, in order.
+        train_ids: Vec<String>,
+        /// Model ids of the test objects.
+        test_ids: Vec<String>,
+        /// Models with more triangles are simplified to about this many.
+        #[serde(default = "default_triangle_budget")]
+        triangle_budget: usize,
+    },
+    /// Two folders of OBJ models, one model per sub-folder (its `.obj` files merged) or `.obj`
+    /// file, taken in sorted order.
+    Folders {
+        /// The training models.
+        train: PathBuf,
+        /// The test models.
+        test: PathBuf,
+        /// The files' up axis (`y`, the default, or `z`).
+        #[serde(default)]
+        up: UpAxis,
+        /// Models with more triangles are simplified to about this many.
+        #[serde(default = "default_triangle_budget")]
+        triangle_budget: usize,
+    },
+}
+
+fn default_triangle_budget() -> usize {
+    DEFAULT_TRIANGLE_BUDGET
+}
+
+/// Which objects a library holds: the category, the meshes on disk (none: the procedural
+/// generator), and each split's range of instance ids (procedural) or list positions (on disk).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MeshSelection<'a> {
+    /// The category of every object.
+    pub category: Category,
+    /// Meshes on disk, or `None` for the procedural generator.
+    pub files: Option<&'a MeshFiles>,
+    /// The training objects, `[first, end)`.
+    pub train: [u64; 2],
+    /// The validation objects (procedural only; meshes on disk have none).
+    pub validation: [u64; 2],
+    /// The test objects.
+    pub test: [u64; 2],
+}
 
 /// Which of a run's three object sets.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -73,21 +130,20 @@ impl MeshLibrary {
         }
     }
 
-    /// The objects `config` names: with `[data.meshes]`, the listed models on disk, of which
-    /// `data.train_instances` / `data.test_instances` pick positions `[first, end)` (every picked
-    /// model is loaded now; such a run has no validation objects); without it, the procedural
-    /// instances of those ids and of `data.validation_instances`.
-    pub fn open(config: &TrainConfig) -> Result<Self, MeshError> {
-        let data = &config.data;
-        let Some(files) = &data.meshes else {
+    /// The objects `selection` names: with meshes on disk, the listed models, of which the
+    /// training and test ranges pick positions `[first, end)` (every picked model is loaded now;
+    /// such a library has no validation objects); without them, the procedural instances of the
+    /// three ranges.
+    pub fn open(selection: MeshSelection<'_>) -> Result<Self, MeshError> {
+        let Some(files) = selection.files else {
             return Ok(Self::procedural(
-                config.category,
-                data.train_instances,
-                data.validation_instances,
-                data.test_instances,
+                selection.category,
+                selection.train,
+                selection.validation,
+                selection.test,
             ));
         };
-        let category = config.category;
+        let category = selection.category;
         let load = |split: Split, range: [u64; 2]| -> Result<Objects, MeshError> {
             let listed = files.models(category, split)?;
             let [lo, hi] = range;
@@ -109,12 +165,12 @@ impl MeshLibrary {
         };
         Ok(Self {
             category,
-            train: load(Split::Train, data.train_instances)?,
+            train: load(Split::Train, selection.train)?,
             validation: Objects::Loaded {
                 first: 0,
                 models: Vec::new(),
             },
-            test: load(Split::Test, data.test_instances)?,
+            test: load(Split::Test, selection.test)?,
         })
     }
 
@@ -279,19 +335,25 @@ mod tests {
     const TRIANGLE: &str = "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n";
     const QUAD: &str = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nf 1 2 3\nf 2 4 3\n";
 
-    /// A mug config whose objects are the OBJ models in `train` and `test`.
-    fn folders_config(train: &Path, test: &Path, ranges: [[u64; 2]; 2]) -> TrainConfig {
-        let mut config = TrainConfig::for_category(Category::Mug);
-        config.data.train_instances = ranges[0];
-        config.data.test_instances = ranges[1];
-        config.data.meshes = Some(MeshFiles::Folders {
+    /// The OBJ models in `train` and `test`, as mugs.
+    fn folders(train: &Path, test: &Path) -> MeshFiles {
+        MeshFiles::Folders {
             train: train.to_path_buf(),
             test: test.to_path_buf(),
-            up: obj::UpAxis::Y,
-            triangle_budget: crate::mesh::DEFAULT_TRIANGLE_BUDGET,
-        });
-        config.validate().unwrap();
-        config
+            up: UpAxis::Y,
+            triangle_budget: DEFAULT_TRIANGLE_BUDGET,
+        }
+    }
+
+    /// Opens positions `ranges` (training, test) of `files`.
+    fn open(files: &MeshFiles, ranges: [[u64; 2]; 2]) -> Result<MeshLibrary, MeshError> {
+        MeshLibrary::open(MeshSelection {
+            category: Category::Mug,
+            files: Some(files),
+            train: ranges[0],
+            validation: [0, 0],
+            test: ranges[1],
+        })
     }
 
     #[test]
@@ -305,7 +367,7 @@ mod tests {
         std::fs::write(train.join("notes.txt"), "not a model").unwrap();
         std::fs::write(test.join("t.obj"), QUAD).unwrap();
 
-        let library = MeshLibrary::open(&folders_config(&train, &test, [[0, 2], [0, 1]])).unwrap();
+        let library = open(&folders(&train, &test), [[0, 2], [0, 1]]).unwrap();
         assert_eq!(library.ids(Split::Train), [0, 2]);
         assert_eq!(library.mesh(Split::Train, 0).triangle_count(), 1);
         assert_eq!(library.mesh(Split::Train, 1).triangle_count(), 2);
@@ -317,12 +379,12 @@ mod tests {
         assert_eq!(names, ["a-triangle.obj", "b-quad"]);
 
         // Positions [1, 2) pick the second model only, as instance id 1.
-        let library = MeshLibrary::open(&folders_config(&train, &test, [[1, 2], [0, 1]])).unwrap();
+        let library = open(&folders(&train, &test), [[1, 2], [0, 1]]).unwrap();
         assert_eq!(library.ids(Split::Train), [1, 2]);
         assert_eq!(library.mesh(Split::Train, 1).triangle_count(), 2);
 
         // A range past the list names the key, the folder and how many it holds.
-        let err = MeshLibrary::open(&folders_config(&train, &test, [[0, 3], [0, 1]]))
+        let err = open(&folders(&train, &test), [[0, 3], [0, 1]])
             .unwrap_err()
             .to_string();
         assert!(
@@ -343,28 +405,16 @@ mod tests {
             "v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n",
         )
         .unwrap();
-        let err = MeshLibrary::open(&folders_config(&train, &test, [[0, 1], [0, 1]]))
+        let err = open(&folders(&train, &test), [[0, 1], [0, 1]])
             .unwrap_err()
             .to_string();
         assert!(err.contains("non-finite"), "{err}");
 
         let empty = dir.path().join("empty");
         std::fs::create_dir_all(&empty).unwrap();
-        let err = MeshLibrary::open(&folders_config(&train, &empty, [[0, 1], [0, 1]]))
+        let err = open(&folders(&train, &empty), [[0, 1], [0, 1]])
             .unwrap_err()
             .to_string();
         assert!(err.contains("holds no OBJ models"), "{err}");
-    }
-
-    #[test]
-    fn the_procedural_library_generates_the_configs_instances() {
-        let config = TrainConfig::for_category(Category::Bowl);
-        let library = MeshLibrary::open(&config).unwrap();
-        assert_eq!(library.ids(Split::Test), config.data.test_instances);
-        assert_eq!(
-            library.mesh(Split::Test, 1003),
-            procedural::instance(Category::Bowl, 1003)
-        );
-        assert_eq!(library.named_meshes(Split::Train)[2].0, "bowl 2");
     }
 }

@@ -793,19 +793,6 @@ mod tests {
     }
 
     #[test]
-    fn splits_are_the_configured_instances_and_do_not_overlap() {
-        let (train, test) = (Split::Train.instance_ids(), Split::Test.instance_ids());
-        for category in Category::ALL {
-            // What the runs train and test on is what the splits say, and the configuration's own
-            // check (which refuses overlapping ranges) accepts it.
-            let config = crate::config::TrainConfig::for_category(category);
-            assert_eq!(config.data.train_instances, [train.start, train.end]);
-            assert_eq!(config.data.test_instances, [test.start, test.end]);
-            config.validate().unwrap();
-        }
-    }
-
-    #[test]
     fn category_names_round_trip_and_unknown_is_an_error() {
         for c in Category::ALL {
             assert_eq!(c.name().parse::<Category>().unwrap(), c);

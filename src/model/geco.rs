@@ -5,8 +5,10 @@
 //! errors, batch mean). λ follows a smoothed constraint C̄: it grows while C̄ > 0 (the error is above
 //! tolerance) and shrinks while C̄ < 0, multiplicatively, within `[lambda_min, lambda_max]`.
 
+use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use super::Objective;
 use crate::config::GecoConfig;
 
 /// The multiplier's state: what a checkpoint keeps so that a resumed run weighs its loss exactly as
@@ -57,6 +59,16 @@ impl Geco {
             (self.lambda * step.exp()).clamp(self.config.lambda_min, self.config.lambda_max);
         self.lambda
     }
+}
+
+/// The GECO loss `KL + λ·(SSE − tolerance)` of an objective, with the SSE the mean per-image sum of
+/// squared errors over the reconstructions and the predictions, and λ held constant.
+pub fn geco_loss(objective: &Objective, geco: &Geco) -> Tensor<1> {
+    let kl = objective.kl_prior.clone() + objective.kl_transition.clone();
+    let sse = (objective.reconstruction_sse.clone().mean()
+        + objective.prediction_sse.clone().mean())
+    .mul_scalar(0.5);
+    kl + (sse - geco.tolerance()).mul_scalar(geco.lambda)
 }
 
 #[cfg(test)]

@@ -10,6 +10,7 @@
 //! prediction errors and KL terms) that the trainer weighs with GECO.
 
 mod blocks;
+pub mod geco;
 mod gqn;
 pub mod kernels;
 mod vae;
@@ -404,7 +405,8 @@ mod tests {
 
     #[test]
     fn parameter_counts_are_stable() {
-        // Pinned: a change here changes the architecture (see the README for the paper's counts).
+        // Pinned: a change here changes the architecture (see docs/training.md for the paper's
+        // counts).
         let device = Device::flex();
         let config = paper_config();
         assert_eq!(parameter_count(ModelKind::Vae, &config, &device), 267_507);

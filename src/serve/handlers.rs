@@ -123,7 +123,7 @@ pub async fn list_models(
 /// `GET /metrics`: the Prometheus text exposition.
 pub async fn metrics(State(state): State<Arc<AppState>>) -> Response {
     (
-        [(header::CONTENT_TYPE, super::metrics::TEXT_FORMAT)],
+        [(header::CONTENT_TYPE, crate::telemetry::TEXT_FORMAT)],
         state.metrics.render(),
     )
         .into_response()

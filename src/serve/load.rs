@@ -372,7 +372,7 @@ async fn mean_batch(client: &reqwest::Client, base: &str, name: &str) -> Result<
         .text()
         .await?;
     let value = |series: &str| {
-        super::metrics::sample(&text, series)
+        crate::telemetry::sample(&text, series)
             .with_context(|| format!("{series} is not in the server's metrics"))
     };
     let labels = format!("{{model=\"{name}\"}}");

@@ -1,31 +1,23 @@
-//! Prometheus metrics over HTTP, for the server and the trainer alike: one axum/tokio stack and
-//! one naming scheme (`shapepose_` prefix, base units, `_total` counters, `_seconds`).
-//!
-//! The server's series live in a [`ServiceMetrics`] registry; the trainer's live values are
-//! rendered by [`crate::train::LiveMetrics`] and served by [`MetricsExporter`]. Both carry
-//! `shapepose_build_info`.
+//! The server's Prometheus metrics: its series in a [`ServiceMetrics`] registry (with
+//! [`crate::telemetry`]'s naming scheme and `shapepose_build_info`), and the middleware that
+//! counts, times and traces every request.
 
-use std::net::SocketAddr;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
-use axum::Router;
 use axum::extract::{MatchedPath, Request, State};
 use axum::http::{HeaderValue, StatusCode};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
-use axum::routing::get;
 use prometheus::{
-    Counter, CounterVec, Encoder, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge,
-    IntGaugeVec, Opts, Registry, TextEncoder,
+    Counter, CounterVec, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge, Opts,
+    Registry,
 };
 use tracing::Instrument;
 
 use super::error::ApiError;
-
-/// The Prometheus text format's media type.
-pub const TEXT_FORMAT: &str = "text/plain; version=0.0.4; charset=utf-8";
+use crate::telemetry::{encode_text, register_build_info};
 
 /// The header that carries a request's id (taken from the client when it sends one).
 pub const REQUEST_ID: &str = "x-request-id";
@@ -62,16 +54,6 @@ pub struct ServiceMetrics {
     pub shed_requests: IntCounterVec,
 }
 
-fn build_info(registry: &Registry, component: &str) -> prometheus::Result<()> {
-    let info = IntGaugeVec::new(
-        Opts::new("shapepose_build_info", "The binary's version (value 1)."),
-        &["version", "component"],
-    )?;
-    info.with_label_values(&[env!("CARGO_PKG_VERSION"), component])
-        .set(1);
-    registry.register(Box::new(info))
-}
-
 impl ServiceMetrics {
     /// A registry with every series of the server.
     pub fn new() -> Self {
@@ -87,7 +69,7 @@ impl ServiceMetrics {
                 metric
             }};
         }
-        build_info(&registry, "server")?;
+        register_build_info(&registry, "server")?;
         let latency_buckets = vec![
             0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0,
         ];
@@ -203,31 +185,6 @@ impl Default for ServiceMetrics {
     }
 }
 
-fn encode_text(registry: &Registry) -> String {
-    let mut buffer = Vec::new();
-    TextEncoder::new()
-        .encode(&registry.gather(), &mut buffer)
-        .expect("the text encoder writes to memory");
-    String::from_utf8(buffer).expect("the text format is UTF-8")
-}
-
-/// `shapepose_build_info` in the text format, for exporters whose other series are rendered by
-/// hand (the trainer's).
-pub fn build_info_text(component: &str) -> String {
-    let registry = Registry::new();
-    build_info(&registry, component).expect("the build info series is valid");
-    encode_text(&registry)
-}
-
-/// The value of the sample `series` (a metric name with its labels exactly as exposed, e.g.
-/// `shapepose_batch_size_count{model="can-vaesp"}`) in a text exposition; `None` when absent.
-pub fn sample(exposition: &str, series: &str) -> Option<f64> {
-    exposition.lines().find_map(|line| {
-        let value = line.strip_prefix(series)?.strip_prefix(' ')?;
-        value.trim().parse().ok()
-    })
-}
-
 static NEXT_REQUEST_ID: AtomicU64 = AtomicU64::new(1);
 
 /// Middleware of every matched route: gives the request an id (the client's `x-request-id`, else
@@ -322,77 +279,13 @@ impl Drop for InFlight {
     }
 }
 
-/// The trainer's metrics endpoint: `GET /metrics` (whatever `render` returns, plus the build
-/// info) and `GET /healthz`, served by axum on a background thread of its own.
-pub struct MetricsExporter {
-    address: SocketAddr,
-}
-
-impl MetricsExporter {
-    /// Binds `address` (port 0 picks a free port) at once, so a taken port is the caller's error,
-    /// and serves from a background thread.
-    pub fn start(
-        address: SocketAddr,
-        render: Arc<dyn Fn() -> String + Send + Sync>,
-    ) -> std::io::Result<Self> {
-        let listener = std::net::TcpListener::bind(address)?;
-        listener.set_nonblocking(true)?;
-        let address = listener.local_addr()?;
-        let runtime = tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()?;
-        std::thread::Builder::new()
-            .name("shapepose-metrics".into())
-            .spawn(move || {
-                runtime.block_on(async move {
-                    let build_info = build_info_text("trainer");
-                    let app =
-                        Router::new()
-                            .route(
-                                "/metrics",
-                                get(move || {
-                                    let text = format!("{}{build_info}", render());
-                                    async move {
-                                        ([(axum::http::header::CONTENT_TYPE, TEXT_FORMAT)], text)
-                                    }
-                                }),
-                            )
-                            .route("/healthz", get(|| async { "ok\n" }))
-                            .fallback(|| async {
-                                ApiError::not_found(
-                                    "no such route; the trainer serves /metrics and /healthz",
-                                )
-                            });
-                    match tokio::net::TcpListener::from_std(listener) {
-                        Ok(listener) => {
-                            if let Err(e) = axum::serve(listener, app).await {
-                                tracing::error!("the metrics endpoint stopped: {e}");
-                            }
-                        }
-                        Err(e) => tracing::error!("the metrics endpoint cannot listen: {e}"),
-                    }
-                });
-            })?;
-        Ok(Self { address })
-    }
-
-    /// The bound address.
-    pub fn address(&self) -> SocketAddr {
-        self.address
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::telemetry::sample;
 
     #[test]
-    fn a_sample_is_found_by_its_whole_name_and_labels() {
-        let text = "# TYPE a_total counter\na_total_extra 9\na_total{x=\"1\"} 2\na_total 3.5\n";
-        assert_eq!(sample(text, "a_total"), Some(3.5));
-        assert_eq!(sample(text, "a_total{x=\"1\"}"), Some(2.0));
-        assert_eq!(sample(text, "a_total{x=\"2\"}"), None);
-        // The server's own exposition: the build info is always there.
+    fn the_server_exposition_carries_the_build_info() {
         let server = ServiceMetrics::new().render();
         assert_eq!(
             sample(

@@ -19,9 +19,9 @@ use super::metrics::ServiceMetrics;
 use super::proto;
 use super::worker::{ModelWorker, WorkerSettings};
 use crate::agent::Agent;
+use crate::checkpoint::{Checkpoint, files};
 use crate::mesh::procedural::Category;
 use crate::model::{LatentLayout, ModelKind};
-use crate::train::{Checkpoint, files};
 
 /// How deep below the runs folder checkpoints are looked for.
 const MAX_DEPTH: usize = 4;

@@ -7,7 +7,6 @@ use std::sync::Arc;
 
 use anyhow::Result;
 use burn::prelude::*;
-use serde::{Deserialize, Serialize};
 
 use super::ObjectiveValues;
 use crate::config::TrainConfig;
@@ -37,15 +36,6 @@ pub struct HeldOutScore {
     pub mse: f64,
     /// Total KL (prior and transition terms).
     pub kl: f64,
-}
-
-/// The best held-out evaluation of a run so far, kept in its checkpoints.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct BestHeldOut {
-    /// The step it was measured at (`best.ckpt` holds the weights of that step).
-    pub step: u64,
-    /// Its pixel MSE.
-    pub mse: f64,
 }
 
 /// The fixed held-out batch of a run, rendered once, as tensors on the evaluation device.
@@ -99,7 +89,7 @@ mod tests {
         // the validation instances, partners included.
         let mut config = TrainConfig::for_category(Category::Mug);
         config.train.held_out_samples = 512;
-        let objects = Arc::new(MeshLibrary::open(&config).unwrap());
+        let objects = Arc::new(MeshLibrary::open(config.mesh_selection()).unwrap());
         let source = held_out_source(&config, ModelKind::Vaesp, objects);
         let [lo, hi] = config.data.validation_instances;
         let [test_lo, test_hi] = config.data.test_instances;

@@ -9,6 +9,8 @@ use std::sync::{Arc, Mutex};
 
 use serde::{Deserialize, Serialize};
 
+use crate::telemetry::MetricsExporter;
+
 /// The metrics of one logged step (averages over the steps since the previous record, except
 /// `step` and `lambda`, which are the values at this step).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -71,7 +73,7 @@ impl MetricsLog {
                 if !text.is_empty() {
                     text.push('\n');
                 }
-                super::checkpoint::write_atomically(path, text.as_bytes())
+                crate::checkpoint::write_atomically(path, text.as_bytes())
                     .map_err(std::io::Error::other)?;
             }
             Some(_) => {}
@@ -258,12 +260,12 @@ impl LiveMetrics {
 }
 
 /// Serves `live` as Prometheus text on `GET /metrics` (with the build info), on the same
-/// axum/tokio stack as the server: [`crate::serve::metrics::MetricsExporter`].
+/// axum/tokio stack as the server: [`MetricsExporter`].
 pub fn start_exporter(
     address: SocketAddr,
     live: Arc<Mutex<LiveMetrics>>,
-) -> std::io::Result<crate::serve::metrics::MetricsExporter> {
-    crate::serve::metrics::MetricsExporter::start(
+) -> std::io::Result<MetricsExporter> {
+    MetricsExporter::start(
         address,
         Arc::new(move || live.lock().map(|m| m.render()).unwrap_or_default()),
     )

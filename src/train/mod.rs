@@ -4,8 +4,6 @@
 //! A run lives in a folder: `checkpoint.ckpt` (latest, atomic), `config.toml` (resolved),
 //! `metrics.jsonl`, and at the end `model.ckpt` (weights only), `recon.png` and `curves.png`.
 
-mod checkpoint;
-mod geco;
 mod held_out;
 mod metrics;
 mod pictures;
@@ -23,41 +21,22 @@ use burn::prelude::*;
 use burn::store::ModuleRecord;
 use burn::tensor::Bytes;
 
-pub use checkpoint::{
-    Checkpoint, CheckpointError, CheckpointMeta, RngState, find_checkpoint, write_atomically,
-};
-pub use geco::Geco;
-pub use held_out::{BestHeldOut, HeldOutBatch, HeldOutScore};
+pub use held_out::{HeldOutBatch, HeldOutScore};
 pub use metrics::{LiveMetrics, MetricsLog, StepMetrics, read_metrics};
 pub use pictures::{curves_chart, reconstruction_sheet};
 pub use run_folder::ScheduleOverrides;
 
+use crate::checkpoint::{
+    BestHeldOut, Checkpoint, CheckpointMeta, RngState, files, model_from_checkpoint,
+    write_atomically,
+};
 use crate::config::TrainConfig;
 use crate::data::{DataSource, Prefetcher};
 use crate::mesh::library::MeshLibrary;
+use crate::model::geco::{Geco, geco_loss};
 use crate::model::{ComputeDevice, GenerativeModel, Gqn, ModelKind, Noise, Objective, Vae, Vaesp};
 use crate::render::VIEW_LEN;
 use run_folder::RunLock;
-
-/// File names inside a run folder.
-pub mod files {
-    /// The latest checkpoint (model, optimiser, GECO, step, RNG, config).
-    pub const CHECKPOINT: &str = "checkpoint.ckpt";
-    /// Final weights without optimiser state: what `models/` ships.
-    pub const MODEL: &str = "model.ckpt";
-    /// The resolved configuration.
-    pub const CONFIG: &str = "config.toml";
-    /// One JSON object per logged step.
-    pub const METRICS: &str = "metrics.jsonl";
-    /// The final metrics and run summary.
-    pub const SUMMARY: &str = "summary.json";
-    /// Inputs, reconstructions and one-step predictions on test instances.
-    pub const RECON: &str = "recon.png";
-    /// Loss terms and multiplier over steps.
-    pub const CURVES: &str = "curves.png";
-    /// Weights (without optimiser state) of the step with the lowest held-out error so far.
-    pub const BEST: &str = "best.ckpt";
-}
 
 /// How to run a training job.
 #[derive(Debug, Clone)]
@@ -138,6 +117,32 @@ struct RunState {
     best_held_out: Option<BestHeldOut>,
 }
 
+impl RunState {
+    /// The state before the first step.
+    fn new(config: &TrainConfig) -> Self {
+        Self {
+            step: 0,
+            geco: Geco::new(&config.geco),
+            train_seconds: 0.0,
+            last: None,
+            best_held_out: None,
+        }
+    }
+
+    /// The state a checkpoint's metadata records.
+    fn restored(meta: CheckpointMeta) -> Self {
+        Self {
+            step: meta.step,
+            geco: meta.geco,
+            train_seconds: meta.train_seconds,
+            last: meta
+                .last_metrics
+                .and_then(|m| serde_json::from_value(m).ok()),
+            best_held_out: meta.best_held_out,
+        }
+    }
+}
+
 /// Running sums over the steps since the last log record.
 #[derive(Default)]
 struct Window {
@@ -158,75 +163,18 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
         .with_context(|| format!("cannot create run folder {}", out.display()))?;
     let _lock = RunLock::acquire(out)?;
     let checkpoint_path = out.join(files::CHECKPOINT);
-    let resumed = if checkpoint_path.exists() {
-        if !options.resume {
-            bail!(
-                "{} already holds a checkpoint; pass --resume to continue that run or choose another --out",
-                out.display()
-            );
-        }
-        let checkpoint = Checkpoint::load(&checkpoint_path)?;
-        if checkpoint.meta.model != M::KIND {
-            bail!(
-                "{} holds a {} run, not {}; choose another --out",
-                out.display(),
-                checkpoint.meta.model,
-                M::KIND
-            );
-        }
-        Some(checkpoint)
-    } else {
-        if out.join(files::MODEL).is_file() {
-            bail!(
-                "{} holds a finished model (model.ckpt) but no training checkpoint ({}, which keeps \
-                 the optimiser's state), so it can neither be resumed nor trained into without \
-                 losing that model; choose another --out",
-                out.display(),
-                files::CHECKPOINT
-            );
-        }
-        if options.resume {
-            tracing::info!("no checkpoint in {}: starting a new run", out.display());
-        }
-        None
-    };
-    let config = match &resumed {
-        Some(c) => resumed_config(options, &c.meta)?,
-        None => options.overrides.schedule.apply(
-            options.overrides.experiment(
-                options
-                    .config
-                    .clone()
-                    .context("a new run needs a config file (--config)")?,
-            ),
-        ),
-    };
-    config.validate()?;
-    // The summary is the last file a finish writes: with it, the finish is complete.
-    if let Some(c) = &resumed
-        && c.meta.step == config.train.steps
-        && out.join(files::MODEL).is_file()
-        && out.join(files::SUMMARY).is_file()
+    let resumed = checkpoint_to_resume::<M>(options, &checkpoint_path)?;
+    let config = run_config(options, resumed.as_ref())?;
+    if let Some(summary) = resumed
+        .as_ref()
+        .and_then(|c| already_finished(c, &config, out))
     {
-        tracing::info!(
-            "{} is already finished at step {}; nothing to train (pass a larger --steps to continue it)",
-            out.display(),
-            c.meta.step
-        );
-        return Ok(TrainSummary {
-            step: c.meta.step,
-            finished: true,
-            interrupted_by: None,
-            last: c
-                .meta
-                .last_metrics
-                .clone()
-                .and_then(|m| serde_json::from_value(m).ok()),
-            out: out.clone(),
-        });
+        return Ok(summary);
     }
     // Every object is generated or loaded (and a bad mesh on disk reported) before any work.
-    let objects = Arc::new(MeshLibrary::open(&config).context("cannot load the run's meshes")?);
+    let objects = Arc::new(
+        MeshLibrary::open(config.mesh_selection()).context("cannot load the run's meshes")?,
+    );
     write_atomically(&out.join(files::CONFIG), config.to_toml().as_bytes())?;
 
     let (device, gpu) = options.device.open(true)?;
@@ -234,13 +182,7 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
     let mut model = M::init(&config.model, &device);
     let parameters = model.num_params();
     let mut optimizer = AdamConfig::new().with_epsilon(1e-8).init();
-    let mut state = RunState {
-        step: 0,
-        geco: Geco::new(&config.geco),
-        train_seconds: 0.0,
-        last: None,
-        best_held_out: None,
-    };
+    let mut state = RunState::new(&config);
     if let Some(checkpoint) = resumed {
         model = model
             .try_load_record(ModuleRecord::from_bytes(Bytes::from_bytes_vec(
@@ -248,16 +190,7 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
             ))?)
             .context("checkpoint weights do not fit this model")?;
         optimizer = optimizer.from_bytes(Bytes::from_bytes_vec(checkpoint.optimizer))?;
-        state = RunState {
-            step: checkpoint.meta.step,
-            geco: checkpoint.meta.geco,
-            train_seconds: checkpoint.meta.train_seconds,
-            last: checkpoint
-                .meta
-                .last_metrics
-                .and_then(|m| serde_json::from_value(m).ok()),
-            best_held_out: checkpoint.meta.best_held_out,
-        };
+        state = RunState::restored(checkpoint.meta);
         tracing::info!(
             "resuming {} at step {} from {}",
             M::KIND,
@@ -265,23 +198,16 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
             checkpoint_path.display()
         );
     }
-    let mut log = MetricsLog::open(
-        &out.join(files::METRICS),
-        Some(state.step).filter(|&s| s > 0),
-    )?;
-
-    let labels = format!("category=\"{}\",model=\"{}\"", config.category, M::KIND);
-    let live = Arc::new(Mutex::new(LiveMetrics {
-        labels,
-        target_steps: config.train.steps,
-        latest: state.last.clone(),
-        ..LiveMetrics::default()
-    }));
-    if let Some(addr) = options.metrics_addr {
-        let server = metrics::start_exporter(addr, live.clone())
-            .with_context(|| format!("cannot serve metrics on {addr}"))?;
-        tracing::info!("metrics on http://{}/metrics", server.address());
-    }
+    let mut reports = Reports {
+        log: MetricsLog::open(
+            &out.join(files::METRICS),
+            Some(state.step).filter(|&s| s > 0),
+        )?,
+        progress: Progress::new(state.step, config.train.steps),
+        live: start_live_metrics(options.metrics_addr, &config, M::KIND, &state)?,
+        window: Window::default(),
+        images_per_batch: (M::KIND.images_per_sample() * config.train.batch_size) as u64,
+    };
     tracing::info!(
         "training {} on {} ({parameters} parameters) for steps {}..{} at batch {}, run folder {}",
         M::KIND,
@@ -292,45 +218,15 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
         out.display()
     );
 
-    let has_validation = !objects.is_empty(crate::mesh::library::Split::Validation);
-    if config.train.held_out_every > 0 && !has_validation {
-        tracing::warn!(
-            "no validation objects (a run on meshes on disk has none): the held-out evaluation is off"
-        );
-    }
-    let held_out = (config.train.held_out_every > 0 && has_validation)
-        .then(|| {
-            HeldOutBatch::render(
-                &config,
-                M::KIND,
-                objects.clone(),
-                gpu.clone(),
-                &device.clone().inner(),
-            )
-        })
-        .transpose()
-        .context("cannot render the held-out batch")?;
+    let held_out = render_held_out(&config, M::KIND, &objects, gpu.clone(), &device)?;
     // Everything is ready to train: only now may an earlier finish's results go (a failure above
-    // leaves them as they were). A new run also drops a best.ckpt left by an earlier one.
-    let mut removed = run_folder::remove_finished_results(out)?;
-    if state.step == 0 && std::fs::remove_file(out.join(files::BEST)).is_ok() {
-        removed.push(files::BEST);
-    }
-    if !removed.is_empty() {
-        tracing::info!(
-            "removed the earlier finish's {} from {}",
-            removed.join(", "),
-            out.display()
-        );
-    }
+    // leaves them as they were).
+    clear_earlier_results(out, state.step)?;
     let source = DataSource::for_run(&config, M::KIND, objects.clone());
-    let images_per_batch = M::KIND.images_per_sample() * config.train.batch_size;
     let mut prefetcher = Prefetcher::start(source, gpu.clone(), state.step, config.data.prefetch);
     let stop_at = config.train.steps;
     let mut saved_at = state.step;
     let mut interrupted_by = None;
-    let mut window = Window::default();
-    let progress = Progress::new(state.step, config.train.steps);
 
     while state.step < stop_at {
         if let Some(signal) = options
@@ -348,19 +244,12 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
         let observations = batch.into_observations(&device);
         let mut noise = Noise::for_step(config.seed, state.step, &device);
         let objective = model.objective(&observations, &mut noise);
-        let terms = ObjectiveValues::read(&objective)?;
-        let constraint = state.geco.constraint(terms.mean_sse());
-        let loss = geco_loss(&objective, &state.geco);
-        let loss_value = terms.kl() + state.geco.lambda * constraint;
-        if !loss_value.is_finite() {
-            bail!(
-                "the loss became {loss_value} at step {} (reconstruction SSE {}, KL {}); the last checkpoint in {} is intact",
-                state.step,
-                terms.mean_sse(),
-                terms.kl(),
-                out.display()
-            );
-        }
+        let StepLoss {
+            loss,
+            terms,
+            constraint,
+            value: loss_value,
+        } = finite_loss(&objective, &state, out)?;
         let grads = GradientsParams::from_grads(loss.backward(), &model);
         let learning_rate = config.train.learning_rate_at(state.step);
         model = optimizer.step(learning_rate, model, grads);
@@ -369,13 +258,7 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
 
         let elapsed = started.elapsed();
         state.train_seconds += elapsed.as_secs_f64();
-        window.add(&terms, loss_value, constraint, waited, elapsed);
-        {
-            let mut live = live.lock().expect("metrics lock");
-            live.steps_total += 1;
-            live.rendered_images_total += images_per_batch as u64;
-            live.data_wait_seconds_total += waited.as_secs_f64();
-        }
+        reports.count_step(&terms, loss_value, constraint, waited, elapsed);
         let at_end = state.step == stop_at;
         let scored = match &held_out {
             Some(batch) if state.step.is_multiple_of(config.train.held_out_every) || at_end => {
@@ -386,19 +269,7 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
             _ => None,
         };
         if state.step.is_multiple_of(config.train.log_every) || at_end {
-            let mut record = window.record(state.step, state.geco.lambda, state.train_seconds);
-            record.learning_rate = Some(learning_rate);
-            if let Some(score) = scored {
-                record.held_out_mse = Some(score.mse);
-                record.held_out_kl = Some(score.kl);
-                live.lock().expect("metrics lock").held_out = Some((state.step, score.mse));
-            }
-            log.append(&record)
-                .with_context(|| format!("cannot append to {}", log.path().display()))?;
-            progress.report(&record);
-            live.lock().expect("metrics lock").latest = Some(record.clone());
-            state.last = Some(record);
-            window = Window::default();
+            state.last = Some(reports.record(&state, learning_rate, scored)?);
         }
         if state.step.is_multiple_of(config.train.checkpoint_every) || at_end {
             save_checkpoint(
@@ -410,7 +281,7 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
                 parameters,
             )?;
             saved_at = state.step;
-            live.lock().expect("metrics lock").checkpoints_total += 1;
+            reports.live.lock().expect("metrics lock").checkpoints_total += 1;
         }
     }
     drop(prefetcher);
@@ -438,34 +309,9 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
 
     let finished = state.step >= config.train.steps;
     if finished {
-        save_checkpoint(
-            &out.join(files::MODEL),
-            &model,
-            None,
-            &config,
-            &state,
-            parameters,
+        finish_run(
+            &model, &config, &state, parameters, &objects, out, &device, gpu,
         )?;
-        finish_pictures(&model, &config, &objects, out, &device, gpu)?;
-        let summary = serde_json::json!({
-            "category": config.category,
-            "model": M::KIND,
-            "step": state.step,
-            "parameters": parameters,
-            "train_seconds": state.train_seconds,
-            "last_metrics": state.last,
-            "best_held_out": state.best_held_out,
-        });
-        write_atomically(
-            &out.join(files::SUMMARY),
-            serde_json::to_string_pretty(&summary)?.as_bytes(),
-        )?;
-        tracing::info!(
-            "finished {} steps in {:.0} s; wrote {}",
-            state.step,
-            state.train_seconds,
-            out.display()
-        );
     }
     Ok(TrainSummary {
         step: state.step,
@@ -474,6 +320,205 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
         last: state.last,
         out: out.clone(),
     })
+}
+
+/// The checkpoint a run continues from: `None` for a new run; an error when the folder holds
+/// another kind's run, a checkpoint without `--resume`, or a finished model without a checkpoint.
+fn checkpoint_to_resume<M: GenerativeModel>(
+    options: &TrainOptions,
+    checkpoint_path: &Path,
+) -> Result<Option<Checkpoint>> {
+    let out = &options.out;
+    Ok(if checkpoint_path.exists() {
+        if !options.resume {
+            bail!(
+                "{} already holds a checkpoint; pass --resume to continue that run or choose another --out",
+                out.display()
+            );
+        }
+        let checkpoint = Checkpoint::load(checkpoint_path)?;
+        if checkpoint.meta.model != M::KIND {
+            bail!(
+                "{} holds a {} run, not {}; choose another --out",
+                out.display(),
+                checkpoint.meta.model,
+                M::KIND
+            );
+        }
+        Some(checkpoint)
+    } else {
+        if out.join(files::MODEL).is_file() {
+            bail!(
+                "{} holds a finished model (model.ckpt) but no training checkpoint ({}, which keeps \
+                 the optimiser's state), so it can neither be resumed nor trained into without \
+                 losing that model; choose another --out",
+                out.display(),
+                files::CHECKPOINT
+            );
+        }
+        if options.resume {
+            tracing::info!("no checkpoint in {}: starting a new run", out.display());
+        }
+        None
+    })
+}
+
+/// The configuration of a run: a resumed run's own (see [`resumed_config`]), else the config
+/// file's with the command line's overrides; validated.
+fn run_config(options: &TrainOptions, resumed: Option<&Checkpoint>) -> Result<TrainConfig> {
+    let config = match resumed {
+        Some(c) => resumed_config(options, &c.meta)?,
+        None => options.overrides.schedule.apply(
+            options.overrides.experiment(
+                options
+                    .config
+                    .clone()
+                    .context("a new run needs a config file (--config)")?,
+            ),
+        ),
+    };
+    config.validate()?;
+    Ok(config)
+}
+
+/// The summary of a resumed run that has nothing left to do: at its last step, its finish
+/// complete; `None` otherwise.
+fn already_finished(c: &Checkpoint, config: &TrainConfig, out: &Path) -> Option<TrainSummary> {
+    // The summary is the last file a finish writes: with it, the finish is complete.
+    if c.meta.step == config.train.steps
+        && out.join(files::MODEL).is_file()
+        && out.join(files::SUMMARY).is_file()
+    {
+        tracing::info!(
+            "{} is already finished at step {}; nothing to train (pass a larger --steps to continue it)",
+            out.display(),
+            c.meta.step
+        );
+        return Some(TrainSummary {
+            step: c.meta.step,
+            finished: true,
+            interrupted_by: None,
+            last: c
+                .meta
+                .last_metrics
+                .clone()
+                .and_then(|m| serde_json::from_value(m).ok()),
+            out: out.to_path_buf(),
+        });
+    }
+    None
+}
+
+/// The run's live metrics, served on `address` when one is given.
+fn start_live_metrics(
+    address: Option<SocketAddr>,
+    config: &TrainConfig,
+    kind: ModelKind,
+    state: &RunState,
+) -> Result<Arc<Mutex<LiveMetrics>>> {
+    let labels = format!("category=\"{}\",model=\"{}\"", config.category, kind);
+    let live = Arc::new(Mutex::new(LiveMetrics {
+        labels,
+        target_steps: config.train.steps,
+        latest: state.last.clone(),
+        ..LiveMetrics::default()
+    }));
+    if let Some(addr) = address {
+        let server = metrics::start_exporter(addr, live.clone())
+            .with_context(|| format!("cannot serve metrics on {addr}"))?;
+        tracing::info!("metrics on http://{}/metrics", server.address());
+    }
+    Ok(live)
+}
+
+/// The run's fixed held-out batch, when it scores one (`train.held_out_every` > 0 and there are
+/// validation objects).
+fn render_held_out(
+    config: &TrainConfig,
+    kind: ModelKind,
+    objects: &Arc<MeshLibrary>,
+    gpu: Option<crate::render::GpuContext>,
+    device: &Device,
+) -> Result<Option<HeldOutBatch>> {
+    let has_validation = !objects.is_empty(crate::mesh::library::Split::Validation);
+    if config.train.held_out_every > 0 && !has_validation {
+        tracing::warn!(
+            "no validation objects (a run on meshes on disk has none): the held-out evaluation is off"
+        );
+    }
+    (config.train.held_out_every > 0 && has_validation)
+        .then(|| {
+            HeldOutBatch::render(
+                &config,
+                kind,
+                objects.clone(),
+                gpu.clone(),
+                &device.clone().inner(),
+            )
+        })
+        .transpose()
+        .context("cannot render the held-out batch")
+}
+
+/// Removes an earlier finish's results from `out`, and for a new run (at `step` 0) a `best.ckpt`
+/// left by an earlier one.
+fn clear_earlier_results(out: &Path, step: u64) -> Result<()> {
+    let mut removed = run_folder::remove_finished_results(out)?;
+    if step == 0 && std::fs::remove_file(out.join(files::BEST)).is_ok() {
+        removed.push(files::BEST);
+    }
+    if !removed.is_empty() {
+        tracing::info!(
+            "removed the earlier finish's {} from {}",
+            removed.join(", "),
+            out.display()
+        );
+    }
+    Ok(())
+}
+
+/// Writes a finished run's results: `model.ckpt`, its pictures and `summary.json` (last, so that
+/// with it the finish is complete).
+#[allow(clippy::too_many_arguments)]
+fn finish_run<M: GenerativeModel>(
+    model: &M,
+    config: &TrainConfig,
+    state: &RunState,
+    parameters: usize,
+    objects: &MeshLibrary,
+    out: &Path,
+    device: &Device,
+    gpu: Option<crate::render::GpuContext>,
+) -> Result<()> {
+    save_checkpoint(
+        &out.join(files::MODEL),
+        model,
+        None,
+        config,
+        state,
+        parameters,
+    )?;
+    finish_pictures(model, config, objects, out, device, gpu)?;
+    let summary = serde_json::json!({
+        "category": config.category,
+        "model": M::KIND,
+        "step": state.step,
+        "parameters": parameters,
+        "train_seconds": state.train_seconds,
+        "last_metrics": state.last,
+        "best_held_out": state.best_held_out,
+    });
+    write_atomically(
+        &out.join(files::SUMMARY),
+        serde_json::to_string_pretty(&summary)?.as_bytes(),
+    )?;
+    tracing::info!(
+        "finished {} steps in {:.0} s; wrote {}",
+        state.step,
+        state.train_seconds,
+        out.display()
+    );
+    Ok(())
 }
 
 /// The configuration of a resumed run: its own, with the command line's schedule applied (and
@@ -593,16 +638,6 @@ fn signal_name(signal: i32) -> String {
     }
 }
 
-/// The GECO loss `KL + λ·(SSE − tolerance)` of an objective, with the SSE the mean per-image sum of
-/// squared errors over the reconstructions and the predictions, and λ held constant.
-pub fn geco_loss(objective: &Objective, geco: &Geco) -> Tensor<1> {
-    let kl = objective.kl_prior.clone() + objective.kl_transition.clone();
-    let sse = (objective.reconstruction_sse.clone().mean()
-        + objective.prediction_sse.clone().mean())
-    .mul_scalar(0.5);
-    kl + (sse - geco.tolerance()).mul_scalar(geco.lambda)
-}
-
 /// The objective's scalar values, read back to the host once per step.
 struct ObjectiveValues {
     recon_sse: f64,
@@ -680,6 +715,95 @@ impl Window {
             held_out_kl: None,
         }
     }
+}
+
+/// Where a run reports as it trains: its metrics file, the progress line and the live metrics,
+/// with the sums of the steps since the last record.
+struct Reports {
+    log: MetricsLog,
+    progress: Progress,
+    live: Arc<Mutex<LiveMetrics>>,
+    window: Window,
+    images_per_batch: u64,
+}
+
+impl Reports {
+    /// Counts one finished step.
+    fn count_step(
+        &mut self,
+        terms: &ObjectiveValues,
+        loss: f64,
+        constraint: f64,
+        waited: Duration,
+        elapsed: Duration,
+    ) {
+        self.window.add(terms, loss, constraint, waited, elapsed);
+        let mut live = self.live.lock().expect("metrics lock");
+        live.steps_total += 1;
+        live.rendered_images_total += self.images_per_batch;
+        live.data_wait_seconds_total += waited.as_secs_f64();
+    }
+
+    /// Writes the record of the steps since the last one, with the held-out score when one was
+    /// taken at this step, to every report, and returns it.
+    fn record(
+        &mut self,
+        state: &RunState,
+        learning_rate: f64,
+        scored: Option<HeldOutScore>,
+    ) -> Result<StepMetrics> {
+        let mut record = self
+            .window
+            .record(state.step, state.geco.lambda, state.train_seconds);
+        record.learning_rate = Some(learning_rate);
+        if let Some(score) = scored {
+            record.held_out_mse = Some(score.mse);
+            record.held_out_kl = Some(score.kl);
+            self.live.lock().expect("metrics lock").held_out = Some((state.step, score.mse));
+        }
+        self.log
+            .append(&record)
+            .with_context(|| format!("cannot append to {}", self.log.path().display()))?;
+        self.progress.report(&record);
+        self.live.lock().expect("metrics lock").latest = Some(record.clone());
+        self.window = Window::default();
+        Ok(record)
+    }
+}
+
+/// One step's loss: the tensor to differentiate and its values read back.
+struct StepLoss {
+    /// The GECO loss, with λ held constant.
+    loss: Tensor<1>,
+    /// The objective's terms.
+    terms: ObjectiveValues,
+    /// The GECO constraint `SSE − tolerance`.
+    constraint: f64,
+    /// The loss's value, `KL + λ·constraint`.
+    value: f64,
+}
+
+/// The GECO loss of a step's objective with its values read back; an error (the last
+/// checkpoint in `out` intact) when the loss is not finite.
+fn finite_loss(objective: &Objective, state: &RunState, out: &Path) -> Result<StepLoss> {
+    let terms = ObjectiveValues::read(objective)?;
+    let constraint = state.geco.constraint(terms.mean_sse());
+    let loss_value = terms.kl() + state.geco.lambda * constraint;
+    if !loss_value.is_finite() {
+        bail!(
+            "the loss became {loss_value} at step {} (reconstruction SSE {}, KL {}); the last checkpoint in {} is intact",
+            state.step,
+            terms.mean_sse(),
+            terms.kl(),
+            out.display()
+        );
+    }
+    Ok(StepLoss {
+        loss: geco_loss(objective, &state.geco),
+        terms,
+        constraint,
+        value: loss_value,
+    })
 }
 
 /// Log lines with rate and ETA.
@@ -771,40 +895,6 @@ fn save_checkpoint<M: GenerativeModel>(
     Ok(())
 }
 
-/// Loads a model from a checkpoint file (`checkpoint.ckpt` or `model.ckpt`) onto `device`.
-pub fn load_model<M: GenerativeModel>(path: &Path, device: &Device) -> Result<(M, CheckpointMeta)> {
-    model_from_checkpoint(Checkpoint::load(path)?, path, device)
-}
-
-pub(crate) fn model_from_checkpoint<M: GenerativeModel>(
-    checkpoint: Checkpoint,
-    path: &Path,
-    device: &Device,
-) -> Result<(M, CheckpointMeta)> {
-    if checkpoint.meta.model != M::KIND {
-        bail!(
-            "{} holds a {} model, not {}",
-            path.display(),
-            checkpoint.meta.model,
-            M::KIND
-        );
-    }
-    // A checkpoint's configuration is checked like a configuration file: the constructors assume
-    // valid sizes (six encoder channels, a positive latent), and a hand-edited or corrupt
-    // metadata section must be an error, not a panic.
-    checkpoint
-        .meta
-        .config
-        .validate()
-        .with_context(|| format!("the configuration in {} is not valid", path.display()))?;
-    let model = M::init(&checkpoint.meta.config.model, device)
-        .try_load_record(ModuleRecord::from_bytes(Bytes::from_bytes_vec(
-            checkpoint.model,
-        ))?)
-        .with_context(|| format!("the weights in {} do not fit the model", path.display()))?;
-    Ok((model, checkpoint.meta))
-}
-
 /// The `recon.png` sheet of the model in a checkpoint file, on `count` test samples of its
 /// category, computed on the CPU.
 pub fn checkpoint_sheet(path: &Path, count: usize) -> Result<image::RgbImage> {
@@ -815,7 +905,7 @@ pub fn checkpoint_sheet(path: &Path, count: usize) -> Result<image::RgbImage> {
     ) -> Result<image::RgbImage> {
         let device = Device::flex();
         let (model, meta) = model_from_checkpoint::<M>(checkpoint, path, &device)?;
-        let objects = MeshLibrary::open(&meta.config)?;
+        let objects = MeshLibrary::open(meta.config.mesh_selection())?;
         reconstruction_sheet(&model, &meta.config, &objects, &device, None, count)
     }
     let checkpoint = Checkpoint::load(path)?;
@@ -851,6 +941,7 @@ fn finish_pictures<M: GenerativeModel>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::checkpoint::load_model;
     use crate::mesh::procedural::Category;
     use crate::model::test_support::random_batch;
 

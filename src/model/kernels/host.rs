@@ -1,8 +1,8 @@
 //! The CPU kernels behind [`super`], on plain contiguous `f32` slices in NCHW order: 3×3
-//! convolution with padding 1, forward and backward, as an implicit GEMM ([`super::implicit`], on
-//! x86-64 CPUs with AVX2 or AVX-512, stride-1 layers at least [`IMPLICIT_MIN_WIDTH`] wide), as
-//! im2col + GEMM, or, for stride-1 layers with few channels on other CPUs, as a direct
-//! convolution; bilinear resizing with half-pixel centres, forward and adjoint; LeakyReLU and its
+//! convolution with padding 1, forward and backward, as im2col + GEMM, or, for stride-1 layers
+//! with few channels, as a direct convolution (the implicit GEMM of [`super::implicit`], which
+//! takes stride-1 layers at least [`IMPLICIT_MIN_WIDTH`] wide on x86-64 CPUs with AVX2 or AVX-512,
+//! builds on the helpers here); bilinear resizing with half-pixel centres, forward and adjoint; LeakyReLU and its
 //! derivative in place.
 //!
 //! Work is split over groups of whole images (convolution) or whole planes (resizing) on rayon's
@@ -14,10 +14,7 @@
 use rayon::prelude::*;
 use std::ops::Range;
 
-/// Below this many output positions per matrix product, images are grouped so that one product
-/// covers several of them (deep layers have 2×2 or 4×4 outputs; a product per image would spend
-/// its time packing the weight matrix).
-const TARGET_COLUMNS: usize = 256;
+use super::geometry::{ConvGeometry, ConvGradients, TARGET_COLUMNS};
 
 /// Stride-1 layers with at most this many (input, output) channel pairs run as direct
 /// convolutions instead of im2col + GEMM: with few channels a product is too thin to pay for
@@ -165,92 +162,14 @@ pub(super) unsafe fn hand_product_transposed(
     }
 }
 
-/// The shape of one 3×3, padding-1 convolution of a batch.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct ConvGeometry {
-    /// Images in the batch.
-    pub batch: usize,
-    /// Input channels.
-    pub in_channels: usize,
-    /// Input height.
-    pub height: usize,
-    /// Input width.
-    pub width: usize,
-    /// Output channels.
-    pub out_channels: usize,
-    /// Stride, the same along both axes (1 or 2 in the models).
-    pub stride: usize,
+/// Whether `g` runs as an implicit GEMM ([`super::implicit`]; see [`IMPLICIT_MIN_WIDTH`]).
+pub(super) fn runs_implicit(g: &ConvGeometry) -> bool {
+    g.stride == 1 && g.width >= IMPLICIT_MIN_WIDTH && products().is_some()
 }
 
-impl ConvGeometry {
-    /// Output height: `(height + 2·1 − 3) / stride + 1`.
-    pub fn out_height(&self) -> usize {
-        (self.height - 1) / self.stride + 1
-    }
-
-    /// Output width.
-    pub fn out_width(&self) -> usize {
-        (self.width - 1) / self.stride + 1
-    }
-
-    /// Rows of the im2col matrix: one per input channel and kernel tap.
-    pub(super) fn taps(&self) -> usize {
-        self.in_channels * 9
-    }
-
-    /// Output positions per image.
-    pub(super) fn positions(&self) -> usize {
-        self.out_height() * self.out_width()
-    }
-
-    /// Values of one input image.
-    pub(super) fn input_len(&self) -> usize {
-        self.in_channels * self.height * self.width
-    }
-
-    /// Values of one output image.
-    pub(super) fn output_len(&self) -> usize {
-        self.out_channels * self.positions()
-    }
-
-    /// Whether the layer runs as an implicit GEMM (see [`IMPLICIT_MIN_WIDTH`]).
-    pub(super) fn implicit(&self) -> bool {
-        self.stride == 1 && self.width >= IMPLICIT_MIN_WIDTH && products().is_some()
-    }
-
-    /// Whether the layer runs as a direct convolution (see [`DIRECT_MAX_CHANNEL_PAIRS`]).
-    fn direct(&self) -> bool {
-        self.stride == 1 && self.in_channels * self.out_channels <= DIRECT_MAX_CHANNEL_PAIRS
-    }
-
-    /// The geometry of this layer's input gradient as a convolution: for stride 1 it is the
-    /// convolution of the output gradient with the flipped, transposed kernel.
-    fn transposed(&self) -> ConvGeometry {
-        ConvGeometry {
-            in_channels: self.out_channels,
-            out_channels: self.in_channels,
-            ..*self
-        }
-    }
-
-    /// Images per unit of work: enough that a product has about [`TARGET_COLUMNS`] columns, few
-    /// enough that every thread of the pool gets a group.
-    pub(super) fn images_per_group(&self) -> usize {
-        let wanted = TARGET_COLUMNS.div_ceil(self.positions());
-        let fair_share = self.batch.div_ceil(rayon::current_num_threads().max(1));
-        wanted.clamp(1, fair_share.max(1))
-    }
-}
-
-/// Gradients of a convolution's loss with respect to its three inputs.
-#[derive(Debug, Clone)]
-pub struct ConvGradients {
-    /// Of the input images, `[batch, in, H, W]`, when asked for.
-    pub input: Option<Vec<f32>>,
-    /// Of the weights, `[out, in, 3, 3]`.
-    pub weight: Vec<f32>,
-    /// Of the bias, `[out]`.
-    pub bias: Vec<f32>,
+/// Whether `g` runs as a direct convolution (see [`DIRECT_MAX_CHANNEL_PAIRS`]).
+fn runs_direct(g: &ConvGeometry) -> bool {
+    g.stride == 1 && g.in_channels * g.out_channels <= DIRECT_MAX_CHANNEL_PAIRS
 }
 
 /// Whether the kernels take their AVX-512 paths (the products of [`super::avx512`], the widest
@@ -645,19 +564,16 @@ fn swap_outer_axes(src: &[f32], (outer, inner): (usize, usize), block: usize, ds
     }
 }
 
-/// 3×3 convolution with padding 1: `x` `[batch, in, H, W]`, `weight` `[out, in, 3, 3]`, `bias`
-/// `[out]`; returns `[batch, out, OH, OW]`.
+/// 3×3 convolution with padding 1 on the paths of every CPU (a direct convolution or im2col +
+/// GEMM; [`super::conv3x3_forward`] also takes the implicit GEMM): `x` `[batch, in, H, W]`,
+/// `weight` `[out, in, 3, 3]`, `bias` `[out]`; returns `[batch, out, OH, OW]`.
 pub fn conv3x3_forward(
     x: &[f32],
     weight: &[f32],
     bias: &[f32],
     geometry: ConvGeometry,
 ) -> Vec<f32> {
-    #[cfg(target_arch = "x86_64")]
-    if geometry.implicit() {
-        return super::implicit::forward(x, weight, bias, geometry);
-    }
-    if geometry.direct() {
+    if runs_direct(&geometry) {
         direct_forward(x, weight, Some(bias), geometry)
     } else {
         gemm_forward(x, weight, bias, geometry)
@@ -673,11 +589,7 @@ pub fn conv3x3_backward(
     geometry: ConvGeometry,
     input_gradient: bool,
 ) -> ConvGradients {
-    #[cfg(target_arch = "x86_64")]
-    if geometry.implicit() {
-        return super::implicit::backward(x, weight, grad, geometry, input_gradient);
-    }
-    if geometry.direct() {
+    if runs_direct(&geometry) {
         direct_backward(x, weight, grad, geometry, input_gradient)
     } else {
         gemm_backward(x, weight, grad, geometry, input_gradient)
@@ -1326,7 +1238,7 @@ pub fn resize_backward(grad: &[f32], from: [usize; 2], to: [usize; 2]) -> Vec<f3
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
 
     /// On a CPU with AVX-512, the tests above run the kernels' AVX-512 copies; this one runs them
@@ -1396,7 +1308,8 @@ mod tests {
         out
     }
 
-    fn values(len: usize, seed: u32) -> Vec<f32> {
+    /// `len` deterministic values in [−1, 1] from `seed`.
+    pub(in crate::model::kernels) fn values(len: usize, seed: u32) -> Vec<f32> {
         (0..len)
             .map(|i| {
                 let v = (i as u32)
@@ -1436,7 +1349,8 @@ mod tests {
         ]
     }
 
-    fn assert_close(ours: &[f32], expected: &[f32], what: &str) {
+    /// `ours` equals `expected` to 1e-4 of its largest magnitude.
+    pub(in crate::model::kernels) fn assert_close(ours: &[f32], expected: &[f32], what: &str) {
         assert_eq!(ours.len(), expected.len(), "{what}: length");
         let scale = expected.iter().fold(1.0f32, |m, v| m.max(v.abs()));
         for (i, (a, b)) in ours.iter().zip(expected).enumerate() {
@@ -1487,16 +1401,18 @@ mod tests {
             out_channels,
             stride: 1,
         };
-        assert!(layer(4, 3).direct() && layer(8, 4).direct() && !layer(16, 8).direct());
+        assert!(
+            runs_direct(&layer(4, 3)) && runs_direct(&layer(8, 4)) && !runs_direct(&layer(16, 8))
+        );
         // With hand-written products (AVX2 or AVX-512), layers 8 or more wide (the test cases
         // 15×15, 12×14 and 8×9 above) run as implicit GEMMs; narrower ones (4×4, 6×6) and other
         // CPUs keep the paths above.
-        assert_eq!(layer(4, 3).implicit(), products().is_some());
+        assert_eq!(runs_implicit(&layer(4, 3)), products().is_some());
         let narrow = ConvGeometry {
             width: 6,
             ..layer(16, 12)
         };
-        assert!(!narrow.implicit());
+        assert!(!runs_implicit(&narrow));
     }
 
     /// The backward pass is checked as an adjoint: for random `r`, `⟨r, conv(x)⟩` is linear in
@@ -1556,116 +1472,6 @@ mod tests {
     /// bias gradients. (Scratch space one group leaves dirty for the next shows only when rayon
     /// hands a thread several groups, which it does not always do at this size; the training
     /// test `the_same_seed_gives_the_same_curve_bit_for_bit` caught such a bug at batch 32.)
-    #[test]
-    fn a_batch_of_many_groups_gives_the_gradients_of_its_images() {
-        let g = |in_channels, width, out_channels, stride| ConvGeometry {
-            batch: 7,
-            in_channels,
-            height: width,
-            width,
-            out_channels,
-            stride,
-        };
-        // Stride 2 and stride 1 on im2col (positions ≥ 256: one image per group), the implicit
-        // GEMM (with AVX-512) and the direct convolution.
-        for g in [
-            g(2, 33, 3, 2),
-            g(3, 4, 5, 1),
-            g(2, 17, 3, 1),
-            g(2, 16, 2, 1),
-        ] {
-            assert!(g.batch > 2 * g.images_per_group() || g.positions() < TARGET_COLUMNS);
-            let x = values(g.batch * g.input_len(), 11);
-            let w = values(g.out_channels * g.taps(), 12);
-            let r = values(g.batch * g.output_len(), 13);
-            let batched = conv3x3_backward(&x, &w, &r, g, true);
-            let one = ConvGeometry { batch: 1, ..g };
-            let mut weight = vec![0.0; w.len()];
-            let mut bias = vec![0.0; g.out_channels];
-            let mut input = Vec::new();
-            for (x, r) in x.chunks(g.input_len()).zip(r.chunks(g.output_len())) {
-                let single = conv3x3_backward(x, &w, r, one, true);
-                weight
-                    .iter_mut()
-                    .zip(&single.weight)
-                    .for_each(|(a, v)| *a += v);
-                bias.iter_mut().zip(&single.bias).for_each(|(a, v)| *a += v);
-                input.extend(single.input.unwrap());
-            }
-            assert_close(&batched.weight, &weight, &format!("weight {g:?}"));
-            assert_close(&batched.bias, &bias, &format!("bias {g:?}"));
-            assert_close(
-                batched.input.as_deref().unwrap(),
-                &input,
-                &format!("input {g:?}"),
-            );
-        }
-    }
-
-    /// The fused resize + convolution (+ LeakyReLU) of the decoder's blocks gives its parts one
-    /// after the other, forward and backward: non-square sizes, up- and downsampling, channel
-    /// counts with tails, several groups of stacked images, with and without the input gradient.
-    #[cfg(target_arch = "x86_64")]
-    #[test]
-    fn a_resized_convolution_is_its_resize_then_its_convolution() {
-        use super::super::implicit::{resized_backward, resized_forward};
-        if products().is_none() {
-            return;
-        }
-        let g = |batch, in_channels, height, width, out_channels| ConvGeometry {
-            batch,
-            in_channels,
-            height,
-            width,
-            out_channels,
-            stride: 1,
-        };
-        for (from, g) in [
-            ([4, 5], g(3, 5, 8, 9, 7)),
-            ([8, 8], g(9, 9, 15, 15, 4)),
-            ([30, 30], g(2, 2, 60, 60, 3)),
-            ([20, 9], g(4, 3, 12, 14, 2)),
-        ] {
-            let to = [g.height, g.width];
-            let (w, b) = (
-                values(g.out_channels * g.taps(), 22),
-                values(g.out_channels, 23),
-            );
-            let grad = values(g.batch * g.output_len(), 24);
-            // Other images for the second pass, which reuses the first one's padded planes
-            // (spare once dropped): every interior must be rewritten.
-            for (seed, slope) in [(21, None), (25, Some(0.1))] {
-                let x = values(g.batch * g.in_channels * from[0] * from[1], seed);
-                let resized = resize_forward(&x, from, to);
-                let what = format!("{from:?} → {g:?}, slope {slope:?}");
-                let (ours, inputs) = resized_forward(&x, from, (&w, &b), g, slope);
-                let mut expected = conv3x3_forward(&resized, &w, &b, g);
-                if let Some(slope) = slope {
-                    leaky_relu(&mut expected, slope);
-                }
-                assert_close(&ours, &expected, &format!("output of {what}"));
-                // The activation's derivative from our output's signs on both sides.
-                let mut masked = grad.clone();
-                if let Some(slope) = slope {
-                    leaky_relu_backward(&mut masked, &ours, slope);
-                }
-                let parts = conv3x3_backward(&resized, &w, &masked, g, true);
-                let input = resize_backward(&parts.input.unwrap(), from, to);
-                let activation = slope.map(|s| (&ours[..], s));
-                for input_gradient in [true, false] {
-                    let fused =
-                        resized_backward(&inputs, from, &w, (&grad, activation), g, input_gradient);
-                    assert_close(&fused.weight, &parts.weight, &format!("weight of {what}"));
-                    assert_close(&fused.bias, &parts.bias, &format!("bias of {what}"));
-                    assert_eq!(fused.input.is_some(), input_gradient, "{what}");
-                    if let Some(ours) = fused.input {
-                        assert_close(&ours, &input, &format!("input of {what}"));
-                    }
-                }
-            }
-        }
-    }
-
     /// Doubling a row (fixed taps, one vectorised pass) gives the generic blend of its taps bit
     /// for bit, and its adjoint the generic scatter, for the decoder's widths and the smallest.
     #[test]

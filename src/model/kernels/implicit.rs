@@ -17,10 +17,11 @@
 
 use rayon::prelude::*;
 
+use super::geometry::{ConvGeometry, ConvGradients};
 use super::host::{
-    ConvGeometry, ConvGradients, flipped_transpose, grouped_gradients, hand_product,
-    hand_product_transposed, image_group_gradients, leaky_relu, leaky_relu_backward_into,
-    linear_taps, products, resize_plane, resize_plane_adjoint, sum,
+    flipped_transpose, grouped_gradients, hand_product, hand_product_transposed,
+    image_group_gradients, leaky_relu, leaky_relu_backward_into, linear_taps, products,
+    resize_plane, resize_plane_adjoint, sum,
 };
 
 /// The padded layout of a group of images: per channel, the images' planes stacked one above the

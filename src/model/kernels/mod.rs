@@ -14,6 +14,7 @@
 pub mod avx2;
 #[cfg(target_arch = "x86_64")]
 pub mod avx512;
+pub mod geometry;
 pub mod host;
 #[cfg(target_arch = "x86_64")]
 mod implicit;
@@ -39,7 +40,7 @@ use burn_dispatch::{DispatchKindConversion, DispatchTensor};
 use burn_flex::{Flex, FlexTensor};
 use std::borrow::Cow;
 
-use host::ConvGeometry;
+use geometry::{ConvGeometry, ConvGradients};
 
 /// `conv.forward(x)` for a 3×3, padding-1, bias-carrying, ungrouped convolution (every layer of
 /// the three models), through the fast kernels on the CPU; any other convolution, or another
@@ -106,7 +107,7 @@ fn kernel_parameters(conv: &Conv2d, x: &Tensor<4>) -> Option<(Tensor<4>, Tensor<
 fn register_gradients(
     grads: &mut Gradients,
     [input, weight_node, bias]: [Option<NodeId>; 3],
-    gradients: host::ConvGradients,
+    gradients: ConvGradients,
     (input_shape, weight_shape): (burn_backend::Shape, burn_backend::Shape),
 ) {
     if let (Some(node), Some(values)) = (input, gradients.input) {
@@ -354,6 +355,32 @@ fn geometry(x: &FlexTensor, weight: &FlexTensor, stride: usize) -> ConvGeometry 
     }
 }
 
+/// 3×3 convolution with padding 1 on the fastest path for its shape and this CPU: the implicit
+/// GEMM ([`implicit`]) where [`host::runs_implicit`], else [`host::conv3x3_forward`].
+fn conv3x3_forward(x: &[f32], weight: &[f32], bias: &[f32], geometry: ConvGeometry) -> Vec<f32> {
+    #[cfg(target_arch = "x86_64")]
+    if host::runs_implicit(&geometry) {
+        return implicit::forward(x, weight, bias, geometry);
+    }
+    host::conv3x3_forward(x, weight, bias, geometry)
+}
+
+/// The gradients of [`conv3x3_forward`] on the same path as its forward pass (see
+/// [`host::conv3x3_backward`] for the arguments).
+fn conv3x3_backward(
+    x: &[f32],
+    weight: &[f32],
+    grad: &[f32],
+    geometry: ConvGeometry,
+    input_gradient: bool,
+) -> ConvGradients {
+    #[cfg(target_arch = "x86_64")]
+    if host::runs_implicit(&geometry) {
+        return implicit::backward(x, weight, grad, geometry, input_gradient);
+    }
+    host::conv3x3_backward(x, weight, grad, geometry, input_gradient)
+}
+
 fn conv_forward(
     x: &FlexTensor,
     weight: &FlexTensor,
@@ -361,7 +388,7 @@ fn conv_forward(
     layer: Layer,
 ) -> FlexTensor {
     let geometry = geometry(x, weight, layer.stride);
-    let mut output = host::conv3x3_forward(&values(x), &values(weight), &values(bias), geometry);
+    let mut output = conv3x3_forward(&values(x), &values(weight), &values(bias), geometry);
     if let Some(slope) = layer.slope {
         host::leaky_relu(&mut output, slope);
     }
@@ -414,7 +441,7 @@ impl Backward<Flex, 3> for Conv3x3Backward {
             host::leaky_relu_backward(values_in_place, &values(output), slope);
         }
         let grad = values(&grad);
-        let gradients = host::conv3x3_backward(
+        let gradients = conv3x3_backward(
             &values(&x),
             &values(&weight),
             &grad,
@@ -846,6 +873,119 @@ mod tests {
             let ours = gradient(fast);
             let products = gradient(resize_by_products(x.clone(), [to, to]));
             assert_close(ours, products, &format!("{from}→{to}"));
+        }
+    }
+
+    #[test]
+    fn a_batch_of_many_groups_gives_the_gradients_of_its_images() {
+        use host::tests::{assert_close, values};
+        let g = |in_channels, width, out_channels, stride| ConvGeometry {
+            batch: 7,
+            in_channels,
+            height: width,
+            width,
+            out_channels,
+            stride,
+        };
+        // Stride 2 and stride 1 on im2col (positions ≥ 256: one image per group), the implicit
+        // GEMM (with AVX-512) and the direct convolution.
+        for g in [
+            g(2, 33, 3, 2),
+            g(3, 4, 5, 1),
+            g(2, 17, 3, 1),
+            g(2, 16, 2, 1),
+        ] {
+            assert!(g.batch > 2 * g.images_per_group() || g.positions() < geometry::TARGET_COLUMNS);
+            let x = values(g.batch * g.input_len(), 11);
+            let w = values(g.out_channels * g.taps(), 12);
+            let r = values(g.batch * g.output_len(), 13);
+            let batched = conv3x3_backward(&x, &w, &r, g, true);
+            let one = ConvGeometry { batch: 1, ..g };
+            let mut weight = vec![0.0; w.len()];
+            let mut bias = vec![0.0; g.out_channels];
+            let mut input = Vec::new();
+            for (x, r) in x.chunks(g.input_len()).zip(r.chunks(g.output_len())) {
+                let single = conv3x3_backward(x, &w, r, one, true);
+                weight
+                    .iter_mut()
+                    .zip(&single.weight)
+                    .for_each(|(a, v)| *a += v);
+                bias.iter_mut().zip(&single.bias).for_each(|(a, v)| *a += v);
+                input.extend(single.input.unwrap());
+            }
+            assert_close(&batched.weight, &weight, &format!("weight {g:?}"));
+            assert_close(&batched.bias, &bias, &format!("bias {g:?}"));
+            assert_close(
+                batched.input.as_deref().unwrap(),
+                &input,
+                &format!("input {g:?}"),
+            );
+        }
+    }
+
+    /// The fused resize + convolution (+ LeakyReLU) of the decoder's blocks gives its parts one
+    /// after the other, forward and backward: non-square sizes, up- and downsampling, channel
+    /// counts with tails, several groups of stacked images, with and without the input gradient.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn a_resized_convolution_is_its_resize_then_its_convolution() {
+        use host::tests::{assert_close, values};
+        use host::{leaky_relu, leaky_relu_backward, resize_backward, resize_forward};
+        use implicit::{resized_backward, resized_forward};
+        if host::products().is_none() {
+            return;
+        }
+        let g = |batch, in_channels, height, width, out_channels| ConvGeometry {
+            batch,
+            in_channels,
+            height,
+            width,
+            out_channels,
+            stride: 1,
+        };
+        for (from, g) in [
+            ([4, 5], g(3, 5, 8, 9, 7)),
+            ([8, 8], g(9, 9, 15, 15, 4)),
+            ([30, 30], g(2, 2, 60, 60, 3)),
+            ([20, 9], g(4, 3, 12, 14, 2)),
+        ] {
+            let to = [g.height, g.width];
+            let (w, b) = (
+                values(g.out_channels * g.taps(), 22),
+                values(g.out_channels, 23),
+            );
+            let grad = values(g.batch * g.output_len(), 24);
+            // Other images for the second pass, which reuses the first one's padded planes
+            // (spare once dropped): every interior must be rewritten.
+            for (seed, slope) in [(21, None), (25, Some(0.1))] {
+                let x = values(g.batch * g.in_channels * from[0] * from[1], seed);
+                let resized = resize_forward(&x, from, to);
+                let what = format!("{from:?} → {g:?}, slope {slope:?}");
+                let (ours, inputs) = resized_forward(&x, from, (&w, &b), g, slope);
+                let mut expected = conv3x3_forward(&resized, &w, &b, g);
+                if let Some(slope) = slope {
+                    leaky_relu(&mut expected, slope);
+                }
+                assert_close(&ours, &expected, &format!("output of {what}"));
+                // The activation's derivative from our output's signs on both sides.
+                let mut masked = grad.clone();
+                if let Some(slope) = slope {
+                    leaky_relu_backward(&mut masked, &ours, slope);
+                }
+                let parts = conv3x3_backward(&resized, &w, &masked, g, true);
+                let input = resize_backward(&parts.input.unwrap(), from, to);
+                let activation = slope.map(|s| (&ours[..], s));
+                for input_gradient in [true, false] {
+                    let fused =
+                        resized_backward(&inputs, from, &w, (&grad, activation), g, input_gradient);
+                    assert_close(&fused.weight, &parts.weight, &format!("weight of {what}"));
+                    assert_close(&fused.bias, &parts.bias, &format!("bias of {what}"));
+                    assert_eq!(fused.input.is_some(), input_gradient, "{what}");
+                    if let Some(ours) = fused.input {
+                        assert_close(&ours, &input, &format!("input of {what}"));
+                    }
+                }
+            }
         }
     }
 }

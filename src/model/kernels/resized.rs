@@ -22,7 +22,7 @@ use burn_backend::TensorMetadata;
 use burn_dispatch::{DispatchKindConversion, DispatchTensor};
 use burn_flex::{Flex, FlexTensor};
 
-use super::host::ConvGeometry;
+use super::geometry::ConvGeometry;
 use super::implicit::{self, PaddedInputs};
 use super::{flex_tensor, kernel_parameters, on, register_gradients, values};
 
@@ -54,7 +54,7 @@ pub(super) fn fused(
         out_channels: weight.dims()[0],
         stride: 1,
     };
-    if conv.stride != [1, 1] || !geometry.implicit() {
+    if conv.stride != [1, 1] || !super::host::runs_implicit(&geometry) {
         return None;
     }
     let block = Block {
