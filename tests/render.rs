@@ -747,3 +747,162 @@ fn simplified_can_looks_like_the_full_one(flat: bool) {
         "{triangles:?}"
     );
 }
+
+/// How [`labelled_bottle`]'s label lies on its glass.
+#[derive(Debug, Clone, Copy)]
+enum LabelFit {
+    /// A thin shell just outside the glass (0.4% of the radius), as a modeller wraps a label
+    /// round a bottle: the glass runs on beneath it.
+    Shell,
+    /// In the glass's place, with vertices of its own at the glass's positions: the surface is
+    /// closed, its two materials meeting along the label's edges.
+    Inlay,
+    /// As [`LabelFit::Inlay`], its positions written with rounding noise (up to 2e-5 of the
+    /// radius), so that its borders with the glass are no exact seam.
+    NoisyInlay,
+}
+
+/// A wine bottle as a modeller builds one, 5,376 triangles: a black glass cylinder of 384 × 6
+/// quads with its ends capped, and a paper label, a band of a sixth of its height textured with
+/// sharp stripes, its own material and UV chart (`u` once round, a seam where it closes).
+fn labelled_bottle(dir: &Path, fit: LabelFit) -> std::path::PathBuf {
+    let mut texture = image::RgbImage::new(128, 32);
+    for (x, y, pixel) in texture.enumerate_pixels_mut() {
+        *pixel = if (x / 8).is_multiple_of(4) {
+            image::Rgb([200, 40, 40])
+        } else if (50..80).contains(&x) && (8..24).contains(&y) {
+            image::Rgb([40, 60, 180])
+        } else {
+            image::Rgb([235, 225, 200])
+        };
+    }
+    texture.save(dir.join("label.png")).unwrap();
+    std::fs::write(
+        dir.join("bottle.mtl"),
+        "newmtl glass\nKd 0 0 0\nnewmtl label\nKd 1 1 1\nmap_Kd label.png\n",
+    )
+    .unwrap();
+    let (segments, rings, radius) = (384usize, 7usize, 0.15f32);
+    let label_rings = [3usize, 4]; // the band between these rings
+    let height_of = |j: usize| -0.5 + j as f32 / (rings - 1) as f32;
+    let at = |r: f32, i: usize, j: usize| {
+        let angle = (i % segments) as f32 / segments as f32 * std::f32::consts::TAU;
+        [r * angle.cos(), height_of(j), r * angle.sin()]
+    };
+    let mut positions: Vec<[f32; 3]> = Vec::new();
+    let mut point = |p: [f32; 3]| {
+        positions.push(p);
+        positions.len()
+    };
+    let glass: Vec<Vec<usize>> = (0..rings)
+        .map(|j| (0..segments).map(|i| point(at(radius, i, j))).collect())
+        .collect();
+    let label: Vec<Vec<usize>> = (label_rings[0]..=label_rings[1])
+        .map(|j| {
+            (0..=segments)
+                .map(|i| {
+                    let r = match fit {
+                        LabelFit::Shell => radius * 1.004,
+                        LabelFit::Inlay => radius,
+                        LabelFit::NoisyInlay => {
+                            radius * (1.0 + 1e-5 * ((i % segments * 7 + j) % 3) as f32)
+                        }
+                    };
+                    point(at(r, i, j))
+                })
+                .collect()
+        })
+        .collect();
+    let (bottom, top) = (point([0.0, -0.5, 0.0]), point([0.0, 0.5, 0.0]));
+    let mut text = String::from("mtllib bottle.mtl\n");
+    for p in &positions {
+        text += &format!("v {} {} {}\n", p[0], p[1], p[2]);
+    }
+    // One plain texture coordinate for the glass, then the label's chart.
+    text += "vt 0.5 0.5\n";
+    let (a, b) = (label_rings[0], label_rings[1]);
+    for j in a..=b {
+        for i in 0..=segments {
+            text += &format!(
+                "vt {} {}\n",
+                i as f32 / segments as f32,
+                (j - a) as f32 / (b - a) as f32
+            );
+        }
+    }
+    let label_uv = |i: usize, j: usize| 2 + (j - a) * (segments + 1) + i;
+    let quad = |text: &mut String, [p, q, r, s]: [(usize, usize); 4]| {
+        *text += &format!("f {}/{} {}/{} {}/{}\n", p.0, p.1, s.0, s.1, q.0, q.1);
+        *text += &format!("f {}/{} {}/{} {}/{}\n", q.0, q.1, s.0, s.1, r.0, r.1);
+    };
+    text += "usemtl glass\n";
+    for j in 0..rings - 1 {
+        let under_label = (a..b).contains(&j);
+        if under_label && !matches!(fit, LabelFit::Shell) {
+            continue;
+        }
+        for i in 0..segments {
+            let g = |i: usize, j: usize| (glass[j][i % segments], 1);
+            quad(
+                &mut text,
+                [g(i, j), g(i + 1, j), g(i + 1, j + 1), g(i, j + 1)],
+            );
+        }
+    }
+    for i in 0..segments {
+        let (p, q) = (glass[0][i], glass[0][(i + 1) % segments]);
+        text += &format!("f {bottom}/1 {p}/1 {q}/1\n");
+        let (p, q) = (glass[rings - 1][i], glass[rings - 1][(i + 1) % segments]);
+        text += &format!("f {top}/1 {q}/1 {p}/1\n");
+    }
+    text += "usemtl label\n";
+    for j in a..b {
+        for i in 0..segments {
+            let l = |i: usize, j: usize| (label[j - a][i], label_uv(i, j));
+            quad(
+                &mut text,
+                [l(i, j), l(i + 1, j), l(i + 1, j + 1), l(i, j + 1)],
+            );
+        }
+    }
+    let path = dir.join("bottle.obj");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// A wine bottle's paper label (a thin textured band on a cylinder, its own material and chart)
+/// keeps its look through simplification to the default budget, whether it is a shell over the
+/// glass or an inlay whose borders with the glass are exact or written with rounding noise: no
+/// stripe of the black glass beneath or beside it shows through. An inlaid label's bottle stays
+/// closed: its borders move with the glass's, opening no crack.
+#[test]
+fn a_bottles_label_survives_simplification() {
+    for fit in [LabelFit::Shell, LabelFit::Inlay, LabelFit::NoisyInlay] {
+        let dir = tempfile::tempdir().unwrap();
+        let path = labelled_bottle(dir.path(), fit);
+        let load = |triangle_budget| {
+            obj::load(
+                &path,
+                &ObjOptions {
+                    triangle_budget,
+                    ..ObjOptions::default()
+                },
+            )
+            .unwrap()
+        };
+        let budget = shapepose::mesh::DEFAULT_TRIANGLE_BUDGET;
+        let (full, simplified) = (load(usize::MAX), load(budget));
+        assert!(full.triangle_count() >= 5376, "{fit:?}");
+        assert!(
+            simplified.triangle_count() <= budget,
+            "{fit:?}: {} triangles",
+            simplified.triangle_count()
+        );
+        if matches!(fit, LabelFit::Inlay) {
+            assert!(full.is_watertight());
+            assert!(simplified.is_watertight(), "{fit:?}: a crack opened");
+        }
+        let report = shapepose::bench::simplify(&path, obj::UpAxis::Y, budget, 8).unwrap();
+        assert!(report.keeps_its_look(), "{fit:?}: {report}");
+    }
+}
