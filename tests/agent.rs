@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use common::{failure, succeed};
 use shapepose::agent::{Agent, PlanOptions};
-use shapepose::camera::ViewpointSampler;
+use shapepose::camera::{Action, DEFAULT_RADIUS, Viewpoint, ViewpointSampler};
 use shapepose::eval::{self, EvalOptions, Protocol, TestObjects, metrics};
 use shapepose::mesh::procedural::{self, Category};
 use shapepose::model::ComputeDevice;
@@ -269,10 +269,41 @@ fn reach_predict_and_compare_print_json() {
     let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let steps = json["steps"].as_array().unwrap();
     assert_eq!(steps.len(), 2);
+    // Each step's viewpoint is where its action takes the previous one, and its angular error is
+    // that viewpoint's angle to the preferred one (120°, 45°).
+    let viewpoint = |v: &serde_json::Value| {
+        let number = |key: &str| v[key].as_f64().unwrap() as f32;
+        Viewpoint::new(number("azimuth"), number("elevation"), number("radius")).unwrap()
+    };
+    let preferred = Viewpoint::new(120.0, 45.0, DEFAULT_RADIUS).unwrap();
+    let mut previous = Viewpoint::new(-40.0, 10.0, DEFAULT_RADIUS).unwrap();
     for step in steps {
-        assert_eq!(step["action"].as_array().unwrap().len(), 7);
-        assert!(step["mse"].as_f64().unwrap() >= 0.0);
-        assert!(step["angular_error"].as_f64().unwrap() <= 180.0);
+        let action: Vec<f32> = step["action"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|a| a.as_f64().unwrap() as f32)
+            .collect();
+        let action = Action::from_array(action.try_into().unwrap()).unwrap();
+        let reached = viewpoint(&step["viewpoint"]);
+        assert!(
+            previous
+                .pose()
+                .apply(&action)
+                .approx_eq(&reached.pose(), 1e-3),
+            "{step}"
+        );
+        let error = step["angular_error"].as_f64().unwrap();
+        assert!(
+            (error - eval::angular_error(&reached, &preferred)).abs() < 1e-3,
+            "{step}"
+        );
+        let mse = step["mse"].as_f64().unwrap();
+        assert!(
+            mse.is_finite() && mse > 0.0,
+            "another can's view differs: {step}"
+        );
+        previous = reached;
     }
     let trajectory = image::open(strip.join("trajectory.png")).unwrap();
     assert_eq!(trajectory.width(), 4 * 122 + 2); // four tiles and their gutters

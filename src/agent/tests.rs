@@ -120,7 +120,8 @@ fn planning_over_ten_thousand_candidates_scores_every_one_and_picks_the_lowest()
 
 #[test]
 fn the_gqn_plans_in_image_space_over_every_candidate() {
-    // The shipped GQN: an untrained decoder draws the same black image at every pose.
+    // The shipped, trained GQN: image-space scoring compares each candidate's decoded view with
+    // the preferred image.
     let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/can-gqn");
     let agent = Agent::load(&shipped, &Device::flex()).unwrap();
     let device = agent.device().clone();

@@ -16,6 +16,8 @@
 //! - **Figures**: the VAEsp's shape–pose swap grid (Figure 5) and qualitative one-step predictions.
 
 pub mod disentangle;
+pub mod factor_metrics;
+pub mod factors;
 pub mod metrics;
 mod report;
 
@@ -34,9 +36,9 @@ use serde::Serialize;
 
 use crate::agent::{Agent, PlanOptions, Scene, checkpoint_file};
 use crate::camera::{Pose, Viewpoint, ViewpointRanges, ViewpointSampler};
+use crate::checkpoint::Checkpoint;
 use crate::mesh::Mesh;
 use crate::mesh::library::{self, MeshLibrary, Split};
-use crate::checkpoint::Checkpoint;
 use crate::mesh::obj::{self, ObjOptions};
 use crate::mesh::procedural::Category;
 use crate::model::{ComputeDevice, ModelKind};
@@ -236,6 +238,8 @@ pub struct CategoryResults {
     pub multi_step: Vec<MultiStep>,
     /// Disentanglement per model.
     pub disentanglement: BTreeMap<String, Disentanglement>,
+    /// Per model, its disentanglement against the true factors of the views (MIG, DCI, SAP).
+    pub factor_scores: BTreeMap<String, factors::FactorScores>,
     /// Median seconds of one plan, per model.
     pub plan_seconds: BTreeMap<String, f64>,
     /// Wall time of the whole category, seconds.
@@ -470,7 +474,8 @@ fn evaluate_category(
             );
         }
     }
-    let library = MeshLibrary::open(&reference).context("cannot load the models' meshes")?;
+    let library =
+        MeshLibrary::open(reference.mesh_selection()).context("cannot load the models' meshes")?;
     let objects = load_test_objects(&options.test_objects, &library)?;
     ensure!(
         objects.len() >= 2,
@@ -510,10 +515,13 @@ fn evaluate_category(
     crate::render::save_png(&reach_sheet, &out.join("reaching.png"))?;
     let comparisons = compare_rows(&reaching);
     let mut disentanglement = BTreeMap::new();
+    let mut factor_scores = BTreeMap::new();
     for (kind, agent) in &agents {
         let (score, violin) = latent_experiment(agent, &world, &ranges, &protocol)?;
         crate::render::save_png(&violin, &out.join(format!("violin-{kind}.png")))?;
         disentanglement.insert(kind.name().to_string(), score);
+        let scores = factors::factor_experiment(agent, &world, &ranges, &protocol)?;
+        factor_scores.insert(kind.name().to_string(), scores);
     }
     if let Some((_, vaesp)) = agents.iter().find(|(k, _)| *k == ModelKind::Vaesp) {
         let grid = swap_grid(vaesp, &world, &ranges, protocol.seed)?;
@@ -545,6 +553,7 @@ fn evaluate_category(
         comparisons,
         multi_step,
         disentanglement,
+        factor_scores,
         plan_seconds,
         seconds: started.elapsed().as_secs_f64(),
     };
@@ -1167,6 +1176,45 @@ fn swap_grid(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn row(name: &str, mse_values: Vec<f64>) -> ReachRow {
+        ReachRow {
+            name: name.into(),
+            mse: Stat::of(&mse_values),
+            angular_error: Stat::of(&mse_values),
+            angular_values: mse_values.clone(),
+            mse_values,
+        }
+    }
+
+    /// Every model is compared with every later model and with random actions, never with the
+    /// oracle; the difference is `a − b`, so a model that reaches better than `b` has a negative
+    /// one, and a clear difference over twelve meshes is significant.
+    #[test]
+    fn comparisons_pair_models_in_order_and_with_random() {
+        let better: Vec<f64> = (0..12).map(|i| 0.001 + 1e-4 * i as f64).collect();
+        let worse: Vec<f64> = better.iter().map(|v| v + 0.004).collect();
+        let random: Vec<f64> = better.iter().map(|v| v + 0.02).collect();
+        let rows = [
+            row("vaesp", better.clone()),
+            row("vae", worse),
+            row("random", random),
+            row("oracle", vec![0.0; 12]),
+        ];
+        let comparisons = compare_rows(&rows);
+        let pairs: Vec<(&str, &str)> = comparisons
+            .iter()
+            .map(|c| (c.a.as_str(), c.b.as_str()))
+            .collect();
+        assert_eq!(
+            pairs,
+            [("vaesp", "vae"), ("vaesp", "random"), ("vae", "random")]
+        );
+        let first = &comparisons[0];
+        assert!((first.mean_difference + 0.004).abs() < 1e-12, "{first:?}");
+        assert!(first.test.p_value < 0.01, "{first:?}");
+        assert!(comparisons.iter().all(|c| c.mean_difference < 0.0));
+    }
 
     #[test]
     fn angular_error_is_the_angle_between_camera_directions() {

@@ -333,6 +333,7 @@ fn category_markdown(r: &CategoryResults) -> String {
         "\nScore: for each latent dimension, the share of its variance due to pose (variance over one shape from {n} poses) against shape (over {n} shapes from one pose), averaged over 5 anchors; `Σ_d w_d |2·share_d − 1|` with `w_d` the dimension's share of the total variance. 1: every dimension varies with the pose alone or with the shape alone; 0: every dimension with both equally. The VAEsp slot score asks in addition that its pose columns carry the pose and its shape columns the shape (1), not the reverse (−1).\n",
         n = p.latent_views
     );
+    factor_metrics_markdown(&mut md, r);
     for name in r.disentanglement.keys() {
         let _ = writeln!(md, "![{name} violins](violin-{name}.png)\n");
     }
@@ -345,6 +346,61 @@ fn category_markdown(r: &CategoryResults) -> String {
         );
     }
     md
+}
+
+/// The table of the field's ground-truth-factor metrics per model, with what each measures.
+fn factor_metrics_markdown(md: &mut String, r: &CategoryResults) {
+    let Some(first) = r.factor_scores.values().next() else {
+        return;
+    };
+    let _ = writeln!(md, "### Against the true factors (MIG, DCI, SAP)\n");
+    let optional = |v: Option<f64>| v.map_or("—".into(), |v| format!("{v:.3}"));
+    table(
+        md,
+        &[
+            "",
+            "MIG",
+            "DCI disentanglement",
+            "DCI completeness",
+            "DCI informativeness (R²)",
+            "object accuracy",
+            "SAP",
+        ],
+        r.factor_scores.iter().map(|(name, f)| {
+            vec![
+                name.clone(),
+                format!("{:.3}", f.mig),
+                format!("{:.3}", f.dci_disentanglement),
+                format!("{:.3}", f.dci_completeness),
+                optional(f.dci_informativeness_r2),
+                optional(f.dci_object_accuracy),
+                format!("{:.3}", f.sap),
+            ]
+        }),
+    );
+    let _ = writeln!(md);
+    let mut header = vec![String::from("MIG / SAP per factor")];
+    header.extend(first.factors.iter().cloned());
+    let header: Vec<&str> = header.iter().map(String::as_str).collect();
+    table(
+        md,
+        &header,
+        r.factor_scores.iter().map(|(name, f)| {
+            let mut row = vec![name.clone()];
+            row.extend(
+                f.mig_per_factor
+                    .iter()
+                    .zip(&f.sap_per_factor)
+                    .map(|(m, s)| format!("{m:.2} / {s:.2}")),
+            );
+            row
+        }),
+    );
+    let _ = writeln!(
+        md,
+        "\nThe field's metrics, with the definitions of disentanglement_lib (Locatello et al. 2019), on the posterior means of {} random views of the test objects, each view's true factors known: the azimuth as its sine and cosine, the elevation, the radius (continuous; each discretised into 20 bins for MIG) and the object (discrete). MIG (Chen et al. 2018): per factor, the gap in mutual information between the two latent dimensions most informative of it, over the factor's entropy; 1 when one dimension alone carries each factor. DCI (Eastwood & Williams 2018): importances of the dimensions for predicting each factor, here from lasso regressions (the library's gradient-boosted trees are not reimplemented); disentanglement is 1 when each dimension matters for one factor, completeness when each factor rests on one dimension, informativeness how well the factors are predicted (test-set R² of the continuous factors; the object's linear classification accuracy). SAP (Kumar et al. 2018): per factor, the gap between the two dimensions that predict it best on their own. Two ceilings hold for a perfect encoder too: the azimuth's sine and cosine depend on each other (MIG at most about 0.46 each), and with more objects than bins the object's MIG is at most ln 20 / ln objects. The score above measures another thing: how each dimension divides its variance between pose and shape, without naming the factors.\n",
+        first.views
+    );
 }
 
 /// Writes `summary.md` and `summary.json`: the tables of every category side by side.
@@ -562,24 +618,27 @@ fn summary_markdown(all: &[CategoryResults], seconds: f64) -> String {
             .map(|r| r.disentanglement.keys().cloned().collect())
             .collect(),
     );
-    section(
+    let per_model =
+        |md: &mut String, title: &str, cell: &dyn Fn(&CategoryResults, &str) -> String| {
+            let rows = model_names
+                .iter()
+                .map(|n| (n.clone(), all.iter().map(|r| cell(r, n)).collect()))
+                .collect();
+            section(md, title, rows);
+        };
+    per_model(&mut md, "Disentanglement score", &|r, n| {
+        r.disentanglement
+            .get(n)
+            .map_or("—".into(), |d| format!("{:.3}", d.score))
+    });
+    per_model(
         &mut md,
-        "Disentanglement score",
-        model_names
-            .iter()
-            .map(|n| {
-                (
-                    n.clone(),
-                    all.iter()
-                        .map(|r| {
-                            r.disentanglement
-                                .get(n)
-                                .map_or("—".into(), |d| format!("{:.3}", d.score))
-                        })
-                        .collect(),
-                )
+        "Against the true factors: MIG / DCI disentanglement / SAP",
+        &|r, n| {
+            r.factor_scores.get(n).map_or("—".into(), |f| {
+                format!("{:.3} / {:.3} / {:.3}", f.mig, f.dci_disentanglement, f.sap)
             })
-            .collect(),
+        },
     );
     md
 }

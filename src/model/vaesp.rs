@@ -173,6 +173,28 @@ mod tests {
         t.into_data().try_into_vec().unwrap()
     }
 
+    /// The posterior's columns are the shape head's, then the pose head's: the agent's pose
+    /// columns, the transition and the service's shape/pose split all rely on that order.
+    #[test]
+    fn the_posterior_is_the_shape_head_then_the_pose_head() {
+        let device = Device::flex();
+        let model = Vaesp::init(&paper_config(), &device);
+        let images = random_batch(3, true, &device).first;
+        let beliefs = model.encode(images.clone());
+        let posterior = model.posterior(images);
+        let shape_dim = beliefs.shape.mean.dims()[1];
+        let pose_dim = beliefs.pose.mean.dims()[1];
+        assert_eq!(posterior.mean.dims(), [3, shape_dim + pose_dim]);
+        let flat = |t: Tensor<2>| values(t.flatten(0, 1));
+        for (part, head) in [
+            (posterior.columns(0, shape_dim), beliefs.shape),
+            (posterior.columns(shape_dim, pose_dim), beliefs.pose),
+        ] {
+            assert_eq!(flat(part.mean), flat(head.mean));
+            assert_eq!(flat(part.log_var), flat(head.log_var));
+        }
+    }
+
     #[test]
     fn swapping_shapes_changes_the_decoded_images() {
         let device = Device::flex();
