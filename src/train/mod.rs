@@ -449,7 +449,7 @@ fn render_held_out(
     (config.train.held_out_every > 0 && has_validation)
         .then(|| {
             HeldOutBatch::render(
-                &config,
+                config,
                 kind,
                 objects.clone(),
                 gpu.clone(),
