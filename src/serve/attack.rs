@@ -282,7 +282,7 @@ pub fn run(options: &AttackOptions) -> Result<AttackReport> {
 
 async fn attacks(options: &AttackOptions) -> Result<AttackReport> {
     let mut report = AttackReport::default();
-    let mut target = Target::start(options)?;
+    let target = Target::start(options)?;
     tokio::time::sleep(Duration::from_secs(2)).await;
     let fresh_mib = target.resident_mib();
     let base = format!("http://{}", target.address);
@@ -300,6 +300,68 @@ async fn attacks(options: &AttackOptions) -> Result<AttackReport> {
         .bytes()
         .await?
         .to_vec();
+    let mut arena = Arena {
+        target,
+        client,
+        base,
+        encode_url,
+        view,
+    };
+    decompression_bombs(&arena, options, &mut report).await?;
+    slow_headers(&arena, &mut report).await?;
+    silent_connections(&arena, &mut report).await?;
+    oversized_bodies(&arena, &mut report).await?;
+    large_encodes(&arena, &mut report).await?;
+    abandoned_plans(&arena, &mut report).await?;
+    let target = &mut arena.target;
+
+    // Idle memory, after the trim interval.
+    tokio::time::sleep(Duration::from_secs(15)).await;
+    let idle_mib = target.resident_mib();
+    report.lines.push(format!(
+        "\nresident memory: {fresh_mib:.0} MiB fresh (models loaded), {idle_mib:.0} MiB idle 15 s after the attacks ({:.2}×)",
+        idle_mib / fresh_mib
+    ));
+
+    // SIGTERM with 20 clients that never finish their headers.
+    let mut holders = Vec::new();
+    for _ in 0..20 {
+        let mut stream = TcpStream::connect(target.address)?;
+        stream.write_all(b"POST /v1/render HTTP/1.1\r\nHost: x\r\n")?;
+        holders.push(stream);
+    }
+    let took = target.terminate()?;
+    report.lines.push(format!(
+        "SIGTERM to exit with 20 clients holding unfinished headers: {:.1} s (they are closed at the 10 s header timeout; the drain deadline is 65 s)",
+        took.as_secs_f64()
+    ));
+    drop(holders);
+    Ok(report)
+}
+
+/// What every attack needs: the server under attack, a client, its address as a URL, the
+/// encode route of the can VAEsp and a valid view to encode.
+struct Arena {
+    target: Target,
+    client: reqwest::Client,
+    base: String,
+    encode_url: String,
+    view: Vec<u8>,
+}
+
+/// One of each decompression bomb, then a flood of both with a normal client meanwhile.
+async fn decompression_bombs(
+    arena: &Arena,
+    options: &AttackOptions,
+    report: &mut AttackReport,
+) -> Result<()> {
+    let Arena {
+        target,
+        client,
+        encode_url,
+        view,
+        ..
+    } = arena;
     let (jpeg, png) = (jpeg_bomb()?, png_bomb()?);
 
     // One of each bomb.
@@ -316,10 +378,10 @@ async fn attacks(options: &AttackOptions) -> Result<AttackReport> {
             &png,
         ),
     ] {
-        let watch = Watch::start(&target);
+        let watch = Watch::start(target);
         let started = Instant::now();
         let status = client
-            .post(&encode_url)
+            .post(encode_url.as_str())
             .header("content-type", "application/json")
             .body(encode_body(bomb))
             .send()
@@ -334,7 +396,7 @@ async fn attacks(options: &AttackOptions) -> Result<AttackReport> {
     }
 
     // A flood of both bombs, with a normal client meanwhile.
-    let watch = Watch::start(&target);
+    let watch = Watch::start(target);
     let until = Instant::now() + Duration::from_secs_f64(options.flood_seconds);
     let bombs = Arc::new([encode_body(&jpeg), encode_body(&png)]);
     let flooders: Vec<_> = (0..options.clients)
@@ -357,12 +419,12 @@ async fn attacks(options: &AttackOptions) -> Result<AttackReport> {
             })
         })
         .collect();
-    let view_body = encode_body(&view);
+    let view_body = encode_body(view);
     let mut normal = Vec::new();
     while Instant::now() < until {
         let started = Instant::now();
         let status = client
-            .post(&encode_url)
+            .post(encode_url.as_str())
             .header("content-type", "application/json")
             .body(view_body.clone())
             .send()
@@ -393,9 +455,14 @@ async fn attacks(options: &AttackOptions) -> Result<AttackReport> {
         )
         .await;
     report.rows.push(row);
+    Ok(())
+}
 
+/// Slowloris: 200 connections sending their headers at a byte a second.
+async fn slow_headers(arena: &Arena, report: &mut AttackReport) -> Result<()> {
+    let target = &arena.target;
     // Slowloris: 200 connections sending their headers at a byte a second.
-    let watch = Watch::start(&target);
+    let watch = Watch::start(target);
     let address = target.address;
     let cut = tokio::task::spawn_blocking(move || {
         let slow: Vec<_> = (0..200)
@@ -431,9 +498,14 @@ async fn attacks(options: &AttackOptions) -> Result<AttackReport> {
             .finish("200 slowloris connections at 1 byte/s", answer)
             .await,
     );
+    Ok(())
+}
 
+/// 1,100 silent connections: more than the usual soft limit of 1,024 descriptors.
+async fn silent_connections(arena: &Arena, report: &mut AttackReport) -> Result<()> {
+    let target = &arena.target;
     // 1,100 silent connections: more than the usual soft limit of 1,024 descriptors.
-    let watch = Watch::start(&target);
+    let watch = Watch::start(target);
     let mut silent = Vec::new();
     for _ in 0..1100 {
         if let Ok(stream) = TcpStream::connect(target.address) {
@@ -458,9 +530,14 @@ async fn attacks(options: &AttackOptions) -> Result<AttackReport> {
             )
             .await,
     );
+    Ok(())
+}
 
+/// A declared body of 1 GB, and a body trickled at a byte a second.
+async fn oversized_bodies(arena: &Arena, report: &mut AttackReport) -> Result<()> {
+    let target = &arena.target;
     // A declared body of 1 GB, and a body trickled at a byte a second.
-    let watch = Watch::start(&target);
+    let watch = Watch::start(target);
     let started = Instant::now();
     let huge = raw_answer(
         target.address,
@@ -480,7 +557,7 @@ async fn attacks(options: &AttackOptions) -> Result<AttackReport> {
             )
             .await,
     );
-    let watch = Watch::start(&target);
+    let watch = Watch::start(target);
     let started = Instant::now();
     let trickled = raw_answer(
         target.address,
@@ -500,11 +577,21 @@ async fn attacks(options: &AttackOptions) -> Result<AttackReport> {
             )
             .await,
     );
+    Ok(())
+}
 
+/// 400 concurrent encodes of 7.8 MB bodies.
+async fn large_encodes(arena: &Arena, report: &mut AttackReport) -> Result<()> {
+    let Arena {
+        target,
+        client,
+        encode_url,
+        ..
+    } = arena;
     // 400 concurrent encodes of 7.8 MB bodies.
     let large = noise_png(1400)?;
     let body = encode_body(&large);
-    let watch = Watch::start(&target);
+    let watch = Watch::start(target);
     let sends: Vec<_> = (0..400)
         .map(|_| {
             let (client, url, body) = (client.clone(), encode_url.clone(), body.clone());
@@ -534,14 +621,25 @@ async fn attacks(options: &AttackOptions) -> Result<AttackReport> {
             )
             .await,
     );
+    Ok(())
+}
 
+/// The GQN: a plan it could never finish in time, and one abandoned half-way.
+async fn abandoned_plans(arena: &Arena, report: &mut AttackReport) -> Result<()> {
+    let Arena {
+        target,
+        client,
+        base,
+        view,
+        ..
+    } = arena;
     // The GQN: a plan it could never finish in time, and one abandoned half-way.
     let gqn_plan = format!("{base}/v1/models/can/gqn/plan");
     let plan_body = |candidates: u32| {
-        let image = base64::engine::general_purpose::STANDARD.encode(&view);
+        let image = base64::engine::general_purpose::STANDARD.encode(view);
         json!({"image": image, "preferredImage": image, "candidates": candidates})
     };
-    let watch = Watch::start(&target);
+    let watch = Watch::start(target);
     let refused = client
         .post(&gqn_plan)
         .json(&plan_body(100_000))
@@ -578,29 +676,7 @@ async fn attacks(options: &AttackOptions) -> Result<AttackReport> {
             )
             .await,
     );
-
-    // Idle memory, after the trim interval.
-    tokio::time::sleep(Duration::from_secs(15)).await;
-    let idle_mib = target.resident_mib();
-    report.lines.push(format!(
-        "\nresident memory: {fresh_mib:.0} MiB fresh (models loaded), {idle_mib:.0} MiB idle 15 s after the attacks ({:.2}×)",
-        idle_mib / fresh_mib
-    ));
-
-    // SIGTERM with 20 clients that never finish their headers.
-    let mut holders = Vec::new();
-    for _ in 0..20 {
-        let mut stream = TcpStream::connect(target.address)?;
-        stream.write_all(b"POST /v1/render HTTP/1.1\r\nHost: x\r\n")?;
-        holders.push(stream);
-    }
-    let took = target.terminate()?;
-    report.lines.push(format!(
-        "SIGTERM to exit with 20 clients holding unfinished headers: {:.1} s (they are closed at the 10 s header timeout; the drain deadline is 65 s)",
-        took.as_secs_f64()
-    ));
-    drop(holders);
-    Ok(report)
+    Ok(())
 }
 
 /// Sends `head` on a raw connection, then (with `trickle`) one byte per interval of a body, and
