@@ -23,7 +23,7 @@ pub(super) fn simplify_to_budget(mesh: Mesh, budget: usize) -> Mesh {
     if before <= budget || budget == 0 {
         return mesh;
     }
-    let geometry = PartGeometry::of(&mesh.vertices, &mesh.indices, &mesh.parts);
+    let geometry = PartGeometry::of(&mesh);
     let Some(simplified) = simplify_parts_together(&mesh, &geometry, budget) else {
         return mesh;
     };
@@ -159,21 +159,11 @@ struct PartGeometry {
 impl PartGeometry {
     /// Finds, for every vertex used by a part, the vertices within the error limit's distance
     /// (on a grid of cells that size, each vertex looking at its own cell and the 26 around it).
-    fn of(vertices: &[Vertex], indices: &[u32], parts: &[MeshPart]) -> Self {
+    fn of(mesh: &Mesh) -> Self {
         use meshopt::SimplifyVertex;
-        let (lo, hi) = vertices.iter().fold(
-            ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]),
-            |(lo, hi), v| {
-                (
-                    std::array::from_fn(|a| lo[a].min(v.position[a])),
-                    std::array::from_fn(|a| hi[a].max(v.position[a])),
-                )
-            },
-        );
-        let extent = (0..3)
-            .map(|a| hi[a] - lo[a])
-            .fold(0.0f32, f32::max)
-            .max(1e-12);
+        let (vertices, indices, parts) = (&mesh.vertices, &mesh.indices, &mesh.parts);
+        let (lo, hi) = mesh.bounds();
+        let extent = (hi - lo).max_element().max(1e-12);
         let mut part_of = vec![None; vertices.len()];
         for (p, part) in parts.iter().enumerate() {
             for &i in &indices[part_range(part)] {
