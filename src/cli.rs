@@ -1097,7 +1097,7 @@ fn info(dir: &Path) -> Result<()> {
     );
     println!(
         "trained:    {}",
-        crate::train::format_duration(meta.train_seconds)
+        crate::progress::format_duration(meta.train_seconds)
     );
     println!("lambda:     {:.4}", meta.geco.lambda);
     match meta.last_metrics {

@@ -11,8 +11,9 @@ use crate::mesh::Mesh;
 use crate::mesh::obj::{self, ObjOptions};
 use crate::mesh::procedural::{self, Category, Split};
 use crate::mesh::shapenet;
+use crate::progress::ProgressLog;
 use crate::render::{
-    ImageBatch, RenderSettings, Renderer, View, contact_sheet, describe, save_png,
+    GpuMesh, ImageBatch, RenderSettings, Renderer, View, contact_sheet, describe, save_png,
 };
 
 /// Where a mesh comes from.
@@ -174,41 +175,54 @@ const RENDER_STEP: usize = 256;
 /// Views shown in `sheet.png` at most (a sheet of thousands of views helps nobody).
 pub const SHEET_MAX_VIEWS: usize = 64;
 
-/// Renders `views` of `source` into `out`: `view_000.png`, … (120×120 RGB), `poses.json` and a
-/// contact sheet `sheet.png` of the first [`SHEET_MAX_VIEWS`] views. Long runs log progress with
-/// rate and ETA.
-pub fn render_to_folder(
-    source: &MeshSource,
-    views: ViewChoice,
-    settings: RenderSettings,
-    extras: ExtraOutputs,
-    out: &Path,
-) -> Result<RenderReport> {
-    let mesh = source.load()?;
-    let viewpoints = match views {
-        ViewChoice::Random { count, seed } => {
-            ViewpointSampler::new(ViewpointRanges::default(), seed)?.sample_many(count)
-        }
-        ViewChoice::Given(v) => vec![v],
-    };
-    let renderer = Renderer::new(settings)?;
-    let gpu_mesh = renderer.upload(&mesh)?;
-    let depth_renderer = (extras.depth || extras.mask)
-        .then(|| {
-            Renderer::new(RenderSettings {
-                msaa_samples: 1,
-                output: crate::render::RenderOutput::Depth,
-                ..settings
-            })
+impl ViewChoice {
+    /// The viewpoints this choice names, in order.
+    fn viewpoints(self) -> Result<Vec<Viewpoint>> {
+        Ok(match self {
+            ViewChoice::Random { count, seed } => {
+                ViewpointSampler::new(ViewpointRanges::default(), seed)?.sample_many(count)
+            }
+            ViewChoice::Given(v) => vec![v],
         })
-        .transpose()?;
-    let depth_mesh = depth_renderer
-        .as_ref()
-        .map(|r| r.upload(&mesh))
-        .transpose()?;
+    }
+
+    /// The sampler's seed of random views, for `poses.json`.
+    fn seed(self) -> Option<u64> {
+        match self {
+            ViewChoice::Random { seed, .. } => Some(seed),
+            ViewChoice::Given(_) => None,
+        }
+    }
+}
+
+/// The depth renders behind `depth_NNN.png` and `mask_NNN.png`: a second, single-sample renderer
+/// drawing depth, with the mesh uploaded to it; absent when neither is asked for.
+struct DepthPass {
+    renderer: Renderer,
+    mesh: GpuMesh,
+}
+
+impl DepthPass {
+    /// The depth pass `extras` needs, if any, with the colour renders' `settings`.
+    fn new(settings: RenderSettings, extras: ExtraOutputs, mesh: &Mesh) -> Result<Option<Self>> {
+        if !(extras.depth || extras.mask) {
+            return Ok(None);
+        }
+        let renderer = Renderer::new(RenderSettings {
+            msaa_samples: 1,
+            output: crate::render::RenderOutput::Depth,
+            ..settings
+        })?;
+        let mesh = renderer.upload(mesh)?;
+        Ok(Some(Self { renderer, mesh }))
+    }
+}
+
+/// Makes `out` ready for a new render: creates it, removes the views and `poses.json` of an
+/// earlier one (until this render writes its own, no `poses.json` describes files that are gone).
+fn prepare_folder(out: &Path) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let removed = remove_earlier_views(out)?;
-    // Until this render writes its own, no poses.json describes files that are gone.
     match std::fs::remove_file(out.join("poses.json")) {
         Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
             return Err(e).with_context(|| format!("cannot remove {}/poses.json", out.display()));
@@ -221,69 +235,76 @@ pub fn render_to_folder(
             out.display()
         );
     }
-    let digits = (viewpoints.len().saturating_sub(1))
-        .to_string()
-        .len()
-        .max(3);
-    let mut records = Vec::with_capacity(viewpoints.len());
-    let mut sheet = Vec::new();
-    let mut batch = ImageBatch::default();
-    let mut render_seconds = 0.0;
-    let started = Instant::now();
-    for (step, chunk) in viewpoints.chunks(RENDER_STEP).enumerate() {
-        let poses: Vec<_> = chunk.iter().map(Viewpoint::pose).collect();
-        let views: Vec<View<'_>> = poses
-            .iter()
-            .map(|&pose| View {
-                mesh: &gpu_mesh,
-                pose,
-            })
-            .collect();
-        let render_started = Instant::now();
-        renderer.render_into(&views, &mut batch)?;
-        let depths = match (&depth_renderer, &depth_mesh) {
-            (Some(r), Some(mesh)) => Some(r.render_poses(mesh, &poses)?),
-            _ => None,
-        };
-        render_seconds += render_started.elapsed().as_secs_f64();
-        for (k, (viewpoint, pose)) in chunk.iter().zip(&poses).enumerate() {
-            let index = step * RENDER_STEP + k;
-            let file = format!("view_{index:0digits$}.png");
-            let image = batch.to_image(k);
-            save_png(&image, &out.join(&file))?;
-            if let Some(depths) = &depths {
-                write_depth_and_mask(depths.view(k), extras, out, index, digits)?;
-            }
-            if sheet.len() < SHEET_MAX_VIEWS {
-                sheet.push(image);
-            }
-            records.push(ViewRecord {
-                file,
-                azimuth: viewpoint.azimuth,
-                elevation: viewpoint.elevation,
-                radius: viewpoint.radius,
-                pose: pose.to_array(),
-            });
-        }
-        if viewpoints.len() > RENDER_STEP {
-            let done = records.len();
-            let rate = done as f64 / started.elapsed().as_secs_f64();
-            let eta = (viewpoints.len() - done) as f64 / rate;
-            tracing::info!(
-                "rendered {done}/{} views, {rate:.0} views/s written, ETA {eta:.0} s",
-                viewpoints.len()
-            );
+    Ok(())
+}
+
+/// Writes the files of rendered views as they come, and keeps their records and the sheet's
+/// first views.
+struct ViewWriter<'a> {
+    out: &'a Path,
+    extras: ExtraOutputs,
+    /// Digits of the file numbers (at least three; enough for the last view).
+    digits: usize,
+    records: Vec<ViewRecord>,
+    sheet: Vec<image::RgbImage>,
+}
+
+impl<'a> ViewWriter<'a> {
+    fn new(out: &'a Path, extras: ExtraOutputs, views: usize) -> Self {
+        Self {
+            out,
+            extras,
+            digits: views.saturating_sub(1).to_string().len().max(3),
+            records: Vec::with_capacity(views),
+            sheet: Vec::new(),
         }
     }
-    let seed = match views {
-        ViewChoice::Random { seed, .. } => Some(seed),
-        ViewChoice::Given(_) => None,
-    };
-    let description = serde_json::json!({
+
+    /// Writes view `k` of a rendered step: its colour image, depth and mask where asked for, and
+    /// its record.
+    fn write(
+        &mut self,
+        viewpoint: &Viewpoint,
+        colour: &ImageBatch,
+        depths: Option<&ImageBatch>,
+        k: usize,
+    ) -> Result<()> {
+        let (index, digits) = (self.records.len(), self.digits);
+        let file = format!("view_{index:0digits$}.png");
+        let image = colour.to_image(k);
+        save_png(&image, &self.out.join(&file))?;
+        if let Some(depths) = depths {
+            write_depth_and_mask(depths.view(k), self.extras, self.out, index, digits)?;
+        }
+        if self.sheet.len() < SHEET_MAX_VIEWS {
+            self.sheet.push(image);
+        }
+        self.records.push(ViewRecord {
+            file,
+            azimuth: viewpoint.azimuth,
+            elevation: viewpoint.elevation,
+            radius: viewpoint.radius,
+            pose: viewpoint.pose().to_array(),
+        });
+        Ok(())
+    }
+}
+
+/// `poses.json`: the intrinsics, the mesh, the render settings, what the depth and mask files
+/// hold, and every view's record.
+fn poses_description(
+    source: &MeshSource,
+    mesh: &Mesh,
+    views: ViewChoice,
+    settings: RenderSettings,
+    extras: ExtraOutputs,
+    records: &[ViewRecord],
+) -> serde_json::Value {
+    serde_json::json!({
         "intrinsics": intrinsics(),
         "mesh": source.describe(),
         "triangles": mesh.triangle_count(),
-        "views_seed": seed,
+        "views_seed": views.seed(),
         "render": {
             "msaa_samples": settings.msaa_samples,
             "ambient": settings.ambient,
@@ -306,17 +327,64 @@ pub fn render_to_folder(
             "antialiased": false,
         })),
         "views": records,
-    });
+    })
+}
+
+/// Renders `views` of `source` into `out`: `view_000.png`, … (120×120 RGB), `poses.json` and a
+/// contact sheet `sheet.png` of the first [`SHEET_MAX_VIEWS`] views. Long runs log progress with
+/// rate and ETA.
+pub fn render_to_folder(
+    source: &MeshSource,
+    views: ViewChoice,
+    settings: RenderSettings,
+    extras: ExtraOutputs,
+    out: &Path,
+) -> Result<RenderReport> {
+    let mesh = source.load()?;
+    let viewpoints = views.viewpoints()?;
+    let renderer = Renderer::new(settings)?;
+    let gpu_mesh = renderer.upload(&mesh)?;
+    let depth_pass = DepthPass::new(settings, extras, &mesh)?;
+    prepare_folder(out)?;
+    let mut writer = ViewWriter::new(out, extras, viewpoints.len());
+    let mut batch = ImageBatch::default();
+    let mut render_seconds = 0.0;
+    let mut progress = (viewpoints.len() > RENDER_STEP)
+        .then(|| ProgressLog::new("render: views", viewpoints.len()));
+    for chunk in viewpoints.chunks(RENDER_STEP) {
+        let poses: Vec<_> = chunk.iter().map(Viewpoint::pose).collect();
+        let views: Vec<View<'_>> = poses
+            .iter()
+            .map(|&pose| View {
+                mesh: &gpu_mesh,
+                pose,
+            })
+            .collect();
+        let render_started = Instant::now();
+        renderer.render_into(&views, &mut batch)?;
+        let depths = depth_pass
+            .as_ref()
+            .map(|pass| pass.renderer.render_poses(&pass.mesh, &poses))
+            .transpose()?;
+        render_seconds += render_started.elapsed().as_secs_f64();
+        for (k, viewpoint) in chunk.iter().enumerate() {
+            writer.write(viewpoint, &batch, depths.as_ref(), k)?;
+        }
+        if let Some(progress) = &mut progress {
+            progress.tick(writer.records.len());
+        }
+    }
+    let description = poses_description(source, &mesh, views, settings, extras, &writer.records);
     let json = serde_json::to_string_pretty(&description)?;
     std::fs::write(out.join("poses.json"), json + "\n")
         .with_context(|| format!("cannot write {}", out.join("poses.json").display()))?;
     save_png(
-        &contact_sheet(&sheet, sheet_columns(sheet.len())),
+        &contact_sheet(&writer.sheet, sheet_columns(writer.sheet.len())),
         &out.join("sheet.png"),
     )?;
     Ok(RenderReport {
         adapter: describe(renderer.adapter_info()),
-        views: records.len(),
+        views: writer.records.len(),
         triangles: mesh.triangle_count(),
         render_seconds,
     })

@@ -37,6 +37,7 @@ pub mod jobs;
 pub mod mesh;
 pub mod model;
 pub mod plot;
+pub mod progress;
 pub mod render;
 pub mod serve;
 pub mod telemetry;

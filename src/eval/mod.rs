@@ -42,8 +42,8 @@ use crate::mesh::library::{self, MeshLibrary, Split};
 use crate::mesh::obj::{self, ObjOptions};
 use crate::mesh::procedural::Category;
 use crate::model::{ComputeDevice, ModelKind};
+use crate::progress::{ProgressLog, format_duration};
 use crate::render::{GpuMesh, ImageBatch, MAX_VIEWS_PER_CALL, RenderSettings, Renderer, View};
-use crate::train::format_duration;
 use disentangle::Disentanglement;
 use metrics::{SignedRank, masked_mse, mean_std, mse, view_ssim, wilcoxon_signed_rank};
 
@@ -573,42 +573,6 @@ fn stream(seed: u64, experiment: u64) -> ChaCha8Rng {
     rng
 }
 
-/// Periodic progress lines with rate and ETA.
-struct Progress {
-    what: &'static str,
-    total: usize,
-    started: Instant,
-    last: Instant,
-}
-
-impl Progress {
-    fn new(what: &'static str, total: usize) -> Self {
-        let now = Instant::now();
-        Self {
-            what,
-            total,
-            started: now,
-            last: now,
-        }
-    }
-
-    fn tick(&mut self, done: usize) {
-        if self.last.elapsed().as_secs_f64() < 10.0 && done < self.total {
-            return;
-        }
-        self.last = Instant::now();
-        let elapsed = self.started.elapsed().as_secs_f64();
-        let rate = done as f64 / elapsed.max(1e-9);
-        let eta = (self.total - done) as f64 / rate.max(1e-9);
-        tracing::info!(
-            "{} {done}/{} ({rate:.2}/s, ETA {})",
-            self.what,
-            self.total,
-            format_duration(eta)
-        );
-    }
-}
-
 /// One observation of a one-step experiment: the test object, its viewpoint and the next one.
 type Move = (usize, Viewpoint, Viewpoint);
 
@@ -846,16 +810,20 @@ type ReachOutcome = (
     RgbImage,
 );
 
-fn reaching(
-    agents: &[(ModelKind, Agent)],
+/// Tasks of the reaching sheet (`reaching.png`), the first of the experiment.
+const REACH_SHEET_TASKS: usize = 4;
+
+/// `count` reaching tasks: the agent's objects in turn, each shown another object, from random
+/// start and preferred viewpoints.
+fn reach_tasks(
     world: &World,
     ranges: &ViewpointRanges,
-    protocol: &Protocol,
-) -> Result<ReachOutcome> {
+    count: usize,
+    rng: &mut ChaCha8Rng,
+) -> Result<Vec<ReachTask>> {
     let n_objects = world.meshes.len();
-    let mut rng = stream(protocol.seed, 3);
     let mut sampler = ViewpointSampler::new(*ranges, rng.random())?;
-    let tasks: Vec<ReachTask> = (0..protocol.meshes)
+    Ok((0..count)
         .map(|m| {
             let object = m % n_objects;
             let other = rng.random_range(0..n_objects - 1);
@@ -866,153 +834,273 @@ fn reaching(
                 preferred: sampler.sample(),
             }
         })
-        .collect();
-    // The latent models plan a second time with the refined planner over the same budget (the
-    // GQN's image-space scoring costs too much for a second pass).
-    let refined: Vec<usize> = (0..agents.len())
-        .filter(|&a| protocol.refine_rounds > 0 && agents[a].0 != ModelKind::Gqn)
-        .collect();
-    let refined_options = |a: usize, candidates: usize, seed: u64| PlanOptions {
+        .collect())
+}
+
+/// The planner's options for a model of `kind` in the reaching experiment: the CEM rounds of the
+/// protocol (none for the GQN, whose image-space scoring costs too much for them) over
+/// `candidates` drawn from `seed`.
+fn reach_plan_options(
+    kind: ModelKind,
+    protocol: &Protocol,
+    ranges: &ViewpointRanges,
+    candidates: usize,
+    seed: u64,
+) -> PlanOptions {
+    PlanOptions {
         candidates,
         seed,
         ranges: Some(*ranges),
         keep_best: 1,
-        refine_rounds: if agents[a].0 == ModelKind::Gqn {
+        refine_rounds: if kind == ModelKind::Gqn {
             0
         } else {
             protocol.refine_rounds
         },
         samples: protocol.samples,
-    };
-    let names: Vec<String> = agents
-        .iter()
-        .map(|(k, _)| k.name().to_string())
-        .chain(refined.iter().map(|&a| refined_name(agents[a].0)))
-        .collect();
-    let (random_row, oracle_row) = (names.len(), names.len() + 1);
-    let mut mse_values: Vec<Vec<f64>> = vec![Vec::new(); names.len() + 2];
-    let mut angular: Vec<Vec<f64>> = vec![Vec::new(); names.len() + 2];
-    let steps = protocol.reach_steps;
-    let mut multi: Vec<Vec<Vec<(f64, f64)>>> = vec![vec![Vec::new(); steps]; agents.len()];
-    let mut plan_times: Vec<Vec<f64>> = vec![Vec::new(); agents.len()];
-    let mut sheet_tiles = Vec::new();
-    let mut progress = Progress::new("reaching: meshes", tasks.len());
-    for (m, task) in tasks.iter().enumerate() {
-        let candidates = ViewpointSampler::new(*ranges, protocol.seed ^ (m as u64 + 1) << 20)?
-            .sample_many(protocol.candidates);
+    }
+}
+
+/// One task's rendered images: the preferred image (the other object), the target (the agent's
+/// object at the preferred viewpoint) and the start view.
+struct TaskViews<'a> {
+    world: &'a World,
+    task: &'a ReachTask,
+    preferred: ImageBatch,
+    target: ImageBatch,
+    start: ImageBatch,
+}
+
+impl<'a> TaskViews<'a> {
+    fn render(world: &'a World, task: &'a ReachTask) -> Result<Self> {
         let images = world.render(&[
             (task.preferred_object, task.preferred),
             (task.object, task.preferred),
             (task.object, task.start),
         ])?;
         let one = |i: usize| ImageBatch::from_planar(images.view(i).to_vec());
-        let (preferred, target, start) = (one(0)?, one(1)?, one(2)?);
-        let score = |viewpoint: &Viewpoint| -> Result<(f64, f64)> {
-            let reached = world.render(&[(task.object, *viewpoint)])?;
-            Ok((
-                mse(reached.view(0), target.view(0)),
-                angular_error(viewpoint, &task.preferred),
-            ))
+        Ok(Self {
+            world,
+            task,
+            preferred: one(0)?,
+            target: one(1)?,
+            start: one(2)?,
+        })
+    }
+
+    /// The MSE of the agent's object seen from `viewpoint` against the target, and the angle
+    /// between `viewpoint` and the preferred one.
+    fn score(&self, viewpoint: &Viewpoint) -> Result<(f64, f64)> {
+        let reached = self.world.render(&[(self.task.object, *viewpoint)])?;
+        Ok((
+            mse(reached.view(0), self.target.view(0)),
+            angular_error(viewpoint, &self.task.preferred),
+        ))
+    }
+
+    /// The MSE and angle after each step of a closed loop from the start view.
+    fn closed_loop(
+        &self,
+        agent: &Agent,
+        steps: usize,
+        options: &PlanOptions,
+    ) -> Result<Vec<(f64, f64)>> {
+        let trajectory = agent.reach(
+            &self.world.scene(self.task.object),
+            self.task.start,
+            &self.preferred,
+            steps,
+            options,
+        )?;
+        Ok(trajectory
+            .iter()
+            .map(|step| {
+                (
+                    mse(step.observation.view(0), self.target.view(0)),
+                    angular_error(&step.viewpoint, &self.task.preferred),
+                )
+            })
+            .collect())
+    }
+
+    /// The task's row of the reaching sheet: the preferred image, the start view, then per model
+    /// the view it reached and the view it imagined there.
+    fn sheet_row(&self, reached: Vec<(Viewpoint, RgbImage)>) -> Result<Vec<RgbImage>> {
+        let mut tiles = vec![self.preferred.to_image(0), self.start.to_image(0)];
+        for (viewpoint, imagined) in reached {
+            tiles.push(
+                self.world
+                    .render(&[(self.task.object, viewpoint)])?
+                    .to_image(0),
+            );
+            tiles.push(imagined);
+        }
+        Ok(tiles)
+    }
+}
+
+/// The reaching experiment's figures as they accumulate: per row (the models, their refined
+/// planners, then random and oracle) one MSE and angle per task; per model the closed loop's
+/// per step, and its plan times.
+struct ReachTally {
+    names: Vec<String>,
+    mse: Vec<Vec<f64>>,
+    angular: Vec<Vec<f64>>,
+    per_step: Vec<Vec<Vec<(f64, f64)>>>,
+    plan_seconds: Vec<Vec<f64>>,
+}
+
+impl ReachTally {
+    /// A tally of the rows `names` (the first `models` of them the models, which also plan the
+    /// closed loop of `steps`), then random and oracle.
+    fn new(names: Vec<String>, models: usize, steps: usize) -> Self {
+        let names: Vec<String> = names
+            .into_iter()
+            .chain(["random".to_string(), "oracle".to_string()])
+            .collect();
+        Self {
+            mse: vec![Vec::new(); names.len()],
+            angular: vec![Vec::new(); names.len()],
+            per_step: vec![vec![Vec::new(); steps]; models],
+            plan_seconds: vec![Vec::new(); models],
+            names,
+        }
+    }
+
+    fn random_row(&self) -> usize {
+        self.names.len() - 2
+    }
+
+    fn oracle_row(&self) -> usize {
+        self.names.len() - 1
+    }
+
+    fn record(&mut self, row: usize, (mse, angle): (f64, f64)) {
+        self.mse[row].push(mse);
+        self.angular[row].push(angle);
+    }
+
+    fn record_closed_loop(&mut self, model: usize, steps: Vec<(f64, f64)>) {
+        for (s, figures) in steps.into_iter().enumerate() {
+            self.per_step[model][s].push(figures);
+        }
+    }
+
+    /// The rows, the closed loop's rows (none without steps) and each model's median plan time.
+    fn finish(self) -> (Vec<ReachRow>, Vec<MultiStep>, BTreeMap<String, f64>) {
+        let stat_of = |v: &[(f64, f64)], part: fn(&(f64, f64)) -> f64| {
+            Stat::of(&v.iter().map(part).collect::<Vec<_>>())
         };
+        let multi_step = self
+            .names
+            .iter()
+            .zip(&self.per_step)
+            .filter(|(_, steps)| !steps.is_empty())
+            .map(|(name, steps)| MultiStep {
+                name: name.clone(),
+                mse: steps.iter().map(|v| stat_of(v, |p| p.0)).collect(),
+                angular_error: steps.iter().map(|v| stat_of(v, |p| p.1)).collect(),
+            })
+            .collect();
+        let plan_seconds = self
+            .names
+            .iter()
+            .zip(self.plan_seconds)
+            .map(|(name, mut times)| {
+                times.sort_by(f64::total_cmp);
+                (name.clone(), times[times.len() / 2])
+            })
+            .collect();
+        let rows = self
+            .names
+            .into_iter()
+            .zip(self.mse.into_iter().zip(self.angular))
+            .map(|(name, (mse_values, angular_values))| ReachRow {
+                name,
+                mse: Stat::of(&mse_values),
+                angular_error: Stat::of(&angular_values),
+                mse_values,
+                angular_values,
+            })
+            .collect();
+        (rows, multi_step, plan_seconds)
+    }
+}
+
+fn reaching(
+    agents: &[(ModelKind, Agent)],
+    world: &World,
+    ranges: &ViewpointRanges,
+    protocol: &Protocol,
+) -> Result<ReachOutcome> {
+    let mut rng = stream(protocol.seed, 3);
+    let tasks = reach_tasks(world, ranges, protocol.meshes, &mut rng)?;
+    // The latent models plan a second time with the refined planner over the same budget (the
+    // GQN's image-space scoring costs too much for a second pass).
+    let refined: Vec<usize> = (0..agents.len())
+        .filter(|&a| protocol.refine_rounds > 0 && agents[a].0 != ModelKind::Gqn)
+        .collect();
+    let names = agents
+        .iter()
+        .map(|(k, _)| k.name().to_string())
+        .chain(refined.iter().map(|&a| refined_name(agents[a].0)))
+        .collect();
+    let steps = protocol.reach_steps;
+    let mut tally = ReachTally::new(names, agents.len(), steps);
+    let mut sheet_tiles = Vec::new();
+    let mut progress = ProgressLog::new("reaching: meshes", tasks.len());
+    for (m, task) in tasks.iter().enumerate() {
+        let draw_seed = protocol.seed ^ (m as u64 + 1) << 20;
+        let candidates =
+            ViewpointSampler::new(*ranges, draw_seed)?.sample_many(protocol.candidates);
+        let views = TaskViews::render(world, task)?;
         let mut reached_views = Vec::new();
-        for (a, (_, agent)) in agents.iter().enumerate() {
-            let plan = agent.plan_over(&start, &task.start.pose(), &preferred, &candidates, 1)?;
-            plan_times[a].push(plan.seconds);
-            let (e, angle) = score(&plan.chosen.viewpoint)?;
-            mse_values[a].push(e);
-            angular[a].push(angle);
-            if m < 4 {
+        for (a, (kind, agent)) in agents.iter().enumerate() {
+            let plan = agent.plan_over(
+                &views.start,
+                &task.start.pose(),
+                &views.preferred,
+                &candidates,
+                1,
+            )?;
+            tally.plan_seconds[a].push(plan.seconds);
+            tally.record(a, views.score(&plan.chosen.viewpoint)?);
+            if m < REACH_SHEET_TASKS {
                 reached_views.push((plan.chosen.viewpoint, plan.imagined.to_image(0)));
             }
             if steps > 0 {
-                let options = refined_options(
-                    a,
+                let loop_seed = protocol.seed ^ (m as u64 + 1) << 40;
+                let options = reach_plan_options(
+                    *kind,
+                    protocol,
+                    ranges,
                     protocol.reach_step_candidates,
-                    protocol.seed ^ (m as u64 + 1) << 40,
+                    loop_seed,
                 );
-                let trajectory = agent.reach(
-                    &world.scene(task.object),
-                    task.start,
-                    &preferred,
-                    steps,
-                    &options,
-                )?;
-                for (s, step) in trajectory.iter().enumerate() {
-                    multi[a][s].push((
-                        mse(step.observation.view(0), target.view(0)),
-                        angular_error(&step.viewpoint, &task.preferred),
-                    ));
-                }
+                tally.record_closed_loop(a, views.closed_loop(agent, steps, &options)?);
             }
         }
         for (r, &a) in refined.iter().enumerate() {
+            let (kind, agent) = &agents[a];
             let options =
-                refined_options(a, protocol.candidates, protocol.seed ^ (m as u64 + 1) << 20);
-            let plan = agents[a]
-                .1
-                .plan(&start, &task.start.pose(), &preferred, &options)?;
-            let (e, angle) = score(&plan.chosen.viewpoint)?;
-            mse_values[agents.len() + r].push(e);
-            angular[agents.len() + r].push(angle);
+                reach_plan_options(*kind, protocol, ranges, protocol.candidates, draw_seed);
+            let plan = agent.plan(&views.start, &task.start.pose(), &views.preferred, &options)?;
+            tally.record(agents.len() + r, views.score(&plan.chosen.viewpoint)?);
         }
         // References: a random candidate, and the best candidate judged with the true images.
         let random = candidates[rng.random_range(0..candidates.len())];
-        let (e, angle) = score(&random)?;
-        mse_values[random_row].push(e);
-        angular[random_row].push(angle);
-        let (best, best_mse) = oracle(world, task.object, &candidates, &target)?;
-        mse_values[oracle_row].push(best_mse);
-        angular[oracle_row].push(angular_error(&best, &task.preferred));
-        if m < 4 {
-            // Row: preferred image, start view, then per model the reached view and its imagined view.
-            sheet_tiles.push(preferred.to_image(0));
-            sheet_tiles.push(start.to_image(0));
-            for (viewpoint, imagined) in reached_views {
-                sheet_tiles.push(world.render(&[(task.object, viewpoint)])?.to_image(0));
-                sheet_tiles.push(imagined);
-            }
+        tally.record(tally.random_row(), views.score(&random)?);
+        let (best, best_mse) = oracle(world, task.object, &candidates, &views.target)?;
+        tally.record(
+            tally.oracle_row(),
+            (best_mse, angular_error(&best, &task.preferred)),
+        );
+        if m < REACH_SHEET_TASKS {
+            sheet_tiles.extend(views.sheet_row(reached_views)?);
         }
         progress.tick(m + 1);
     }
-    let rows: Vec<ReachRow> = names
-        .iter()
-        .cloned()
-        .chain(["random".to_string(), "oracle".to_string()])
-        .zip(mse_values.into_iter().zip(angular))
-        .map(|(name, (mse_values, angular_values))| ReachRow {
-            name,
-            mse: Stat::of(&mse_values),
-            angular_error: Stat::of(&angular_values),
-            mse_values,
-            angular_values,
-        })
-        .collect();
-    let multi_step = names
-        .iter()
-        .take(agents.len())
-        .zip(&multi)
-        .filter(|_| steps > 0)
-        .map(|(name, per_step)| MultiStep {
-            name: name.clone(),
-            mse: per_step
-                .iter()
-                .map(|v| Stat::of(&v.iter().map(|p| p.0).collect::<Vec<_>>()))
-                .collect(),
-            angular_error: per_step
-                .iter()
-                .map(|v| Stat::of(&v.iter().map(|p| p.1).collect::<Vec<_>>()))
-                .collect(),
-        })
-        .collect();
-    let plan_seconds = names
-        .iter()
-        .take(agents.len())
-        .zip(plan_times)
-        .map(|(name, mut times)| {
-            times.sort_by(f64::total_cmp);
-            (name.clone(), times[times.len() / 2])
-        })
-        .collect();
+    let (rows, multi_step, plan_seconds) = tally.finish();
     let columns = 2 + 2 * agents.len();
     Ok((
         rows,

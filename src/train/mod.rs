@@ -35,6 +35,7 @@ use crate::data::{DataSource, Prefetcher};
 use crate::mesh::library::MeshLibrary;
 use crate::model::geco::{Geco, geco_loss};
 use crate::model::{ComputeDevice, GenerativeModel, Gqn, ModelKind, Noise, Objective, Vae, Vaesp};
+use crate::progress::format_duration;
 use crate::render::VIEW_LEN;
 use run_folder::RunLock;
 
@@ -844,19 +845,6 @@ impl Progress {
     }
 }
 
-/// `1h02m03s`-style durations for ETAs.
-pub fn format_duration(seconds: f64) -> String {
-    if !seconds.is_finite() {
-        return "?".into();
-    }
-    let s = seconds.round() as u64;
-    match (s / 3600, s / 60 % 60, s % 60) {
-        (0, 0, s) => format!("{s}s"),
-        (0, m, s) => format!("{m}m{s:02}s"),
-        (h, m, s) => format!("{h}h{m:02}m{s:02}s"),
-    }
-}
-
 fn save_checkpoint<M: GenerativeModel>(
     path: &Path,
     model: &M,
@@ -1020,13 +1008,5 @@ mod tests {
                 .to_string()
                 .contains("vaesp")
         );
-    }
-
-    #[test]
-    fn durations_read_well() {
-        assert_eq!(format_duration(59.4), "59s");
-        assert_eq!(format_duration(61.0), "1m01s");
-        assert_eq!(format_duration(3723.0), "1h02m03s");
-        assert_eq!(format_duration(f64::INFINITY), "?");
     }
 }
