@@ -1,0 +1,311 @@
+//! One category's `report.md`: the protocol, then the paper's experiments in its order.
+
+use std::fmt::Write as _;
+
+use super::paper::{PAPER_REACHING, paper};
+use super::{prediction_table, stat, table};
+use crate::eval::CategoryResults;
+
+/// The whole `report.md` of one category.
+pub(super) fn category_markdown(r: &CategoryResults) -> String {
+    let mut md = String::new();
+    let _ = writeln!(md, "# {}: the paper's experiments\n", r.category);
+    let _ = writeln!(
+        md,
+        "Written by `shapepose eval` in {:.0} s. Every number is in `results.json`; the same command with the same seed and checkpoints gives the same numbers.\n",
+        r.seconds
+    );
+    protocol_section(&mut md, r);
+    prediction_section(&mut md, r);
+    colour_section(&mut md, r);
+    reaching_section(&mut md, r);
+    disentanglement_section(&mut md, r);
+    swap_section(&mut md, r);
+    md
+}
+
+/// The models, test objects, viewpoint ranges, experiment sizes and planner.
+fn protocol_section(md: &mut String, r: &CategoryResults) {
+    let p = &r.protocol;
+    let _ = writeln!(md, "## Protocol\n");
+    let _ = writeln!(md, "- models (checkpoint, training step, parameters):");
+    for (name, m) in &r.models {
+        let _ = writeln!(
+            md,
+            "  - {name}: `{}`, step {}, {} parameters",
+            m.checkpoint.display(),
+            m.step,
+            m.parameters
+        );
+    }
+    let _ = writeln!(
+        md,
+        "- test objects: {} ({} … {}), never seen in training",
+        r.test_objects.len(),
+        r.test_objects.first().map_or("", String::as_str),
+        r.test_objects.last().map_or("", String::as_str)
+    );
+    let g = &r.ranges;
+    let _ = writeln!(
+        md,
+        "- viewpoints, actions and candidates: uniform azimuth {:?}°, elevation {:?}°, radius {:?} (the models' training ranges); an action is the move to a uniformly random next viewpoint, as in the paper",
+        g.azimuth, g.elevation, g.radius
+    );
+    let _ = writeln!(
+        md,
+        "- one-step prediction: {} observations (object and both viewpoints drawn at random); reaching: {} tasks × {} candidates, multi-step reaching: {} steps × {} candidates; disentanglement: sets of {} views, 5 anchor groups; seed {}\n",
+        p.observations,
+        p.meshes,
+        p.candidates,
+        p.reach_steps,
+        p.reach_step_candidates,
+        p.latent_views,
+        p.seed
+    );
+
+    let _ = writeln!(
+        md,
+        "- planner: the paper's rows score one uniform draw of candidates by the expected free energy in closed form (the expectation under the predicted belief, which the paper takes at its mean only); the `+ CEM` rows and the multi-step reach refine that draw with {} rounds of the cross-entropy method over the same budget, scoring {}\n",
+        p.refine_rounds,
+        if p.samples == 0 {
+            "by the closed form too".to_string()
+        } else {
+            format!("by Monte Carlo over {} latents per candidate", p.samples)
+        }
+    );
+}
+
+/// Table 1 and its nearby-move twin, with their sheets.
+fn prediction_section(md: &mut String, r: &CategoryResults) {
+    let c = r.category;
+    let p = &r.protocol;
+    let _ = writeln!(md, "## One-step prediction (Table 1)\n");
+    prediction_table(md, &r.prediction, c);
+    let _ = writeln!(
+        md,
+        "\nSSIM (docs/design.md: 11×11 Gaussian window, σ 1.5) is dominated by the black background at this framing: *no motion* — offering the current view as the next — already scores high, so a model's SSIM means something only by its margin over that row. The paper's MSE column cannot be a per-pixel MSE of images in [0, 1] (it is 5–10× an all-black image's error); compare its SSIM only. *Object MSE* is the error over the object's own pixels in the true next view (its silhouette from a depth render of the same pose), where the background cannot dilute it.\n"
+    );
+    let _ = writeln!(md, "![one-step predictions](predictions.png)\n");
+    let _ = writeln!(
+        md,
+        "### Nearby moves (not in the paper)\n\nThe same rows when the next viewpoint is within ±{}° azimuth and ±{}° elevation of the current one, the steps an agent takes, over {} other observations. *No motion* is a stronger reference here: a model must beat it too.\n",
+        crate::eval::NEARBY_AZIMUTH,
+        crate::eval::NEARBY_ELEVATION,
+        p.observations
+    );
+    prediction_table(md, &r.nearby, c);
+    let _ = writeln!(
+        md,
+        "\n![nearby one-step predictions](predictions-nearby.png)\n"
+    );
+}
+
+/// How well each model keeps an object's colour, and what the prediction sheets show.
+fn colour_section(md: &mut String, r: &CategoryResults) {
+    let _ = writeln!(
+        md,
+        "### Object colour (not in the paper)\n\nEach model reconstructs the current view of the one-step observations (a prediction with no camera move); the error is the mean over red, green and blue of the difference between the mean colours over the true object's pixels. *constant guess*: the training objects' mean colour for every object.\n"
+    );
+    table(
+        md,
+        &["", "colour error", "ratio to constant guess"],
+        r.colour.iter().map(|row| {
+            vec![
+                row.name.clone(),
+                stat(&row.error, 4),
+                format!("{:.2}", row.ratio_to_constant_guess),
+            ]
+        }),
+    );
+    let _ = writeln!(md);
+    let _ = writeln!(
+        md,
+        "Columns: the first eight test observations. Rows: input view, true next view, then each model's prediction ({}).\n",
+        r.prediction
+            .iter()
+            .map(|p| p.name.as_str())
+            .filter(|n| r.models.contains_key(*n))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+}
+
+/// Table 2, its paired tests, the closed loop, the plan times and the reaching sheet.
+fn reaching_section(md: &mut String, r: &CategoryResults) {
+    let c = r.category;
+    let p = &r.protocol;
+    let _ = writeln!(md, "## Reaching a preferred viewpoint (Table 2)\n");
+    table(
+        md,
+        &["", "MSE", "angular error (°)", "paper MSE"],
+        r.reaching.iter().map(|row| {
+            let paper = paper(&PAPER_REACHING, &row.name, c)
+                .map_or("—".into(), |(m, s)| format!("{m:.4} ± {s:.4}"));
+            vec![
+                row.name.clone(),
+                stat(&row.mse, 4),
+                stat(&row.angular_error, 1),
+                paper,
+            ]
+        }),
+    );
+    let _ = writeln!(
+        md,
+        "\nThe preferred image shows a different test instance; the MSE is between renders of the agent's own object at the preferred and at the reached viewpoint. *random*: a uniformly random candidate; *oracle*: the candidate whose true render is closest to the target, the best any planner over the same candidates can do (the `+ CEM` rows draw candidates of their own after the first round, so they could beat it). The VAE and VAEsp score candidates in latent space (the expected negative log density of the predicted latent under the preferred image's posterior, over the VAEsp's pose latent only); the GQN, whose latent does not depend on the viewpoint, in image space (the likelihood of the preferred image under the view it decodes at the candidate pose).\n"
+    );
+    let _ = writeln!(
+        md,
+        "Paired two-sided Wilcoxon signed-rank tests on the per-task MSE:\n"
+    );
+    table(
+        md,
+        &["a", "b", "mean MSE a − b", "W", "n", "p"],
+        r.comparisons.iter().map(|cmp| {
+            let exact = if cmp.test.exact { " (exact)" } else { "" };
+            vec![
+                cmp.a.clone(),
+                cmp.b.clone(),
+                format!("{:+.4}", cmp.mean_difference),
+                cmp.test.statistic.to_string(),
+                cmp.test.n.to_string(),
+                format!("{:.2e}{exact}", cmp.test.p_value),
+            ]
+        }),
+    );
+    multi_step_table(md, r);
+    let _ = writeln!(
+        md,
+        "\nPlanning time, median per plan over {} candidates on this machine's CPU: {}.\n",
+        p.candidates,
+        r.plan_seconds
+            .iter()
+            .map(|(n, s)| format!("{n} {:.1} ms", s * 1e3))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    let _ = writeln!(md, "![reaching](reaching.png)\n");
+    let _ = writeln!(
+        md,
+        "Rows: the first four tasks. Columns: the preferred image (another instance), the start view, then per model the reached view and the view the model imagined.\n"
+    );
+}
+
+/// The score, slot score and field's metrics per model, and the violin plots.
+fn disentanglement_section(md: &mut String, r: &CategoryResults) {
+    let _ = writeln!(md, "## Disentanglement (Figure 3, appendix)\n");
+    table(
+        md,
+        &["", "score", "VAEsp slot score"],
+        r.disentanglement.iter().map(|(name, d)| {
+            let slot = d.slot_score.map_or("—".into(), |s| format!("{s:.3}"));
+            vec![name.clone(), format!("{:.3}", d.score), slot]
+        }),
+    );
+    let _ = writeln!(
+        md,
+        "\nScore: for each latent dimension, the share of its variance due to pose (variance over one shape from {n} poses) against shape (over {n} shapes from one pose), averaged over 5 anchors; `Σ_d w_d |2·share_d − 1|` with `w_d` the dimension's share of the total variance. 1: every dimension varies with the pose alone or with the shape alone; 0: every dimension with both equally. The VAEsp slot score asks in addition that its pose columns carry the pose and its shape columns the shape (1), not the reverse (−1).\n",
+        n = r.protocol.latent_views
+    );
+    factor_metrics_markdown(md, r);
+    for name in r.disentanglement.keys() {
+        let _ = writeln!(md, "![{name} violins](violin-{name}.png)\n");
+    }
+}
+
+/// The VAEsp's swap grid, where the category has a VAEsp.
+fn swap_section(md: &mut String, r: &CategoryResults) {
+    if r.models.contains_key("vaesp") {
+        let _ = writeln!(md, "## Shape–pose swap (Figure 5)\n");
+        let _ = writeln!(md, "![swap grid](swap-grid.png)\n");
+        let _ = writeln!(
+            md,
+            "Top row: the views whose pose latent each column takes; left column: the instances whose shape latent each row takes; inside: the VAEsp's decoding of that shape in that pose.\n"
+        );
+    }
+}
+
+/// The closed loop's MSE and angle after each step, where the protocol ran it.
+fn multi_step_table(md: &mut String, r: &CategoryResults) {
+    if r.multi_step.is_empty() {
+        return;
+    }
+    let _ = writeln!(
+        md,
+        "\nMulti-step reaching (not in the paper): MSE after each step of a closed loop (plan, move, observe):\n"
+    );
+    let steps: Vec<String> = (1..=r.multi_step[0].mse.len())
+        .map(|s| format!("step {s}"))
+        .collect();
+    let header: Vec<&str> = std::iter::once("")
+        .chain(steps.iter().map(String::as_str))
+        .collect();
+    table(
+        md,
+        &header,
+        r.multi_step.iter().map(|m| {
+            std::iter::once(m.name.clone())
+                .chain(
+                    m.mse
+                        .iter()
+                        .zip(&m.angular_error)
+                        .map(|(e, a)| format!("{:.4} ({:.0}°)", e.mean, a.mean)),
+                )
+                .collect()
+        }),
+    );
+}
+
+/// The table of the field's ground-truth-factor metrics per model, with what each measures.
+fn factor_metrics_markdown(md: &mut String, r: &CategoryResults) {
+    let Some(first) = r.factor_scores.values().next() else {
+        return;
+    };
+    let _ = writeln!(md, "### Against the true factors (MIG, DCI, SAP)\n");
+    let optional = |v: Option<f64>| v.map_or("—".into(), |v| format!("{v:.3}"));
+    table(
+        md,
+        &[
+            "",
+            "MIG",
+            "DCI disentanglement",
+            "DCI completeness",
+            "DCI informativeness (R²)",
+            "object accuracy",
+            "SAP",
+        ],
+        r.factor_scores.iter().map(|(name, f)| {
+            vec![
+                name.clone(),
+                format!("{:.3}", f.mig),
+                format!("{:.3}", f.dci_disentanglement),
+                format!("{:.3}", f.dci_completeness),
+                optional(f.dci_informativeness_r2),
+                optional(f.dci_object_accuracy),
+                format!("{:.3}", f.sap),
+            ]
+        }),
+    );
+    let _ = writeln!(md);
+    let mut header = vec![String::from("MIG / SAP per factor")];
+    header.extend(first.factors.iter().cloned());
+    let header: Vec<&str> = header.iter().map(String::as_str).collect();
+    table(
+        md,
+        &header,
+        r.factor_scores.iter().map(|(name, f)| {
+            let mut row = vec![name.clone()];
+            row.extend(
+                f.mig_per_factor
+                    .iter()
+                    .zip(&f.sap_per_factor)
+                    .map(|(m, s)| format!("{m:.2} / {s:.2}")),
+            );
+            row
+        }),
+    );
+    let _ = writeln!(
+        md,
+        "\nThe field's metrics, with the definitions of disentanglement_lib (Locatello et al. 2019), on the posterior means of {} random views of the test objects, each view's true factors known: the azimuth as its sine and cosine, the elevation, the radius (continuous; each discretised into 20 bins for MIG) and the object (discrete). MIG (Chen et al. 2018): per factor, the gap in mutual information between the two latent dimensions most informative of it, over the factor's entropy; 1 when one dimension alone carries each factor. DCI (Eastwood & Williams 2018): importances of the dimensions for predicting each factor, here from lasso regressions (the library's gradient-boosted trees are not reimplemented); disentanglement is 1 when each dimension matters for one factor, completeness when each factor rests on one dimension, informativeness how well the factors are predicted (test-set R² of the continuous factors; the object's linear classification accuracy). SAP (Kumar et al. 2018): per factor, the gap between the two dimensions that predict it best on their own. Two ceilings hold for a perfect encoder too: the azimuth's sine and cosine depend on each other (MIG at most about 0.46 each), and with more objects than bins the object's MIG is at most ln 20 / ln objects. The score above measures another thing: how each dimension divides its variance between pose and shape, without naming the factors.\n",
+        first.views
+    );
+}
