@@ -37,6 +37,7 @@ use serde::Serialize;
 use crate::agent::{Agent, PlanOptions, Scene, checkpoint_file};
 use crate::camera::{Pose, Viewpoint, ViewpointRanges, ViewpointSampler};
 use crate::checkpoint::Checkpoint;
+use crate::config::TrainConfig;
 use crate::mesh::Mesh;
 use crate::mesh::library::{self, MeshLibrary, Split};
 use crate::mesh::obj::{self, ObjOptions};
@@ -429,14 +430,8 @@ pub fn evaluate(options: &EvalOptions) -> Result<Vec<CategoryResults>> {
     Ok(all)
 }
 
-fn evaluate_category(
-    options: &EvalOptions,
-    category: Category,
-    device: &Device,
-    out: &Path,
-) -> Result<CategoryResults> {
-    let started = Instant::now();
-    let protocol = options.protocol;
+/// Fails, saying which flag is wrong, on a protocol the experiments cannot run.
+fn check_protocol(protocol: &Protocol) -> Result<()> {
     ensure!(
         protocol.observations >= 1,
         "--observations must be at least 1"
@@ -448,18 +443,85 @@ fn evaluate_category(
         crate::agent::MAX_CANDIDATES,
         protocol.candidates
     );
-    let found = find_models(&options.runs, category)?;
+    Ok(())
+}
+
+/// The checkpoints found and the agents loaded from them, in the same order.
+type LoadedModels = (Vec<(ModelKind, PathBuf)>, Vec<(ModelKind, Agent)>);
+
+/// The agents of every model of `category` under `runs`, with their checkpoints; fails where
+/// there is none.
+fn load_agents(
+    runs: &Path,
+    category: Category,
+    device: &Device,
+) -> Result<LoadedModels> {
+    let found = find_models(runs, category)?;
     if found.is_empty() {
         bail!(
             "{} holds no {category} model; expected run folders such as {}/{category}-vaesp written by `shapepose train`",
-            options.runs.display(),
-            options.runs.display()
+            runs.display(),
+            runs.display()
         );
     }
     let agents = found
         .iter()
         .map(|(kind, path)| Ok((*kind, Agent::load(path, device)?)))
         .collect::<Result<Vec<_>>>()?;
+    Ok((found, agents))
+}
+
+/// The test world of the models' configuration `reference`: its meshes, the test objects the
+/// options name (at least two), and the training objects' reference images.
+fn test_world(
+    options: &EvalOptions,
+    reference: &TrainConfig,
+    ranges: &ViewpointRanges,
+) -> Result<(World, TrainingReference)> {
+    let library =
+        MeshLibrary::open(reference.mesh_selection()).context("cannot load the models' meshes")?;
+    let objects = load_test_objects(&options.test_objects, &library)?;
+    ensure!(
+        objects.len() >= 2,
+        "the reaching experiment needs at least two test objects"
+    );
+    let world = World::new(objects, reference.data.msaa)?;
+    let training =
+        training_reference(&library, reference.data.msaa, ranges, options.protocol.seed)?;
+    Ok((world, training))
+}
+
+/// Each model's checkpoint, training step and parameters, by model name.
+fn model_entries(
+    found: &[(ModelKind, PathBuf)],
+    agents: &[(ModelKind, Agent)],
+) -> BTreeMap<String, ModelEntry> {
+    found
+        .iter()
+        .zip(agents)
+        .map(|((kind, path), (_, agent))| {
+            (
+                kind.name().to_string(),
+                ModelEntry {
+                    checkpoint: path.clone(),
+                    step: agent.meta().step,
+                    parameters: agent.meta().parameters,
+                },
+            )
+        })
+        .collect()
+}
+
+fn evaluate_category(
+    options: &EvalOptions,
+    category: Category,
+    device: &Device,
+    out: &Path,
+) -> Result<CategoryResults> {
+    let started = Instant::now();
+    let protocol = options.protocol;
+    check_protocol(&protocol)?;
+    let (found, agents) = load_agents(&options.runs, category, device)?;
     let reference = agents[0].1.config().clone();
     let ranges = reference.data.viewpoint_ranges();
     for (kind, agent) in &agents {
@@ -474,14 +536,7 @@ fn evaluate_category(
             );
         }
     }
-    let library =
-        MeshLibrary::open(reference.mesh_selection()).context("cannot load the models' meshes")?;
-    let objects = load_test_objects(&options.test_objects, &library)?;
-    ensure!(
-        objects.len() >= 2,
-        "the reaching experiment needs at least two test objects"
-    );
-    let world = World::new(objects, reference.data.msaa)?;
+    let (world, training) = test_world(options, &reference, &ranges)?;
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     tracing::info!(
         "evaluating {} {category} models ({}) on {} test objects: {} observations, {} meshes × {} candidates",
@@ -497,7 +552,6 @@ fn evaluate_category(
         protocol.candidates
     );
 
-    let training = training_reference(&library, reference.data.msaa, &ranges, protocol.seed)?;
     let random_moves = random_moves(&world, &ranges, &protocol)?;
     let (prediction, qualitative) =
         one_step_prediction(&agents, &world, &random_moves, &training.mean_image)?;
@@ -530,20 +584,7 @@ fn evaluate_category(
     let results = CategoryResults {
         category,
         protocol,
-        models: found
-            .iter()
-            .zip(&agents)
-            .map(|((kind, path), (_, agent))| {
-                (
-                    kind.name().to_string(),
-                    ModelEntry {
-                        checkpoint: path.clone(),
-                        step: agent.meta().step,
-                        parameters: agent.meta().parameters,
-                    },
-                )
-            })
-            .collect(),
+        models: model_entries(&found, &agents),
         test_objects: world.names.clone(),
         ranges,
         prediction,
