@@ -6,9 +6,9 @@
 //! [`mesh`] → [`render`] (with the conventions of [`camera`]) → [`model`] → [`data`] →
 //! [`checkpoint`] → [`train`] → [`agent`] → [`eval`] → [`serve`], each importing only what lies
 //! before it; [`config`] (a run's configuration) and [`telemetry`] (the Prometheus exposition the
-//! trainer and the server share) sit below the stages that use them, and [`plot`] (charts) below
-//! the trainer. [`jobs`] holds the command-line jobs built on them and [`bench`](mod@bench) their
-//! benchmarks.
+//! trainer and the server share) sit below the stages that use them, [`plot`] (charts) below
+//! the trainer, and [`progress`] (log lines with rate and ETA) below every stage. [`jobs`] holds
+//! the command-line jobs built on them and [`bench`](mod@bench) their benchmarks.
 //!
 //! ```no_run
 //! use shapepose::camera::{ViewpointRanges, ViewpointSampler, Viewpoint};
