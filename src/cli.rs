@@ -86,6 +86,14 @@ enum Command {
     },
     /// The paper's experiments on test instances: writes report.md, results.json and figures.
     Eval(EvalArgs),
+    /// Writes report.md, summary.md and their JSON again from the results.json files of an
+    /// earlier `eval`, without evaluating: the figures stay, the tests against the references and
+    /// the verdicts on the paper's claims are recomputed from them.
+    Report {
+        /// A category's report folder, or the folder of `eval --all` (one folder per category).
+        #[arg(long, default_value = "reports")]
+        reports: PathBuf,
+    },
     /// One closed-loop reach toward a preferred view, in the renderer; prints the steps as JSON.
     Reach(ReachArgs),
     /// The predicted next latent belief (JSON) and imagined next view of one image and action.
@@ -714,6 +722,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::List { shapenet, category } => list(&shapenet, &category)?,
         Command::Train(args) => return train(args),
         Command::Eval(args) => eval(args)?,
+        Command::Report { reports } => report(&reports)?,
         Command::Reach(args) => reach(args)?,
         Command::Predict(args) => predict(args)?,
         Command::Compare { a, b } => {
@@ -951,6 +960,23 @@ fn stop_on_signals() -> Result<Arc<AtomicI32>> {
         }?;
     }
     Ok(interrupt)
+}
+
+/// Rewrites the reports under `reports` from their results and says what it wrote.
+fn report(reports: &Path) -> Result<()> {
+    let written = crate::eval::rewrite(reports)?;
+    for category in &written.categories {
+        let folder = if written.categories.len() == 1 && reports.join("results.json").is_file() {
+            reports.to_path_buf()
+        } else {
+            reports.join(category.name())
+        };
+        println!("wrote {}", folder.join("report.md").display());
+    }
+    if written.summary {
+        println!("wrote {}", reports.join("summary.md").display());
+    }
+    Ok(())
 }
 
 fn eval(args: EvalArgs) -> Result<()> {

@@ -228,9 +228,41 @@ fn eval_writes_a_report_that_people_and_programs_can_read() {
         "0.880",
         "swap-grid.png",
         "violin-vaesp.png",
+        "## Departures from the paper",
+        "paper: 280 for can; here: 280 (all models)",
+        "beats both references",
+        "on another scale",
     ] {
         assert!(report.contains(needle), "report lacks {needle}");
     }
+    // Every model row is tested against both one-step references on SSIM and MSE in both
+    // one-step tables, and every planner against random actions; no reference against itself.
+    let tests = json["baseline_tests"].as_array().unwrap();
+    assert_eq!(tests.len(), 3 * 2 * 2 * 2 + 5, "{tests:?}");
+    assert!(
+        tests
+            .iter()
+            .all(|t| t["model"] != "no motion" && t["model"] != "random")
+    );
+    assert_eq!(json["models"]["vaesp"]["recipe"]["tolerance"], 280.0);
+    // The claims, with a verdict each, lead the summary.
+    let summary = std::fs::read_to_string(out.path().join("summary.md")).unwrap();
+    assert!(summary.contains("## The paper's claims"), "{summary}");
+    // `shapepose report` writes the same report from results.json alone.
+    std::fs::remove_file(out.path().join("report.md")).unwrap();
+    eval::rewrite(out.path()).unwrap();
+    assert_eq!(
+        std::fs::read_to_string(out.path().join("report.md")).unwrap(),
+        report
+    );
+    // (Its numbers within a rounding of the last digit: serde_json parses floats to the nearest
+    // double or next to it.)
+    let rewritten = std::fs::read_to_string(out.path().join("results.json")).unwrap();
+    assert_same_numbers(
+        &serde_json::from_str(&rewritten).unwrap(),
+        &json,
+        "results.json",
+    );
     for png in [
         "predictions.png",
         "reaching.png",
@@ -539,4 +571,35 @@ fn the_closed_loop_closes_in_on_a_preferred_view_whose_truth_is_known() {
         last_angle < first_angle,
         "{last_angle:.1}° vs {first_angle:.1}°"
     );
+}
+
+/// Asserts that two JSON documents are the same up to the last digit of their numbers.
+fn assert_same_numbers(a: &serde_json::Value, b: &serde_json::Value, at: &str) {
+    use serde_json::Value;
+    match (a, b) {
+        (Value::Number(x), Value::Number(y)) => {
+            let (x, y) = (x.as_f64().unwrap(), y.as_f64().unwrap());
+            assert!(
+                (x - y).abs() <= 1e-12 * x.abs().max(y.abs()),
+                "{at}: {x} vs {y}"
+            );
+        }
+        (Value::Array(x), Value::Array(y)) => {
+            assert_eq!(x.len(), y.len(), "{at}");
+            for (i, (x, y)) in x.iter().zip(y).enumerate() {
+                assert_same_numbers(x, y, &format!("{at}[{i}]"));
+            }
+        }
+        (Value::Object(x), Value::Object(y)) => {
+            assert_eq!(
+                x.keys().collect::<Vec<_>>(),
+                y.keys().collect::<Vec<_>>(),
+                "{at}"
+            );
+            for (k, v) in x {
+                assert_same_numbers(v, &y[k], &format!("{at}.{k}"));
+            }
+        }
+        _ => assert_eq!(a, b, "{at}"),
+    }
 }

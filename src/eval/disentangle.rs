@@ -1,12 +1,12 @@
 //! The disentanglement score: how much of each latent dimension's variation is due to the pose
 //! of the view and how much to the shape of the object.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::model::LatentLayout;
 
 /// Per latent dimension: its variance when only the pose varies and when only the shape varies.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct DimensionShare {
     /// Mean variance of the dimension over views of one fixed shape from many poses.
     pub pose_variance: f64,
@@ -17,7 +17,7 @@ pub struct DimensionShare {
 }
 
 /// A model's disentanglement of shape and pose.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Disentanglement {
     /// `Σ_d w_d · |2·pose_share_d − 1|` with weights `w_d` proportional to the dimension's total
     /// variance `pose_variance + shape_variance`: 1 when every dimension varies with the pose

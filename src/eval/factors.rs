@@ -10,7 +10,7 @@
 
 use anyhow::{Context, Result};
 use rand::Rng;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::factor_metrics::{self, FactorKind};
 use super::{Protocol, World, stream};
@@ -33,7 +33,7 @@ const FACTORS: [&str; 5] = [
 const VIEWS_PER_LATENT_VIEW: usize = 40;
 
 /// A model's scores against the true factors.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FactorScores {
     /// The factors scored, in the order of the per-factor figures.
     pub factors: Vec<String>,

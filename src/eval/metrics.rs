@@ -165,7 +165,7 @@ pub fn mean_std(values: &[f64]) -> (f64, f64) {
 }
 
 /// The outcome of a paired two-sided Wilcoxon signed-rank test.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SignedRank {
     /// Pairs with a non-zero difference (zero differences are dropped, Wilcoxon's convention).
     pub n: usize,

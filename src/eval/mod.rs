@@ -15,11 +15,14 @@
 //!   shape from many poses and many shapes from one pose, and the score of [`disentangle`].
 //! - **Figures**: the VAEsp's shape–pose swap grid (Figure 5) and qualitative one-step predictions.
 
+pub mod claims;
 pub mod disentangle;
 pub mod factor_metrics;
 pub mod factors;
 pub mod metrics;
 mod report;
+
+pub use report::{Rewritten, read_category, rewrite};
 
 pub use report::write_summary;
 
@@ -32,7 +35,7 @@ use burn::prelude::Device;
 use image::RgbImage;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::agent::{Agent, PlanOptions, Scene, checkpoint_file};
 use crate::camera::{Pose, Viewpoint, ViewpointRanges, ViewpointSampler};
@@ -49,7 +52,7 @@ use disentangle::Disentanglement;
 use metrics::{SignedRank, masked_mse, mean_std, mse, view_ssim, wilcoxon_signed_rank};
 
 /// How large the protocol is (the paper's sizes by default) and how it is seeded.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Protocol {
     /// Test observations of the one-step prediction experiment (500).
     pub observations: usize,
@@ -122,7 +125,7 @@ pub struct EvalOptions {
 }
 
 /// Mean ± standard deviation.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Stat {
     /// Mean.
     pub mean: f64,
@@ -138,7 +141,7 @@ impl Stat {
 }
 
 /// One row of the one-step prediction table.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct PredictionRow {
     /// Model name, or the reference (`no motion`, `mean training image`).
     pub name: String,
@@ -159,7 +162,7 @@ pub struct PredictionRow {
 
 /// One row of the object colour table: how far the mean colour over the true object's pixels of a
 /// model's reconstruction (a prediction with no camera move) is from the truth's.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ColourRow {
     /// Model name, or the reference (`constant guess`: the mean colour of the training objects).
     pub name: String,
@@ -172,7 +175,7 @@ pub struct ColourRow {
 }
 
 /// One row of the reaching table.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ReachRow {
     /// Model name, or the reference (`random`, `oracle`).
     pub name: String,
@@ -187,7 +190,7 @@ pub struct ReachRow {
 }
 
 /// A paired comparison of two rows of the reaching table.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Comparison {
     /// The first row's name.
     pub a: String,
@@ -200,7 +203,7 @@ pub struct Comparison {
 }
 
 /// The multi-step reach of one model: mean MSE and angular error after each step.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct MultiStep {
     /// Model name.
     pub name: String,
@@ -211,7 +214,7 @@ pub struct MultiStep {
 }
 
 /// Every number of one category's evaluation.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct CategoryResults {
     /// The category.
     pub category: Category,
@@ -235,11 +238,17 @@ pub struct CategoryResults {
     pub reaching: Vec<ReachRow>,
     /// Paired tests between reaching rows.
     pub comparisons: Vec<Comparison>,
+    /// Every model row against the references it must beat ([`claims::baseline_tests`]);
+    /// derived from the rows' values, so absent from older files and recomputed on reading.
+    #[serde(default)]
+    pub baseline_tests: Vec<claims::BaselineTest>,
     /// Multi-step reaching.
     pub multi_step: Vec<MultiStep>,
     /// Disentanglement per model.
     pub disentanglement: BTreeMap<String, Disentanglement>,
-    /// Per model, its disentanglement against the true factors of the views (MIG, DCI, SAP).
+    /// Per model, its disentanglement against the true factors of the views (MIG, DCI, SAP);
+    /// empty in files written before they were computed.
+    #[serde(default)]
     pub factor_scores: BTreeMap<String, factors::FactorScores>,
     /// Median seconds of one plan, per model.
     pub plan_seconds: BTreeMap<String, f64>,
@@ -248,7 +257,7 @@ pub struct CategoryResults {
 }
 
 /// A model of the evaluation.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ModelEntry {
     /// Its checkpoint file.
     pub checkpoint: PathBuf,
@@ -256,6 +265,45 @@ pub struct ModelEntry {
     pub step: u64,
     /// Its trainable parameters.
     pub parameters: usize,
+    /// How it was trained, from its configuration; absent from older files (`shapepose report`
+    /// reads it from the run folder's `config.toml`).
+    #[serde(default)]
+    pub recipe: Option<ModelRecipe>,
+}
+
+/// How a model was trained, where that departs from the paper's protocol or the paper does not
+/// say: its data, its GECO tolerance, its length and its seed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelRecipe {
+    /// Procedural training instance ids `[first, end)`.
+    pub train_instances: [u64; 2],
+    /// Whether real meshes (`[data.meshes]`) were trained on instead of procedural ones.
+    pub real_meshes: bool,
+    /// GECO's tolerated sum of squared errors per image.
+    pub tolerance: f64,
+    /// Optimiser steps of the configuration.
+    pub steps: u64,
+    /// Samples per step.
+    pub batch_size: usize,
+    /// The learning rate's schedule.
+    pub lr_schedule: crate::config::LrSchedule,
+    /// The run's seed (weights, instances, viewpoints, latent noise).
+    pub seed: u64,
+}
+
+impl ModelRecipe {
+    /// The recipe of a run configured by `config`.
+    pub fn of(config: &TrainConfig) -> Self {
+        Self {
+            train_instances: config.data.train_instances,
+            real_meshes: config.data.meshes.is_some(),
+            tolerance: config.geco.tolerance,
+            steps: config.train.steps,
+            batch_size: config.train.batch_size,
+            lr_schedule: config.train.lr_schedule,
+            seed: config.seed,
+        }
+    }
 }
 
 /// The models under `runs`, found through each checkpoint's own metadata (category and kind),
@@ -451,11 +499,7 @@ type LoadedModels = (Vec<(ModelKind, PathBuf)>, Vec<(ModelKind, Agent)>);
 
 /// The agents of every model of `category` under `runs`, with their checkpoints; fails where
 /// there is none.
-fn load_agents(
-    runs: &Path,
-    category: Category,
-    device: &Device,
-) -> Result<LoadedModels> {
+fn load_agents(runs: &Path, category: Category, device: &Device) -> Result<LoadedModels> {
     let found = find_models(runs, category)?;
     if found.is_empty() {
         bail!(
@@ -506,6 +550,7 @@ fn model_entries(
                     checkpoint: path.clone(),
                     step: agent.meta().step,
                     parameters: agent.meta().parameters,
+                    recipe: Some(ModelRecipe::of(agent.config())),
                 },
             )
         })
@@ -581,7 +626,7 @@ fn evaluate_category(
         let grid = swap_grid(vaesp, &world, &ranges, protocol.seed)?;
         crate::render::save_png(&grid, &out.join("swap-grid.png"))?;
     }
-    let results = CategoryResults {
+    let mut results = CategoryResults {
         category,
         protocol,
         models: model_entries(&found, &agents),
@@ -592,12 +637,14 @@ fn evaluate_category(
         colour,
         reaching,
         comparisons,
+        baseline_tests: Vec::new(),
         multi_step,
         disentanglement,
         factor_scores,
         plan_seconds,
         seconds: started.elapsed().as_secs_f64(),
     };
+    results.baseline_tests = claims::baseline_tests(&results);
     report::write_category(out, &results)?;
     tracing::info!(
         "{category}: done in {}; wrote {}",
@@ -1303,16 +1350,55 @@ fn swap_grid(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    fn row(name: &str, mse_values: Vec<f64>) -> ReachRow {
+    pub(crate) fn row(name: &str, mse_values: Vec<f64>) -> ReachRow {
         ReachRow {
             name: name.into(),
             mse: Stat::of(&mse_values),
             angular_error: Stat::of(&mse_values),
             angular_values: mse_values.clone(),
             mse_values,
+        }
+    }
+
+    /// Bottle results whose one-step tables (random and nearby moves alike) hold one row per
+    /// `(name, SSIM values)`, with MSE values `1 − SSIM` (the better row on one is the better on
+    /// the other); nothing else is filled in.
+    pub(crate) fn results_with(rows: &[(&str, &[f64])]) -> CategoryResults {
+        let prediction: Vec<PredictionRow> = rows
+            .iter()
+            .map(|(name, ssim)| {
+                let mse: Vec<f64> = ssim.iter().map(|v| 1.0 - v).collect();
+                PredictionRow {
+                    name: name.to_string(),
+                    mse: Stat::of(&mse),
+                    ssim: Stat::of(ssim),
+                    object_mse: Stat::of(&mse),
+                    object_mse_values: mse.clone(),
+                    mse_values: mse,
+                    ssim_values: ssim.to_vec(),
+                }
+            })
+            .collect();
+        CategoryResults {
+            category: Category::Bottle,
+            protocol: Protocol::default(),
+            models: BTreeMap::new(),
+            test_objects: Vec::new(),
+            ranges: ViewpointRanges::default(),
+            nearby: prediction.clone(),
+            prediction,
+            colour: Vec::new(),
+            reaching: Vec::new(),
+            comparisons: Vec::new(),
+            baseline_tests: Vec::new(),
+            multi_step: Vec::new(),
+            disentanglement: BTreeMap::new(),
+            factor_scores: BTreeMap::new(),
+            plan_seconds: BTreeMap::new(),
+            seconds: 0.0,
         }
     }
 

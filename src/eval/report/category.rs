@@ -2,9 +2,11 @@
 
 use std::fmt::Write as _;
 
-use super::paper::{PAPER_REACHING, paper};
-use super::{prediction_table, stat, table};
-use crate::eval::CategoryResults;
+use super::paper::{PAPER_REACHING, paper, paper_parameters, paper_tolerance};
+use super::{beats_cell, prediction_table, stat, table};
+use crate::config::LrSchedule;
+use crate::eval::claims::{REACH_REFERENCE, ReportTable, SIGNIFICANCE};
+use crate::eval::{CategoryResults, ModelRecipe};
 
 /// The whole `report.md` of one category.
 pub(super) fn category_markdown(r: &CategoryResults) -> String {
@@ -16,6 +18,7 @@ pub(super) fn category_markdown(r: &CategoryResults) -> String {
         r.seconds
     );
     protocol_section(&mut md, r);
+    departures_section(&mut md, r);
     prediction_section(&mut md, r);
     colour_section(&mut md, r);
     reaching_section(&mut md, r);
@@ -75,15 +78,120 @@ fn protocol_section(md: &mut String, r: &CategoryResults) {
     );
 }
 
+/// Every way these models and this protocol depart from the paper's, model by model where they
+/// differ.
+fn departures_section(md: &mut String, r: &CategoryResults) {
+    let _ = writeln!(
+        md,
+        "## Departures from the paper
+"
+    );
+    let recipes: Vec<(&String, Option<&ModelRecipe>)> = r
+        .models
+        .iter()
+        .map(|(name, m)| (name, m.recipe.as_ref()))
+        .collect();
+    // One description for all models where they agree, else one per model.
+    let per_model = |describe: &dyn Fn(&ModelRecipe) -> String| {
+        let described: Vec<(&String, String)> = recipes
+            .iter()
+            .map(|(name, recipe)| {
+                let words = recipe.map_or("(not recorded)".into(), describe);
+                (*name, words)
+            })
+            .collect();
+        match described.as_slice() {
+            [(_, first), rest @ ..] if rest.iter().all(|(_, w)| w == first) => {
+                format!("{first} (all models)")
+            }
+            _ => described
+                .iter()
+                .map(|(name, words)| format!("{name} {words}"))
+                .collect::<Vec<_>>()
+                .join("; "),
+        }
+    };
+    let _ = writeln!(
+        md,
+        "- **Meshes** — paper: 15 ShapeNet instances per category; here: {}, tested on the {} test objects listed above, which no model saw. ShapeNet cannot be shipped; `eval --test-meshes` evaluates on real meshes.",
+        per_model(&|recipe| if recipe.real_meshes {
+            "real meshes ([data.meshes])".into()
+        } else {
+            format!(
+                "procedural instances {}–{} ({})",
+                recipe.train_instances[0],
+                recipe.train_instances[1].saturating_sub(1),
+                recipe.train_instances[1] - recipe.train_instances[0]
+            )
+        }),
+        r.test_objects.len()
+    );
+    let tolerance = paper_tolerance(r.category);
+    let _ = writeln!(
+        md,
+        "- **GECO tolerance** (sum of squared errors per image) — paper: {tolerance:.0} for {}; here: {}. Where they differ, `config/{}.toml` says why.",
+        r.category,
+        per_model(&|recipe| format!("{:.0}", recipe.tolerance)),
+        r.category
+    );
+    let parameters: Vec<String> = r
+        .models
+        .iter()
+        .map(|(name, m)| match paper_parameters(name) {
+            Some(theirs) => format!(
+                "{name} {} ({:.0}% of the paper's {theirs})",
+                m.parameters,
+                100.0 * m.parameters as f64 / theirs as f64
+            ),
+            None => format!("{name} {}", m.parameters),
+        })
+        .collect();
+    let _ = writeln!(
+        md,
+        "- **Parameters** — {}. The layers are those the paper's text describes; its decoder description is garbled (five widths for six layers) and its three counts cannot all hold for the one decoder the three models share, so the whole gap is in the decoder (docs/training.md).",
+        parameters.join("; ")
+    );
+    let _ = writeln!(
+        md,
+        "- **Shape swap** — the VAEsp swaps the shape latents of two instances seen from the same viewpoint for every sample of every batch; the paper swaps them at random (which would halve the signal that separates the two latents)."
+    );
+    let _ = writeln!(
+        md,
+        "- **Training length** — paper: not stated; here: {}.",
+        per_model(&|recipe| format!(
+            "{} steps × {} samples, {} learning rate",
+            recipe.steps,
+            recipe.batch_size,
+            match recipe.lr_schedule {
+                LrSchedule::Constant => "constant",
+                LrSchedule::Cosine => "cosine",
+            }
+        ))
+    );
+    let _ = writeln!(
+        md,
+        "- **Seeds** — paper: none stated, one run per model; here: training seed {}, one run per model; this evaluation's seed {}.\n",
+        per_model(&|recipe| recipe.seed.to_string()),
+        r.protocol.seed
+    );
+}
+
 /// Table 1 and its nearby-move twin, with their sheets.
 fn prediction_section(md: &mut String, r: &CategoryResults) {
     let c = r.category;
     let p = &r.protocol;
     let _ = writeln!(md, "## One-step prediction (Table 1)\n");
-    prediction_table(md, &r.prediction, c);
+    prediction_table(
+        md,
+        &r.prediction,
+        c,
+        &r.baseline_tests,
+        ReportTable::OneStep,
+    );
     let _ = writeln!(
         md,
-        "\nSSIM (docs/design.md: 11×11 Gaussian window, σ 1.5) is dominated by the black background at this framing: *no motion* — offering the current view as the next — already scores high, so a model's SSIM means something only by its margin over that row. The paper's MSE column cannot be a per-pixel MSE of images in [0, 1] (it is 5–10× an all-black image's error); compare its SSIM only. *Object MSE* is the error over the object's own pixels in the true next view (its silhouette from a depth render of the same pose), where the background cannot dilute it.\n"
+        "\nSSIM (docs/design.md: 11×11 Gaussian window, σ 1.5) is dominated by the black background at this framing: *no motion* — offering the current view as the next — already scores high, so a model's SSIM means something only by its margin over that row. *Beats both references*: whether the model's SSIM is higher and its MSE lower than both *no motion* and the *mean training image*, each by a paired two-sided Wilcoxon signed-rank test over the same observations at p < {significance}; where not, what it fails to beat, the mean difference (model − reference) and the p-value. The paper's MSE column is on another scale: it cannot be a per-pixel MSE of images in [0, 1] (it is 5–10× an all-black image's error), so compare its SSIM only. *Object MSE* is the error over the object's own pixels in the true next view (its silhouette from a depth render of the same pose), where the background cannot dilute it.\n",
+        significance = SIGNIFICANCE
     );
     let _ = writeln!(md, "![one-step predictions](predictions.png)\n");
     let _ = writeln!(
@@ -93,7 +201,7 @@ fn prediction_section(md: &mut String, r: &CategoryResults) {
         crate::eval::NEARBY_ELEVATION,
         p.observations
     );
-    prediction_table(md, &r.nearby, c);
+    prediction_table(md, &r.nearby, c, &r.baseline_tests, ReportTable::Nearby);
     let _ = writeln!(
         md,
         "\n![nearby one-step predictions](predictions-nearby.png)\n"
@@ -137,7 +245,13 @@ fn reaching_section(md: &mut String, r: &CategoryResults) {
     let _ = writeln!(md, "## Reaching a preferred viewpoint (Table 2)\n");
     table(
         md,
-        &["", "MSE", "angular error (°)", "paper MSE"],
+        &[
+            "",
+            "MSE",
+            "angular error (°)",
+            "beats random",
+            "paper MSE (other scale)",
+        ],
         r.reaching.iter().map(|row| {
             let paper = paper(&PAPER_REACHING, &row.name, c)
                 .map_or("—".into(), |(m, s)| format!("{m:.4} ± {s:.4}"));
@@ -145,13 +259,15 @@ fn reaching_section(md: &mut String, r: &CategoryResults) {
                 row.name.clone(),
                 stat(&row.mse, 4),
                 stat(&row.angular_error, 1),
+                beats_cell(&r.baseline_tests, ReportTable::Reaching, &row.name),
                 paper,
             ]
         }),
     );
+    reaching_scale_note(md, r);
     let _ = writeln!(
         md,
-        "\nThe preferred image shows a different test instance; the MSE is between renders of the agent's own object at the preferred and at the reached viewpoint. *random*: a uniformly random candidate; *oracle*: the candidate whose true render is closest to the target, the best any planner over the same candidates can do (the `+ CEM` rows draw candidates of their own after the first round, so they could beat it). The VAE and VAEsp score candidates in latent space (the expected negative log density of the predicted latent under the preferred image's posterior, over the VAEsp's pose latent only); the GQN, whose latent does not depend on the viewpoint, in image space (the likelihood of the preferred image under the view it decodes at the candidate pose).\n"
+        "\nThe preferred image shows a different test instance; the MSE is between renders of the agent's own object at the preferred and at the reached viewpoint. *random*: a uniformly random candidate; *oracle*: the candidate whose true render is closest to the target, the best any planner over the same candidates can do (the `+ CEM` rows draw candidates of their own after the first round, so they could beat it). *Beats random*: a lower MSE than the random candidate by the paired test below at p < 0.05. The VAE and VAEsp score candidates in latent space (the expected negative log density of the predicted latent under the preferred image's posterior, over the VAEsp's pose latent only); the GQN, whose latent does not depend on the viewpoint, in image space (the likelihood of the preferred image under the view it decodes at the candidate pose).\n"
     );
     let _ = writeln!(
         md,
@@ -222,6 +338,32 @@ fn swap_section(md: &mut String, r: &CategoryResults) {
             "Top row: the views whose pose latent each column takes; left column: the instances whose shape latent each row takes; inside: the VAEsp's decoding of that shape in that pose.\n"
         );
     }
+}
+
+/// Where Table 2's MSE scale differs from ours: the paper's figures for this category against our
+/// random baseline.
+fn reaching_scale_note(md: &mut String, r: &CategoryResults) {
+    let papers: Vec<f64> = ["vae", "gqn", "vaesp"]
+        .iter()
+        .filter_map(|m| paper(&PAPER_REACHING, m, r.category).map(|(mse, _)| *mse))
+        .collect();
+    let random = r.reaching.iter().find(|row| row.name == REACH_REFERENCE);
+    let (Some(random), Some(lo), Some(hi)) = (
+        random,
+        papers.iter().copied().reduce(f64::min),
+        papers.iter().copied().reduce(f64::max),
+    ) else {
+        return;
+    };
+    let _ = writeln!(
+        md,
+        "
+The paper's reach MSE is on another scale than ours: for {} it is {lo:.4}–{hi:.4}, {:.1}–{:.1}× the error of a random candidate here ({:.4}). Only the orderings of the rows compare, not the values.",
+        r.category,
+        lo / random.mse.mean,
+        hi / random.mse.mean,
+        random.mse.mean
+    );
 }
 
 /// The closed loop's MSE and angle after each step, where the protocol ran it.

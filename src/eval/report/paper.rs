@@ -84,3 +84,23 @@ pub(super) fn paper<'a>(
         .find(|(m, _)| *m == model)
         .map(|(_, values)| &values[column(category)])
 }
+
+/// The paper's trainable parameters per model (its appendix A).
+pub(super) const PAPER_PARAMETERS: [(&str, usize); 3] =
+    [("vae", 474_737), ("gqn", 361_281), ("vaesp", 464_449)];
+
+/// The paper's GECO tolerances per category, in [`Category::ALL`]'s order (its appendix A).
+pub(super) const PAPER_TOLERANCE: [f64; 4] = [350.0, 250.0, 280.0, 520.0];
+
+/// The paper's tolerance for `category`.
+pub(super) fn paper_tolerance(category: Category) -> f64 {
+    PAPER_TOLERANCE[column(category)]
+}
+
+/// The paper's parameter count of `model`, if it has that model.
+pub(super) fn paper_parameters(model: &str) -> Option<usize> {
+    PAPER_PARAMETERS
+        .iter()
+        .find(|(m, _)| *m == model)
+        .map(|(_, n)| *n)
+}

@@ -6,9 +6,28 @@ use std::fmt::Write as _;
 use super::paper::{PAPER_PREDICTION, PAPER_REACHING, paper};
 use super::table;
 use crate::eval::CategoryResults;
+use crate::eval::claims::{Claim, Figure, ReportTable, SIGNIFICANCE, failed_tests};
 
 /// A cell where a category lacks the row.
 const MISSING: &str = "—";
+
+/// The mark of a cell whose model does not beat a reference it must beat.
+const FLAG: &str = " †";
+
+/// `FLAG` where `model` fails a test of `table` in `r` (on `figure` only, where given).
+fn flag(
+    r: &CategoryResults,
+    table: ReportTable,
+    model: &str,
+    figure: Option<Figure>,
+) -> &'static str {
+    let failed = failed_tests(&r.baseline_tests, table, model);
+    if failed.iter().any(|t| figure.is_none_or(|f| t.figure == f)) {
+        FLAG
+    } else {
+        ""
+    }
+}
 
 /// The summary as it is written: the categories it covers and the Markdown so far.
 struct Summary<'a> {
@@ -31,6 +50,35 @@ impl<'a> Summary<'a> {
                 .map(|(name, cells)| std::iter::once(name).chain(cells).collect()),
         );
         let _ = writeln!(self.md);
+    }
+
+    /// Appends a paragraph under the last section.
+    fn note(&mut self, text: &str) {
+        let _ = writeln!(self.md, "{text}\n");
+    }
+
+    /// The paper's claims, each with its figures, ours and the verdict.
+    fn claims_section(&mut self, claims: &[Claim]) {
+        let _ = writeln!(self.md, "## The paper's claims\n");
+        table(
+            &mut self.md,
+            &[
+                "claim (and the rule it is judged by)",
+                "paper",
+                "ours",
+                "verdict",
+            ],
+            claims.iter().map(|c| {
+                vec![
+                    c.claim.clone(),
+                    c.paper.clone(),
+                    c.ours.clone(),
+                    format!("**{}**", c.verdict.words()),
+                ]
+            }),
+        );
+        let _ = writeln!(self.md);
+        self.note("*Reproduced*: our figures agree with the claim in every category it is about that was evaluated; *mixed*: in some; *not reproduced*: in none. Every test is a paired two-sided Wilcoxon signed-rank test over the same observations or tasks. The paper's figures are for its ShapeNet models; ours for the models in each `report.md`, whose departures from the paper's protocol that report lists.");
     }
 
     /// One row per name that any category's `rows_of` holds (in first-seen order), with one
@@ -92,16 +140,21 @@ impl<'a> Summary<'a> {
             |r, p| {
                 let paper = paper(&PAPER_PREDICTION, &p.name, r.category)
                     .map_or(String::new(), |(_, s)| format!(" ({s:.3})"));
-                format!("{:.3}{paper}", p.ssim.mean)
+                let flag = flag(r, ReportTable::OneStep, &p.name, Some(Figure::Ssim));
+                format!("{:.3}{flag}{paper}", p.ssim.mean)
             },
         );
         self.section("One-step SSIM (paper in brackets)", rows);
         let rows = self.rows_by_name(
             |r| &r.prediction,
             |p| &p.name,
-            |_, p| format!("{:.4}", p.mse.mean),
+            |r, p| {
+                let flag = flag(r, ReportTable::OneStep, &p.name, Some(Figure::Mse));
+                format!("{:.4}{flag}", p.mse.mean)
+            },
         );
         self.section("One-step MSE", rows);
+        self.note(&format!("† the model does not beat *no motion* or the *mean training image* on this figure (paired Wilcoxon, p < {SIGNIFICANCE}); its `report.md` says which, by how much and with which p-value. The paper's one-step MSE is on another scale (0.47–0.71), so it is left out."));
         let rows = self.rows_by_name(
             |r| &r.prediction,
             |p| &p.name,
@@ -111,7 +164,10 @@ impl<'a> Summary<'a> {
         let rows = self.rows_by_name(
             |r| &r.nearby,
             |p| &p.name,
-            |_, p| format!("{:.3} / {:.4}", p.ssim.mean, p.mse.mean),
+            |r, p| {
+                let flag = flag(r, ReportTable::Nearby, &p.name, None);
+                format!("{:.3} / {:.4}{flag}", p.ssim.mean, p.mse.mean)
+            },
         );
         self.section(
             "Nearby moves (next view within ±60° azimuth, ±30° elevation): one-step SSIM / MSE",
@@ -136,10 +192,12 @@ impl<'a> Summary<'a> {
             |r, p| {
                 let paper = paper(&PAPER_REACHING, &p.name, r.category)
                     .map_or(String::new(), |(m, _)| format!(" ({m:.4})"));
-                format!("{:.4}{paper}", p.mse.mean)
+                let flag = flag(r, ReportTable::Reaching, &p.name, None);
+                format!("{:.4}{flag}{paper}", p.mse.mean)
             },
         );
         self.section("Reaching MSE (paper in brackets)", rows);
+        self.note("† the planner does not beat a random candidate (paired Wilcoxon, p < 0.05). The paper's reach MSE (0.049–0.125) is on another scale than ours: it lies above even our random candidates' error, so only the orderings of the rows compare, not the values.");
         let p_values = self
             .all
             .iter()
@@ -177,7 +235,7 @@ impl<'a> Summary<'a> {
 }
 
 /// The whole `summary.md` of the categories `all`, evaluated in `seconds`.
-pub(super) fn summary_markdown(all: &[CategoryResults], seconds: f64) -> String {
+pub(super) fn summary_markdown(all: &[CategoryResults], claims: &[Claim], seconds: f64) -> String {
     let mut summary = Summary {
         all,
         md: String::new(),
@@ -187,6 +245,7 @@ pub(super) fn summary_markdown(all: &[CategoryResults], seconds: f64) -> String 
         summary.md,
         "Written by `shapepose eval --all` in {seconds:.0} s; each category's `report.md` has the protocol, the figures and the significance tests.\n",
     );
+    summary.claims_section(claims);
     summary.prediction_sections();
     summary.reaching_sections();
     summary.disentanglement_sections();
