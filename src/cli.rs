@@ -359,6 +359,10 @@ struct EvalArgs {
     /// expected free energy by Monte Carlo (0: the closed form).
     #[arg(long, default_value_t = 0)]
     samples: usize,
+    /// Candidates of the `vae (image space)` and `vaesp (image space)` reaching rows, which score
+    /// by the GQN's criterion over the first this many of each task's candidates (0: no such rows).
+    #[arg(long, default_value_t = Protocol::default().image_space_candidates)]
+    image_space_candidates: usize,
     /// Seed of every draw.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -1007,6 +1011,7 @@ fn eval(args: EvalArgs) -> Result<()> {
             latent_views: args.latent_views,
             refine_rounds: args.refine_rounds,
             samples: args.samples,
+            image_space_candidates: args.image_space_candidates.min(args.candidates),
             seed: args.seed,
         },
         test_objects,

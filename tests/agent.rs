@@ -154,6 +154,8 @@ fn eval_writes_a_report_that_people_and_programs_can_read() {
             "vaesp",
             "vae + CEM",
             "vaesp + CEM",
+            "vae (image space)",
+            "vaesp (image space)",
             "random",
             "oracle"
         ]
@@ -193,7 +195,7 @@ fn eval_writes_a_report_that_people_and_programs_can_read() {
             .collect()
     };
     let oracle = values("oracle");
-    for name in ["vae", "gqn", "vaesp", "random"] {
+    for name in ["vae", "gqn", "vaesp", "vae (image space)", "random"] {
         // (Up to the rasteriser's rounding between a batch and a single view.)
         assert!(
             values(name)
@@ -238,7 +240,7 @@ fn eval_writes_a_report_that_people_and_programs_can_read() {
     // Every model row is tested against both one-step references on SSIM and MSE in both
     // one-step tables, and every planner against random actions; no reference against itself.
     let tests = json["baseline_tests"].as_array().unwrap();
-    assert_eq!(tests.len(), 3 * 2 * 2 * 2 + 5, "{tests:?}");
+    assert_eq!(tests.len(), 3 * 2 * 2 * 2 + 7, "{tests:?}");
     assert!(
         tests
             .iter()

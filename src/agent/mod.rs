@@ -21,7 +21,10 @@
 //! VAEsp only the pose columns count, since the preferred image may show another instance. The GQN's
 //! latent does not depend on the viewpoint, so its candidates are scored in image space: the
 //! negative log likelihood of the preferred image under the view decoded at the candidate pose,
-//! with unit variance per value (`½ SSE + ½ N ln 2π`, N = 3·120·120).
+//! with unit variance per value (`½ SSE + ½ N ln 2π`, N = 3·120·120). The VAE and VAEsp can be
+//! scored that way too ([`Criterion::Image`], through [`plan_over_by`](Agent::plan_over_by)):
+//! the view they imagine at the candidate's predicted mean latent, so that an evaluation can tell
+//! what the model does from what the criterion does.
 //!
 //! **Search.** A plan scores a budget of candidate viewpoints: the paper's single uniform draw (the
 //! default, see [`DEFAULT_REFINE_ROUNDS`]), or that draw refined by the cross-entropy method around
@@ -72,6 +75,17 @@ pub const MAX_CANDIDATES: usize = 1_000_000;
 
 /// Best candidates a reach step hands on to the next step's search.
 const REACH_CARRIED_CANDIDATES: usize = 8;
+
+/// How a plan scores its candidate viewpoints.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Criterion {
+    /// The expected free energy of the predicted latent under the preferred image's posterior
+    /// (the paper's criterion for the VAE and VAEsp).
+    Latent,
+    /// The negative log likelihood of the preferred image under the view the model imagines at
+    /// the candidate (the paper's criterion for the GQN).
+    Image,
+}
 
 /// Candidates the GQN decodes per batch when it plans in image space.
 const GQN_PLAN_CHUNK: usize = 64;
@@ -552,8 +566,8 @@ impl Agent {
         self.choose(&beliefs.0, current, scored, options.keep_best, started)
     }
 
-    /// Plans over the given candidate viewpoints, each scored once by the closed-form EFE (see
-    /// [`plan`](Agent::plan)).
+    /// Plans over the given candidate viewpoints, each scored once by the model's own criterion
+    /// (see [`plan`](Agent::plan) and [`Agent::criterion`]).
     pub fn plan_over(
         &self,
         observation: &ImageBatch,
@@ -562,6 +576,38 @@ impl Agent {
         candidates: &[Viewpoint],
         keep_best: usize,
     ) -> Result<Plan> {
+        let criterion = self.criterion();
+        self.plan_over_by(
+            observation,
+            current,
+            preferred,
+            candidates,
+            keep_best,
+            criterion,
+        )
+    }
+
+    /// How this model scores candidates unless told otherwise: in latent space where it has a
+    /// transition (VAE, VAEsp), in image space where its latent does not depend on the viewpoint
+    /// (GQN).
+    pub fn criterion(&self) -> Criterion {
+        match self.kind() {
+            ModelKind::Gqn => Criterion::Image,
+            ModelKind::Vae | ModelKind::Vaesp => Criterion::Latent,
+        }
+    }
+
+    /// [`plan_over`](Agent::plan_over) by the given `criterion`; the GQN, which has no
+    /// transition, cannot plan in latent space.
+    pub fn plan_over_by(
+        &self,
+        observation: &ImageBatch,
+        current: &Pose,
+        preferred: &ImageBatch,
+        candidates: &[Viewpoint],
+        keep_best: usize,
+        criterion: Criterion,
+    ) -> Result<Plan> {
         let started = Instant::now();
         ensure!(
             !candidates.is_empty(),
@@ -569,8 +615,18 @@ impl Agent {
         );
         let beliefs = self.now_and_goal(observation, preferred)?;
         let options = PlanOptions::uniform(candidates.len(), 0);
-        let efe =
-            self.score_candidates(&beliefs, current, preferred, candidates, &options, &|| true)?;
+        let efe = match criterion {
+            Criterion::Image => {
+                self.image_space_efe(&beliefs.0, current, preferred, candidates, &|| true)?
+            }
+            Criterion::Latent => {
+                ensure!(
+                    self.kind() != ModelKind::Gqn,
+                    "the GQN has no transition to plan with in latent space; it plans in image space"
+                );
+                self.score_candidates(&beliefs, current, preferred, candidates, &options, &|| true)?
+            }
+        };
         let scored = search::Scored {
             candidates: candidates.to_vec(),
             efe,
@@ -603,9 +659,11 @@ impl Agent {
         options: &PlanOptions,
         keep_going: &dyn Fn() -> bool,
     ) -> Result<Vec<f32>> {
-        match self.kind() {
-            ModelKind::Gqn => self.image_space_efe(now, preferred, candidates, keep_going),
-            _ => {
+        match self.criterion() {
+            Criterion::Image => {
+                self.image_space_efe(now, current, preferred, candidates, keep_going)
+            }
+            Criterion::Latent => {
                 let actions: Vec<Action> = candidates
                     .iter()
                     .map(|v| current.action_to(&v.pose()))
@@ -682,12 +740,15 @@ impl Agent {
         }
     }
 
-    /// EFE of each candidate in image space (GQN): the negative log likelihood of the preferred
-    /// image under the view decoded at the candidate's pose (as an image, in `[0, 1]`), unit
-    /// variance per value. `keep_going` is asked before each batch.
+    /// EFE of each candidate in image space: the negative log likelihood of the preferred image
+    /// under the view the model imagines at the candidate (as an image, in `[0, 1]`), unit
+    /// variance per value. The GQN decodes its posterior mean at the candidate's pose; the VAE
+    /// and VAEsp decode the mean of the belief their transition predicts after the action from
+    /// `current`, as [`imagine`](Agent::imagine) does. `keep_going` is asked before each batch.
     fn image_space_efe(
         &self,
         now: &Gaussian,
+        current: &Pose,
         preferred: &ImageBatch,
         candidates: &[Viewpoint],
         keep_going: &dyn Fn() -> bool,
@@ -704,7 +765,17 @@ impl Agent {
             );
             let n = chunk.len();
             let poses: Vec<_> = chunk.iter().map(|v| v.pose().to_array()).collect();
-            let decoded = with_model!(self, m => m.decode_latent(now.mean.clone().repeat_dim(0, n), self.rows7(&poses)));
+            let actions: Vec<_> = chunk
+                .iter()
+                .map(|v| current.action_to(&v.pose()).to_array())
+                .collect();
+            let repeated = Gaussian {
+                mean: now.mean.clone().repeat_dim(0, n),
+                log_var: now.log_var.clone().repeat_dim(0, n),
+            };
+            let latent = with_model!(self, m => m.predict_belief(&repeated, self.rows7(&actions)))
+                .map_or(repeated.mean, |belief| belief.mean);
+            let decoded = with_model!(self, m => m.decode_latent(latent, self.rows7(&poses)));
             let sse = host(image_sse(
                 to_image(decoded),
                 &[target.clone().repeat_dim(0, n)],

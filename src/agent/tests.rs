@@ -150,6 +150,64 @@ fn the_gqn_plans_in_image_space_over_every_candidate() {
 }
 
 #[test]
+fn the_latent_models_plan_in_image_space_on_request() {
+    // The shipped, trained VAE and VAEsp, scored by the GQN's criterion: the preferred image is
+    // the view the model imagines after candidate 41's action, so that candidate's image-space
+    // EFE is the constant alone, below every other; their own criterion is unchanged.
+    for kind in ["vae", "vaesp"] {
+        let shipped =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("models/can-{kind}"));
+        let agent = Agent::load(&shipped, &Device::flex()).unwrap();
+        assert_eq!(agent.criterion(), Criterion::Latent);
+        let views = random_views(1, 14, agent.device());
+        let current = Viewpoint::new(10.0, 20.0, 1.6).unwrap().pose();
+        let candidates = ViewpointSampler::new(ViewpointRanges::default(), 2)
+            .unwrap()
+            .sample_many(90);
+        let now = agent.posterior(agent.images(&views));
+        let target = Candidate {
+            index: 41,
+            viewpoint: candidates[41],
+            action: current.action_to(&candidates[41].pose()),
+            efe: 0.0,
+        };
+        let preferred = agent.imagine(&now, &target).unwrap();
+        let plan = agent
+            .plan_over_by(
+                &views,
+                &current,
+                &preferred,
+                &candidates,
+                2,
+                Criterion::Image,
+            )
+            .unwrap();
+        assert_eq!(plan.chosen.index, 41, "{kind}: {:?}", &plan.best);
+        let constant = 0.5 * VIEW_LEN as f32 * (2.0 * std::f32::consts::PI).ln();
+        assert!(
+            (plan.chosen.efe - constant).abs() < 0.5,
+            "{kind}: {}",
+            plan.chosen.efe
+        );
+        assert!(
+            plan.best[1].efe > plan.chosen.efe + 1.0,
+            "{kind}: {:?}",
+            &plan.best
+        );
+    }
+    let gqn = agent(ModelKind::Gqn);
+    let views = random_views(2, 15, gqn.device());
+    let one = ImageBatch::from_planar(views.view(0).to_vec()).unwrap();
+    let pose = Viewpoint::new(0.0, 0.0, 1.6).unwrap().pose();
+    let candidates = [Viewpoint::new(30.0, 0.0, 1.6).unwrap()];
+    let error = gqn
+        .plan_over_by(&one, &pose, &one, &candidates, 1, Criterion::Latent)
+        .unwrap_err()
+        .to_string();
+    assert!(error.contains("image space"), "{error}");
+}
+
+#[test]
 fn bad_plans_are_errors() {
     let agent = agent(ModelKind::Vae);
     let device = agent.device().clone();

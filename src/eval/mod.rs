@@ -37,7 +37,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::agent::{Agent, PlanOptions, Scene, checkpoint_file};
+use crate::agent::{Agent, Criterion, PlanOptions, Scene, checkpoint_file};
 use crate::camera::{Pose, Viewpoint, ViewpointRanges, ViewpointSampler};
 use crate::checkpoint::Checkpoint;
 use crate::config::TrainConfig;
@@ -50,6 +50,11 @@ use crate::progress::{ProgressLog, format_duration};
 use crate::render::{GpuMesh, ImageBatch, MAX_VIEWS_PER_CALL, RenderSettings, Renderer, View};
 use disentangle::Disentanglement;
 use metrics::{SignedRank, masked_mse, mean_std, mse, view_ssim, wilcoxon_signed_rank};
+
+/// Candidates of the image-space reaching rows by default: decoding an image per candidate costs
+/// about 0.9 ms on a 2-core CPU, so the 10,000 of the paper's rows would add 15 minutes a
+/// category.
+pub const DEFAULT_IMAGE_SPACE_CANDIDATES: usize = 1_000;
 
 /// How large the protocol is (the paper's sizes by default) and how it is seeded.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -72,6 +77,11 @@ pub struct Protocol {
     pub refine_rounds: usize,
     /// Monte Carlo latents per candidate of the refined planner (0: the closed-form expectation).
     pub samples: usize,
+    /// Candidates of the `<model> (image space)` reaching rows: the VAE and VAEsp scored by the
+    /// GQN's image-space criterion over the first this many of each task's candidates (0: no such
+    /// rows; absent from older files).
+    #[serde(default)]
+    pub image_space_candidates: usize,
     /// Seed of every draw.
     pub seed: u64,
 }
@@ -87,6 +97,7 @@ impl Default for Protocol {
             latent_views: 50,
             refine_rounds: crate::agent::CEM_ROUNDS,
             samples: 0,
+            image_space_candidates: DEFAULT_IMAGE_SPACE_CANDIDATES,
             seed: 0,
         }
     }
@@ -1128,10 +1139,17 @@ fn reaching(
     let refined: Vec<usize> = (0..agents.len())
         .filter(|&a| protocol.refine_rounds > 0 && agents[a].0 != ModelKind::Gqn)
         .collect();
+    // The latent models plan a third time by the GQN's image-space criterion, over the first
+    // `image_candidates` of the same candidates.
+    let image_candidates = protocol.image_space_candidates.min(protocol.candidates);
+    let image_space: Vec<usize> = (0..agents.len())
+        .filter(|&a| image_candidates > 0 && agents[a].0 != ModelKind::Gqn)
+        .collect();
     let names = agents
         .iter()
         .map(|(k, _)| k.name().to_string())
         .chain(refined.iter().map(|&a| refined_name(agents[a].0)))
+        .chain(image_space.iter().map(|&a| image_space_name(agents[a].0)))
         .collect();
     let steps = protocol.reach_steps;
     let mut tally = ReachTally::new(names, agents.len(), steps);
@@ -1175,6 +1193,18 @@ fn reaching(
             let plan = agent.plan(&views.start, &task.start.pose(), &views.preferred, &options)?;
             tally.record(agents.len() + r, views.score(&plan.chosen.viewpoint)?);
         }
+        for (r, &a) in image_space.iter().enumerate() {
+            let plan = agents[a].1.plan_over_by(
+                &views.start,
+                &task.start.pose(),
+                &views.preferred,
+                &candidates[..image_candidates],
+                1,
+                Criterion::Image,
+            )?;
+            let row = agents.len() + refined.len() + r;
+            tally.record(row, views.score(&plan.chosen.viewpoint)?);
+        }
         // References: a random candidate, and the best candidate judged with the true images.
         let random = candidates[rng.random_range(0..candidates.len())];
         tally.record(tally.random_row(), views.score(&random)?);
@@ -1196,6 +1226,11 @@ fn reaching(
         plan_seconds,
         crate::render::contact_sheet(&sheet_tiles, columns),
     ))
+}
+
+/// The reaching row of a latent model planning by the GQN's image-space criterion.
+pub fn image_space_name(kind: ModelKind) -> String {
+    format!("{} (image space)", kind.name())
 }
 
 /// The reaching row of a model planning with the refined planner.

@@ -267,7 +267,8 @@ fn reaching_section(md: &mut String, r: &CategoryResults) {
     reaching_scale_note(md, r);
     let _ = writeln!(
         md,
-        "\nThe preferred image shows a different test instance; the MSE is between renders of the agent's own object at the preferred and at the reached viewpoint. *random*: a uniformly random candidate; *oracle*: the candidate whose true render is closest to the target, the best any planner over the same candidates can do (the `+ CEM` rows draw candidates of their own after the first round, so they could beat it). *Beats random*: a lower MSE than the random candidate by the paired test below at p < 0.05. The VAE and VAEsp score candidates in latent space (the expected negative log density of the predicted latent under the preferred image's posterior, over the VAEsp's pose latent only); the GQN, whose latent does not depend on the viewpoint, in image space (the likelihood of the preferred image under the view it decodes at the candidate pose).\n"
+        "\nThe preferred image shows a different test instance; the MSE is between renders of the agent's own object at the preferred and at the reached viewpoint. *random*: a uniformly random candidate; *oracle*: the candidate whose true render is closest to the target, the best any planner over the same candidates can do (the `+ CEM` rows draw candidates of their own after the first round, so they could beat it). *Beats random*: a lower MSE than the random candidate by the paired test below at p < 0.05. The VAE and VAEsp score candidates in latent space (the expected negative log density of the predicted latent under the preferred image's posterior, over the VAEsp's pose latent only); the GQN, whose latent does not depend on the viewpoint, in image space (the likelihood of the preferred image under the view it decodes at the candidate pose).{}\n",
+        image_space_note(r.protocol.image_space_candidates)
     );
     let _ = writeln!(
         md,
@@ -338,6 +339,16 @@ fn swap_section(md: &mut String, r: &CategoryResults) {
             "Top row: the views whose pose latent each column takes; left column: the instances whose shape latent each row takes; inside: the VAEsp's decoding of that shape in that pose.\n"
         );
     }
+}
+
+/// What the `(image space)` reaching rows are, where the protocol had them.
+fn image_space_note(candidates: usize) -> String {
+    if candidates == 0 {
+        return String::new();
+    }
+    format!(
+        " The `(image space)` rows score the VAE and VAEsp by the GQN's criterion (the view each imagines after the candidate's action) over the first {candidates} of the same candidates, so that they separate what the model does from what the criterion does."
+    )
 }
 
 /// Where Table 2's MSE scale differs from ours: the paper's figures for this category against our
