@@ -22,7 +22,7 @@
 //! latent does not depend on the viewpoint, so its candidates are scored in image space: the
 //! negative log likelihood of the preferred image under the view decoded at the candidate pose,
 //! with unit variance per value (`½ SSE + ½ N ln 2π`, N = 3·120·120). The VAE and VAEsp can be
-//! scored that way too ([`Criterion::Image`], through [`plan_over_by`](Agent::plan_over_by)):
+//! scored that way too ([`Criterion::Image`], through [`plan_over`](Agent::plan_over)):
 //! the view they imagine at the candidate's predicted mean latent, so that an evaluation can tell
 //! what the model does from what the criterion does.
 //!
@@ -566,27 +566,6 @@ impl Agent {
         self.choose(&beliefs.0, current, scored, options.keep_best, started)
     }
 
-    /// Plans over the given candidate viewpoints, each scored once by the model's own criterion
-    /// (see [`plan`](Agent::plan) and [`Agent::criterion`]).
-    pub fn plan_over(
-        &self,
-        observation: &ImageBatch,
-        current: &Pose,
-        preferred: &ImageBatch,
-        candidates: &[Viewpoint],
-        keep_best: usize,
-    ) -> Result<Plan> {
-        let criterion = self.criterion();
-        self.plan_over_by(
-            observation,
-            current,
-            preferred,
-            candidates,
-            keep_best,
-            criterion,
-        )
-    }
-
     /// How this model scores candidates unless told otherwise: in latent space where it has a
     /// transition (VAE, VAEsp), in image space where its latent does not depend on the viewpoint
     /// (GQN).
@@ -597,9 +576,10 @@ impl Agent {
         }
     }
 
-    /// [`plan_over`](Agent::plan_over) by the given `criterion`; the GQN, which has no
-    /// transition, cannot plan in latent space.
-    pub fn plan_over_by(
+    /// Plans over the given candidate viewpoints, each scored once by `criterion` (the model's
+    /// own is [`Agent::criterion`]; see [`plan`](Agent::plan)). The GQN, which has no transition,
+    /// cannot plan in latent space.
+    pub fn plan_over(
         &self,
         observation: &ImageBatch,
         current: &Pose,

@@ -104,6 +104,7 @@ fn planning_over_ten_thousand_candidates_scores_every_one_and_picks_the_lowest()
                     &preferred,
                     &candidates[index..=index],
                     1,
+                    agent.criterion(),
                 )
                 .unwrap();
             let (batched, single) = (plan.efe[index], alone.chosen.efe);
@@ -136,7 +137,14 @@ fn the_gqn_plans_in_image_space_over_every_candidate() {
     let latent = agent.encode(&observation).unwrap()[0].mean.clone();
     let preferred = agent.decode(&[latent], &[candidates[97].pose()]).unwrap();
     let plan = agent
-        .plan_over(&observation, &current, &preferred, &candidates, 3)
+        .plan_over(
+            &observation,
+            &current,
+            &preferred,
+            &candidates,
+            3,
+            agent.criterion(),
+        )
         .unwrap();
     assert_eq!(plan.efe.len(), 130);
     assert_eq!(plan.chosen.index, 97, "{:?}", &plan.best);
@@ -173,7 +181,7 @@ fn the_latent_models_plan_in_image_space_on_request() {
         };
         let preferred = agent.imagine(&now, &target).unwrap();
         let plan = agent
-            .plan_over_by(
+            .plan_over(
                 &views,
                 &current,
                 &preferred,
@@ -201,7 +209,7 @@ fn the_latent_models_plan_in_image_space_on_request() {
     let pose = Viewpoint::new(0.0, 0.0, 1.6).unwrap().pose();
     let candidates = [Viewpoint::new(30.0, 0.0, 1.6).unwrap()];
     let error = gqn
-        .plan_over_by(&one, &pose, &one, &candidates, 1, Criterion::Latent)
+        .plan_over(&one, &pose, &one, &candidates, 1, Criterion::Latent)
         .unwrap_err()
         .to_string();
     assert!(error.contains("image space"), "{error}");

@@ -1168,6 +1168,7 @@ fn reaching(
                 &views.preferred,
                 &candidates,
                 1,
+                agent.criterion(),
             )?;
             tally.plan_seconds[a].push(plan.seconds);
             tally.record(a, views.score(&plan.chosen.viewpoint)?);
@@ -1194,7 +1195,7 @@ fn reaching(
             tally.record(agents.len() + r, views.score(&plan.chosen.viewpoint)?);
         }
         for (r, &a) in image_space.iter().enumerate() {
-            let plan = agents[a].1.plan_over_by(
+            let plan = agents[a].1.plan_over(
                 &views.start,
                 &task.start.pose(),
                 &views.preferred,
@@ -1289,6 +1290,26 @@ fn compare_rows(rows: &[ReachRow]) -> Vec<Comparison> {
 /// Groups of anchors averaged by the disentanglement score (the violin plots show the first).
 const LATENT_GROUPS: usize = 5;
 
+/// The views of the disentanglement experiment, one pair of sets per anchor group: `n` views of
+/// one object from random viewpoints (fixed shape), and `n` objects (in turn from the group's
+/// own) from one random viewpoint (fixed pose).
+type LatentSets = Vec<(Vec<(usize, Viewpoint)>, Vec<(usize, Viewpoint)>)>;
+
+/// The [`LatentSets`] of [`LATENT_GROUPS`] groups over `n_objects` test objects.
+fn latent_sets(n_objects: usize, n: usize, sampler: &mut ViewpointSampler) -> LatentSets {
+    (0..LATENT_GROUPS)
+        .map(|group| {
+            let object = group % n_objects;
+            let fixed_shape = (0..n).map(|_| (object, sampler.sample())).collect();
+            let viewpoint = sampler.sample();
+            let fixed_pose = (0..n)
+                .map(|i| ((group + i) % n_objects, viewpoint))
+                .collect();
+            (fixed_shape, fixed_pose)
+        })
+        .collect()
+}
+
 fn latent_experiment(
     agent: &Agent,
     world: &World,
@@ -1300,17 +1321,13 @@ fn latent_experiment(
     let mut rng = stream(protocol.seed, 4);
     let mut sampler = ViewpointSampler::new(*ranges, rng.random())?;
     let (mut fixed_shape, mut fixed_pose) = (Vec::new(), Vec::new());
-    for group in 0..LATENT_GROUPS {
-        let object = group % n_objects;
-        let views: Vec<_> = (0..n).map(|_| (object, sampler.sample())).collect();
-        let beliefs = agent.encode(&world.render(&views)?)?;
-        fixed_shape.push(beliefs.into_iter().map(|b| b.mean).collect::<Vec<_>>());
-        let viewpoint = sampler.sample();
-        let views: Vec<_> = (0..n)
-            .map(|i| ((group + i) % n_objects, viewpoint))
-            .collect();
-        let beliefs = agent.encode(&world.render(&views)?)?;
-        fixed_pose.push(beliefs.into_iter().map(|b| b.mean).collect::<Vec<_>>());
+    for (shape_views, pose_views) in latent_sets(n_objects, n, &mut sampler) {
+        let means = |views: &[(usize, Viewpoint)]| -> Result<Vec<Vec<f32>>> {
+            let beliefs = agent.encode(&world.render(views)?)?;
+            Ok(beliefs.into_iter().map(|b| b.mean).collect())
+        };
+        fixed_shape.push(means(&shape_views)?);
+        fixed_pose.push(means(&pose_views)?);
     }
     let score = disentangle::disentanglement(&fixed_shape, &fixed_pose, agent.layout());
     let dim = agent.layout().dim();
@@ -1401,6 +1418,28 @@ pub(crate) mod tests {
     /// Bottle results whose one-step tables (random and nearby moves alike) hold one row per
     /// `(name, SSIM values)`, with MSE values `1 − SSIM` (the better row on one is the better on
     /// the other); nothing else is filled in.
+    #[test]
+    fn fixed_shape_sets_hold_one_object_and_fixed_pose_sets_one_viewpoint() {
+        let mut sampler = ViewpointSampler::new(ViewpointRanges::default(), 4).unwrap();
+        let sets = latent_sets(7, 5, &mut sampler);
+        assert_eq!(sets.len(), LATENT_GROUPS);
+        for (group, (shape, pose)) in sets.iter().enumerate() {
+            assert_eq!((shape.len(), pose.len()), (5, 5));
+            // Fixed shape: the group's own object throughout, every viewpoint different.
+            assert!(shape.iter().all(|(object, _)| *object == group % 7));
+            for (i, (_, a)) in shape.iter().enumerate() {
+                assert!(shape[i + 1..].iter().all(|(_, b)| a != b), "group {group}");
+            }
+            // Fixed pose: one viewpoint throughout, every object different, starting at the
+            // group's own.
+            assert!(pose.iter().all(|(_, v)| *v == pose[0].1));
+            let objects: std::collections::BTreeSet<usize> = pose.iter().map(|(o, _)| *o).collect();
+            assert_eq!(objects.len(), 5);
+            assert_eq!(pose[0].0, group % 7);
+            assert!(!shape.iter().any(|(_, v)| *v == pose[0].1));
+        }
+    }
+
     pub(crate) fn results_with(rows: &[(&str, &[f64])]) -> CategoryResults {
         let prediction: Vec<PredictionRow> = rows
             .iter()

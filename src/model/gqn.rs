@@ -86,4 +86,9 @@ mod tests {
     fn shapes() {
         super::super::test_support::check_model_shapes::<super::Gqn>();
     }
+
+    #[test]
+    fn reconstruction_and_prediction_rows_meet_their_own_targets() {
+        super::super::test_support::check_rows_meet_their_targets::<super::Gqn>();
+    }
 }

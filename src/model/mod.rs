@@ -396,6 +396,61 @@ pub(crate) mod test_support {
         let predicted = model.predict(batch.first, batch.action, batch.next_pose);
         assert_eq!(predicted.dims(), [2, 3, 120, 120]);
     }
+
+    /// Checks which image each decoded row of the objective is scored against: the
+    /// reconstruction rows against the current views (they do not move when the next view, the
+    /// action or the next pose change), the prediction rows against the next view (they move with
+    /// it, and with the action or next pose that the prediction is made for).
+    pub fn check_rows_meet_their_targets<M: GenerativeModel>() {
+        let device = Device::flex();
+        let model = M::init(&paper_config(), &device);
+        let batch = random_batch(2, M::KIND.needs_partner(), &device);
+        let objective = |batch: &Observations| {
+            let mut noise = Noise::for_step(5, 0, &device);
+            let o = model.objective(batch, &mut noise);
+            let host = |t: Tensor<1>| t.into_data().try_into_vec::<f32>().unwrap();
+            (host(o.reconstruction_sse), host(o.prediction_sse))
+        };
+        let (reconstruction, prediction) = objective(&batch);
+        let other = random_batch(2, false, &device);
+        let new_next = Observations {
+            next: other.first.clone(),
+            ..batch.clone()
+        };
+        let (r, p) = objective(&new_next);
+        assert_eq!(
+            r,
+            reconstruction,
+            "{}: the reconstruction saw the next view",
+            M::KIND
+        );
+        assert_ne!(
+            p,
+            prediction,
+            "{}: the prediction ignores the next view",
+            M::KIND
+        );
+        // (random_batch draws from one seed: a move of its own comes from another.)
+        let mut moves = Noise::for_step(11, 0, &device);
+        let new_move = Observations {
+            action: moves.standard_normal(2, 7),
+            next_pose: moves.standard_normal(2, 7),
+            ..batch.clone()
+        };
+        let (r, p) = objective(&new_move);
+        assert_eq!(
+            r,
+            reconstruction,
+            "{}: the reconstruction saw the move",
+            M::KIND
+        );
+        assert_ne!(
+            p,
+            prediction,
+            "{}: the prediction ignores the move",
+            M::KIND
+        );
+    }
 }
 
 #[cfg(test)]
