@@ -290,20 +290,22 @@ fn judge_claim(
         })
         .collect();
     let outcomes: Vec<Outcome> = judged.iter().map(|(_, outcome, _)| *outcome).collect();
-    let ours = if judged.is_empty() {
-        "not evaluated".to_string()
-    } else {
-        judged
-            .iter()
-            .map(|(c, _, words)| format!("{c}: {words}"))
-            .collect::<Vec<_>>()
-            .join("; ")
-    };
+    let ours = in_words(judged.iter().map(|(c, _, words)| format!("{c}: {words}")));
     Claim {
         claim: claim.to_string(),
         paper: paper.to_string(),
         ours,
         verdict: Verdict::of(&outcomes),
+    }
+}
+
+/// Our figures of a claim, part by part, or that none was evaluated.
+fn in_words(parts: impl Iterator<Item = String>) -> String {
+    let parts: Vec<String> = parts.collect();
+    if parts.is_empty() {
+        "not evaluated".into()
+    } else {
+        parts.join("; ")
     }
 }
 
@@ -448,15 +450,11 @@ fn disentanglement_claim(all: &[CategoryResults]) -> Claim {
     Claim {
         claim: "The VAEsp's latent is more disentangled for bottles than for mugs (disentanglement score and MIG, bottle above mug)".into(),
         paper: "Figure 3's violins: bottle dimensions vary with pose or shape alone, mug dimensions with both".into(),
-        ours: if measures.is_empty() {
-            "not evaluated".into()
-        } else {
+        ours: in_words(
             measures
                 .iter()
-                .map(|(name, b, m)| format!("{name} bottle {b:.3} vs mug {m:.3}"))
-                .collect::<Vec<_>>()
-                .join("; ")
-        },
+                .map(|(name, b, m)| format!("{name} bottle {b:.3} vs mug {m:.3}")),
+        ),
         verdict: Verdict::of(&outcomes),
     }
 }
