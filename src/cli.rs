@@ -969,16 +969,13 @@ fn stop_on_signals() -> Result<Arc<AtomicI32>> {
 /// Rewrites the reports under `reports` from their results and says what it wrote.
 fn report(reports: &Path) -> Result<()> {
     let written = crate::eval::rewrite(reports)?;
-    for category in &written.categories {
-        let folder = if written.categories.len() == 1 && reports.join("results.json").is_file() {
-            reports.to_path_buf()
-        } else {
-            reports.join(category.name())
-        };
-        println!("wrote {}", folder.join("report.md").display());
-    }
-    if written.summary {
-        println!("wrote {}", reports.join("summary.md").display());
+    for path in written
+        .reports
+        .iter()
+        .map(|(_, path)| path)
+        .chain(&written.summary)
+    {
+        println!("wrote {}", path.display());
     }
     Ok(())
 }
@@ -1011,7 +1008,7 @@ fn eval(args: EvalArgs) -> Result<()> {
             latent_views: args.latent_views,
             refine_rounds: args.refine_rounds,
             samples: args.samples,
-            image_space_candidates: args.image_space_candidates.min(args.candidates),
+            image_space_candidates: args.image_space_candidates,
             seed: args.seed,
         },
         test_objects,

@@ -247,6 +247,8 @@ fn eval_writes_a_report_that_people_and_programs_can_read() {
             .all(|t| t["model"] != "no motion" && t["model"] != "random")
     );
     assert_eq!(json["models"]["vaesp"]["recipe"]["tolerance"], 280.0);
+    // The image-space rows' candidates are those there are (64 here, below the default 1,000).
+    assert_eq!(json["protocol"]["image_space_candidates"], 64);
     // The claims, with a verdict each, lead the summary.
     let summary = std::fs::read_to_string(out.path().join("summary.md")).unwrap();
     assert!(summary.contains("## The paper's claims"), "{summary}");

@@ -196,7 +196,13 @@ impl Outcome {
     /// `Held` where `better` holds with `p` below [`SIGNIFICANCE`], `Partly` where it holds
     /// without, `Failed` where it does not.
     fn of(better: bool, p: f64) -> Self {
-        match (better, p < SIGNIFICANCE) {
+        Self::significantly(better, p < SIGNIFICANCE)
+    }
+
+    /// `Held` where `better` holds and is `significant`, `Partly` where it holds without,
+    /// `Failed` where it does not.
+    fn significantly(better: bool, significant: bool) -> Self {
+        match (better, significant) {
             (true, true) => Outcome::Held,
             (true, false) => Outcome::Partly,
             (false, _) => Outcome::Failed,
@@ -367,7 +373,7 @@ pub fn paper_claims(all: &[CategoryResults]) -> Vec<Claim> {
                     };
                     let significant = tests.iter().all(|t| t.2 < SIGNIFICANCE);
                     (
-                        Outcome::of(*best == "vaesp", if significant { 0.0 } else { 1.0 }),
+                        Outcome::significantly(*best == "vaesp", significant),
                         format!(
                             "best {best}, VAEsp {vaesp:.4} (p = {} against the VAE, {} against the GQN)",
                             p("vae"),

@@ -575,8 +575,10 @@ fn evaluate_category(
     out: &Path,
 ) -> Result<CategoryResults> {
     let started = Instant::now();
-    let protocol = options.protocol;
+    let mut protocol = options.protocol;
     check_protocol(&protocol)?;
+    // The image-space rows score a subset of the candidates: results.json records its real size.
+    protocol.image_space_candidates = protocol.image_space_candidates.min(protocol.candidates);
     let (found, agents) = load_agents(&options.runs, category, device)?;
     let reference = agents[0].1.config().clone();
     let ranges = reference.data.viewpoint_ranges();
@@ -1141,7 +1143,7 @@ fn reaching(
         .collect();
     // The latent models plan a third time by the GQN's image-space criterion, over the first
     // `image_candidates` of the same candidates.
-    let image_candidates = protocol.image_space_candidates.min(protocol.candidates);
+    let image_candidates = protocol.image_space_candidates;
     let image_space: Vec<usize> = (0..agents.len())
         .filter(|&a| image_candidates > 0 && agents[a].0 != ModelKind::Gqn)
         .collect();

@@ -3,7 +3,7 @@
 //! report and `summary` the tables of all categories side by side.
 
 use std::fmt::Write as _;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 
@@ -165,10 +165,11 @@ pub fn read_category(folder: &Path) -> Result<CategoryResults> {
 /// What [`rewrite`] wrote.
 #[derive(Debug)]
 pub struct Rewritten {
-    /// The categories whose `report.md` and `results.json` were written again.
-    pub categories: Vec<Category>,
-    /// Whether `summary.md` and `summary.json` were written too.
-    pub summary: bool,
+    /// Each category written again, and its `report.md` (beside its `results.json`).
+    pub reports: Vec<(Category, PathBuf)>,
+    /// The `summary.md` written again (beside `summary.json`), where there were several
+    /// categories.
+    pub summary: Option<PathBuf>,
 }
 
 /// Writes the reports under `reports` again from their `results.json` files, without evaluating:
@@ -180,17 +181,19 @@ pub fn rewrite(reports: &Path) -> Result<Rewritten> {
         let r = read_category(reports)?;
         write_category(reports, &r)?;
         return Ok(Rewritten {
-            categories: vec![r.category],
-            summary: false,
+            reports: vec![(r.category, reports.join("report.md"))],
+            summary: None,
         });
     }
     let mut all = Vec::new();
+    let mut written = Vec::new();
     for category in Category::ALL {
         let folder = reports.join(category.name());
         if folder.join("results.json").is_file() {
             let r = read_category(&folder)?;
             write_category(&folder, &r)?;
             all.push(r);
+            written.push((category, folder.join("report.md")));
         }
     }
     anyhow::ensure!(
@@ -198,8 +201,8 @@ pub fn rewrite(reports: &Path) -> Result<Rewritten> {
         "{} holds no results.json, neither of one category nor in a folder per category (<category>/results.json) as `shapepose eval --all` writes",
         reports.display()
     );
-    let summary = all.len() > 1;
-    if summary {
+    let summary = (all.len() > 1).then(|| reports.join("summary.md"));
+    if summary.is_some() {
         // The summary's time is the evaluation's, kept from the summary it replaces.
         let seconds = std::fs::read_to_string(reports.join("summary.json"))
             .ok()
@@ -209,7 +212,7 @@ pub fn rewrite(reports: &Path) -> Result<Rewritten> {
         write_summary(reports, &all, seconds)?;
     }
     Ok(Rewritten {
-        categories: all.iter().map(|r| r.category).collect(),
+        reports: written,
         summary,
     })
 }
