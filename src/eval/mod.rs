@@ -999,6 +999,22 @@ impl<'a> TaskViews<'a> {
         ))
     }
 
+    /// The scores of the two reference rows: a candidate drawn uniformly at random from
+    /// `candidates` (what acting without a model reaches), and the oracle, the candidate whose
+    /// true render is closest to the target (the best any planner over them can do).
+    fn references(
+        &self,
+        candidates: &[Viewpoint],
+        rng: &mut ChaCha8Rng,
+    ) -> Result<((f64, f64), (f64, f64))> {
+        let random = candidates[rng.random_range(0..candidates.len())];
+        let (best, best_mse) = oracle(self.world, self.task.object, candidates, &self.target)?;
+        Ok((
+            self.score(&random)?,
+            (best_mse, angular_error(&best, &self.task.preferred)),
+        ))
+    }
+
     /// The MSE and angle after each step of a closed loop from the start view.
     fn closed_loop(
         &self,
@@ -1208,14 +1224,9 @@ fn reaching(
             let row = agents.len() + refined.len() + r;
             tally.record(row, views.score(&plan.chosen.viewpoint)?);
         }
-        // References: a random candidate, and the best candidate judged with the true images.
-        let random = candidates[rng.random_range(0..candidates.len())];
-        tally.record(tally.random_row(), views.score(&random)?);
-        let (best, best_mse) = oracle(world, task.object, &candidates, &views.target)?;
-        tally.record(
-            tally.oracle_row(),
-            (best_mse, angular_error(&best, &task.preferred)),
-        );
+        let (random, best) = views.references(&candidates, &mut rng)?;
+        tally.record(tally.random_row(), random);
+        tally.record(tally.oracle_row(), best);
         if m < REACH_SHEET_TASKS {
             sheet_tiles.extend(views.sheet_row(reached_views)?);
         }
@@ -1505,6 +1516,104 @@ pub(crate) mod tests {
         assert!((first.mean_difference + 0.004).abs() < 1e-12, "{first:?}");
         assert!(first.test.p_value < 0.01, "{first:?}");
         assert!(comparisons.iter().all(|c| c.mean_difference < 0.0));
+    }
+
+    /// A can and a mug of the test split, on the evaluation's renderers.
+    fn can_and_mug() -> World {
+        let objects = [(Category::Can, 1000), (Category::Mug, 1001)].map(|(c, id)| {
+            (
+                format!("{c} {id}"),
+                crate::mesh::procedural::instance(c, id),
+            )
+        });
+        World::new(objects.to_vec(), 1).unwrap()
+    }
+
+    fn viewpoint(azimuth: f32, elevation: f32) -> Viewpoint {
+        Viewpoint::new(azimuth, elevation, 1.6).unwrap()
+    }
+
+    /// Each one-step row is scored against its own observation's next view: the object of the
+    /// move at the next viewpoint, not the first viewpoint and not another observation's view.
+    /// *No motion* is exact where the camera stays put, and a constant image is exact only on the
+    /// observation whose next view it is. The shipped can VAEsp, told the move, draws the next
+    /// view closer than the current view is, where the move changes the picture most.
+    #[test]
+    fn one_step_rows_are_scored_against_the_right_next_view() {
+        let world = can_and_mug();
+        let (high, low) = (viewpoint(30.0, 70.0), viewpoint(-20.0, -10.0));
+        let moves: Vec<Move> = vec![
+            (0, high, low),
+            (1, low, low),
+            (0, low, high),
+            (1, high, low),
+        ];
+        let constant = world.render(&[(1, low)]).unwrap();
+        let run = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/can-vaesp");
+        let agents = [(
+            ModelKind::Vaesp,
+            Agent::load(&run, &Device::flex()).unwrap(),
+        )];
+        let (rows, _) = one_step_prediction(&agents, &world, &moves, &constant).unwrap();
+        let names: Vec<&str> = rows.iter().map(|r| r.name.as_str()).collect();
+        assert_eq!(names, ["vaesp", "no motion", "mean training image"]);
+        let (model, still, mean) = (&rows[0], &rows[1], &rows[2]);
+
+        assert_eq!(still.mse_values[1], 0.0);
+        assert!((still.ssim_values[1] - 1.0).abs() < 1e-9);
+        for i in [0, 2, 3] {
+            assert!(still.mse_values[i] > 1e-3, "move {i}: {still:?}");
+        }
+        // The mug at `low` is the next view of moves 1 and 3, never of the can's moves 0 and 2
+        // (a view rendered alone and in a batch may differ in a few edge pixels by 1/255).
+        assert!(
+            mean.mse_values[1] < 1e-8 && mean.mse_values[3] < 1e-8,
+            "{mean:?}"
+        );
+        assert!(
+            mean.mse_values[0] > 1e-3 && mean.mse_values[2] > 1e-3,
+            "{mean:?}"
+        );
+        // Between the can's top and its side the view changes most: there the model's prediction
+        // of the next view must beat offering the current one.
+        for i in [0, 2] {
+            assert!(
+                model.mse_values[i] < still.mse_values[i],
+                "move {i}: vaesp {} against no motion {}",
+                model.mse_values[i],
+                still.mse_values[i]
+            );
+        }
+    }
+
+    /// The random row is a candidate drawn uniformly from the task's own candidates, scored like
+    /// a planner's choice; the oracle is the best of them, so never worse than the random row.
+    #[test]
+    fn the_random_row_draws_a_candidate_and_the_oracle_takes_the_best() {
+        let world = can_and_mug();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let tasks = reach_tasks(&world, &ViewpointRanges::default(), 1, &mut rng).unwrap();
+        let views = TaskViews::render(&world, &tasks[0]).unwrap();
+        let candidates = ViewpointSampler::new(ViewpointRanges::default(), 9)
+            .unwrap()
+            .sample_many(12);
+        let scores: Vec<(f64, f64)> = candidates.iter().map(|v| views.score(v).unwrap()).collect();
+        let best = scores.iter().map(|s| s.0).fold(f64::INFINITY, f64::min);
+        let mut picked = std::collections::BTreeSet::new();
+        for _ in 0..48 {
+            let (random, oracle) = views.references(&candidates, &mut rng).unwrap();
+            let index = scores.iter().position(|s| *s == random);
+            picked.insert(index.expect("the random row scores one of the candidates"));
+            // The oracle renders its candidates in a batch, the scores one by one.
+            assert!(
+                (oracle.0 - best).abs() < 1e-4 * best,
+                "{} against {best}",
+                oracle.0
+            );
+            assert!(oracle.0 <= random.0);
+        }
+        // 48 uniform draws from 12 candidates miss at most a few of them.
+        assert!(picked.len() >= 9, "{picked:?}");
     }
 
     #[test]

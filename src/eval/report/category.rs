@@ -129,10 +129,9 @@ fn departures_section(md: &mut String, r: &CategoryResults) {
     let tolerance = paper_tolerance(r.category);
     let _ = writeln!(
         md,
-        "- **GECO tolerance** (sum of squared errors per image) — paper: {tolerance:.0} for {}; here: {}. Where they differ, `config/{}.toml` says why.",
-        r.category,
+        "- **GECO tolerance** (sum of squared errors per image) — paper: {tolerance:.0} for {c}; here: {}. Where they differ, the `[geco]` comments of `config/{c}.toml` (the paper's protocol) and `config/general/{c}.toml` (the generalising recipe) say why.",
         per_model(&|recipe| format!("{:.0}", recipe.tolerance)),
-        r.category
+        c = r.category,
     );
     let parameters: Vec<String> = r
         .models
