@@ -137,6 +137,26 @@ pub fn contact_sheet(images: &[RgbImage], columns: usize) -> RgbImage {
     sheet
 }
 
+/// The sum of squared errors between a planar view and its closest colourless image (every pixel
+/// replaced by the mean of its three channels): the least error of any model that draws no colour.
+/// A GECO tolerance at or above it lets a model meet its constraint without drawing any colour.
+pub fn colourless_sse(view: &[f32]) -> f64 {
+    let plane = view.len() / 3;
+    let (r, rest) = view.split_at(plane);
+    let (g, b) = rest.split_at(plane);
+    r.iter()
+        .zip(g)
+        .zip(b)
+        .map(|((&r, &g), &b)| {
+            let grey = (r + g + b) / 3.0;
+            [r, g, b]
+                .iter()
+                .map(|&c| f64::from(c - grey).powi(2))
+                .sum::<f64>()
+        })
+        .sum()
+}
+
 /// Writes an image as PNG, creating the parent folder.
 pub fn save_png(image: &RgbImage, path: &Path) -> Result<(), RenderError> {
     if let Some(parent) = path.parent() {
@@ -179,6 +199,22 @@ mod tests {
         data[10] = f32::NAN;
         let err = ImageBatch::from_planar(data).unwrap_err();
         assert!(err.to_string().contains("NaN"), "{err}");
+    }
+
+    #[test]
+    fn a_grey_view_is_its_own_colourless_image_and_a_red_one_is_not() {
+        let grey = ImageBatch::from_images(&[RgbImage::from_pixel(
+            IMAGE_SIZE,
+            IMAGE_SIZE,
+            Rgb([90, 90, 90]),
+        )])
+        .unwrap();
+        assert_eq!(colourless_sse(grey.view(0)), 0.0);
+        // One pure red pixel: grey 1/3, errors (2/3)² + 2·(1/3)² = 2/3.
+        let mut red = RgbImage::new(IMAGE_SIZE, IMAGE_SIZE);
+        red.put_pixel(5, 9, Rgb([255, 0, 0]));
+        let red = ImageBatch::from_images(&[red]).unwrap();
+        assert!((colourless_sse(red.view(0)) - 2.0 / 3.0).abs() < 1e-6);
     }
 
     #[test]

@@ -29,7 +29,7 @@ use std::path::PathBuf;
 use glam::Vec3;
 
 pub use device::{ADAPTER_ENV, GpuContext, describe};
-pub use images::{ImageBatch, VIEW_LEN, contact_sheet, save_png};
+pub use images::{ImageBatch, VIEW_LEN, colourless_sse, contact_sheet, save_png};
 pub use renderer::{GpuMesh, MAX_VIEWS_PER_CALL, Renderer, View};
 
 /// Side of every rendered view, in pixels.

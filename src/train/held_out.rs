@@ -13,7 +13,7 @@ use crate::config::TrainConfig;
 use crate::data::{BatchRenderer, DataSource, plan_batch};
 use crate::mesh::library::{MeshLibrary, Split};
 use crate::model::{GenerativeModel, ModelKind, Noise, Observations};
-use crate::render::{GpuContext, VIEW_LEN};
+use crate::render::{GpuContext, VIEW_LEN, colourless_sse};
 
 /// Mixed into the run's seed for the held-out batch's viewpoints and noise, so they are not the
 /// training stream's.
@@ -43,6 +43,7 @@ pub struct HeldOutBatch {
     observations: Observations,
     seed: u64,
     device: Device,
+    colourless_sse: f64,
 }
 
 impl HeldOutBatch {
@@ -58,11 +59,20 @@ impl HeldOutBatch {
     ) -> Result<Self> {
         let source = held_out_source(config, kind, objects);
         let batch = BatchRenderer::new(&source, gpu)?.render(0, plan_batch(&source, 0))?;
+        let views = batch.first.chunks(VIEW_LEN);
+        let colourless_sse = views.clone().map(colourless_sse).sum::<f64>() / views.len() as f64;
         Ok(Self {
             observations: batch.into_observations(device),
             seed: source.seed,
             device: device.clone(),
+            colourless_sse,
         })
+    }
+
+    /// The mean error of the first views' closest colourless images
+    /// ([`colourless_sse`]): a GECO tolerance at or above it can be met without drawing colour.
+    pub fn colourless_sse(&self) -> f64 {
+        self.colourless_sse
     }
 
     /// Scores `model` (its weights without autodiff) on the batch, with the same latent noise
@@ -98,6 +108,34 @@ mod tests {
                 assert!((lo..hi).contains(&id), "instance {id}");
                 assert!(!(test_lo..test_hi).contains(&id), "test instance {id}");
             }
+        }
+    }
+
+    /// The generalising recipe must make colour pay in every category: its GECO tolerance lies
+    /// below the error of the validation views' closest colourless images, which the paper
+    /// protocol's tolerances exceed (the first generalising runs, trained at those, drew grey).
+    #[test]
+    fn the_generalising_tolerances_lie_below_a_colourless_image_s_error() {
+        for category in Category::ALL {
+            let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join(format!("config/general/{category}.toml"));
+            let config = TrainConfig::load(&path).unwrap();
+            let objects = Arc::new(MeshLibrary::open(config.mesh_selection()).unwrap());
+            let device = Device::flex();
+            let batch =
+                HeldOutBatch::render(&config, ModelKind::Vae, objects, None, &device).unwrap();
+            let floor = batch.colourless_sse();
+            assert!(
+                config.geco.tolerance < 0.7 * floor,
+                "{category}: tolerance {} against a colourless image's {floor:.0}",
+                config.geco.tolerance
+            );
+            // The paper protocol's tolerance (config/<category>.toml) is above it.
+            let paper = TrainConfig::for_category(category).geco.tolerance;
+            assert!(
+                paper > floor,
+                "{category}: paper protocol {paper} against {floor:.0}"
+            );
         }
     }
 }

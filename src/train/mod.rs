@@ -220,6 +220,9 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
     );
 
     let held_out = render_held_out(&config, M::KIND, &objects, gpu.clone(), &device)?;
+    if let Some(batch) = &held_out {
+        check_tolerance_needs_colour(config.geco.tolerance, batch.colourless_sse());
+    }
     // Everything is ready to train: only now may an earlier finish's results go (a failure above
     // leaves them as they were).
     clear_earlier_results(out, state.step)?;
@@ -430,6 +433,23 @@ fn start_live_metrics(
         tracing::info!("metrics on http://{}/metrics", server.address());
     }
     Ok(live)
+}
+
+/// Warns when GECO's `tolerance` is at or above `colourless_sse`, the mean error of the
+/// validation views' closest colourless images: a model can then meet its constraint while drawing
+/// no colour at all, and once it does, GECO's multiplier falls and the KL term trains the colour out
+/// of the latent (the generalising models trained at the paper's tolerances drew grey objects).
+fn check_tolerance_needs_colour(tolerance: f64, colourless_sse: f64) {
+    if tolerance >= colourless_sse {
+        tracing::warn!(
+            "geco.tolerance {tolerance} is at or above the error of a colourless image of the validation views ({colourless_sse:.0} on average): a model can meet it without drawing any colour; a tolerance below {colourless_sse:.0} makes colour pay"
+        );
+    } else {
+        tracing::info!(
+            "geco.tolerance {tolerance}: {:.0}% of a colourless image's error on the validation views ({colourless_sse:.0})",
+            100.0 * tolerance / colourless_sse
+        );
+    }
 }
 
 /// The run's fixed held-out batch, when it scores one (`train.held_out_every` > 0 and there are

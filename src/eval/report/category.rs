@@ -195,6 +195,16 @@ fn prediction_section(md: &mut String, r: &CategoryResults) {
     let _ = writeln!(md, "![one-step predictions](predictions.png)\n");
     let _ = writeln!(
         md,
+        "Columns: the first eight test observations. Rows: input view, true next view, then each model's prediction ({}); the nearby sheet below is laid out alike.\n",
+        r.prediction
+            .iter()
+            .map(|p| p.name.as_str())
+            .filter(|n| r.models.contains_key(*n))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    let _ = writeln!(
+        md,
         "### Nearby moves (not in the paper)\n\nThe same rows when the next viewpoint is within ±{}° azimuth and ±{}° elevation of the current one, the steps an agent takes, over {} other observations. *No motion* is a stronger reference here: a model must beat it too.\n",
         crate::eval::NEARBY_AZIMUTH,
         crate::eval::NEARBY_ELEVATION,
@@ -207,7 +217,7 @@ fn prediction_section(md: &mut String, r: &CategoryResults) {
     );
 }
 
-/// How well each model keeps an object's colour, and what the prediction sheets show.
+/// How well each model keeps an object's colour.
 fn colour_section(md: &mut String, r: &CategoryResults) {
     let _ = writeln!(
         md,
@@ -225,16 +235,6 @@ fn colour_section(md: &mut String, r: &CategoryResults) {
         }),
     );
     let _ = writeln!(md);
-    let _ = writeln!(
-        md,
-        "Columns: the first eight test observations. Rows: input view, true next view, then each model's prediction ({}).\n",
-        r.prediction
-            .iter()
-            .map(|p| p.name.as_str())
-            .filter(|n| r.models.contains_key(*n))
-            .collect::<Vec<_>>()
-            .join(", ")
-    );
 }
 
 /// Table 2, its paired tests, the closed loop, the plan times and the reaching sheet.
