@@ -113,7 +113,8 @@ mod tests {
 
     /// The generalising recipe must make colour pay in every category: its GECO tolerance lies
     /// below the error of the validation views' closest colourless images, which the paper
-    /// protocol's tolerances exceed (the first generalising runs, trained at those, drew grey).
+    /// protocol's tolerances exceed (the first generalising runs, trained at those, drew grey, and
+    /// what colour they had faded as GECO's multiplier fell).
     #[test]
     fn the_generalising_tolerances_lie_below_a_colourless_image_s_error() {
         for category in Category::ALL {

@@ -437,8 +437,9 @@ fn start_live_metrics(
 
 /// Warns when GECO's `tolerance` is at or above `colourless_sse`, the mean error of the
 /// validation views' closest colourless images: a model can then meet its constraint while drawing
-/// no colour at all, and once it does, GECO's multiplier falls and the KL term trains the colour out
-/// of the latent (the generalising models trained at the paper's tolerances drew grey objects).
+/// no colour at all; then nothing asks for colour once the shape is right, and GECO's falling
+/// multiplier lets what colour there is fade (the generalising models trained at the paper
+/// protocol's tolerances drew grey objects).
 fn check_tolerance_needs_colour(tolerance: f64, colourless_sse: f64) {
     if tolerance >= colourless_sse {
         tracing::warn!(
