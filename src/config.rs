@@ -832,8 +832,9 @@ mod tests {
             assert_eq!(config.category, category);
             let built_in = TrainConfig::for_category(category);
             assert_eq!(config.geco.tolerance, built_in.geco.tolerance, "{category}");
-            // The generalising recipe: the same model and tolerance on 1,000 instances, longer,
-            // and apart from the validation and test instances.
+            // The generalising recipe: the same model on 1,000 instances, longer, apart from the
+            // validation and test instances, and with GECO's tolerance alone changed (lower:
+            // `train::held_out` holds it below a colourless image's error).
             let general = TrainConfig::load(
                 &root
                     .join("general")
@@ -842,7 +843,12 @@ mod tests {
             .unwrap();
             assert_eq!(general.category, category);
             assert_eq!(general.model, config.model, "{category}");
-            assert_eq!(general.geco, config.geco, "{category}");
+            let paper_geco = GecoConfig {
+                tolerance: general.geco.tolerance,
+                ..config.geco.clone()
+            };
+            assert_eq!(general.geco, paper_geco, "{category}");
+            assert!(general.geco.tolerance < config.geco.tolerance, "{category}");
             assert_eq!(general.data.train_instances, [0, 1000]);
             assert_eq!(general.data.test_instances, config.data.test_instances);
             assert!(general.train.steps > config.train.steps);
