@@ -736,6 +736,45 @@ mod tests {
         }
     }
 
+    /// The tests above use small images; the models run these kernels on 120×120 views, where
+    /// other code paths take over (implicit GEMMs from 8 pixels wide, image groups, the row
+    /// doubling). The encoder's first two layers and the decoder's last three blocks, at their own
+    /// sizes and channels, must give burn's gradients too: a slip there could drop the colour
+    /// channels' share of the signal while the pictures still looked right.
+    #[test]
+    fn the_model_s_largest_layers_give_burn_s_gradients() {
+        let device = Device::flex().autodiff();
+        let relu = LeakyReluConfig::new().with_negative_slope(0.01).init();
+        let random = |shape: [usize; 4]| {
+            Tensor::<4>::random(shape, Distribution::Default, &device).sub_scalar(0.5)
+        };
+        for (channels, side) in [([3, 4], 120), ([4, 8], 60), ([3, 16], 120)] {
+            let layer = conv(channels, 2, &device);
+            let x = random([64, channels[0], side, side]).require_grad();
+            let weights = random([64, channels[1], side / 2, side / 2]);
+            let gradients = |output| gradients_of(&layer, &x, &weights, output);
+            assert_gradients_close(
+                gradients(fused(&layer, x.clone(), Some(&relu))),
+                gradients(burns(&layer, x.clone(), Some(&relu))),
+                &format!("encoder {channels:?} at {side}"),
+            );
+        }
+        for (channels, from, side) in [([16, 8], 15, 30), ([8, 4], 30, 60), ([4, 3], 60, 120)] {
+            let layer = conv(channels, 1, &device);
+            let x = random([64, channels[0], from, from]).require_grad();
+            let weights = random([64, channels[1], side, side]);
+            let gradients = |output| gradients_of(&layer, &x, &weights, output);
+            // The last block has no activation.
+            let activation = (channels[1] != 3).then_some(&relu);
+            let resized = resize_by_products(x.clone(), [side, side]);
+            assert_gradients_close(
+                gradients(resize_conv3x3(&layer, x.clone(), [side, side], activation)),
+                gradients(burns(&layer, resized, activation)),
+                &format!("decoder {channels:?} {from}→{side}"),
+            );
+        }
+    }
+
     /// burn's squared errors per image, the definition [`image_sse`] must match.
     fn burns_sse(output: Tensor<4>, target: Tensor<4>) -> Tensor<1> {
         let n = output.dims()[0];
