@@ -80,6 +80,14 @@ pub fn portable_products() -> bool {
     *PORTABLE.get_or_init(|| std::env::var_os("SHAPEPOSE_PORTABLE_PRODUCTS").is_some())
 }
 
+/// Whether `SHAPEPOSE_BURN_LAYERS` is set: every layer then runs as burn's own (convolutions,
+/// resizing through interpolation matrices, squared errors), none through these kernels, so that a
+/// whole training run can be compared with the kernels' (slower; for checks, not for training).
+pub fn burn_layers() -> bool {
+    static BURN: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *BURN.get_or_init(|| std::env::var_os("SHAPEPOSE_BURN_LAYERS").is_some())
+}
+
 /// The hand-written matrix products the kernels run on this CPU.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(super) enum Products {

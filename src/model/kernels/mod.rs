@@ -73,7 +73,9 @@ pub fn resize_conv3x3(
     activation: Option<&LeakyRelu>,
 ) -> Tensor<4> {
     #[cfg(target_arch = "x86_64")]
-    if let Some(y) = resized::fused(conv, &x, size, activation.map(|a| a.negative_slope as f32)) {
+    if !host::burn_layers()
+        && let Some(y) = resized::fused(conv, &x, size, activation.map(|a| a.negative_slope as f32))
+    {
         return y;
     }
     let resized = resize_bilinear(x, size);
@@ -125,6 +127,9 @@ fn register_gradients(
 /// The convolution of `conv` on `x`, followed by a LeakyReLU of negative slope `slope` if given,
 /// on the CPU kernels; `None` when they do not apply (layer shape or device).
 fn fused_conv3x3(conv: &Conv2d, x: &Tensor<4>, slope: Option<f32>) -> Option<Tensor<4>> {
+    if host::burn_layers() {
+        return None;
+    }
     let (weight, bias) = kernel_parameters(conv, x)?;
     let layer = Layer {
         stride: conv.stride[0],
@@ -160,7 +165,7 @@ struct Layer {
 /// products with fixed interpolation matrices, because burn 0.22's wgpu backend has no bilinear
 /// interpolation backward (it fails at run time) while every backend differentiates a product.
 pub fn resize_bilinear(x: Tensor<4>, size: [usize; 2]) -> Tensor<4> {
-    if x.dtype() == DType::F32 {
+    if x.dtype() == DType::F32 && !host::burn_layers() {
         let fast = resize_tracked::<NoCheckpointing>(&x, size)
             .or_else(|| resize_tracked::<BalancedCheckpointing>(&x, size))
             .or_else(|| {
@@ -190,6 +195,7 @@ pub fn image_sse(output: Tensor<4>, targets: &[Tensor<4>]) -> Tensor<1> {
     }
     let stacked: usize = targets.iter().map(|t| t.dims()[0]).sum();
     let fast = output.dtype() == DType::F32
+        && !host::burn_layers()
         && stacked == n
         && c * h * w > 0
         && targets
