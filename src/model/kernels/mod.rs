@@ -73,9 +73,7 @@ pub fn resize_conv3x3(
     activation: Option<&LeakyRelu>,
 ) -> Tensor<4> {
     #[cfg(target_arch = "x86_64")]
-    if !host::burn_layers()
-        && let Some(y) = resized::fused(conv, &x, size, activation.map(|a| a.negative_slope as f32))
-    {
+    if let Some(y) = resized::fused(conv, &x, size, activation.map(|a| a.negative_slope as f32)) {
         return y;
     }
     let resized = resize_bilinear(x, size);
@@ -127,9 +125,6 @@ fn register_gradients(
 /// The convolution of `conv` on `x`, followed by a LeakyReLU of negative slope `slope` if given,
 /// on the CPU kernels; `None` when they do not apply (layer shape or device).
 fn fused_conv3x3(conv: &Conv2d, x: &Tensor<4>, slope: Option<f32>) -> Option<Tensor<4>> {
-    if host::burn_layers() {
-        return None;
-    }
     let (weight, bias) = kernel_parameters(conv, x)?;
     let layer = Layer {
         stride: conv.stride[0],
@@ -165,7 +160,7 @@ struct Layer {
 /// products with fixed interpolation matrices, because burn 0.22's wgpu backend has no bilinear
 /// interpolation backward (it fails at run time) while every backend differentiates a product.
 pub fn resize_bilinear(x: Tensor<4>, size: [usize; 2]) -> Tensor<4> {
-    if x.dtype() == DType::F32 && !host::burn_layers() {
+    if x.dtype() == DType::F32 {
         let fast = resize_tracked::<NoCheckpointing>(&x, size)
             .or_else(|| resize_tracked::<BalancedCheckpointing>(&x, size))
             .or_else(|| {
@@ -195,7 +190,6 @@ pub fn image_sse(output: Tensor<4>, targets: &[Tensor<4>]) -> Tensor<1> {
     }
     let stacked: usize = targets.iter().map(|t| t.dims()[0]).sum();
     let fast = output.dtype() == DType::F32
-        && !host::burn_layers()
         && stacked == n
         && c * h * w > 0
         && targets
@@ -312,11 +306,16 @@ fn resize_by_products(x: Tensor<4>, size: [usize; 2]) -> Tensor<4> {
     rows.unsqueeze::<4>().matmul(widened)
 }
 
-/// `t`'s primitive on backend `B`, or `None` when it lives elsewhere (`t` itself is untouched).
+/// `t`'s primitive on backend `B`, or `None` when it lives elsewhere (`t` itself is untouched) or
+/// when `SHAPEPOSE_BURN_LAYERS` asks for burn's own layers ([`host::burn_layers`]): every kernel
+/// takes its tensors through here and falls back to burn's operations on `None`.
 fn on<B: burn_backend::Backend, const D: usize>(t: &Tensor<D>) -> Option<FloatTensor<B>>
 where
     DispatchTensor: DispatchKindConversion<B>,
 {
+    if host::burn_layers() {
+        return None;
+    }
     t.clone().try_into_primitive::<B>().ok()
 }
 
