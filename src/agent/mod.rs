@@ -704,13 +704,10 @@ impl Agent {
         options: &PlanOptions,
     ) -> Result<Vec<f32>> {
         let k = actions.len();
-        let repeated = Gaussian {
-            mean: now.mean.clone().repeat_dim(0, k),
-            log_var: now.log_var.clone().repeat_dim(0, k),
-        };
         let rows: Vec<_> = actions.iter().map(Action::to_array).collect();
-        let predicted = with_model!(self, m => m.predict_belief(&repeated, self.rows7(&rows)))
-            .context("this model has no transition to plan with")?;
+        let predicted =
+            with_model!(self, m => m.predict_belief(&now.repeat_rows(k), self.rows7(&rows)))
+                .context("this model has no transition to plan with")?;
         match options.samples {
             0 => latent_efe_of(goal, &predicted, self.layout()),
             samples => {
@@ -749,12 +746,7 @@ impl Agent {
                 .iter()
                 .map(|v| current.action_to(&v.pose()).to_array())
                 .collect();
-            let repeated = Gaussian {
-                mean: now.mean.clone().repeat_dim(0, n),
-                log_var: now.log_var.clone().repeat_dim(0, n),
-            };
-            let latent = with_model!(self, m => m.predict_belief(&repeated, self.rows7(&actions)))
-                .map_or(repeated.mean, |belief| belief.mean);
+            let latent = self.imagined_latents(now, &actions);
             let decoded = with_model!(self, m => m.decode_latent(latent, self.rows7(&poses)));
             let sse = host(image_sse(
                 to_image(decoded),
@@ -765,11 +757,17 @@ impl Agent {
         Ok(efe)
     }
 
+    /// The latents the model decodes after each of `actions` from the one-row posterior `now`:
+    /// the means its transition predicts, or, for the GQN, which has none, the posterior mean.
+    fn imagined_latents(&self, now: &Gaussian, actions: &[[f32; POSE_LEN]]) -> Tensor<2> {
+        let repeated = now.repeat_rows(actions.len());
+        with_model!(self, m => m.predict_belief(&repeated, self.rows7(actions)))
+            .map_or(repeated.mean, |belief| belief.mean)
+    }
+
     /// The view the model imagines after the candidate's action from the posterior `now`.
     fn imagine(&self, now: &Gaussian, candidate: &Candidate) -> Result<ImageBatch> {
-        let action = self.rows7(&[candidate.action.to_array()]);
-        let latent = with_model!(self, m => m.predict_belief(now, action))
-            .map_or_else(|| now.mean.clone(), |belief| belief.mean);
+        let latent = self.imagined_latents(now, &[candidate.action.to_array()]);
         let pose = self.rows7(&[candidate.viewpoint.pose().to_array()]);
         let decoded = with_model!(self, m => m.decode_latent(latent, pose));
         Ok(ImageBatch::from_planar(host(to_image(decoded))?)?)

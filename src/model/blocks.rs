@@ -34,6 +34,14 @@ pub struct Gaussian {
 }
 
 impl Gaussian {
+    /// A one-row belief repeated as `k` rows, one per candidate action scored from it.
+    pub fn repeat_rows(&self, k: usize) -> Gaussian {
+        Gaussian {
+            mean: self.mean.clone().repeat_dim(0, k),
+            log_var: self.log_var.clone().repeat_dim(0, k),
+        }
+    }
+
     /// A reparameterised sample `mean + σ·eps` for standard-normal `eps` of the same shape.
     pub fn sample(&self, eps: Tensor<2>) -> Tensor<2> {
         self.mean.clone() + self.log_var.clone().mul_scalar(0.5).exp() * eps
