@@ -141,6 +141,8 @@ pub struct TrainBenchOptions {
     pub warmup: usize,
     /// Where the tensors live.
     pub device: crate::model::ComputeDevice,
+    /// The objective's chroma weight (`geco.chroma_weight`; 1: the paper's plain squared error).
+    pub chroma_weight: f64,
 }
 
 /// Milliseconds of one phase of a step over the timed steps.
@@ -200,6 +202,8 @@ fn train_steps<M: crate::model::GenerativeModel>(
     );
     let mut config = TrainConfig::for_category(Category::Can);
     config.train.batch_size = options.batch;
+    config.geco.chroma_weight = options.chroma_weight;
+    config.validate()?;
     let (device, gpu) = options.device.open(true)?;
     device.seed(0);
     let objects = std::sync::Arc::new(crate::mesh::library::MeshLibrary::open(
@@ -219,7 +223,10 @@ fn train_steps<M: crate::model::GenerativeModel>(
         let start = Instant::now();
         let observations = step_batch.into_observations(&device);
         let mut noise = Noise::for_step(0, i as u64, &device);
-        let loss = geco_loss(&model.objective(&observations, &mut noise), &geco);
+        let loss = geco_loss(
+            &model.objective(&observations, &mut noise, config.geco.image_error()),
+            &geco,
+        );
         let value: Vec<f32> = loss
             .clone()
             .detach()
@@ -262,11 +269,12 @@ impl fmt::Display for TrainBench {
             batch,
             steps,
             device,
+            chroma_weight,
             ..
         } = &self.options;
         writeln!(
             f,
-            "train {model} batch {batch} on {device:?} ({} threads, {} parameters, {} images/step):",
+            "train {model} batch {batch} chroma weight {chroma_weight} on {device:?} ({} threads, {} parameters, {} images/step):",
             self.threads, self.parameters, self.images_per_step
         )?;
         for (name, t) in [

@@ -587,6 +587,9 @@ enum BenchCommand {
         /// cpu (burn flex) or wgpu.
         #[arg(long, default_value = "cpu")]
         device: ComputeDevice,
+        /// The objective's chroma weight (`geco.chroma_weight`; 1: the paper's plain error).
+        #[arg(long, default_value_t = 1.0)]
+        chroma_weight: f64,
         /// Also time every encoder and decoder layer alone, forward and backward.
         #[arg(long)]
         profile: bool,
@@ -810,6 +813,7 @@ fn run_bench(what: BenchCommand) -> Result<()> {
             steps,
             warmup,
             device,
+            chroma_weight,
             profile,
         } => {
             let report = bench::train(&TrainBenchOptions {
@@ -818,6 +822,7 @@ fn run_bench(what: BenchCommand) -> Result<()> {
                 steps,
                 warmup,
                 device,
+                chroma_weight,
             })?;
             print!("{report}");
             if profile {

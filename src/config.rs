@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 use crate::camera::{MAX_ABS_ELEVATION_DEG, MAX_RADIUS, NEAR_PLANE, ViewpointRanges};
 use crate::mesh::library::{MeshFiles, MeshSelection};
 use crate::mesh::procedural::Category;
+use crate::model::ImageError;
 
 /// The most instance ids `data.train_instances` or `data.test_instances` may span: the trainer
 /// builds and uploads every training mesh before its first step (a few thousand triangles each),
@@ -103,6 +104,15 @@ pub struct GecoConfig {
     pub rate: f64,
     /// Smoothing of the constraint's moving average C̄ (`C̄ ← s·C̄ + (1−s)·C`).
     pub smoothing: f64,
+    /// How many times each pixel's chroma error counts in the error that `tolerance` holds
+    /// ([`crate::model::ImageError`]): 1, the default and the paper's, is the plain sum of squared
+    /// errors; the generalising recipe weights chroma so that its models learn colour.
+    #[serde(default = "plain_chroma_weight")]
+    pub chroma_weight: f64,
+}
+
+fn plain_chroma_weight() -> f64 {
+    1.0
 }
 
 /// Optimisation schedule and bookkeeping intervals.
@@ -269,6 +279,7 @@ impl TrainConfig {
                 lambda_max: 1e2,
                 rate: 5e-3,
                 smoothing: 0.99,
+                chroma_weight: plain_chroma_weight(),
             },
             train: ScheduleConfig {
                 learning_rate: 1e-3,
@@ -360,7 +371,8 @@ impl ModelConfig {
 }
 
 impl GecoConfig {
-    /// Checks the `[geco]` section: a positive tolerance, λ bounds in order with λ₀ between them.
+    /// Checks the `[geco]` section: a positive tolerance, λ bounds in order with λ₀ between them,
+    /// a chroma weight within [0.01, 1000].
     fn validate(&self) -> Result<(), ConfigError> {
         let g = self;
         positive("geco.tolerance", g.tolerance)?;
@@ -382,7 +394,15 @@ impl GecoConfig {
         )?;
         within("geco.rate", g.rate, 0.0, 1.0)?;
         within("geco.smoothing", g.smoothing, 0.0, 0.9999)?;
+        within("geco.chroma_weight", g.chroma_weight, 0.01, 1000.0)?;
         Ok(())
+    }
+
+    /// How the objective measures an image's error under this section's `chroma_weight`.
+    pub fn image_error(&self) -> ImageError {
+        ImageError {
+            chroma_weight: self.chroma_weight as f32,
+        }
     }
 }
 
@@ -833,8 +853,8 @@ mod tests {
             let built_in = TrainConfig::for_category(category);
             assert_eq!(config.geco.tolerance, built_in.geco.tolerance, "{category}");
             // The generalising recipe: the same model on 1,000 instances, longer, apart from the
-            // validation and test instances, and with GECO's tolerance alone changed (lower:
-            // `train::held_out` holds it below a colourless image's error).
+            // validation and test instances, and with GECO's error alone changed: chroma weighted,
+            // and a tolerance that `train::held_out` holds below a colourless image's error.
             let general = TrainConfig::load(
                 &root
                     .join("general")
@@ -845,10 +865,11 @@ mod tests {
             assert_eq!(general.model, config.model, "{category}");
             let paper_geco = GecoConfig {
                 tolerance: general.geco.tolerance,
+                chroma_weight: general.geco.chroma_weight,
                 ..config.geco.clone()
             };
             assert_eq!(general.geco, paper_geco, "{category}");
-            assert!(general.geco.tolerance < config.geco.tolerance, "{category}");
+            assert_eq!(config.geco.chroma_weight, 1.0, "{category}");
             assert_eq!(general.data.train_instances, [0, 1000]);
             assert_eq!(general.data.test_instances, config.data.test_instances);
             assert!(general.train.steps > config.train.steps);

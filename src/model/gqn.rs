@@ -4,7 +4,7 @@ use burn::nn::{LeakyRelu, LeakyReluConfig, Linear, LinearConfig};
 use burn::prelude::*;
 
 use super::blocks::{ConvDecoder, ConvEncoder, Gaussian, GaussianHead};
-use super::{GenerativeModel, ModelKind, Noise, Objective, Observations, image_sse};
+use super::{GenerativeModel, ImageError, ModelKind, Noise, Objective, Observations};
 use crate::camera::POSE_LEN;
 use crate::config::ModelConfig;
 
@@ -44,7 +44,7 @@ impl GenerativeModel for Gqn {
         }
     }
 
-    fn objective(&self, batch: &Observations, noise: &mut Noise) -> Objective {
+    fn objective(&self, batch: &Observations, noise: &mut Noise, error: ImageError) -> Objective {
         let b = batch.len();
         let posterior = self
             .latent
@@ -58,7 +58,7 @@ impl GenerativeModel for Gqn {
         );
         let device = posterior.mean.device();
         // One pass scores both halves: rows 0..b against the current views, b..2b the next.
-        let sse = image_sse(decoded, &[batch.first.clone(), batch.next.clone()]);
+        let sse = error.sse(decoded, &[batch.first.clone(), batch.next.clone()]);
         Objective {
             reconstruction_sse: sse.clone().narrow(0, 0, b),
             prediction_sse: sse.narrow(0, b, b),

@@ -247,8 +247,9 @@ pub trait GenerativeModel: Module + Sized {
     /// A freshly initialised model (weights from the device's seeded RNG).
     fn init(config: &ModelConfig, device: &Device) -> Self;
 
-    /// The objective terms on `batch`, sampling latents with `noise`.
-    fn objective(&self, batch: &Observations, noise: &mut Noise) -> Objective;
+    /// The objective terms on `batch`, sampling latents with `noise` and measuring each decoded
+    /// image's error with `error`.
+    fn objective(&self, batch: &Observations, noise: &mut Noise, error: ImageError) -> Objective;
 
     /// The posterior over the whole latent of `images` `[N, 3, 120, 120]`: `[N, D]` (for the VAEsp
     /// the shape columns, then the pose columns; see [`LatentLayout`]).
@@ -342,6 +343,43 @@ impl LatentLayout {
 
 pub use kernels::image_sse;
 
+/// How the objective measures an image's error: the sum of squared errors with each pixel's
+/// *chroma* (its error's deviation from the mean of its three channels) counted `chroma_weight`
+/// times and its brightness (that mean) once, `Σ_p 3·ē_p² + w·Σ_c (e_pc − ē_p)²`. At weight 1 it
+/// is the plain sum of squared errors. Hue is a weak part of a view's variance behind brightness
+/// and shape, which networks learn first: at weight 1 the generalising models drew every object in
+/// grey, and weighting the chroma gives its gradient the strength to be learned (`[geco]
+/// chroma_weight`; docs/training.md, Generalising models). As a likelihood, it is a Gaussian whose
+/// variance along the two chroma directions of colour space is `1/w` of that along brightness.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImageError {
+    /// How many times each pixel's chroma error counts (1: the plain sum of squared errors).
+    pub chroma_weight: f32,
+}
+
+impl ImageError {
+    /// The plain sum of squared errors (the paper's objective).
+    pub const PLAIN: Self = Self { chroma_weight: 1.0 };
+
+    /// Per-image error `[N]` of `output` `[N, 3, H, W]` against the images of `targets` stacked in
+    /// order, as [`image_sse`] lays them out. The weight enters through the linear map
+    /// `x ↦ √w·x + (1 − √w)·mean_c(x)` of both sides (brightness kept, chroma scaled by √w),
+    /// whose squared error is this one, so the fast [`image_sse`] does the rest.
+    pub fn sse(self, output: Tensor<4>, targets: &[Tensor<4>]) -> Tensor<1> {
+        if self.chroma_weight == 1.0 {
+            return image_sse(output, targets);
+        }
+        let scale = self.chroma_weight.sqrt();
+        let weigh = |x: Tensor<4>| {
+            let channels = x.dims()[1];
+            let brightness = x.clone().mean_dim(1).repeat_dim(1, channels);
+            x.mul_scalar(scale) + brightness.mul_scalar(1.0 - scale)
+        };
+        let targets: Vec<_> = targets.iter().map(|t| weigh(t.clone().detach())).collect();
+        image_sse(weigh(output), &targets)
+    }
+}
+
 /// The trainable parameter count of `kind` built from `config`.
 pub fn parameter_count(kind: ModelKind, config: &ModelConfig, device: &Device) -> usize {
     match kind {
@@ -385,7 +423,7 @@ pub(crate) mod test_support {
         let model = M::init(&paper_config(), &device);
         let batch = random_batch(2, M::KIND.needs_partner(), &device);
         let mut noise = Noise::for_step(0, 0, &device);
-        let objective = model.objective(&batch, &mut noise);
+        let objective = model.objective(&batch, &mut noise, ImageError::PLAIN);
         let m = if M::KIND.needs_partner() { 4 } else { 2 };
         assert_eq!(objective.reconstruction_sse.dims(), [m]);
         assert_eq!(objective.prediction_sse.dims(), [m]);
@@ -407,7 +445,7 @@ pub(crate) mod test_support {
         let batch = random_batch(2, M::KIND.needs_partner(), &device);
         let objective = |batch: &Observations| {
             let mut noise = Noise::for_step(5, 0, &device);
-            let o = model.objective(batch, &mut noise);
+            let o = model.objective(batch, &mut noise, ImageError::PLAIN);
             let host = |t: Tensor<1>| t.into_data().try_into_vec::<f32>().unwrap();
             (host(o.reconstruction_sse), host(o.prediction_sse))
         };
@@ -467,6 +505,52 @@ mod tests {
         assert_eq!(parameter_count(ModelKind::Vae, &config, &device), 267_507);
         assert_eq!(parameter_count(ModelKind::Gqn, &config, &device), 291_779);
         assert_eq!(parameter_count(ModelKind::Vaesp, &config, &device), 262_355);
+    }
+
+    #[test]
+    fn the_chroma_weight_scales_chroma_errors_and_leaves_brightness_errors() {
+        // Errors of one image `[1, 3, 2, 2]` against a grey target: a brightness error (the same
+        // in every channel) and a chroma error (channels summing to zero), and their sum.
+        let device = Device::flex().autodiff();
+        let target = Tensor::<4>::full([1, 3, 2, 2], 0.5, &device);
+        let brightness = Tensor::<4>::full([1, 3, 2, 2], 0.1, &device);
+        let chroma = Tensor::<4>::from_data(
+            TensorData::new([[0.2f32; 4], [-0.2; 4], [0.0; 4]].concat(), [1, 3, 2, 2]),
+            &device,
+        );
+        let weighted = ImageError { chroma_weight: 9.0 };
+        let value = |error: ImageError, e: &Tensor<4>| {
+            let sse = error.sse(target.clone() + e.clone(), std::slice::from_ref(&target));
+            sse.into_scalar()
+        };
+        let close = |a: f32, b: f32| (a - b).abs() < 1e-5 * b.max(1.0);
+        // 12 values of 0.1²; 8 values of 0.2².
+        assert!(close(value(ImageError::PLAIN, &brightness), 0.12));
+        assert!(close(value(weighted, &brightness), 0.12));
+        assert!(close(value(ImageError::PLAIN, &chroma), 0.32));
+        assert!(close(value(weighted, &chroma), 9.0 * 0.32));
+        let both = brightness.clone() + chroma.clone();
+        assert!(close(value(weighted, &both), 0.12 + 9.0 * 0.32));
+        // The gradient reaching the output: 2·(brightness error + 9 · chroma error).
+        let output = (target.clone() + both).require_grad();
+        let grads = weighted
+            .sse(output.clone(), std::slice::from_ref(&target))
+            .sum()
+            .backward();
+        let gradient: Vec<f32> = output
+            .grad(&grads)
+            .unwrap()
+            .into_data()
+            .try_into_vec()
+            .unwrap();
+        let expected = [[2.0 * (0.1 + 1.8); 4], [2.0 * (0.1 - 1.8); 4], [0.2; 4]].concat();
+        assert!(
+            gradient
+                .iter()
+                .zip(&expected)
+                .all(|(g, e)| (g - e).abs() < 1e-4),
+            "{gradient:?}"
+        );
     }
 
     #[test]

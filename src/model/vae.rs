@@ -3,7 +3,7 @@
 use burn::prelude::*;
 
 use super::blocks::{ConvDecoder, ConvEncoder, Gaussian, GaussianHead, Transition};
-use super::{GenerativeModel, ModelKind, Noise, Objective, Observations, image_sse};
+use super::{GenerativeModel, ImageError, ModelKind, Noise, Objective, Observations};
 use crate::config::ModelConfig;
 
 /// Encoder, 24-D Gaussian latent, mirrored decoder and transition MLP (latent + action → latent).
@@ -34,7 +34,7 @@ impl GenerativeModel for Vae {
         }
     }
 
-    fn objective(&self, batch: &Observations, noise: &mut Noise) -> Objective {
+    fn objective(&self, batch: &Observations, noise: &mut Noise, error: ImageError) -> Objective {
         let b = batch.len();
         // One encoder pass over both views.
         let images = Tensor::cat(vec![batch.first.clone(), batch.next.clone()], 0);
@@ -48,7 +48,7 @@ impl GenerativeModel for Vae {
             .decoder
             .forward(Tensor::cat(vec![state, next_state], 0));
         // One pass scores both halves: rows 0..b against the current views, b..2b the next.
-        let sse = image_sse(decoded, &[batch.first.clone(), batch.next.clone()]);
+        let sse = error.sse(decoded, &[batch.first.clone(), batch.next.clone()]);
         Objective {
             reconstruction_sse: sse.clone().narrow(0, 0, b),
             prediction_sse: sse.narrow(0, b, b),

@@ -3,7 +3,7 @@
 use burn::prelude::*;
 
 use super::blocks::{ConvDecoder, ConvEncoder, Gaussian, GaussianHead, Transition};
-use super::{GenerativeModel, ModelKind, Noise, Objective, Observations, image_sse};
+use super::{GenerativeModel, ImageError, ModelKind, Noise, Objective, Observations};
 use crate::config::ModelConfig;
 
 /// Encoder with shape (16-D) and pose (8-D) heads, a decoder of both, and a transition over the
@@ -46,6 +46,7 @@ impl Vaesp {
         &self,
         batch: &Observations,
         noise: &mut Noise,
+        error: ImageError,
         swap: bool,
     ) -> Objective {
         let b = batch.len();
@@ -104,7 +105,7 @@ impl Vaesp {
         // One pass scores all four quarters: rows 0..2b against the first views' targets, 2b..4b
         // against the next views.
         let [first_a, first_b] = first_targets;
-        let sse = image_sse(
+        let sse = error.sse(
             decoded,
             &[first_a, first_b, batch.next.clone(), partner_next],
         );
@@ -135,8 +136,8 @@ impl GenerativeModel for Vaesp {
         }
     }
 
-    fn objective(&self, batch: &Observations, noise: &mut Noise) -> Objective {
-        self.objective_with_swap(batch, noise, true)
+    fn objective(&self, batch: &Observations, noise: &mut Noise, error: ImageError) -> Objective {
+        self.objective_with_swap(batch, noise, error, true)
     }
 
     fn posterior(&self, images: Tensor<4>) -> Gaussian {
@@ -161,6 +162,7 @@ impl GenerativeModel for Vaesp {
 
 #[cfg(test)]
 mod tests {
+    use super::super::image_sse;
     use super::super::test_support::{check_model_shapes, paper_config, random_batch};
     use super::*;
 
@@ -202,7 +204,7 @@ mod tests {
         let batch = random_batch(2, true, &device);
         let run = |swap| {
             let mut noise = Noise::for_step(3, 0, &device);
-            model.objective_with_swap(&batch, &mut noise, swap)
+            model.objective_with_swap(&batch, &mut noise, ImageError::PLAIN, swap)
         };
         let (swapped, plain) = (run(true), run(false));
         // Same noise, same poses: only the shapes fed to the reconstruction differ.
@@ -269,7 +271,7 @@ mod tests {
             let mut noise = Noise::for_step(5, 0, &device);
             values(
                 model
-                    .objective_with_swap(&batch, &mut noise, swap)
+                    .objective_with_swap(&batch, &mut noise, ImageError::PLAIN, swap)
                     .reconstruction_sse,
             )
         };
@@ -320,7 +322,7 @@ mod tests {
         batch.partner = Some((partner_first.clone(), partner_next));
         let input_grad = |swap: bool| {
             let mut noise = Noise::for_step(3, 0, &device);
-            let objective = model.objective_with_swap(&batch, &mut noise, swap);
+            let objective = model.objective_with_swap(&batch, &mut noise, ImageError::PLAIN, swap);
             // The reconstruction of instance A's view alone (rows 0..2).
             let grads = objective
                 .reconstruction_sse

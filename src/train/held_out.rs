@@ -12,7 +12,7 @@ use super::ObjectiveValues;
 use crate::config::TrainConfig;
 use crate::data::{BatchRenderer, DataSource, plan_batch};
 use crate::mesh::library::{MeshLibrary, Split};
-use crate::model::{GenerativeModel, ModelKind, Noise, Observations};
+use crate::model::{GenerativeModel, ImageError, ModelKind, Noise, Observations};
 use crate::render::{GpuContext, VIEW_LEN, colourless_sse};
 
 /// Mixed into the run's seed for the held-out batch's viewpoints and noise, so they are not the
@@ -76,10 +76,15 @@ impl HeldOutBatch {
     }
 
     /// Scores `model` (its weights without autodiff) on the batch, with the same latent noise
-    /// every time, so that two evaluations differ only by the weights.
+    /// every time, so that two evaluations differ only by the weights; by the plain squared error
+    /// whatever the run's chroma weight, so that runs compare.
     pub fn evaluate<M: GenerativeModel>(&self, model: &M) -> Result<HeldOutScore> {
         let mut noise = Noise::for_step(self.seed, 0, &self.device);
-        let terms = ObjectiveValues::read(&model.objective(&self.observations, &mut noise))?;
+        let terms = ObjectiveValues::read(&model.objective(
+            &self.observations,
+            &mut noise,
+            ImageError::PLAIN,
+        ))?;
         Ok(HeldOutScore {
             mse: terms.mean_sse() / VIEW_LEN as f64,
             kl: terms.kl(),
@@ -125,13 +130,18 @@ mod tests {
             let device = Device::flex();
             let batch =
                 HeldOutBatch::render(&config, ModelKind::Vae, objects, None, &device).unwrap();
+            // A colourless image's error is all chroma: the objective counts it chroma_weight
+            // times, and the generalising recipe weights chroma.
+            assert!(config.geco.chroma_weight > 1.0, "{category}");
             let floor = batch.colourless_sse();
+            let weighted = config.geco.chroma_weight * floor;
             assert!(
-                config.geco.tolerance < 0.7 * floor,
-                "{category}: tolerance {} against a colourless image's {floor:.0}",
+                config.geco.tolerance < 0.7 * weighted,
+                "{category}: tolerance {} against a colourless image's {weighted:.0}",
                 config.geco.tolerance
             );
-            // The paper protocol's tolerance (config/<category>.toml) is above it.
+            // The paper protocol's tolerance (config/<category>.toml), on the plain error, is
+            // above it.
             let paper = TrainConfig::for_category(category).geco.tolerance;
             assert!(
                 paper > floor,

@@ -30,7 +30,7 @@ use crate::checkpoint::{
     BestHeldOut, Checkpoint, CheckpointMeta, RngState, files, model_from_checkpoint,
     write_atomically,
 };
-use crate::config::TrainConfig;
+use crate::config::{GecoConfig, TrainConfig};
 use crate::data::{DataSource, Prefetcher};
 use crate::mesh::library::MeshLibrary;
 use crate::model::geco::{Geco, geco_loss};
@@ -221,7 +221,7 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
 
     let held_out = render_held_out(&config, M::KIND, &objects, gpu.clone(), &device)?;
     if let Some(batch) = &held_out {
-        check_tolerance_needs_colour(config.geco.tolerance, batch.colourless_sse());
+        check_tolerance_needs_colour(&config.geco, batch.colourless_sse());
     }
     // Everything is ready to train: only now may an earlier finish's results go (a failure above
     // leaves them as they were).
@@ -247,7 +247,7 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
         debug_assert_eq!(batch.step, state.step);
         let observations = batch.into_observations(&device);
         let mut noise = Noise::for_step(config.seed, state.step, &device);
-        let objective = model.objective(&observations, &mut noise);
+        let objective = model.objective(&observations, &mut noise, config.geco.image_error());
         let StepLoss {
             loss,
             terms,
@@ -435,20 +435,24 @@ fn start_live_metrics(
     Ok(live)
 }
 
-/// Warns when GECO's `tolerance` is at or above `colourless_sse`, the mean error of the
-/// validation views' closest colourless images: a model can then meet its constraint while drawing
-/// no colour at all; then nothing asks for colour once the shape is right, and GECO's falling
+/// Warns when GECO's tolerance is at or above the error of the validation views' closest
+/// colourless images (`colourless_sse`, their plain mean; all of it chroma, so the objective
+/// counts it `geco.chroma_weight` times): a model can then meet its constraint while drawing no
+/// colour at all; then nothing asks for colour once the shape is right, and GECO's falling
 /// multiplier lets what colour there is fade (the generalising models trained at the paper
 /// protocol's tolerances drew grey objects).
-fn check_tolerance_needs_colour(tolerance: f64, colourless_sse: f64) {
-    if tolerance >= colourless_sse {
+fn check_tolerance_needs_colour(geco: &GecoConfig, colourless_sse: f64) {
+    let (tolerance, colourless) = (geco.tolerance, geco.chroma_weight * colourless_sse);
+    if tolerance >= colourless {
         tracing::warn!(
-            "geco.tolerance {tolerance} is at or above the error of a colourless image of the validation views ({colourless_sse:.0} on average): a model can meet it without drawing any colour; a tolerance below {colourless_sse:.0} makes colour pay"
+            "geco.tolerance {tolerance} is at or above the error of a colourless image of the validation views ({colourless:.0} on average, chroma weight {}): a model can meet it without drawing any colour; a tolerance below {colourless:.0} makes colour pay",
+            geco.chroma_weight
         );
     } else {
         tracing::info!(
-            "geco.tolerance {tolerance}: {:.0}% of a colourless image's error on the validation views ({colourless_sse:.0})",
-            100.0 * tolerance / colourless_sse
+            "geco.tolerance {tolerance}: {:.0}% of a colourless image's error on the validation views ({colourless:.0}, chroma weight {})",
+            100.0 * tolerance / colourless,
+            geco.chroma_weight
         );
     }
 }
@@ -969,7 +973,11 @@ mod tests {
         let batch = random_batch(2, true, &device);
         let step = |model: Vaesp, optimizer: &mut burn::optim::ModuleOptimizer, i: u64| {
             let loss = geco_loss(
-                &model.objective(&batch, &mut Noise::for_step(0, i, &device)),
+                &model.objective(
+                    &batch,
+                    &mut Noise::for_step(0, i, &device),
+                    config.geco.image_error(),
+                ),
                 &geco,
             );
             let grads = GradientsParams::from_grads(loss.backward(), &model);
