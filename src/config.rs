@@ -111,7 +111,9 @@ pub struct GecoConfig {
     pub chroma_weight: f64,
 }
 
-fn plain_chroma_weight() -> f64 {
+/// The paper's chroma weight, 1: the plain sum of squared errors (the default of
+/// `geco.chroma_weight`, and what results from before the key meant).
+pub fn plain_chroma_weight() -> f64 {
     1.0
 }
 
@@ -481,7 +483,8 @@ impl DataConfig {
             }
         }
         let overlap = |[a, b]: [u64; 2], [c, e]: [u64; 2]| a < e && c < b;
-        if d.meshes.is_none() {
+        // Procedural ids must not overlap (meshes that join the procedural ones keep them ids).
+        if d.meshes.as_ref().is_none_or(|m| !m.replaces_procedural()) {
             for (key, range, other_key, other) in [
                 (
                     "data.test_instances",
@@ -549,7 +552,7 @@ impl DataConfig {
 
 impl MeshFiles {
     /// Checks `[data.meshes]`: listed ids or two distinct folders, test models unseen, a positive
-    /// triangle budget.
+    /// triangle budget; for real models among the procedural ones, one in 2 to 1000 ids.
     fn validate(&self) -> Result<(), ConfigError> {
         match self {
             MeshFiles::ShapeNet {
@@ -592,6 +595,14 @@ impl MeshFiles {
                         ),
                     );
                 }
+                positive("data.meshes.triangle_budget", *triangle_budget as f64)?;
+            }
+            MeshFiles::Mixed {
+                every,
+                triangle_budget,
+                ..
+            } => {
+                within("data.meshes.every", *every as f64, 2.0, 1000.0)?;
                 positive("data.meshes.triangle_budget", *triangle_budget as f64)?;
             }
         }
@@ -703,6 +714,34 @@ mod tests {
         assert_ne!(same, folders);
         let err = TrainConfig::parse(&same, "x.toml").unwrap_err();
         assert!(err.to_string().contains("data.meshes.test"), "{err}");
+
+        // Real models among the procedural ones keep procedural ids: the ranges must be
+        // disjoint again, and one id in 2 to 1000 is a real model.
+        let mixed =
+            "\n[data.meshes]\nsource = \"mixed\"\nfolder = \"meshes/real/mug/train\"\nevery = 10\n";
+        let config = TrainConfig::parse(&format!("{}{mixed}", default_toml()), "x.toml").unwrap();
+        assert!(matches!(
+            config.data.meshes,
+            Some(MeshFiles::Mixed {
+                every: 10,
+                up: UpAxis::Y,
+                ..
+            })
+        ));
+        assert!(!config.data.meshes.as_ref().unwrap().replaces_procedural());
+        assert_eq!(
+            TrainConfig::parse(&config.to_toml(), "back").unwrap(),
+            config
+        );
+        let err = TrainConfig::parse(&format!("{base}{mixed}"), "x.toml").unwrap_err();
+        assert!(err.to_string().contains("overlaps"), "{err}");
+        let every_one = format!(
+            "{}{}",
+            default_toml(),
+            mixed.replace("every = 10", "every = 1")
+        );
+        let err = TrainConfig::parse(&every_one, "x.toml").unwrap_err();
+        assert!(err.to_string().contains("data.meshes.every"), "{err}");
     }
 
     #[test]

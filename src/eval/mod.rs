@@ -288,10 +288,14 @@ pub struct ModelEntry {
 pub struct ModelRecipe {
     /// Procedural training instance ids `[first, end)`.
     pub train_instances: [u64; 2],
-    /// Whether real meshes (`[data.meshes]`) were trained on instead of procedural ones.
+    /// Whether real meshes (`[data.meshes]`) were trained on, instead of or among procedural ones.
     pub real_meshes: bool,
     /// GECO's tolerated sum of squared errors per image.
     pub tolerance: f64,
+    /// How many times each pixel's chroma error counts in that sum (`geco.chroma_weight`; 1 in
+    /// results written before it existed).
+    #[serde(default = "crate::config::plain_chroma_weight")]
+    pub chroma_weight: f64,
     /// Optimiser steps of the configuration.
     pub steps: u64,
     /// Samples per step.
@@ -309,6 +313,7 @@ impl ModelRecipe {
             train_instances: config.data.train_instances,
             real_meshes: config.data.meshes.is_some(),
             tolerance: config.geco.tolerance,
+            chroma_weight: config.geco.chroma_weight,
             steps: config.train.steps,
             batch_size: config.train.batch_size,
             lr_schedule: config.train.lr_schedule,

@@ -49,6 +49,31 @@ pub enum MeshFiles {
         #[serde(default = "default_triangle_budget")]
         triangle_budget: usize,
     },
+    /// The procedural training instances with the OBJ models of one folder among them: every
+    /// `every`-th training id (those with `id % every == every − 1`) is one of the models, taken
+    /// in turn, painted a colour of its own per id ([`procedural::paint`]), so that a few real
+    /// shapes stand for many instances; the other training ids, and every validation and test
+    /// id, stay procedural. `data.train_instances` are then procedural ids, as without meshes.
+    Mixed {
+        /// The real models (one per sub-folder or `.obj` file).
+        folder: PathBuf,
+        /// One training id in this many is a real model (at least 2).
+        every: u64,
+        /// The files' up axis (`y`, the default, or `z`).
+        #[serde(default)]
+        up: UpAxis,
+        /// Models with more triangles are simplified to about this many.
+        #[serde(default = "default_triangle_budget")]
+        triangle_budget: usize,
+    },
+}
+
+impl MeshFiles {
+    /// Whether these meshes replace the procedural instances (ShapeNet, folders), so that the
+    /// instance ranges pick list positions; `false` where they join them ([`MeshFiles::Mixed`]).
+    pub fn replaces_procedural(&self) -> bool {
+        !matches!(self, MeshFiles::Mixed { .. })
+    }
 }
 
 fn default_triangle_budget() -> usize {
@@ -102,6 +127,13 @@ enum Objects {
         first: u64,
         models: Vec<(String, Mesh)>,
     },
+    /// Procedural ids `range` of which every `every`-th is one of `models`, painted
+    /// ([`MeshFiles::Mixed`]).
+    Mixed {
+        range: [u64; 2],
+        every: u64,
+        models: Vec<(String, Mesh)>,
+    },
 }
 
 /// The training, validation and test objects of a run.
@@ -132,8 +164,10 @@ impl MeshLibrary {
 
     /// The objects `selection` names: with meshes on disk, the listed models, of which the
     /// training and test ranges pick positions `[first, end)` (every picked model is loaded now;
-    /// such a library has no validation objects); without them, the procedural instances of the
-    /// three ranges.
+    /// such a library has no validation objects); with real models among procedural ones
+    /// ([`MeshFiles::Mixed`]), the procedural instances of the three ranges with every model of
+    /// the folder loaded now for the training ids it stands for; without meshes, the procedural
+    /// instances of the three ranges.
     pub fn open(selection: MeshSelection<'_>) -> Result<Self, MeshError> {
         let Some(files) = selection.files else {
             return Ok(Self::procedural(
@@ -143,6 +177,26 @@ impl MeshLibrary {
                 selection.test,
             ));
         };
+        if let MeshFiles::Mixed { every, .. } = files {
+            let models = files
+                .models(selection.category, Split::Train)?
+                .into_iter()
+                .map(|(name, load)| Ok((name, load()?)))
+                .collect::<Result<Vec<_>, MeshError>>()?;
+            return Ok(Self {
+                train: Objects::Mixed {
+                    range: selection.train,
+                    every: *every,
+                    models,
+                },
+                ..Self::procedural(
+                    selection.category,
+                    selection.train,
+                    selection.validation,
+                    selection.test,
+                )
+            });
+        }
         let category = selection.category;
         let load = |split: Split, range: [u64; 2]| -> Result<Objects, MeshError> {
             let listed = files.models(category, split)?;
@@ -196,7 +250,7 @@ impl MeshLibrary {
     /// The instance ids `[first, end)` of `split`.
     pub fn ids(&self, split: Split) -> [u64; 2] {
         match self.objects(split) {
-            Objects::Procedural(range) => *range,
+            Objects::Procedural(range) | Objects::Mixed { range, .. } => *range,
             Objects::Loaded { first, models } => [*first, first + models.len() as u64],
         }
     }
@@ -207,26 +261,34 @@ impl MeshLibrary {
     /// If `id` lies outside [`ids`](Self::ids) of a split loaded from disk (ids come from the
     /// library's own ranges).
     pub fn mesh(&self, split: Split, id: u64) -> Mesh {
+        self.named_mesh(split, id).1
+    }
+
+    /// Instance `id` of `split` with its name for reports: `"<category> <id>"` for a procedural
+    /// instance, the model's folder or file name (painted: with `#<id>`) for one on disk.
+    fn named_mesh(&self, split: Split, id: u64) -> (String, Mesh) {
+        let procedural = || {
+            (
+                format!("{} {id}", self.category),
+                procedural::instance(self.category, id),
+            )
+        };
         match self.objects(split) {
-            Objects::Procedural(_) => procedural::instance(self.category, id),
-            Objects::Loaded { first, models } => models[(id - first) as usize].1.clone(),
+            Objects::Procedural(_) => procedural(),
+            Objects::Loaded { first, models } => models[(id - first) as usize].clone(),
+            Objects::Mixed { every, models, .. } if id % every == every - 1 => {
+                let (name, mesh) = &models[(id / every) as usize % models.len()];
+                (format!("{name} #{id}"), procedural::paint(mesh.clone(), id))
+            }
+            Objects::Mixed { .. } => procedural(),
         }
     }
 
     /// Every object of `split` with a name for reports: `"<category> <id>"` for procedural
     /// instances, the model id or folder name for models on disk.
     pub fn named_meshes(&self, split: Split) -> Vec<(String, Mesh)> {
-        match self.objects(split) {
-            Objects::Procedural([lo, hi]) => (*lo..*hi)
-                .map(|id| {
-                    (
-                        format!("{} {id}", self.category),
-                        procedural::instance(self.category, id),
-                    )
-                })
-                .collect(),
-            Objects::Loaded { models, .. } => models.clone(),
-        }
+        let [lo, hi] = self.ids(split);
+        (lo..hi).map(|id| self.named_mesh(split, id)).collect()
     }
 }
 
@@ -241,6 +303,7 @@ impl MeshFiles {
             (MeshFiles::ShapeNet { .. }, _) => "data.meshes.test_ids".into(),
             (MeshFiles::Folders { train, .. }, Split::Train) => train.display().to_string(),
             (MeshFiles::Folders { test, .. }, _) => test.display().to_string(),
+            (MeshFiles::Mixed { folder, .. }, _) => folder.display().to_string(),
         }
     }
 
@@ -282,21 +345,36 @@ impl MeshFiles {
                 triangle_budget,
             } => {
                 let folder = if split == Split::Train { train } else { test };
-                let options = ObjOptions {
-                    up: *up,
-                    triangle_budget: *triangle_budget,
-                };
-                Ok(model_paths(folder)?
-                    .into_iter()
-                    .map(|path| {
-                        let name = model_name(&path);
-                        let load: Loader<'_> = Box::new(move || obj::load(&path, &options));
-                        (name, load)
-                    })
-                    .collect())
+                folder_models(folder, *up, *triangle_budget)
             }
+            MeshFiles::Mixed {
+                folder,
+                up,
+                triangle_budget,
+                ..
+            } => folder_models(folder, *up, *triangle_budget),
         }
     }
+}
+
+/// The OBJ models of `folder` ([`model_paths`]), each with its name and how to load it.
+fn folder_models(
+    folder: &Path,
+    up: UpAxis,
+    triangle_budget: usize,
+) -> Result<Vec<(String, Loader<'static>)>, MeshError> {
+    let options = ObjOptions {
+        up,
+        triangle_budget,
+    };
+    Ok(model_paths(folder)?
+        .into_iter()
+        .map(|path| {
+            let name = model_name(&path);
+            let load: Loader<'static> = Box::new(move || obj::load(&path, &options));
+            (name, load)
+        })
+        .collect())
 }
 
 /// The models in `folder`, sorted: each sub-folder (its `.obj` files merged into one model) and
@@ -390,6 +468,54 @@ mod tests {
         assert!(
             err.contains("data.train_instances [0, 3)") && err.contains("lists 2"),
             "{err}"
+        );
+    }
+
+    #[test]
+    fn mixed_models_stand_for_every_nth_training_id_painted_and_the_rest_stays_procedural() {
+        let dir = tempfile::tempdir().unwrap();
+        let folder = dir.path().join("real");
+        std::fs::create_dir_all(&folder).unwrap();
+        std::fs::write(folder.join("a-triangle.obj"), TRIANGLE).unwrap();
+        std::fs::write(folder.join("b-quad.obj"), QUAD).unwrap();
+        let files = MeshFiles::Mixed {
+            folder,
+            every: 3,
+            up: UpAxis::Y,
+            triangle_budget: DEFAULT_TRIANGLE_BUDGET,
+        };
+        let library = MeshLibrary::open(MeshSelection {
+            category: Category::Mug,
+            files: Some(&files),
+            train: [0, 12],
+            validation: [2000, 2004],
+            test: [1000, 1004],
+        })
+        .unwrap();
+        assert_eq!(library.ids(Split::Train), [0, 12]);
+        // Ids 2, 5, 8 and 11 are the two models in turn; the others are procedural mugs.
+        for id in 0..12 {
+            let mesh = library.mesh(Split::Train, id);
+            match id {
+                2 | 8 => assert_eq!(mesh.triangle_count(), 1, "{id}"),
+                5 | 11 => assert_eq!(mesh.triangle_count(), 2, "{id}"),
+                _ => assert_eq!(mesh, procedural::instance(Category::Mug, id), "{id}"),
+            }
+        }
+        let (two, eight) = (library.mesh(Split::Train, 2), library.mesh(Split::Train, 8));
+        assert_eq!(two.vertices(), eight.vertices());
+        assert_ne!(
+            two.materials(),
+            eight.materials(),
+            "each id painted its own"
+        );
+        assert_eq!(library.named_meshes(Split::Train)[2].0, "a-triangle.obj #2");
+        assert_eq!(library.named_meshes(Split::Train)[3].0, "mug 3");
+        // Validation and test objects stay procedural.
+        assert_eq!(library.ids(Split::Validation), [2000, 2004]);
+        assert_eq!(
+            library.mesh(Split::Test, 1001),
+            procedural::instance(Category::Mug, 1001)
         );
     }
 

@@ -237,6 +237,12 @@ impl Mesh {
         &self.materials
     }
 
+    /// The same geometry and parts with each material replaced by `f` of it (a repainted copy).
+    pub fn map_materials(mut self, f: impl FnMut(Material) -> Material) -> Self {
+        self.materials = self.materials.into_iter().map(f).collect();
+        self
+    }
+
     /// Number of triangles.
     pub fn triangle_count(&self) -> usize {
         self.indices.len() / 3

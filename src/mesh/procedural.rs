@@ -123,6 +123,22 @@ pub fn instance(category: Category, id: u64) -> Mesh {
         .normalized()
 }
 
+/// `mesh` painted for instance `id`: each untextured material a random colour of the range the
+/// generator paints its own bodies in (saturation 0.1–0.9, value 0.35–0.95), seeded by `id`;
+/// textured materials keep their texture and colour. Real models are mostly one plain grey (the
+/// YCB scans have no colour at all): painted, a few shapes stand for instances of many colours,
+/// as the procedural ones do, and a model does not learn that real objects are grey.
+pub fn paint(mesh: Mesh, id: u64) -> Mesh {
+    let mut rng = ChaCha8Rng::seed_from_u64(id.wrapping_mul(0xA076_1D64_78BD_642F) ^ 0x7061_696E);
+    mesh.map_materials(|material| match material.texture {
+        Some(_) => material,
+        None => Material::color(
+            material.name,
+            random_color(&mut rng, [0.1, 0.9], [0.35, 0.95]),
+        ),
+    })
+}
+
 /// A closed UV sphere (poles on ±Y) of one material: test geometry with a known silhouette.
 pub fn uv_sphere(radius: f32, centre: Vec3, rings: u32, slices: u32, material: Material) -> Mesh {
     let mut builder = Builder::default();
@@ -820,6 +836,36 @@ mod tests {
                 .iter()
                 .any(|m| m.texture.is_some())
         );
+    }
+
+    #[test]
+    fn painting_recolours_plain_materials_by_id_and_keeps_geometry_and_textures() {
+        let plain = uv_sphere(1.0, Vec3::ZERO, 4, 6, Material::fallback());
+        let a = paint(plain.clone(), 3);
+        assert_eq!(a.vertices(), plain.vertices());
+        assert_eq!(a.indices(), plain.indices());
+        assert_eq!(
+            a,
+            paint(plain.clone(), 3),
+            "the same id paints the same colour"
+        );
+        let colours: Vec<[f32; 3]> = (0..20)
+            .map(|id| paint(plain.clone(), id).materials()[0].diffuse)
+            .collect();
+        assert!(colours.iter().all(|c| *c != Material::fallback().diffuse));
+        let distinct = colours.iter().filter(|c| **c != colours[0]).count();
+        assert_eq!(distinct, 19, "each id its own colour: {colours:?}");
+        // The palette's saturation reaches colours, not greys only.
+        assert!(colours.iter().any(|c| {
+            let (max, min) = (c[0].max(c[1]).max(c[2]), c[0].min(c[1]).min(c[2]));
+            max - min > 0.3
+        }));
+        let texture = Texture::new(1, 1, vec![255, 0, 0, 255]).unwrap();
+        let textured = plain.map_materials(|m| Material {
+            texture: Some(texture.clone()),
+            ..m
+        });
+        assert_eq!(paint(textured.clone(), 3), textured);
     }
 
     #[test]

@@ -130,7 +130,14 @@ fn departures_section(md: &mut String, r: &CategoryResults) {
     let _ = writeln!(
         md,
         "- **GECO tolerance** (sum of squared errors per image) — paper: {tolerance:.0} for {c}; here: {}. Where they differ, the `[geco]` comments of `config/{c}.toml` (the paper's protocol) and `config/general/{c}.toml` (the generalising recipe) say why.",
-        per_model(&|recipe| format!("{:.0}", recipe.tolerance)),
+        per_model(&|recipe| if recipe.chroma_weight == 1.0 {
+            format!("{:.0}", recipe.tolerance)
+        } else {
+            format!(
+                "{:.0} with each pixel's chroma error counted {} times",
+                recipe.tolerance, recipe.chroma_weight
+            )
+        }),
         c = r.category,
     );
     let parameters: Vec<String> = r
