@@ -34,6 +34,7 @@ COPY --from=build /usr/local/bin/shapepose /usr/local/bin/shapepose
 WORKDIR /app
 COPY config config
 COPY models models
+COPY meshes meshes
 # Not root: a numeric user, so that Kubernetes' runAsNonRoot can check it. The runs folder it
 # writes is a volume; the runtime folder is created (mode 0700) by the binary when missing, e.g.
 # on the emptyDir a read-only root filesystem needs at /tmp.

@@ -912,6 +912,16 @@ mod tests {
             assert_eq!(general.data.train_instances, [0, 1000]);
             assert_eq!(general.data.test_instances, config.data.test_instances);
             assert!(general.train.steps > config.train.steps);
+            // The category's real training models join the procedural ones; its real test
+            // models are another folder, which no configuration trains on.
+            let Some(MeshFiles::Mixed { folder, .. }) = &general.data.meshes else {
+                panic!("{category}: {:?}", general.data.meshes)
+            };
+            let real = Path::new("meshes/real").join(category.name());
+            assert_eq!(folder, &real.join("train"), "{category}");
+            let repository = root.parent().unwrap();
+            assert!(repository.join(folder).is_dir(), "{category}");
+            assert!(repository.join(real.join("test")).is_dir(), "{category}");
         }
     }
 
