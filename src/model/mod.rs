@@ -362,21 +362,9 @@ impl ImageError {
     pub const PLAIN: Self = Self { chroma_weight: 1.0 };
 
     /// Per-image error `[N]` of `output` `[N, 3, H, W]` against the images of `targets` stacked in
-    /// order, as [`image_sse`] lays them out. The weight enters through the linear map
-    /// `x ↦ √w·x + (1 − √w)·mean_c(x)` of both sides (brightness kept, chroma scaled by √w),
-    /// whose squared error is this one, so the fast [`image_sse`] does the rest.
+    /// order, as [`image_sse`] lays them out ([`kernels::chroma_weighted_sse`]).
     pub fn sse(self, output: Tensor<4>, targets: &[Tensor<4>]) -> Tensor<1> {
-        if self.chroma_weight == 1.0 {
-            return image_sse(output, targets);
-        }
-        let scale = self.chroma_weight.sqrt();
-        let weigh = |x: Tensor<4>| {
-            let channels = x.dims()[1];
-            let brightness = x.clone().mean_dim(1).repeat_dim(1, channels);
-            x.mul_scalar(scale) + brightness.mul_scalar(1.0 - scale)
-        };
-        let targets: Vec<_> = targets.iter().map(|t| weigh(t.clone().detach())).collect();
-        image_sse(weigh(output), &targets)
+        kernels::chroma_weighted_sse(output, targets, self.chroma_weight)
     }
 }
 

@@ -833,6 +833,72 @@ pub fn sse_forward(output: &[f32], targets: &[&[f32]]) -> Vec<f32> {
         .collect()
 }
 
+/// Chroma-weighted sums of squared errors per image, for images of `channels` planes: with `e`
+/// the error and `ē` its mean over the channels at a pixel,
+/// `sse[i] = Σ_p C·ē_p² + weight·Σ_c (e_pc − ē_p)²` (at weight 1, [`sse_forward`]).
+pub fn weighted_sse_forward(
+    output: &[f32],
+    targets: &[&[f32]],
+    channels: usize,
+    weight: f32,
+) -> Vec<f32> {
+    let len = output.len() / targets.len().max(1);
+    output
+        .par_chunks(len)
+        .zip(targets.par_iter())
+        .map(|(output, target)| {
+            let (errors, mean) = channel_errors(output, target, channels);
+            let chroma: f32 = errors
+                .chunks(len / channels)
+                .map(|e| squared_distance(e, &mean))
+                .sum();
+            channels as f32 * dot(&mean, &mean) + weight * chroma
+        })
+        .collect()
+}
+
+/// One image's errors `output − target` and their mean over the `channels` planes per pixel.
+fn channel_errors(output: &[f32], target: &[f32], channels: usize) -> (Vec<f32>, Vec<f32>) {
+    let plane = output.len() / channels;
+    let errors: Vec<f32> = output.iter().zip(target).map(|(o, t)| o - t).collect();
+    let mut mean = vec![0.0f32; plane];
+    for e in errors.chunks(plane) {
+        for (m, e) in mean.iter_mut().zip(e) {
+            *m += e;
+        }
+    }
+    let inverse = 1.0 / channels as f32;
+    mean.iter_mut().for_each(|m| *m *= inverse);
+    (errors, mean)
+}
+
+/// The gradient of [`weighted_sse_forward`] for `output` given the gradient `grad` `[N]` of the
+/// sums: `2 · ((1 − weight)·ē_p + weight·e_pc) · grad[i]`.
+pub fn weighted_sse_backward(
+    output: &[f32],
+    targets: &[&[f32]],
+    grad: &[f32],
+    channels: usize,
+    weight: f32,
+) -> Vec<f32> {
+    let len = output.len() / targets.len().max(1);
+    let mut gradient = vec![0.0; output.len()];
+    gradient
+        .par_chunks_mut(len)
+        .zip(output.par_chunks(len))
+        .zip(targets.par_iter().zip(grad))
+        .for_each(|((dst, output), (target, g))| {
+            let (errors, mean) = channel_errors(output, target, channels);
+            let (plane, scale) = (len / channels, 2.0 * g);
+            for (dst, errors) in dst.chunks_mut(plane).zip(errors.chunks(plane)) {
+                for ((d, e), m) in dst.iter_mut().zip(errors).zip(&mean) {
+                    *d = scale * ((1.0 - weight) * m + weight * e);
+                }
+            }
+        });
+    gradient
+}
+
 multiversion! {
     /// One image's gradient of its squared error: `dst = scale · (output − target)`.
     fn scaled_difference(output: &[f32], target: &[f32], scale: f32, dst: &mut [f32]) => scaled_difference_kernel

@@ -184,6 +184,20 @@ pub fn resize_bilinear(x: Tensor<4>, size: [usize; 2]) -> Tensor<4> {
 /// passes, each over the whole batch; elsewhere it is those operations on the concatenated,
 /// detached targets.
 pub fn image_sse(output: Tensor<4>, targets: &[Tensor<4>]) -> Tensor<1> {
+    chroma_weighted_sse(output, targets, 1.0)
+}
+
+/// [`image_sse`] with each pixel's chroma error (its deviation from the mean of the channels'
+/// errors) counted `chroma_weight` times and its brightness (that mean) once:
+/// `Σ_p C·ē_p² + w·Σ_c (e_pc − ē_p)²` per image ([`crate::model::ImageError`]). On the Flex CPU
+/// device it is one pass forward and one backward, like the plain error; elsewhere the map
+/// `x ↦ √w·x + (1 − √w)·mean_c(x)` of both sides before the plain error's operations, whose
+/// squared error is the same.
+pub fn chroma_weighted_sse(
+    output: Tensor<4>,
+    targets: &[Tensor<4>],
+    chroma_weight: f32,
+) -> Tensor<1> {
     let [n, c, h, w] = output.dims();
     if n == 0 || targets.is_empty() {
         return Tensor::zeros([n], &output.device());
@@ -196,20 +210,42 @@ pub fn image_sse(output: Tensor<4>, targets: &[Tensor<4>]) -> Tensor<1> {
             .iter()
             .all(|t| t.dtype() == DType::F32 && t.dims()[1..] == [c, h, w]);
     if fast {
-        let sse = sse_tracked::<NoCheckpointing>(&output, targets)
-            .or_else(|| sse_tracked::<BalancedCheckpointing>(&output, targets))
+        let sse = sse_tracked::<NoCheckpointing>(&output, targets, chroma_weight)
+            .or_else(|| sse_tracked::<BalancedCheckpointing>(&output, targets, chroma_weight))
             .or_else(|| {
                 let output = on::<Flex, 4>(&output)?;
                 let targets: Option<Vec<_>> = targets.iter().map(on::<Flex, 4>).collect();
                 Some(Tensor::from_primitive::<Flex>(sse_forward(
-                    &output, &targets?,
+                    &output,
+                    &targets?,
+                    chroma_weight,
                 )))
             });
         if let Some(sse) = sse {
             return sse;
         }
     }
-    (output - Tensor::cat(targets.to_vec(), 0).detach())
+    chroma_weighted_sse_by_operations(output, targets, chroma_weight)
+}
+
+/// [`chroma_weighted_sse`] as burn's operations, the path for devices without the CPU kernels.
+fn chroma_weighted_sse_by_operations(
+    output: Tensor<4>,
+    targets: &[Tensor<4>],
+    chroma_weight: f32,
+) -> Tensor<1> {
+    let n = output.dims()[0];
+    let scale = chroma_weight.sqrt();
+    let weigh = |x: Tensor<4>| {
+        if chroma_weight == 1.0 {
+            return x;
+        }
+        let channels = x.dims()[1];
+        let brightness = x.clone().mean_dim(1).repeat_dim(1, channels);
+        x.mul_scalar(scale) + brightness.mul_scalar(1.0 - scale)
+    };
+    let targets = weigh(Tensor::cat(targets.to_vec(), 0).detach());
+    (weigh(output) - targets)
         .square()
         .reshape([n as i32, -1])
         .sum_dim(1)
@@ -221,42 +257,54 @@ fn target_rows<'a>(targets: &'a [Cow<'a, [f32]>], len: usize) -> Vec<&'a [f32]> 
     targets.iter().flat_map(|t| t.chunks(len)).collect()
 }
 
-fn sse_forward(output: &FlexTensor, targets: &[FlexTensor]) -> FlexTensor {
-    let n = output.shape().dims::<4>()[0];
+fn sse_forward(output: &FlexTensor, targets: &[FlexTensor], chroma_weight: f32) -> FlexTensor {
+    let [n, channels, ..] = output.shape().dims::<4>();
     let output = values(output);
     let targets: Vec<_> = targets.iter().map(values).collect();
     let rows = target_rows(&targets, output.len() / n);
-    flex_tensor(host::sse_forward(&output, &rows), [n])
+    let sse = if chroma_weight == 1.0 {
+        host::sse_forward(&output, &rows)
+    } else {
+        host::weighted_sse_forward(&output, &rows, channels, chroma_weight)
+    };
+    flex_tensor(sse, [n])
 }
 
-/// The backward step of [`image_sse`] on the autodiff Flex device: the parent is the output; the
-/// state holds the output and the targets.
+/// The backward step of [`chroma_weighted_sse`] on the autodiff Flex device: the parent is the
+/// output; the state holds the output, the targets and the chroma weight.
 #[derive(Debug)]
 struct SseBackward;
 
 impl Backward<Flex, 1> for SseBackward {
-    type State = (FlexTensor, Vec<FlexTensor>);
+    type State = (FlexTensor, Vec<FlexTensor>, f32);
 
     fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
         let [output_node] = ops.parents;
         let grad = grads.consume::<Flex>(&ops.node);
         if let Some(node) = output_node {
-            let (output, targets) = ops.state;
+            let (output, targets, chroma_weight) = ops.state;
             let shape = output.shape();
+            let [n, channels, ..] = shape.dims::<4>();
             let output = values(&output);
             let targets: Vec<_> = targets.iter().map(values).collect();
-            let rows = target_rows(&targets, output.len() / shape.dims::<4>()[0]);
-            let gradient = host::sse_backward(&output, &rows, &values(&grad));
+            let rows = target_rows(&targets, output.len() / n);
+            let grad = values(&grad);
+            let gradient = if chroma_weight == 1.0 {
+                host::sse_backward(&output, &rows, &grad)
+            } else {
+                host::weighted_sse_backward(&output, &rows, &grad, channels, chroma_weight)
+            };
             grads.register::<Flex>(node.id, flex_tensor(gradient, shape));
         }
     }
 }
 
-/// [`image_sse`] on the autodiff Flex device with checkpointing strategy `C`, or `None` when the
-/// tensors are not there.
+/// [`chroma_weighted_sse`] on the autodiff Flex device with checkpointing strategy `C`, or `None`
+/// when the tensors are not there.
 fn sse_tracked<C: CheckpointStrategy>(
     output: &Tensor<4>,
     targets: &[Tensor<4>],
+    chroma_weight: f32,
 ) -> Option<Tensor<1>>
 where
     DispatchTensor: DispatchKindConversion<Autodiff<Flex, C>>,
@@ -266,13 +314,15 @@ where
         .iter()
         .map(|t| Some(on::<Autodiff<Flex, C>, 4>(t)?.primitive().clone()))
         .collect::<Option<_>>()?;
-    let sse = sse_forward(output.primitive(), &targets);
+    let sse = sse_forward(output.primitive(), &targets, chroma_weight);
     let sse = match SseBackward
         .prepare::<C>([output.node()])
         .compute_bound()
         .stateful()
     {
-        OpsKind::Tracked(prep) => prep.finish((output.primitive().clone(), targets), sse),
+        OpsKind::Tracked(prep) => {
+            prep.finish((output.primitive().clone(), targets, chroma_weight), sse)
+        }
         OpsKind::UnTracked(prep) => prep.finish(sse),
     };
     Some(Tensor::from_primitive::<Autodiff<Flex, C>>(sse))
@@ -788,6 +838,46 @@ mod tests {
             .reshape([n as i32, -1])
             .sum_dim(1)
             .squeeze_dim::<1>(1)
+    }
+
+    /// The fused chroma-weighted error gives the operations' (the path of other devices) per
+    /// image and for the output's gradient, with targets from two batches, on both autodiff
+    /// devices and without autodiff.
+    #[test]
+    fn the_fused_chroma_weighted_error_gives_the_operations_values_and_gradients() {
+        let device = Device::flex();
+        let image = |n| Tensor::<4>::random([n, 3, 9, 11], Distribution::Default, &device);
+        let (output, first, second) = (image(5), image(2), image(3));
+        let targets = [first, second];
+        assert_close(
+            host_values(chroma_weighted_sse(output.clone(), &targets, 7.0)),
+            host_values(chroma_weighted_sse_by_operations(output, &targets, 7.0)),
+            "forward",
+        );
+        for device in [
+            Device::flex().autodiff(),
+            Device::flex().autodiff().gradient_checkpointing(),
+        ] {
+            let image = |n| Tensor::<4>::random([n, 3, 9, 11], Distribution::Default, &device);
+            let (output, targets) = (image(5).require_grad(), [image(2), image(3)]);
+            let weights = Tensor::<1>::random([5], Distribution::Default, &device);
+            let run = |sse: Tensor<1>| {
+                let values = host_values(sse.clone());
+                let grads = (sse * weights.clone()).sum().backward();
+                (
+                    values,
+                    host_values(output.grad(&grads).expect("output gradient")),
+                )
+            };
+            let (ours, our_gradient) = run(chroma_weighted_sse(output.clone(), &targets, 7.0));
+            let (theirs, their_gradient) = run(chroma_weighted_sse_by_operations(
+                output.clone(),
+                &targets,
+                7.0,
+            ));
+            assert_close(ours, theirs, "tracked forward");
+            assert_close(our_gradient, their_gradient, "gradient");
+        }
     }
 
     /// The fused squared errors give burn's per image, with targets stacked from several batches
