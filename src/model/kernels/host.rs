@@ -822,37 +822,31 @@ fn squared_distance(a: &[f32], b: &[f32]) -> f32 {
     lanes.iter().sum::<f32>() + tail
 }
 
-/// Sums of squared differences per image: `sse[i] = Σ_j (output[i][j] − targets[i][j])²` for
-/// `output` `[N, len]` and `targets` its `N` target rows (which may lie in different buffers).
-pub fn sse_forward(output: &[f32], targets: &[&[f32]]) -> Vec<f32> {
-    let len = output.len() / targets.len().max(1);
-    output
-        .par_chunks(len)
-        .zip(targets.par_iter())
-        .map(|(output, target)| squared_distance(output, target))
-        .collect()
-}
-
-/// Chroma-weighted sums of squared errors per image, for images of `channels` planes: with `e`
-/// the error and `ē` its mean over the channels at a pixel,
-/// `sse[i] = Σ_p C·ē_p² + weight·Σ_c (e_pc − ē_p)²` (at weight 1, [`sse_forward`]).
-pub fn weighted_sse_forward(
+/// Sums of squared errors per image of `output` `[N, len]` against its `N` target rows (which may
+/// lie in different buffers), for images of `channels` planes. With `e` the error and `ē` its
+/// mean over the channels at a pixel, each pixel's chroma counts `chroma_weight` times:
+/// `sse[i] = Σ_p C·ē_p² + w·Σ_c (e_pc − ē_p)²`, which at weight 1 is the plain
+/// `Σ_j (output[i][j] − targets[i][j])²`, computed as that.
+pub fn sse_forward(
     output: &[f32],
     targets: &[&[f32]],
     channels: usize,
-    weight: f32,
+    chroma_weight: f32,
 ) -> Vec<f32> {
     let len = output.len() / targets.len().max(1);
     output
         .par_chunks(len)
         .zip(targets.par_iter())
         .map(|(output, target)| {
+            if chroma_weight == 1.0 {
+                return squared_distance(output, target);
+            }
             let (errors, mean) = channel_errors(output, target, channels);
             let chroma: f32 = errors
                 .chunks(len / channels)
                 .map(|e| squared_distance(e, &mean))
                 .sum();
-            channels as f32 * dot(&mean, &mean) + weight * chroma
+            channels as f32 * dot(&mean, &mean) + chroma_weight * chroma
         })
         .collect()
 }
@@ -872,33 +866,6 @@ fn channel_errors(output: &[f32], target: &[f32], channels: usize) -> (Vec<f32>,
     (errors, mean)
 }
 
-/// The gradient of [`weighted_sse_forward`] for `output` given the gradient `grad` `[N]` of the
-/// sums: `2 · ((1 − weight)·ē_p + weight·e_pc) · grad[i]`.
-pub fn weighted_sse_backward(
-    output: &[f32],
-    targets: &[&[f32]],
-    grad: &[f32],
-    channels: usize,
-    weight: f32,
-) -> Vec<f32> {
-    let len = output.len() / targets.len().max(1);
-    let mut gradient = vec![0.0; output.len()];
-    gradient
-        .par_chunks_mut(len)
-        .zip(output.par_chunks(len))
-        .zip(targets.par_iter().zip(grad))
-        .for_each(|((dst, output), (target, g))| {
-            let (errors, mean) = channel_errors(output, target, channels);
-            let (plane, scale) = (len / channels, 2.0 * g);
-            for (dst, errors) in dst.chunks_mut(plane).zip(errors.chunks(plane)) {
-                for ((d, e), m) in dst.iter_mut().zip(errors).zip(&mean) {
-                    *d = scale * ((1.0 - weight) * m + weight * e);
-                }
-            }
-        });
-    gradient
-}
-
 multiversion! {
     /// One image's gradient of its squared error: `dst = scale · (output − target)`.
     fn scaled_difference(output: &[f32], target: &[f32], scale: f32, dst: &mut [f32]) => scaled_difference_kernel
@@ -912,8 +879,15 @@ fn scaled_difference_kernel(output: &[f32], target: &[f32], scale: f32, dst: &mu
 }
 
 /// The gradient of [`sse_forward`] for `output` given the gradient `grad` `[N]` of the sums:
-/// `2 · (output[i] − targets[i]) · grad[i]`.
-pub fn sse_backward(output: &[f32], targets: &[&[f32]], grad: &[f32]) -> Vec<f32> {
+/// `2 · ((1 − w)·ē_p + w·e_pc) · grad[i]`, at weight 1 the plain `2 · (output[i] − targets[i]) ·
+/// grad[i]`.
+pub fn sse_backward(
+    output: &[f32],
+    targets: &[&[f32]],
+    grad: &[f32],
+    channels: usize,
+    chroma_weight: f32,
+) -> Vec<f32> {
     let len = output.len() / targets.len().max(1);
     let mut gradient = vec![0.0; output.len()];
     gradient
@@ -921,7 +895,17 @@ pub fn sse_backward(output: &[f32], targets: &[&[f32]], grad: &[f32]) -> Vec<f32
         .zip(output.par_chunks(len))
         .zip(targets.par_iter().zip(grad))
         .for_each(|((dst, output), (target, g))| {
-            scaled_difference(output, target, 2.0 * g, dst);
+            let scale = 2.0 * g;
+            if chroma_weight == 1.0 {
+                return scaled_difference(output, target, scale, dst);
+            }
+            let (errors, mean) = channel_errors(output, target, channels);
+            let plane = len / channels;
+            for (dst, errors) in dst.chunks_mut(plane).zip(errors.chunks(plane)) {
+                for ((d, e), m) in dst.iter_mut().zip(errors).zip(&mean) {
+                    *d = scale * ((1.0 - chroma_weight) * m + chroma_weight * e);
+                }
+            }
         });
     gradient
 }

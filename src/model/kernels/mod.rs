@@ -262,12 +262,10 @@ fn sse_forward(output: &FlexTensor, targets: &[FlexTensor], chroma_weight: f32) 
     let output = values(output);
     let targets: Vec<_> = targets.iter().map(values).collect();
     let rows = target_rows(&targets, output.len() / n);
-    let sse = if chroma_weight == 1.0 {
-        host::sse_forward(&output, &rows)
-    } else {
-        host::weighted_sse_forward(&output, &rows, channels, chroma_weight)
-    };
-    flex_tensor(sse, [n])
+    flex_tensor(
+        host::sse_forward(&output, &rows, channels, chroma_weight),
+        [n],
+    )
 }
 
 /// The backward step of [`chroma_weighted_sse`] on the autodiff Flex device: the parent is the
@@ -288,12 +286,8 @@ impl Backward<Flex, 1> for SseBackward {
             let output = values(&output);
             let targets: Vec<_> = targets.iter().map(values).collect();
             let rows = target_rows(&targets, output.len() / n);
-            let grad = values(&grad);
-            let gradient = if chroma_weight == 1.0 {
-                host::sse_backward(&output, &rows, &grad)
-            } else {
-                host::weighted_sse_backward(&output, &rows, &grad, channels, chroma_weight)
-            };
+            let gradient =
+                host::sse_backward(&output, &rows, &values(&grad), channels, chroma_weight);
             grads.register::<Flex>(node.id, flex_tensor(gradient, shape));
         }
     }
