@@ -793,6 +793,10 @@ mod tests {
     #[test]
     fn the_model_s_largest_layers_give_burn_s_gradients() {
         let device = Device::flex().autodiff();
+        // Seeded: of some 900,000 random pre-activations a few can lie within rounding of the
+        // LeakyReLU kink, where the two paths may take different slopes; fixed inputs keep the
+        // test deterministic.
+        device.seed(7);
         let relu = LeakyReluConfig::new().with_negative_slope(0.01).init();
         let random = |shape: [usize; 4]| {
             Tensor::<4>::random(shape, Distribution::Default, &device).sub_scalar(0.5)
