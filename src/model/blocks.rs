@@ -312,8 +312,40 @@ impl Transition {
     }
 
     /// The belief over the next latent given `state` `[N, latent]` and `action` `[N, 7]`.
+    ///
+    /// Untracked on the CPU (planning: thousands of candidate actions at once) the whole MLP runs
+    /// as one [`kernels::dense_stack`], block by block in cache; in training, and on other
+    /// devices, as burn's layers ([`forward_by_layers`](Self::forward_by_layers)).
     pub fn forward(&self, state: Tensor<2>, action: Tensor<2>) -> Gaussian {
-        let mut x = Tensor::cat(vec![state, action], 1);
+        let x = Tensor::cat(vec![state, action], 1);
+        let slope = Some(self.activation.negative_slope as f32);
+        let mut stack: Vec<_> = self
+            .layers
+            .iter()
+            .map(|layer| kernels::DenseLayer {
+                parts: vec![layer],
+                slope,
+            })
+            .collect();
+        stack.push(kernels::DenseLayer {
+            parts: vec![&self.head.mean, &self.head.log_var],
+            slope: None,
+        });
+        match kernels::dense_stack(&x, &stack) {
+            Some(both) => {
+                let latent = both.dims()[1] / 2;
+                let (lo, hi) = LOG_VAR_RANGE;
+                Gaussian {
+                    mean: both.clone().narrow(1, 0, latent),
+                    log_var: both.narrow(1, latent, latent).clamp(lo, hi),
+                }
+            }
+            None => self.forward_by_layers(x),
+        }
+    }
+
+    /// [`forward`](Self::forward) on `[state, action]` side by side, as burn's layers.
+    fn forward_by_layers(&self, mut x: Tensor<2>) -> Gaussian {
         for layer in &self.layers {
             x = self.activation.forward(layer.forward(x));
         }
@@ -366,6 +398,54 @@ mod tests {
         );
         assert_eq!(belief.mean.dims(), [3, 8]);
         assert_eq!(belief.log_var.dims(), [3, 8]);
+    }
+
+    /// The planner's path (the MLP as one fused stack on untracked CPU tensors) gives burn's
+    /// layers' values, across several blocks of rows and a partial one.
+    #[test]
+    fn the_fused_transition_gives_the_values_of_burn_s_layers() {
+        let device = device();
+        device.seed(5);
+        let transition = Transition::new(8, &[64, 128, 128], 0.01, &device);
+        let normal = burn::tensor::Distribution::Normal(0.0, 1.0);
+        let state = Tensor::<2>::random([250, 8], normal, &device);
+        let action = Tensor::<2>::random([250, 7], normal, &device);
+        let x = Tensor::cat(vec![state.clone(), action.clone()], 1);
+        let fused_runs = kernels::dense_stack(
+            &x,
+            &[kernels::DenseLayer {
+                parts: vec![&transition.layers[0]],
+                slope: None,
+            }],
+        )
+        .is_some();
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma")
+            && !kernels::host::portable_products()
+            && !kernels::host::burn_layers()
+        {
+            assert!(fused_runs, "the fused stack did not run on this CPU");
+        }
+        let fused = transition.forward(state, action);
+        let layers = transition.forward_by_layers(x);
+        let values = |t: Tensor<2>| -> Vec<f32> { t.into_data().try_into_vec().unwrap() };
+        for (ours, theirs, what) in [
+            (fused.mean, layers.mean, "mean"),
+            (fused.log_var, layers.log_var, "log-variance"),
+        ] {
+            let (ours, theirs) = (values(ours), values(theirs));
+            let scale = theirs.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+            let worst = ours
+                .iter()
+                .zip(&theirs)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
+            assert!(
+                worst <= 1e-5 * scale,
+                "{what}: off by {worst} (fused {fused_runs})"
+            );
+        }
     }
 
     fn belief(mean: &[f32], log_var: &[f32]) -> Gaussian {

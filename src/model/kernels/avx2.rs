@@ -15,7 +15,7 @@
 
 use std::arch::x86_64::*;
 
-use super::tiling::{dot_tiles, pack_panels};
+use super::tiling::{at, dot_tiles, pack_panels, row_products};
 
 /// Rows of `A` per panel of [`product`]: 6 × 2 accumulators, 2 loads of `B` and a broadcast fill
 /// 15 of the 16 vector registers.
@@ -34,57 +34,54 @@ fn lanes(n: usize) -> __m256i {
     )
 }
 
-/// `C[m×n] = A[m×k] · B[k×n]`, as [`super::avx512::product`]: `C` of row stride `c_rs`, `A` given
-/// by its row and column strides, `B` by where each of its `k` rows starts (`b_rows`, contiguous
-/// columns).
-///
-/// # Safety
-/// The CPU must have AVX2 and FMA, and every element the sizes, strides and row starts address
-/// must lie inside the slices (the caller checks both).
-#[target_feature(enable = "avx2,fma")]
-#[allow(clippy::too_many_arguments)]
-pub unsafe fn product(
-    (m, n, k): (usize, usize, usize),
-    a: &[f32],
-    (a_rs, a_cs): (usize, usize),
+row_products!("avx2,fma", "The CPU must have AVX2 and FMA,");
+
+/// The strips and panels of [`product`], as [`super::avx512`]'s: `panel(p)` points at the `A`
+/// values of rows `p · ROWS ..`, packed ([`pack_panels`]) or in rows `a_rs` apart (see [`at`]).
+#[inline(always)]
+unsafe fn strips<const PACKED: bool>(
+    (m, n): (usize, usize),
+    panel: impl Fn(usize) -> *const f32,
+    a_rs: usize,
     b: &[f32],
     b_rows: &[usize],
     c: &mut [f32],
     c_rs: usize,
 ) {
-    let packed = pack_panels((m, k), a, (a_rs, a_cs), ROWS);
     for j in (0..n).step_by(STRIP) {
         let width = STRIP.min(n - j);
-        let masks = [lanes(width), lanes(width.saturating_sub(8))];
-        for (p, panel) in packed.chunks(k * ROWS).enumerate() {
+        // SAFETY: `strips` is only inlined into functions with AVX2 enabled.
+        let masks = unsafe { [lanes(width), lanes(width.saturating_sub(8))] };
+        for p in 0..m.div_ceil(ROWS) {
             let rows = ROWS.min(m - p * ROWS);
             // SAFETY: the strip's columns `j..j + width` and the panel's rows lie inside `B` and
             // `C` (caller's contract); masked lanes are neither read nor written.
             unsafe {
                 let b = b.as_ptr().add(j);
                 let c = c.as_mut_ptr().add(p * ROWS * c_rs + j);
-                let panel = panel.as_ptr();
+                let a = (panel(p), a_rs);
                 let full = width == STRIP;
                 match (rows, full) {
-                    (6, true) => strip_kernel::<6, true>(panel, b, b_rows, masks, c, c_rs),
-                    (6, false) => strip_kernel::<6, false>(panel, b, b_rows, masks, c, c_rs),
-                    (5, _) => strip_kernel::<5, false>(panel, b, b_rows, masks, c, c_rs),
-                    (4, _) => strip_kernel::<4, false>(panel, b, b_rows, masks, c, c_rs),
-                    (3, _) => strip_kernel::<3, false>(panel, b, b_rows, masks, c, c_rs),
-                    (2, _) => strip_kernel::<2, false>(panel, b, b_rows, masks, c, c_rs),
-                    _ => strip_kernel::<1, false>(panel, b, b_rows, masks, c, c_rs),
+                    (6, true) => strip_kernel::<6, true, PACKED>(a, b, b_rows, masks, c, c_rs),
+                    (6, false) => strip_kernel::<6, false, PACKED>(a, b, b_rows, masks, c, c_rs),
+                    (5, _) => strip_kernel::<5, false, PACKED>(a, b, b_rows, masks, c, c_rs),
+                    (4, _) => strip_kernel::<4, false, PACKED>(a, b, b_rows, masks, c, c_rs),
+                    (3, _) => strip_kernel::<3, false, PACKED>(a, b, b_rows, masks, c, c_rs),
+                    (2, _) => strip_kernel::<2, false, PACKED>(a, b, b_rows, masks, c, c_rs),
+                    _ => strip_kernel::<1, false, PACKED>(a, b, b_rows, masks, c, c_rs),
                 }
             }
         }
     }
 }
 
-/// `R` rows × one strip of [`product`]: `c[i][0..16] = Σₖ panel[k][i] · b[k][0..16]`; with
+/// `R` rows × one strip of [`product`]: `c[i][0..16] = Σₖ A[i][k] · b[k][0..16]` (`A[i][k]` at
+/// `a + at::<PACKED, ROWS>(i, k, a_rs)`); with
 /// `FULL` every lane is read and written, otherwise only those of `masks`.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-unsafe fn strip_kernel<const R: usize, const FULL: bool>(
-    panel: *const f32,
+unsafe fn strip_kernel<const R: usize, const FULL: bool, const PACKED: bool>(
+    (a, a_rs): (*const f32, usize),
     b: *const f32,
     b_rows: &[usize],
     masks: [__m256i; 2],
@@ -105,9 +102,8 @@ unsafe fn strip_kernel<const R: usize, const FULL: bool>(
                     _mm256_maskload_ps(row.add(8 * v), masks[v])
                 };
             }
-            let a = panel.add(kk * ROWS);
             for (i, acc) in acc.iter_mut().enumerate() {
-                let av = _mm256_broadcast_ss(&*a.add(i));
+                let av = _mm256_broadcast_ss(&*a.add(at::<PACKED, ROWS>(i, kk, a_rs)));
                 for v in 0..2 {
                     acc[v] = _mm256_fmadd_ps(av, bv[v], acc[v]);
                 }

@@ -20,7 +20,7 @@
 
 use std::arch::x86_64::*;
 
-use super::tiling::{dot_tiles, pack_panels};
+use super::tiling::{at, dot_tiles, pack_panels, row_products};
 
 /// Rows of `A` per panel of [`product`]: 6 × 4 accumulators, 4 loads of `B` and a broadcast
 /// fill 29 of the 32 vector registers.
@@ -39,55 +39,49 @@ fn lanes(n: usize) -> __mmask16 {
     }
 }
 
-/// `C[m×n] = A[m×k] · B[k×n]`, `C` of row stride `c_rs` (contiguous columns), `A` given by its
-/// row and column strides, `B` by where each of its `k` rows starts (`b_rows`; contiguous
-/// columns). Rows anywhere make it an implicit im2col: row `(c, ky, kx)` of a convolution's
-/// im2col matrix is just the padded input plane `c` shifted by `(ky, kx)`.
-///
-/// # Safety
-/// The CPU must have AVX-512 F and VL, and every element the sizes, strides and row starts
-/// address must lie inside the slices (the caller checks both).
-#[target_feature(enable = "avx512f,avx512vl")]
-#[allow(clippy::too_many_arguments)]
-pub unsafe fn product(
-    (m, n, k): (usize, usize, usize),
-    a: &[f32],
-    (a_rs, a_cs): (usize, usize),
+row_products!("avx512f,avx512vl", "The CPU must have AVX-512 F and VL,");
+
+/// The strips and panels of [`product`]: `panel(p)` points at the `A` values of rows
+/// `p · ROWS ..`, packed ([`pack_panels`]) or in rows `a_rs` apart (see [`at`]).
+#[inline(always)]
+unsafe fn strips<const PACKED: bool>(
+    (m, n): (usize, usize),
+    panel: impl Fn(usize) -> *const f32,
+    a_rs: usize,
     b: &[f32],
     b_rows: &[usize],
     c: &mut [f32],
     c_rs: usize,
 ) {
-    let packed = pack_panels((m, k), a, (a_rs, a_cs), ROWS);
     for j in (0..n).step_by(STRIP) {
         let width = STRIP.min(n - j);
         let masks = [0, 16, 32, 48].map(|v| lanes(width.saturating_sub(v)));
-        for (p, panel) in packed.chunks(k * ROWS).enumerate() {
+        for p in 0..m.div_ceil(ROWS) {
             let rows = ROWS.min(m - p * ROWS);
             // SAFETY: the strip's columns `j..j + width` and the panel's rows lie inside `B` and
             // `C` (caller's contract); masked lanes are neither read nor written.
             unsafe {
                 let b = b.as_ptr().add(j);
                 let c = c.as_mut_ptr().add(p * ROWS * c_rs + j);
-                let panel = panel.as_ptr();
+                let a = (panel(p), a_rs);
                 match rows {
-                    6 => strip_kernel::<6>(panel, b, b_rows, masks, c, c_rs),
-                    5 => strip_kernel::<5>(panel, b, b_rows, masks, c, c_rs),
-                    4 => strip_kernel::<4>(panel, b, b_rows, masks, c, c_rs),
-                    3 => strip_kernel::<3>(panel, b, b_rows, masks, c, c_rs),
-                    2 => strip_kernel::<2>(panel, b, b_rows, masks, c, c_rs),
-                    _ => strip_kernel::<1>(panel, b, b_rows, masks, c, c_rs),
+                    6 => strip_kernel::<6, PACKED>(a, b, b_rows, masks, c, c_rs),
+                    5 => strip_kernel::<5, PACKED>(a, b, b_rows, masks, c, c_rs),
+                    4 => strip_kernel::<4, PACKED>(a, b, b_rows, masks, c, c_rs),
+                    3 => strip_kernel::<3, PACKED>(a, b, b_rows, masks, c, c_rs),
+                    2 => strip_kernel::<2, PACKED>(a, b, b_rows, masks, c, c_rs),
+                    _ => strip_kernel::<1, PACKED>(a, b, b_rows, masks, c, c_rs),
                 }
             }
         }
     }
 }
 
-/// `R` rows × one strip of [`product`]: `c[i][0..64] = Σₖ panel[k][i] · b[k][0..64]`, lanes
-/// outside `masks` untouched.
+/// `R` rows × one strip of [`product`]: `c[i][0..64] = Σₖ A[i][k] · b[k][0..64]` (`A[i][k]` at
+/// `a + at::<PACKED, ROWS>(i, k, a_rs)`), lanes outside `masks` untouched.
 #[inline(always)]
-unsafe fn strip_kernel<const R: usize>(
-    panel: *const f32,
+unsafe fn strip_kernel<const R: usize, const PACKED: bool>(
+    (a, a_rs): (*const f32, usize),
     b: *const f32,
     b_rows: &[usize],
     masks: [__mmask16; 4],
@@ -104,9 +98,8 @@ unsafe fn strip_kernel<const R: usize>(
             for v in 0..4 {
                 bv[v] = _mm512_maskz_loadu_ps(masks[v], row.add(16 * v));
             }
-            let a = panel.add(kk * ROWS);
             for (i, acc) in acc.iter_mut().enumerate() {
-                let av = _mm512_set1_ps(*a.add(i));
+                let av = _mm512_set1_ps(*a.add(at::<PACKED, ROWS>(i, kk, a_rs)));
                 for v in 0..4 {
                     acc[v] = _mm512_fmadd_ps(av, bv[v], acc[v]);
                 }

@@ -14,6 +14,8 @@
 pub mod avx2;
 #[cfg(target_arch = "x86_64")]
 pub mod avx512;
+#[cfg(target_arch = "x86_64")]
+mod dense;
 pub mod geometry;
 pub mod host;
 #[cfg(target_arch = "x86_64")]
@@ -24,7 +26,7 @@ mod resized;
 mod tiling;
 
 use burn::nn::conv::Conv2d;
-use burn::nn::{LeakyRelu, PaddingConfig2d};
+use burn::nn::{LeakyRelu, Linear, PaddingConfig2d};
 use burn::prelude::*;
 use burn_autodiff::Autodiff;
 use burn_autodiff::NodeId;
@@ -81,6 +83,95 @@ pub fn resize_conv3x3(
         Some(activation) => conv3x3_leaky_relu(conv, resized, activation),
         None => conv3x3(conv, resized),
     }
+}
+
+/// One layer of [`dense_stack`]: the linear layers in `parts` applied to the same input, their
+/// outputs side by side (a Gaussian head's mean and log-variance as one product), followed by a
+/// LeakyReLU of negative slope `slope` if given.
+#[derive(Debug, Clone)]
+pub struct DenseLayer<'a> {
+    /// Linear layers of the same input width; each must carry a bias.
+    pub parts: Vec<&'a Linear>,
+    /// The LeakyReLU's negative slope after the layer, if it has one.
+    pub slope: Option<f32>,
+}
+
+/// `x` (`[N, inputs]`) through `layers` in turn, for inference on the Flex CPU device: blocks of
+/// rows go through every layer while they are in cache, on the hand-written products, with the
+/// bias and activation applied as each block is written (see `dense.rs`). `None` where that does
+/// not apply — a tensor tracked by autodiff (training), another device, a CPU without the
+/// products, a layer without a bias or sizes that do not chain — and the caller runs burn's
+/// layers instead.
+pub fn dense_stack(x: &Tensor<2>, layers: &[DenseLayer]) -> Option<Tensor<2>> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let products = host::products()?;
+        let input = on::<Flex, 2>(x)?;
+        let host_layers = layers.iter().map(host_dense).collect::<Option<Vec<_>>>()?;
+        let (first, last) = (host_layers.first()?, host_layers.last()?);
+        let [rows, inputs] = x.dims();
+        let chained = host_layers.windows(2).all(|w| w[0].outputs == w[1].inputs);
+        if inputs != first.inputs || !chained || x.dtype() != DType::F32 {
+            return None;
+        }
+        let outputs = last.outputs;
+        let values = dense::stack_forward(products, &values(&input), &host_layers);
+        Some(Tensor::from_primitive::<Flex>(flex_tensor(
+            values,
+            [rows, outputs],
+        )))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (x, layers);
+        None
+    }
+}
+
+/// One [`DenseLayer`]'s weights on the host, its parts' columns side by side; `None` unless every
+/// part is an untracked f32 Flex layer with a bias and all share an input width.
+#[cfg(target_arch = "x86_64")]
+fn host_dense<'a>(layer: &DenseLayer) -> Option<dense::HostDense<'a>> {
+    let mut parts = Vec::with_capacity(layer.parts.len());
+    for linear in &layer.parts {
+        let weight = on::<Flex, 2>(&linear.weight.val())?;
+        let bias = on::<Flex, 1>(&linear.bias.as_ref()?.val())?;
+        let [inputs, outputs] = weight.shape().dims::<2>();
+        if weight.dtype() != DType::F32 || bias.shape().dims::<1>() != [outputs] {
+            return None;
+        }
+        parts.push((
+            values(&weight).into_owned(),
+            values(&bias).into_owned(),
+            inputs,
+            outputs,
+        ));
+    }
+    let inputs = parts.first()?.2;
+    if parts.iter().any(|p| p.2 != inputs) {
+        return None;
+    }
+    let outputs: usize = parts.iter().map(|p| p.3).sum();
+    let (weight, bias) = if parts.len() == 1 {
+        let (weight, bias, _, _) = parts.pop()?;
+        (weight, bias)
+    } else {
+        let mut weight = Vec::with_capacity(inputs * outputs);
+        for row in 0..inputs {
+            for (w, _, _, width) in &parts {
+                weight.extend_from_slice(&w[row * width..][..*width]);
+            }
+        }
+        let bias = parts.iter().flat_map(|p| p.1.iter().copied()).collect();
+        (weight, bias)
+    };
+    Some(dense::HostDense {
+        weight: Cow::Owned(weight),
+        bias: Cow::Owned(bias),
+        inputs,
+        outputs,
+        slope: layer.slope,
+    })
 }
 
 /// The weight and bias of `conv` when the CPU kernels can run it on `x`: a 3×3, padding-1,

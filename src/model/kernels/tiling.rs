@@ -22,6 +22,71 @@ pub(super) fn pack_panels(
     packed
 }
 
+/// Defines a kernel file's two entry points of `C[m×n] = A[m×k] · B[k×n]` over its own
+/// `strips::<PACKED>` (the strips and panels loop, inlined) and `ROWS`, compiled for `$features`:
+/// `product`, whose `A` is given by its row and column strides and packed into panels first, and
+/// `product_rows`, whose `A` of contiguous rows is read where it lies (for products with many rows
+/// of `A` and few columns of `C`, such as a dense layer over a block of inputs, where packing costs
+/// as much as the product). `C` has row stride `c_rs`; `B` is given by where each of its `k` rows
+/// starts (`b_rows`, contiguous columns), so rows anywhere make `B` an implicit im2col.
+macro_rules! row_products {
+    ($features:literal, $cpu:literal) => {
+        /// `C = A · B` with `A` packed into panels of [`ROWS`] rows first (see `row_products!` in
+        /// `tiling.rs` for the operands).
+        ///
+        /// # Safety
+        #[doc = $cpu]
+        /// and every element the sizes, strides and row starts address must lie inside the
+        /// slices (the caller checks both).
+        #[target_feature(enable = $features)]
+        #[allow(clippy::too_many_arguments)]
+        pub unsafe fn product(
+            (m, n, k): (usize, usize, usize),
+            a: &[f32],
+            (a_rs, a_cs): (usize, usize),
+            b: &[f32],
+            b_rows: &[usize],
+            c: &mut [f32],
+            c_rs: usize,
+        ) {
+            let packed = pack_panels((m, k), a, (a_rs, a_cs), ROWS);
+            let panels = packed.as_ptr();
+            // SAFETY: panel `p` starts `p · k · ROWS` into `packed` and holds `k` columns of
+            // `ROWS` values; the rest is the caller's contract.
+            unsafe { strips::<true>((m, n), |p| panels.add(p * k * ROWS), 0, b, b_rows, c, c_rs) }
+        }
+
+        /// [`product`] for an `A` of contiguous rows `a_rs` apart, read where it lies instead of
+        /// packed first.
+        ///
+        /// # Safety
+        /// As for [`product`], with `a` holding `m` rows of `k` values, `a_rs` apart.
+        #[target_feature(enable = $features)]
+        pub unsafe fn product_rows(
+            (m, n): (usize, usize),
+            (a, a_rs): (&[f32], usize),
+            b: &[f32],
+            b_rows: &[usize],
+            c: &mut [f32],
+            c_rs: usize,
+        ) {
+            let a = a.as_ptr();
+            // SAFETY: rows `p · ROWS ..` of `A` start `p · ROWS · a_rs` into `a` (caller's
+            // contract).
+            unsafe { strips::<false>((m, n), |p| a.add(p * ROWS * a_rs), a_rs, b, b_rows, c, c_rs) }
+        }
+    };
+}
+pub(super) use row_products;
+
+/// Where the product kernels find `A[i][kk]` of a panel of `ROWS` rows: in a packed panel
+/// ([`pack_panels`], `panel[kk][i]`) or, unpacked, in rows `a_rs` apart. A constant `PACKED`
+/// leaves the packed path's addressing what it was before rows could be read in place.
+#[inline(always)]
+pub(super) fn at<const PACKED: bool, const ROWS: usize>(i: usize, kk: usize, a_rs: usize) -> usize {
+    if PACKED { kk * ROWS + i } else { i * a_rs + kk }
+}
+
 /// A kernel of `R × C` dot products of `k` values between rows of `A` and rows of `B`.
 pub(super) type DotTile<const R: usize, const C: usize> =
     unsafe fn(usize, [*const f32; R], [*const f32; C]) -> [[f32; C]; R];

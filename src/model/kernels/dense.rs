@@ -1,0 +1,172 @@
+//! A stack of dense layers (`x·W + b`, each optionally followed by a LeakyReLU) run over blocks of
+//! rows on the hand-written products, for inference: the planner pushes ten thousand candidate
+//! actions at a time through the transition MLP, whose activations (`[K, 128]`, 5 MB each at
+//! K = 10,000) do not fit in cache when each layer runs over every row before the next starts, as
+//! burn's layers do (a product, then a bias pass, then a mask-and-select pass per layer). Here a
+//! block of [`BLOCK_ROWS`] rows goes through every layer in two buffers that stay in L1/L2, with
+//! the bias and the activation applied as each row is finished, and the blocks run in parallel.
+
+use std::borrow::Cow;
+
+use rayon::prelude::*;
+
+use super::host::Products;
+
+/// Rows per block: a multiple of both products' panel height (6), small enough that two
+/// 128-wide buffers (2 × 96 × 128 × 4 bytes = 96 KB) stay in L2 beside the weights, large enough
+/// to amortise packing and to give each of a few threads many blocks at K in the thousands.
+const BLOCK_ROWS: usize = 96;
+
+/// One layer on the host: `weight` is `[inputs, outputs]` row-major (burn's `Linear` layout).
+#[derive(Debug, Clone)]
+pub(super) struct HostDense<'a> {
+    /// `[inputs, outputs]`, row-major.
+    pub weight: Cow<'a, [f32]>,
+    /// `[outputs]`.
+    pub bias: Cow<'a, [f32]>,
+    /// Input features.
+    pub inputs: usize,
+    /// Output features.
+    pub outputs: usize,
+    /// LeakyReLU's negative slope after the layer, if it has one.
+    pub slope: Option<f32>,
+}
+
+/// The rows of `x` (`[rows, layers[0].inputs]`, row-major) through every layer in turn:
+/// `[rows, last.outputs]`. The layers' widths must chain (checked).
+pub(super) fn stack_forward(products: Products, x: &[f32], layers: &[HostDense]) -> Vec<f32> {
+    let (first, last) = (&layers[0], &layers[layers.len() - 1]);
+    assert!(
+        layers.windows(2).all(|w| w[0].outputs == w[1].inputs)
+            && layers
+                .iter()
+                .all(|l| l.weight.len() == l.inputs * l.outputs && l.bias.len() == l.outputs)
+            && x.len().is_multiple_of(first.inputs),
+        "dense layers whose sizes do not chain"
+    );
+    let rows = x.len() / first.inputs;
+    let widest = layers.iter().map(|l| l.outputs).max().unwrap_or(0);
+    // Where each row of each weight starts: the products read `B` through row starts.
+    let weight_rows: Vec<Vec<usize>> = layers
+        .iter()
+        .map(|l| (0..l.inputs).map(|r| r * l.outputs).collect())
+        .collect();
+    let product_rows = match products {
+        Products::Avx512 => super::avx512::product_rows,
+        Products::Avx2 => super::avx2::product_rows,
+    };
+    let mut out = vec![0.0f32; rows * last.outputs];
+    out.par_chunks_mut(BLOCK_ROWS * last.outputs)
+        .enumerate()
+        .for_each(|(block, out)| {
+            let m = out.len() / last.outputs;
+            let input = &x[block * BLOCK_ROWS * first.inputs..][..m * first.inputs];
+            let mut buffers = [vec![0.0f32; m * widest], vec![0.0f32; m * widest]];
+            let mut from_input = true;
+            for (i, (layer, b_rows)) in layers.iter().zip(&weight_rows).enumerate() {
+                let [read, write] = &mut buffers;
+                let a: &[f32] = if from_input { input } else { read };
+                let c: &mut [f32] = if i + 1 == layers.len() { out } else { write };
+                let c = &mut c[..m * layer.outputs];
+                // SAFETY: `products` came from `host::products` (the caller's: the CPU has the
+                // kernel's features), `a` holds `m` rows of `layer.inputs` values, `b_rows`
+                // address the weight's rows of `layer.outputs` values each, and `c` holds `m`
+                // rows of `layer.outputs`.
+                unsafe {
+                    product_rows(
+                        (m, layer.outputs),
+                        (a, layer.inputs),
+                        &layer.weight,
+                        b_rows,
+                        c,
+                        layer.outputs,
+                    );
+                }
+                for row in c.chunks_exact_mut(layer.outputs) {
+                    for (v, b) in row.iter_mut().zip(layer.bias.iter()) {
+                        *v += b;
+                    }
+                }
+                if let Some(slope) = layer.slope {
+                    super::host::leaky_relu(c, slope);
+                }
+                if i + 1 < layers.len() {
+                    buffers.swap(0, 1);
+                    from_input = false;
+                }
+            }
+        });
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::host::products;
+    use super::super::host::tests::{assert_close, values};
+    use super::*;
+
+    /// The stack by the definition, one row and one output at a time.
+    fn by_definition(x: &[f32], layers: &[HostDense]) -> Vec<f32> {
+        let mut rows: Vec<Vec<f32>> = x.chunks(layers[0].inputs).map(<[f32]>::to_vec).collect();
+        for layer in layers {
+            rows = rows
+                .iter()
+                .map(|row| {
+                    (0..layer.outputs)
+                        .map(|o| {
+                            let sum: f32 = (0..layer.inputs)
+                                .map(|i| row[i] * layer.weight[i * layer.outputs + o])
+                                .sum::<f32>()
+                                + layer.bias[o];
+                            match layer.slope {
+                                Some(slope) if sum < 0.0 => slope * sum,
+                                _ => sum,
+                            }
+                        })
+                        .collect()
+                })
+                .collect();
+        }
+        rows.concat()
+    }
+
+    fn layer(inputs: usize, outputs: usize, slope: Option<f32>, seed: u32) -> HostDense<'static> {
+        HostDense {
+            weight: Cow::Owned(values(inputs * outputs, seed)),
+            bias: Cow::Owned(values(outputs, seed + 1)),
+            inputs,
+            outputs,
+            slope,
+        }
+    }
+
+    /// The transition's shape (15 → 64 → 128 → 128 → 16, the last without activation), over row
+    /// counts below, at and across block boundaries, and widths that are not multiples of a
+    /// product's strip: every block's rows land where they belong and every layer's bias and
+    /// activation apply.
+    #[test]
+    fn the_stack_gives_the_definitions_values_for_every_row_count() {
+        let Some(products) = products() else {
+            return;
+        };
+        let layers = [
+            layer(15, 64, Some(0.01), 1),
+            layer(64, 128, Some(0.01), 3),
+            layer(128, 128, Some(0.2), 5),
+            layer(128, 16, None, 7),
+        ];
+        for rows in [1, 5, 6, 95, 96, 97, 250] {
+            let x = values(rows * 15, 11 + rows as u32);
+            let ours = stack_forward(products, &x, &layers);
+            assert_eq!(ours.len(), rows * 16);
+            assert_close(&ours, &by_definition(&x, &layers), &format!("{rows} rows"));
+        }
+        let odd = [layer(7, 19, Some(0.01), 21), layer(19, 3, None, 23)];
+        let x = values(100 * 7, 25);
+        assert_close(
+            &stack_forward(products, &x, &odd),
+            &by_definition(&x, &odd),
+            "odd widths",
+        );
+    }
+}
