@@ -105,6 +105,10 @@ enum Command {
         /// Second image.
         b: PathBuf,
     },
+    /// A sheet of the same unseen test observations predicted by several models, to compare
+    /// them by eye: rows input view, true next view, then each --run's one-step prediction;
+    /// columns eval's first observations for the seed.
+    Sheet(SheetArgs),
     /// Serve the models under a runs folder over HTTP (see docs/service.md).
     Serve(ServeArgs),
     /// Measure performance.
@@ -478,6 +482,33 @@ struct PredictArgs {
     device: ComputeDevice,
 }
 
+/// Arguments of `shapepose sheet`.
+#[derive(Args)]
+struct SheetArgs {
+    /// Category (mug, bottle, bowl, can) of the runs and of the test objects drawn.
+    #[arg(long)]
+    category: String,
+    /// Run folder (or shipped model), one row each in the order given; repeat the flag.
+    #[arg(long = "run", required = true)]
+    runs: Vec<PathBuf>,
+    /// Observations, one column each.
+    #[arg(long, default_value_t = 8)]
+    columns: usize,
+    /// Nearby moves (within ±60° azimuth and ±30° elevation, eval's nearby row) instead of the
+    /// paper's uniform ones.
+    #[arg(long)]
+    nearby: bool,
+    /// Seed of the observations (eval's: the same seed gives eval's first observations).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// The PNG to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// cpu (burn flex) or wgpu.
+    #[arg(long, default_value = "cpu")]
+    device: ComputeDevice,
+}
+
 /// Parses `AZ,EL` or `AZ,EL,R` (degrees, world units) into a checked viewpoint.
 fn parse_viewpoint(text: &str) -> Result<Viewpoint, String> {
     let values: Vec<f32> = text
@@ -735,6 +766,18 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Compare { a, b } => {
             let (mse, ssim) = jobs::compare(&a, &b)?;
             println!("{}", serde_json::json!({ "mse": mse, "ssim": ssim }));
+        }
+        Command::Sheet(args) => {
+            let sheet = crate::eval::comparison_sheet(&crate::eval::SheetOptions {
+                runs: args.runs,
+                category: args.category.parse()?,
+                columns: args.columns,
+                nearby: args.nearby,
+                seed: args.seed,
+                device: args.device,
+            })?;
+            crate::render::save_png(&sheet, &args.out)?;
+            println!("{}", args.out.display());
         }
         Command::Info { dir } => info(&dir)?,
         Command::Serve(args) => crate::serve::serve(

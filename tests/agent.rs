@@ -368,6 +368,68 @@ fn reach_predict_and_compare_print_json() {
     assert!((json["ssim"].as_f64().unwrap() - 1.0).abs() < 1e-9);
 }
 
+/// Rows `first..first + count` of a sheet of 122-pixel tiles (120 and a 2-pixel gutter).
+fn sheet_rows(sheet: &image::RgbImage, first: u32, count: u32) -> image::RgbImage {
+    let width = sheet.width();
+    image::imageops::crop_imm(sheet, 0, first * 122, width, count * 122 + 2).to_image()
+}
+
+#[test]
+fn a_sheet_draws_each_run_s_predictions_of_the_same_observations_in_the_order_given() {
+    let dir = tempfile::tempdir().unwrap();
+    let (vaesp, vae) = (shipped("can-vaesp"), shipped("can-vae"));
+    let (vaesp, vae) = (vaesp.to_str().unwrap(), vae.to_str().unwrap());
+    let sheet = |runs: &[&str], seed: &str, name: &str| {
+        let out = dir.path().join(name);
+        let mut args = vec![
+            "sheet",
+            "--category",
+            "can",
+            "--columns",
+            "3",
+            "--seed",
+            seed,
+        ];
+        for run in runs {
+            args.extend(["--run", run]);
+        }
+        args.extend(["--out", out.to_str().unwrap()]);
+        succeed(&args);
+        image::open(&out).unwrap().into_rgb8()
+    };
+    let both = sheet(&[vaesp, vae], "0", "both.png");
+    // Rows: input, truth, the VAEsp, the VAE; three observations.
+    assert_eq!(both.dimensions(), (3 * 122 + 2, 4 * 122 + 2));
+    let vae_alone = sheet(&[vae], "0", "vae.png");
+    assert_eq!(vae_alone.dimensions(), (3 * 122 + 2, 3 * 122 + 2));
+    // The same seed draws the same observations, and each run's row is its own wherever it lies.
+    assert_eq!(sheet_rows(&both, 0, 2), sheet_rows(&vae_alone, 0, 2));
+    assert_eq!(sheet_rows(&both, 3, 1), sheet_rows(&vae_alone, 2, 1));
+    let rows: Vec<_> = (0..4).map(|r| sheet_rows(&both, r, 1)).collect();
+    for (a, b) in [(0, 1), (1, 2), (1, 3), (2, 3)] {
+        assert_ne!(rows[a], rows[b], "rows {a} and {b} are the same picture");
+    }
+    let other_seed = sheet(&[vae], "1", "seed1.png");
+    assert_ne!(sheet_rows(&other_seed, 0, 1), rows[0]);
+
+    let out = dir.path().join("bad.png");
+    let out = out.to_str().unwrap();
+    let err = failure(&["sheet", "--category", "bottle", "--run", vae, "--out", out]);
+    assert!(err.contains("holds a can model"), "{err}");
+    let err = failure(&[
+        "sheet",
+        "--category",
+        "can",
+        "--run",
+        vae,
+        "--columns",
+        "0",
+        "--out",
+        out,
+    ]);
+    assert!(err.contains("1 to 32 columns"), "{err}");
+}
+
 #[test]
 fn bad_agent_inputs_are_one_line_errors() {
     let dir = tempfile::tempdir().unwrap();

@@ -38,7 +38,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::agent::{Agent, Criterion, PlanOptions, Scene, checkpoint_file};
-use crate::camera::{Pose, Viewpoint, ViewpointRanges, ViewpointSampler};
+use crate::camera::{Action, Pose, Viewpoint, ViewpointRanges, ViewpointSampler};
 use crate::checkpoint::Checkpoint;
 use crate::config::TrainConfig;
 use crate::mesh::Mesh;
@@ -740,13 +740,12 @@ fn one_step_prediction(
     moves: &[Move],
     mean: &ImageBatch,
 ) -> Result<(Vec<PredictionRow>, RgbImage)> {
-    let firsts = world.render(&moves.iter().map(|&(o, v, _)| (o, v)).collect::<Vec<_>>())?;
-    let nexts = world.render(&moves.iter().map(|&(o, _, v)| (o, v)).collect::<Vec<_>>())?;
-    let actions: Vec<_> = moves
-        .iter()
-        .map(|(_, a, b)| a.pose().action_to(&b.pose()))
-        .collect();
-    let next_poses: Vec<Pose> = moves.iter().map(|(_, _, b)| b.pose()).collect();
+    let MoveViews {
+        firsts,
+        nexts,
+        actions,
+        next_poses,
+    } = MoveViews::render(world, moves)?;
     let next_masks = world.masks(&moves.iter().map(|&(o, _, v)| (o, v)).collect::<Vec<_>>())?;
 
     let score = |name: &str, predicted: &ImageBatch| -> PredictionRow {
@@ -786,12 +785,126 @@ fn one_step_prediction(
     rows.push(score("mean training image", &repeated));
 
     // Qualitative: the first eight observations, as columns; rows input, truth, each model.
-    let shown = moves.len().min(8);
-    let mut tiles = Vec::new();
-    for batch in [&firsts, &nexts].into_iter().chain(predictions.iter()) {
-        tiles.extend((0..shown).map(|i| batch.to_image(i)));
+    let sheet = prediction_sheet([&firsts, &nexts].into_iter().chain(&predictions), 8);
+    Ok((rows, sheet))
+}
+
+/// What a set of moves shows and asks: the rendered current and next views, the action between
+/// them and the next pose (the GQN draws absolute poses).
+struct MoveViews {
+    firsts: ImageBatch,
+    nexts: ImageBatch,
+    actions: Vec<Action>,
+    next_poses: Vec<Pose>,
+}
+
+impl MoveViews {
+    fn render(world: &World, moves: &[Move]) -> Result<Self> {
+        Ok(Self {
+            firsts: world.render(&moves.iter().map(|&(o, v, _)| (o, v)).collect::<Vec<_>>())?,
+            nexts: world.render(&moves.iter().map(|&(o, _, v)| (o, v)).collect::<Vec<_>>())?,
+            actions: moves
+                .iter()
+                .map(|(_, a, b)| a.pose().action_to(&b.pose()))
+                .collect(),
+            next_poses: moves.iter().map(|(_, _, b)| b.pose()).collect(),
+        })
     }
-    Ok((rows, crate::render::contact_sheet(&tiles, shown)))
+}
+
+/// A contact sheet of the first `columns` views of each batch, one row per batch.
+fn prediction_sheet<'a>(
+    batches: impl IntoIterator<Item = &'a ImageBatch>,
+    columns: usize,
+) -> RgbImage {
+    let batches: Vec<_> = batches.into_iter().collect();
+    let shown = batches
+        .iter()
+        .map(|b| b.len())
+        .min()
+        .unwrap_or(0)
+        .min(columns);
+    let tiles: Vec<_> = batches
+        .iter()
+        .flat_map(|batch| (0..shown).map(|i| batch.to_image(i)))
+        .collect();
+    crate::render::contact_sheet(&tiles, shown)
+}
+
+/// What `shapepose sheet` draws: the same unseen test observations predicted by several models,
+/// for comparing them by eye (the README's before/after sheets: the paper protocol's model and
+/// the generalising one).
+#[derive(Debug, Clone)]
+pub struct SheetOptions {
+    /// Run folders (or shipped models), one row each in this order; all of `category`.
+    pub runs: Vec<PathBuf>,
+    /// The category whose test objects (the first run's configuration's) are drawn.
+    pub category: Category,
+    /// Observations, one column each: `eval`'s first ones for the same seed.
+    pub columns: usize,
+    /// Nearby moves (`eval`'s nearby row) instead of the paper's uniform ones.
+    pub nearby: bool,
+    /// `eval`'s seed.
+    pub seed: u64,
+    /// Where the models run.
+    pub device: ComputeDevice,
+}
+
+/// The most columns a sheet draws.
+pub const SHEET_MAX_COLUMNS: usize = 32;
+
+/// The sheet of [`SheetOptions`]: rows input view, true next view, then each run's one-step
+/// prediction; columns `eval`'s first `columns` observations of the test objects for the seed.
+pub fn comparison_sheet(options: &SheetOptions) -> Result<RgbImage> {
+    ensure!(!options.runs.is_empty(), "a sheet needs at least one run");
+    ensure!(
+        (1..=SHEET_MAX_COLUMNS).contains(&options.columns),
+        "a sheet has 1 to {SHEET_MAX_COLUMNS} columns; asked for {}",
+        options.columns
+    );
+    let (device, _) = options.device.open(false)?;
+    let agents = options
+        .runs
+        .iter()
+        .map(|run| {
+            let agent = Agent::load(run, &device)?;
+            let category = agent.config().category;
+            ensure!(
+                category == options.category,
+                "{} holds a {category} model; the sheet is of {}",
+                run.display(),
+                options.category
+            );
+            Ok(agent)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let reference = agents[0].config();
+    let ranges = reference.data.viewpoint_ranges();
+    let library =
+        MeshLibrary::open(reference.mesh_selection()).context("cannot load the models' meshes")?;
+    let objects = load_test_objects(&TestObjects::FromConfig, &library)?;
+    let world = World::new(objects, reference.data.msaa)?;
+    let protocol = Protocol {
+        observations: options.columns,
+        seed: options.seed,
+        ..Protocol::default()
+    };
+    let moves = if options.nearby {
+        nearby_moves(&world, &ranges, &protocol)?
+    } else {
+        random_moves(&world, &ranges, &protocol)?
+    };
+    let views = MoveViews::render(&world, &moves)?;
+    let predictions = agents
+        .iter()
+        .map(|agent| agent.predict_views(&views.firsts, &views.actions, &views.next_poses))
+        .collect::<Result<Vec<_>>>()?;
+    Ok(prediction_sheet(
+        [&views.firsts, &views.nexts]
+            .into_iter()
+            .chain(&predictions),
+        options.columns,
+    ))
 }
 
 /// What the training objects look like on average: the best constant predictions a model could
