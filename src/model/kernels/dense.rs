@@ -6,8 +6,6 @@
 //! block of [`BLOCK_ROWS`] rows goes through every layer in two buffers that stay in L1/L2, with
 //! the bias and the activation applied as each row is finished, and the blocks run in parallel.
 
-use std::borrow::Cow;
-
 use rayon::prelude::*;
 
 use super::host::Products;
@@ -19,11 +17,11 @@ const BLOCK_ROWS: usize = 96;
 
 /// One layer on the host: `weight` is `[inputs, outputs]` row-major (burn's `Linear` layout).
 #[derive(Debug, Clone)]
-pub(super) struct HostDense<'a> {
+pub(super) struct HostDense {
     /// `[inputs, outputs]`, row-major.
-    pub weight: Cow<'a, [f32]>,
+    pub weight: Vec<f32>,
     /// `[outputs]`.
-    pub bias: Cow<'a, [f32]>,
+    pub bias: Vec<f32>,
     /// Input features.
     pub inputs: usize,
     /// Output features.
@@ -130,10 +128,10 @@ mod tests {
         rows.concat()
     }
 
-    fn layer(inputs: usize, outputs: usize, slope: Option<f32>, seed: u32) -> HostDense<'static> {
+    fn layer(inputs: usize, outputs: usize, slope: Option<f32>, seed: u32) -> HostDense {
         HostDense {
-            weight: Cow::Owned(values(inputs * outputs, seed)),
-            bias: Cow::Owned(values(outputs, seed + 1)),
+            weight: values(inputs * outputs, seed),
+            bias: values(outputs, seed + 1),
             inputs,
             outputs,
             slope,

@@ -131,7 +131,7 @@ pub fn dense_stack(x: &Tensor<2>, layers: &[DenseLayer]) -> Option<Tensor<2>> {
 /// One [`DenseLayer`]'s weights on the host, its parts' columns side by side; `None` unless every
 /// part is an untracked f32 Flex layer with a bias and all share an input width.
 #[cfg(target_arch = "x86_64")]
-fn host_dense<'a>(layer: &DenseLayer) -> Option<dense::HostDense<'a>> {
+fn host_dense(layer: &DenseLayer) -> Option<dense::HostDense> {
     let mut parts = Vec::with_capacity(layer.parts.len());
     for linear in &layer.parts {
         let weight = on::<Flex, 2>(&linear.weight.val())?;
@@ -166,8 +166,8 @@ fn host_dense<'a>(layer: &DenseLayer) -> Option<dense::HostDense<'a>> {
         (weight, bias)
     };
     Some(dense::HostDense {
-        weight: Cow::Owned(weight),
-        bias: Cow::Owned(bias),
+        weight,
+        bias,
         inputs,
         outputs,
         slope: layer.slope,
