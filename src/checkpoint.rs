@@ -94,6 +94,28 @@ pub struct CheckpointMeta {
     /// The lowest held-out error so far and its step (absent before held-out evaluation existed).
     #[serde(default)]
     pub best_held_out: Option<BestHeldOut>,
+    /// The transition refit these weights had after their joint training, if any (absent from
+    /// older files; see [`crate::train::refit`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub refit: Option<RefitRecord>,
+}
+
+/// How a model's belief transition was fitted to its frozen encoder ([`crate::train::refit`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RefitRecord {
+    /// Optimisation steps of the refit.
+    pub steps: u64,
+    /// Samples (view pairs) per step.
+    pub batch_size: usize,
+    /// Peak learning rate (cosine decay to zero).
+    pub learning_rate: f64,
+    /// The transition KL (nats) on the refit's held-out pairs before the refit (the jointly
+    /// trained transition's).
+    pub held_out_kl_before: f64,
+    /// The belief transition's after it.
+    pub held_out_kl_after: f64,
+    /// Seconds the refit took.
+    pub seconds: f64,
 }
 
 /// The best held-out evaluation of a run so far, kept in its checkpoints.
@@ -285,7 +307,13 @@ pub fn model_from_checkpoint<M: GenerativeModel>(
         .config
         .validate()
         .with_context(|| format!("the configuration in {} is not valid", path.display()))?;
-    let model = M::init(&checkpoint.meta.config.model, device)
+    // A refitted model carries a belief transition beside the joint one: the record has its
+    // weights, so the module must have the slot before they are applied.
+    let mut model = M::init(&checkpoint.meta.config.model, device);
+    if checkpoint.meta.refit.is_some() {
+        model = model.with_belief_transition();
+    }
+    let model = model
         .try_load_record(ModuleRecord::from_bytes(Bytes::from_bytes_vec(
             checkpoint.model,
         ))?)
@@ -314,6 +342,7 @@ mod tests {
                 train_seconds: 1.5,
                 last_metrics: None,
                 best_held_out: Some(BestHeldOut { step: 7, mse: 0.25 }),
+                refit: None,
             },
             model: vec![1, 2, 3],
             optimizer: vec![4, 5],

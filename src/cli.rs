@@ -25,6 +25,7 @@ use crate::mesh::shapenet;
 use crate::model::{ComputeDevice, ModelKind};
 use crate::render::RenderSettings;
 use crate::serve::connections::ConnectionLimits;
+use crate::train::refit::RefitOptions;
 use crate::train::{Overrides, ScheduleOverrides, TrainOptions};
 
 /// Headless renderer, trainer and server for object-centric deep active inference models.
@@ -79,6 +80,9 @@ enum Command {
     },
     /// Train a model on views rendered on demand (flags override the config file).
     Train(TrainArgs),
+    /// Fit a planner's transition to a trained VAE's or VAEsp's frozen encoder (a second, short
+    /// stage after `train`; see docs/training.md): writes model.ckpt.
+    Refit(RefitArgs),
     /// Print a run's (or shipped model's) category, model, step, parameters and last metrics.
     Info {
         /// Run folder (with checkpoint.ckpt or model.ckpt).
@@ -482,6 +486,31 @@ struct PredictArgs {
     device: ComputeDevice,
 }
 
+/// Arguments of `shapepose refit`.
+#[derive(Args)]
+struct RefitArgs {
+    /// The trained run folder: the refit starts from its checkpoint.ckpt (the joint training's
+    /// last weights), else its model.ckpt.
+    #[arg(long)]
+    run: PathBuf,
+    /// Folder for the refitted model.ckpt [default: the run folder, which needs its
+    /// checkpoint.ckpt].
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Optimisation steps.
+    #[arg(long, default_value_t = RefitOptions::default().steps)]
+    steps: u64,
+    /// View pairs per step.
+    #[arg(long, default_value_t = RefitOptions::default().batch_size)]
+    batch: usize,
+    /// Peak learning rate (cosine decay to zero).
+    #[arg(long, default_value_t = RefitOptions::default().learning_rate)]
+    learning_rate: f64,
+    /// cpu (burn flex) or wgpu.
+    #[arg(long, default_value = "cpu")]
+    device: ComputeDevice,
+}
+
 /// Arguments of `shapepose sheet`.
 #[derive(Args)]
 struct SheetArgs {
@@ -738,6 +767,7 @@ fn create_private_dir(dir: &Path) -> bool {
 fn keep_default_device_on_the_cpu(cli: &Cli) {
     let on_cpu = match &cli.command {
         Command::Train(args) => args.device == ComputeDevice::Cpu,
+        Command::Refit(args) => args.device == ComputeDevice::Cpu,
         Command::Pipeline { .. } => true,
         Command::Serve(args) => args.device == ComputeDevice::Cpu,
         _ => false,
@@ -766,6 +796,23 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Compare { a, b } => {
             let (mse, ssim) = jobs::compare(&a, &b)?;
             println!("{}", serde_json::json!({ "mse": mse, "ssim": ssim }));
+        }
+        Command::Refit(args) => {
+            let summary = crate::train::refit::refit(&RefitOptions {
+                run: args.run,
+                out: args.out,
+                steps: args.steps,
+                batch_size: args.batch,
+                learning_rate: args.learning_rate,
+                device: args.device,
+            })?;
+            println!(
+                "{}",
+                serde_json::json!({
+                    "model": summary.model,
+                    "refit": summary.record,
+                })
+            );
         }
         Command::Sheet(args) => {
             let sheet = crate::eval::comparison_sheet(&crate::eval::SheetOptions {

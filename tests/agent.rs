@@ -156,6 +156,8 @@ fn eval_writes_a_report_that_people_and_programs_can_read() {
             "vaesp + CEM",
             "vae (image space)",
             "vaesp (image space)",
+            "vae (encoded views)",
+            "vaesp (encoded views)",
             "random",
             "oracle"
         ]
@@ -195,7 +197,14 @@ fn eval_writes_a_report_that_people_and_programs_can_read() {
             .collect()
     };
     let oracle = values("oracle");
-    for name in ["vae", "gqn", "vaesp", "vae (image space)", "random"] {
+    for name in [
+        "vae",
+        "gqn",
+        "vaesp",
+        "vae (image space)",
+        "vaesp (encoded views)",
+        "random",
+    ] {
         // (Up to the rasteriser's rounding between a batch and a single view.)
         assert!(
             values(name)
@@ -240,7 +249,7 @@ fn eval_writes_a_report_that_people_and_programs_can_read() {
     // Every model row is tested against both one-step references on SSIM and MSE in both
     // one-step tables, and every planner against random actions; no reference against itself.
     let tests = json["baseline_tests"].as_array().unwrap();
-    assert_eq!(tests.len(), 3 * 2 * 2 * 2 + 7, "{tests:?}");
+    assert_eq!(tests.len(), 3 * 2 * 2 * 2 + 9, "{tests:?}");
     assert!(
         tests
             .iter()
@@ -668,4 +677,76 @@ fn assert_same_numbers(a: &serde_json::Value, b: &serde_json::Value, at: &str) {
         }
         _ => assert_eq!(a, b, "{at}"),
     }
+}
+
+#[test]
+fn a_refit_fits_the_planner_s_transition_and_leaves_the_imagined_views_as_they_were() {
+    let dir = tempfile::tempdir().unwrap();
+    let joint = dir.path().join("joint");
+    std::fs::create_dir_all(&joint).unwrap();
+    std::fs::copy(
+        shipped("can-vaesp").join("model.ckpt"),
+        joint.join("model.ckpt"),
+    )
+    .unwrap();
+    let path = |p: &Path| p.to_str().unwrap().to_string();
+    // In place, a folder without its training checkpoint would lose its only joint weights.
+    let err = failure(&["refit", "--run", &path(&joint)]);
+    assert!(err.contains("pass --out"), "{err}");
+    let refit = dir.path().join("refit");
+    let out = succeed(&[
+        "refit",
+        "--run",
+        &path(&joint),
+        "--out",
+        &path(&refit),
+        "--steps",
+        "40",
+        "--batch",
+        "32",
+    ]);
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let (before, after) = (
+        json["refit"]["held_out_kl_before"].as_f64().unwrap(),
+        json["refit"]["held_out_kl_after"].as_f64().unwrap(),
+    );
+    assert!(
+        after < before,
+        "held-out transition KL {before:.2} -> {after:.2}"
+    );
+
+    // The planner's belief moves; the encoder and the imagined view do not.
+    let device = burn::prelude::Device::flex();
+    let (old, new) = (
+        Agent::load(&joint, &device).unwrap(),
+        Agent::load(&refit, &device).unwrap(),
+    );
+    assert_eq!(new.meta().refit.unwrap().steps, 40);
+    let renderer = common::renderer();
+    let can = renderer
+        .upload(&procedural::instance(Category::Can, 1004))
+        .unwrap();
+    let start = Viewpoint::new(-30.0, 20.0, DEFAULT_RADIUS).unwrap();
+    let next = Viewpoint::new(50.0, 40.0, DEFAULT_RADIUS).unwrap();
+    let view = renderer.render_poses(&can, &[start.pose()]).unwrap();
+    let action = start.pose().action_to(&next.pose());
+    assert_eq!(old.encode(&view).unwrap(), new.encode(&view).unwrap());
+    let (a, b) = (
+        old.predict(&view, &start.pose(), &action).unwrap(),
+        new.predict(&view, &start.pose(), &action).unwrap(),
+    );
+    assert_eq!(a.image.as_slice(), b.image.as_slice());
+    assert_ne!(a.belief.mean, b.belief.mean);
+
+    // A refit starts from joint weights, and the GQN has no transition.
+    let err = failure(&["refit", "--run", &path(&refit)]);
+    assert!(err.contains("refitted already"), "{err}");
+    let err = failure(&[
+        "refit",
+        "--run",
+        &path(&shipped("can-gqn")),
+        "--out",
+        &path(&dir.path().join("gqn")),
+    ]);
+    assert!(err.contains("GQN"), "{err}");
 }

@@ -143,10 +143,12 @@ impl Belief {
 /// A one-step prediction: the belief over the next latent and the imagined next view.
 #[derive(Debug, Clone)]
 pub struct Prediction {
-    /// The predicted belief over the next latent (for the GQN, which has no transition, the
-    /// current posterior: its latent does not move with the camera).
+    /// The planner's predicted belief over the next latent (the belief transition's where the
+    /// model was refitted; for the GQN, which has no transition, the current posterior: its
+    /// latent does not move with the camera).
     pub belief: Belief,
-    /// The imagined next view, decoded from the predicted mean at the next pose.
+    /// The imagined next view at the next pose, decoded from the jointly trained transition's
+    /// predicted mean (see [`GenerativeModel::imagined_latent`]).
     pub image: ImageBatch,
 }
 
@@ -336,6 +338,7 @@ impl Agent {
             train_seconds: 0.0,
             last_metrics: None,
             best_held_out: None,
+            refit: None,
             config,
         };
         Self {
@@ -391,6 +394,27 @@ impl Agent {
         with_model!(self, m => m.posterior(images))
     }
 
+    /// The latent-space EFE toward `preferred` of each of `views`, scored as if the transition
+    /// had predicted that view's own posterior exactly: [`latent_efe_of`] of the posteriors under
+    /// the preferred image's. Given the agent's true renders at its candidates, the choice by
+    /// these scores is the plan of a perfect transition, so that the evaluation can tell the
+    /// transition's share of a reaching error from the encoder's. The GQN's latent does not depend
+    /// on the viewpoint, so it has no such score.
+    pub fn encoded_efe(&self, preferred: &ImageBatch, views: &ImageBatch) -> Result<Vec<f32>> {
+        one_view(preferred, "the preferred image")?;
+        ensure!(
+            self.kind() != ModelKind::Gqn,
+            "the GQN's latent does not depend on the viewpoint; it has no latent-space EFE"
+        );
+        let goal = self.posterior(self.images(preferred));
+        let mut efe = Vec::with_capacity(views.len());
+        for chunk in chunks(views) {
+            let posterior = self.posterior(self.images(&chunk));
+            efe.extend(latent_efe_of(&goal, &posterior, self.layout())?);
+        }
+        Ok(efe)
+    }
+
     /// The posterior beliefs of every view in `images`.
     pub fn encode(&self, images: &ImageBatch) -> Result<Vec<Belief>> {
         let mut beliefs = Vec::with_capacity(images.len());
@@ -421,10 +445,12 @@ impl Agent {
         one_view(image, "the observation")?;
         let next_pose = current.apply(action);
         let posterior = self.posterior(self.images(image));
+        let latent = self.imagined_latents(&posterior, &[action.to_array()]);
         let belief =
             with_model!(self, m => m.predict_belief(&posterior, self.rows7(&[action.to_array()])))
                 .unwrap_or(posterior);
-        let decoded = with_model!(self, m => m.decode_latent(belief.mean.clone(), self.rows7(&[next_pose.to_array()])));
+        let decoded =
+            with_model!(self, m => m.decode_latent(latent, self.rows7(&[next_pose.to_array()])));
         let belief = Belief {
             mean: host(belief.mean)?,
             log_var: host(belief.log_var)?,
@@ -758,11 +784,12 @@ impl Agent {
     }
 
     /// The latents the model decodes after each of `actions` from the one-row posterior `now`:
-    /// the means its transition predicts, or, for the GQN, which has none, the posterior mean.
+    /// the means its jointly trained transition predicts ([`GenerativeModel::imagined_latent`]),
+    /// or, for the GQN, which has none, the posterior mean.
     fn imagined_latents(&self, now: &Gaussian, actions: &[[f32; POSE_LEN]]) -> Tensor<2> {
         let repeated = now.repeat_rows(actions.len());
-        with_model!(self, m => m.predict_belief(&repeated, self.rows7(actions)))
-            .map_or(repeated.mean, |belief| belief.mean)
+        with_model!(self, m => m.imagined_latent(&repeated, self.rows7(actions)))
+            .unwrap_or(repeated.mean)
     }
 
     /// The view the model imagines after the candidate's action from the posterior `now`.

@@ -1133,6 +1133,38 @@ impl<'a> TaskViews<'a> {
         ))
     }
 
+    /// Per agent, the MSE and angle of the candidate a perfect transition would choose: the one
+    /// whose true render's posterior has the lowest latent EFE toward the preferred image
+    /// ([`Agent::encoded_efe`]). Between the model's own row and the oracle, this row splits a
+    /// reaching error into the transition's share (model row minus this one) and the encoder's
+    /// (this one minus the oracle: the preferred image's pose latent is not the one the agent's
+    /// own object has at that viewpoint).
+    fn encoded_choices(
+        &self,
+        agents: &[&Agent],
+        candidates: &[Viewpoint],
+    ) -> Result<Vec<(f64, f64)>> {
+        let own: Vec<_> = candidates.iter().map(|&v| (self.task.object, v)).collect();
+        let rendered = self.world.render(&own)?;
+        agents
+            .iter()
+            .map(|agent| {
+                let efe = agent.encoded_efe(&self.preferred, &rendered)?;
+                let best = efe
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, e)| !e.is_nan())
+                    .min_by(|a, b| a.1.total_cmp(b.1))
+                    .map(|(i, _)| i)
+                    .context("every encoded candidate's EFE is NaN: the encoder's outputs are not finite")?;
+                Ok((
+                    mse(rendered.view(best), self.target.view(0)),
+                    angular_error(&candidates[best], &self.task.preferred),
+                ))
+            })
+            .collect()
+    }
+
     /// The MSE and angle after each step of a closed loop from the start view.
     fn closed_loop(
         &self,
@@ -1286,6 +1318,7 @@ fn reaching(
         .map(|(k, _)| k.name().to_string())
         .chain(refined.iter().map(|&a| refined_name(agents[a].0)))
         .chain(image_space.iter().map(|&a| image_space_name(agents[a].0)))
+        .chain(image_space.iter().map(|&a| encoded_name(agents[a].0)))
         .collect();
     let steps = protocol.reach_steps;
     let mut tally = ReachTally::new(names, agents.len(), steps);
@@ -1342,6 +1375,16 @@ fn reaching(
             let row = agents.len() + refined.len() + r;
             tally.record(row, views.score(&plan.chosen.viewpoint)?);
         }
+        if !image_space.is_empty() {
+            let latent_agents: Vec<&Agent> = image_space.iter().map(|&a| &agents[a].1).collect();
+            let choices = views.encoded_choices(&latent_agents, &candidates[..image_candidates])?;
+            for (r, figures) in choices.into_iter().enumerate() {
+                tally.record(
+                    agents.len() + refined.len() + image_space.len() + r,
+                    figures,
+                );
+            }
+        }
         let (random, best) = views.references(&candidates, &mut rng)?;
         tally.record(tally.random_row(), random);
         tally.record(tally.oracle_row(), best);
@@ -1363,6 +1406,11 @@ fn reaching(
 /// The reaching row of a latent model planning by the GQN's image-space criterion.
 pub fn image_space_name(kind: ModelKind) -> String {
     format!("{} (image space)", kind.name())
+}
+
+/// The reaching row of a model's perfect-transition plan ([`TaskViews::encoded_choices`]).
+pub fn encoded_name(kind: ModelKind) -> String {
+    format!("{} (encoded views)", kind.name())
 }
 
 /// The reaching row of a model planning with the refined planner.

@@ -290,7 +290,27 @@ pub struct Transition {
     activation: LeakyRelu,
 }
 
+/// Maps every float parameter to a new one of the same value with a fresh id (trainable), so
+/// that a copy of a module trains apart from the original: burn's gradients and optimiser state
+/// are keyed by parameter id, which a clone shares.
+struct FreshParams;
+
+impl burn::module::ModuleMapper for FreshParams {
+    fn map_float<const D: usize>(
+        &mut self,
+        param: burn::module::Param<Tensor<D>>,
+    ) -> burn::module::Param<Tensor<D>> {
+        burn::module::Param::from_tensor(param.val())
+    }
+}
+
 impl Transition {
+    /// A copy of this transition with parameters of its own (same values, new ids): the refit's
+    /// starting point for the belief transition.
+    pub fn fresh_copy(&self) -> Self {
+        self.clone().map(&mut FreshParams)
+    }
+
     /// A transition of `latent`-dimensional states under 7-D actions, with `hidden` widths.
     pub fn new(latent: usize, hidden: &[usize], leaky_slope: f64, device: &Device) -> Self {
         let mut inputs = latent + crate::camera::POSE_LEN;

@@ -78,6 +78,18 @@ impl GenerativeModel for Gqn {
     fn decode_latent(&self, latent: Tensor<2>, pose: Tensor<2>) -> Tensor<4> {
         self.decode(latent, pose)
     }
+
+    fn imagined_latent(&self, _current: &Gaussian, _action: Tensor<2>) -> Option<Tensor<2>> {
+        None
+    }
+
+    fn with_belief_transition(self) -> Self {
+        self
+    }
+
+    fn only_belief_transition_trains(self) -> Self {
+        self.no_grad()
+    }
 }
 
 #[cfg(test)]

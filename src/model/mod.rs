@@ -255,10 +255,55 @@ pub trait GenerativeModel: Module + Sized {
     /// the shape columns, then the pose columns; see [`LatentLayout`]).
     fn posterior(&self, images: Tensor<4>) -> Gaussian;
 
-    /// The belief over the next latent after `action` `[N, 7]` from the posterior `current`,
-    /// through the transition's input at the posterior mean; `None` for a model without a
-    /// transition (the GQN, whose latent does not depend on the viewpoint).
+    /// The planner's belief over the next latent after `action` `[N, 7]` from the posterior
+    /// `current` (the transition's input at the posterior mean): the belief transition's where
+    /// [`refit`](crate::train::refit) fitted one to the encoder, else the jointly trained
+    /// transition's. `None` for a model without a transition (the GQN, whose latent does not
+    /// depend on the viewpoint).
     fn predict_belief(&self, current: &Gaussian, action: Tensor<2>) -> Option<Gaussian>;
+
+    /// The latent the decoder draws the view after `action` `[N, 7]` from, given the posterior
+    /// `current`: the mean of the jointly trained transition's prediction, whose latents decode
+    /// sharper than the belief transition's (the decoder was trained on them). `None` for a model
+    /// without a transition.
+    fn imagined_latent(&self, current: &Gaussian, action: Tensor<2>) -> Option<Tensor<2>>;
+
+    /// The loss of the refit ([`crate::train::refit`]) on `batch`: the mean KL from each next
+    /// view's posterior to the belief the planner predicts ([`predict_belief`]
+    /// (GenerativeModel::predict_belief)) from the first view's posterior after the batch's
+    /// action, over the columns the transition moves (`layout`'s pose columns). Both posteriors
+    /// are detached: the belief transition is fitted to the encoder as the planner uses it, from
+    /// the posterior mean. `None` for a model without a transition (the GQN).
+    fn transition_fit(&self, batch: &Observations, layout: LatentLayout) -> Option<Tensor<1>> {
+        let b = batch.len();
+        let both = self.posterior(Tensor::cat(
+            vec![batch.first.clone(), batch.next.clone()],
+            0,
+        ));
+        let both = Gaussian {
+            mean: both.mean.detach(),
+            log_var: both.log_var.detach(),
+        };
+        let predicted = self.predict_belief(&both.rows(0, b), batch.action.clone())?;
+        let columns = layout.pose_columns();
+        let (start, len) = (columns.start, columns.len());
+        Some(
+            both.rows(b, b)
+                .columns(start, len)
+                .kl_to(&predicted.columns(start, len))
+                .mean(),
+        )
+    }
+
+    /// The model with a belief transition (the planner's, see [`predict_belief`]
+    /// (GenerativeModel::predict_belief)): where it has none yet, a copy of the jointly trained
+    /// transition with parameters of its own, which the refit trains. The GQN, which has no
+    /// transition, as it is.
+    fn with_belief_transition(self) -> Self;
+
+    /// The model with every parameter but the belief transition's frozen (not tracked by
+    /// autodiff), so that the refit trains it alone; the GQN, which has none, entirely frozen.
+    fn only_belief_transition_trains(self) -> Self;
 
     /// Image means (unclamped, see [`to_image`]) of latents `[N, D]` seen from the absolute
     /// `pose` `[N, 7]` (only the GQN's decoder uses the pose).
@@ -274,10 +319,9 @@ pub trait GenerativeModel: Module + Sized {
     /// `[N, 7]`) from `images`, through posterior and transition means, as images in `[0, 1]`.
     fn predict(&self, images: Tensor<4>, action: Tensor<2>, next_pose: Tensor<2>) -> Tensor<4> {
         let current = self.posterior(images);
-        let latent = match self.predict_belief(&current, action) {
-            Some(next) => next.mean,
-            None => current.mean,
-        };
+        let latent = self
+            .imagined_latent(&current, action)
+            .unwrap_or(current.mean);
         to_image(self.decode_latent(latent, next_pose))
     }
 }
@@ -421,6 +465,72 @@ pub(crate) mod test_support {
         assert_eq!(reconstructed.dims(), [2, 3, 120, 120]);
         let predicted = model.predict(batch.first, batch.action, batch.next_pose);
         assert_eq!(predicted.dims(), [2, 3, 120, 120]);
+    }
+
+    /// Checks the refit's contract: a new belief transition predicts as the joint one does; a
+    /// refit step on [`GenerativeModel::transition_fit`] moves the planner's beliefs and
+    /// lowers the fit's loss, and leaves the encoder, the joint transition (the imagined
+    /// latents) and the decoder as they were (the copy trains apart from the original).
+    pub fn check_refit_trains_the_belief_transition_alone<M: GenerativeModel>() {
+        let device = Device::flex().autodiff();
+        device.seed(3);
+        let config = paper_config();
+        let layout = LatentLayout::of(M::KIND, &config);
+        let joint = M::init(&config, &device);
+        let batch = random_batch(4, false, &device);
+        let host = |t: Tensor<2>| t.into_data().try_into_vec::<f32>().unwrap();
+        let posterior = |m: &M| m.valid().posterior(batch.first.clone().inner());
+        let belief = |m: &M| {
+            host(
+                m.valid()
+                    .predict_belief(&posterior(m), batch.action.clone().inner())
+                    .unwrap()
+                    .mean,
+            )
+        };
+        let imagined = |m: &M| {
+            host(
+                m.valid()
+                    .imagined_latent(&posterior(m), batch.action.clone().inner())
+                    .unwrap(),
+            )
+        };
+        let decoded = |m: &M| {
+            let d = m
+                .valid()
+                .decode_latent(posterior(m).mean, batch.next_pose.clone().inner());
+            d.into_data().try_into_vec::<f32>().unwrap()
+        };
+        let fit = |m: &M| {
+            m.transition_fit(&batch, layout)
+                .unwrap()
+                .into_scalar::<f32>()
+        };
+        let mut model = joint.clone().with_belief_transition();
+        assert_eq!(belief(&model), belief(&joint), "{}", M::KIND);
+        assert_eq!(imagined(&model), imagined(&joint), "{}", M::KIND);
+        model = model.only_belief_transition_trains();
+        let before = fit(&model);
+        let mut optimizer = burn::optim::AdamConfig::new().init();
+        for _ in 0..5 {
+            let loss = model.transition_fit(&batch, layout).unwrap();
+            let grads = burn::optim::GradientsParams::from_grads(loss.backward(), &model);
+            model = optimizer.step(1e-2, model, grads);
+        }
+        assert!(fit(&model) < before, "{}: the fit did not fall", M::KIND);
+        assert_ne!(belief(&model), belief(&joint), "{}", M::KIND);
+        let same = |a: Vec<f32>, b: Vec<f32>, what: &str| assert_eq!(a, b, "{}: {what}", M::KIND);
+        same(
+            host(posterior(&model).mean),
+            host(posterior(&joint).mean),
+            "the encoder moved",
+        );
+        same(
+            imagined(&model),
+            imagined(&joint),
+            "the joint transition moved",
+        );
+        same(decoded(&model), decoded(&joint), "the decoder moved");
     }
 
     /// Checks which image each decoded row of the objective is scored against: the

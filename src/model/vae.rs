@@ -13,6 +13,9 @@ pub struct Vae {
     latent: GaussianHead,
     decoder: ConvDecoder,
     transition: Transition,
+    /// The planner's transition, fitted to the encoder by `refit` (see
+    /// [`GenerativeModel::predict_belief`]); `None` until then, and the planner uses `transition`.
+    belief_transition: Option<Transition>,
 }
 
 impl GenerativeModel for Vae {
@@ -31,6 +34,7 @@ impl GenerativeModel for Vae {
                 slope,
                 device,
             ),
+            belief_transition: None,
         }
     }
 
@@ -62,11 +66,34 @@ impl GenerativeModel for Vae {
     }
 
     fn predict_belief(&self, current: &Gaussian, action: Tensor<2>) -> Option<Gaussian> {
-        Some(self.transition.forward(current.mean.clone(), action))
+        let transition = self.belief_transition.as_ref().unwrap_or(&self.transition);
+        Some(transition.forward(current.mean.clone(), action))
+    }
+
+    fn imagined_latent(&self, current: &Gaussian, action: Tensor<2>) -> Option<Tensor<2>> {
+        Some(self.transition.forward(current.mean.clone(), action).mean)
     }
 
     fn decode_latent(&self, latent: Tensor<2>, _pose: Tensor<2>) -> Tensor<4> {
         self.decoder.forward(latent)
+    }
+
+    fn with_belief_transition(self) -> Self {
+        match self.belief_transition {
+            Some(_) => self,
+            None => Self {
+                belief_transition: Some(self.transition.fresh_copy()),
+                ..self
+            },
+        }
+    }
+
+    fn only_belief_transition_trains(self) -> Self {
+        let belief_transition = self.belief_transition.clone();
+        Self {
+            belief_transition,
+            ..self.no_grad()
+        }
     }
 }
 
@@ -80,5 +107,10 @@ mod tests {
     #[test]
     fn reconstruction_and_prediction_rows_meet_their_own_targets() {
         super::super::test_support::check_rows_meet_their_targets::<super::Vae>();
+    }
+
+    #[test]
+    fn the_refit_trains_the_belief_transition_alone() {
+        super::super::test_support::check_refit_trains_the_belief_transition_alone::<super::Vae>();
     }
 }

@@ -15,6 +15,9 @@ pub struct Vaesp {
     pose: GaussianHead,
     decoder: ConvDecoder,
     transition: Transition,
+    /// The planner's transition, fitted to the encoder by `refit` (see
+    /// [`GenerativeModel::predict_belief`]); `None` until then, and the planner uses `transition`.
+    belief_transition: Option<Transition>,
 }
 
 /// The shape and pose beliefs of a batch of images.
@@ -27,6 +30,12 @@ pub struct ShapePose {
 }
 
 impl Vaesp {
+    /// The shape and pose column counts of a whole-latent belief.
+    fn column_sizes(&self, belief: &Gaussian) -> (usize, usize) {
+        let shape_dim = self.shape.mean.weight.val().dims()[1];
+        (shape_dim, belief.mean.dims()[1] - shape_dim)
+    }
+
     /// Shape and pose beliefs of `images` `[N, 3, 120, 120]`.
     pub fn encode(&self, images: Tensor<4>) -> ShapePose {
         let features = self.encoder.forward(images);
@@ -133,6 +142,7 @@ impl GenerativeModel for Vaesp {
             pose: GaussianHead::new(features, config.pose_dim, device),
             decoder: ConvDecoder::new(latent, &config.encoder_channels, slope, device),
             transition: Transition::new(config.pose_dim, &config.transition_hidden, slope, device),
+            belief_transition: None,
         }
     }
 
@@ -147,16 +157,44 @@ impl GenerativeModel for Vaesp {
 
     fn predict_belief(&self, current: &Gaussian, action: Tensor<2>) -> Option<Gaussian> {
         // The shape does not change when the camera moves: only the pose columns transition.
-        let shape_dim = self.shape.mean.weight.val().dims()[1];
-        let pose_dim = current.mean.dims()[1] - shape_dim;
+        let (shape_dim, pose_dim) = self.column_sizes(current);
+        let transition = self.belief_transition.as_ref().unwrap_or(&self.transition);
+        let pose = transition.forward(current.columns(shape_dim, pose_dim).mean, action);
+        Some(Gaussian::concat(vec![current.columns(0, shape_dim), pose]))
+    }
+
+    fn imagined_latent(&self, current: &Gaussian, action: Tensor<2>) -> Option<Tensor<2>> {
+        let (shape_dim, pose_dim) = self.column_sizes(current);
         let pose = self
             .transition
-            .forward(current.columns(shape_dim, pose_dim).mean, action);
-        Some(Gaussian::concat(vec![current.columns(0, shape_dim), pose]))
+            .forward(current.columns(shape_dim, pose_dim).mean, action)
+            .mean;
+        Some(Tensor::cat(
+            vec![current.mean.clone().narrow(1, 0, shape_dim), pose],
+            1,
+        ))
     }
 
     fn decode_latent(&self, latent: Tensor<2>, _pose: Tensor<2>) -> Tensor<4> {
         self.decoder.forward(latent)
+    }
+
+    fn with_belief_transition(self) -> Self {
+        match self.belief_transition {
+            Some(_) => self,
+            None => Self {
+                belief_transition: Some(self.transition.fresh_copy()),
+                ..self
+            },
+        }
+    }
+
+    fn only_belief_transition_trains(self) -> Self {
+        let belief_transition = self.belief_transition.clone();
+        Self {
+            belief_transition,
+            ..self.no_grad()
+        }
     }
 }
 
@@ -169,6 +207,11 @@ mod tests {
     #[test]
     fn shapes() {
         check_model_shapes::<Vaesp>();
+    }
+
+    #[test]
+    fn the_refit_trains_the_belief_transition_alone() {
+        super::super::test_support::check_refit_trains_the_belief_transition_alone::<Vaesp>();
     }
 
     fn values(t: Tensor<1>) -> Vec<f32> {

@@ -7,6 +7,7 @@
 mod held_out;
 mod metrics;
 mod pictures;
+pub mod refit;
 pub mod run_folder;
 
 use std::net::SocketAddr;
@@ -900,6 +901,7 @@ fn save_checkpoint<M: GenerativeModel>(
                 .as_ref()
                 .map(|m| serde_json::to_value(m).expect("metrics serialise")),
             best_held_out: state.best_held_out,
+            refit: None,
         },
         model: model_bytes,
         optimizer: optimizer_bytes,

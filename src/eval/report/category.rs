@@ -353,7 +353,7 @@ fn image_space_note(candidates: usize) -> String {
         return String::new();
     }
     format!(
-        " The `(image space)` rows score the VAE and VAEsp by the GQN's criterion (the view each imagines after the candidate's action) over the first {candidates} of the same candidates, so that they separate what the model does from what the criterion does."
+        " The `(image space)` rows score the VAE and VAEsp by the GQN's criterion (the view each imagines after the candidate's action) over the first {candidates} of the same candidates, so that they separate what the model does from what the criterion does. The `(encoded views)` rows score the same {candidates} candidates by the model's own latent criterion, but with each candidate's belief the posterior of the agent's object rendered there instead of the transition's prediction: what a transition that predicted the encoder's belief exactly would reach. The gap from the model's row to it is the transition's; the gap from it to the oracle is the encoder's (the preferred image's pose latent is not the one the agent's own object has there)."
     )
 }
 
