@@ -323,8 +323,9 @@ impl ModelRecipe {
 }
 
 /// The models under `runs`, found through each checkpoint's own metadata (category and kind),
-/// for `category`, in the paper's order. Folders without a checkpoint are skipped; two
-/// checkpoints of the same category and kind are an error.
+/// for `category`, in the paper's order. Folders without a checkpoint, and runs still training
+/// (a `checkpoint.ckpt` short of its steps, no `model.ckpt`), are skipped; two checkpoints of the
+/// same category and kind are an error.
 pub fn find_models(runs: &Path, category: Category) -> Result<Vec<(ModelKind, PathBuf)>> {
     if !runs.is_dir() {
         bail!(
@@ -345,6 +346,15 @@ pub fn find_models(runs: &Path, category: Category) -> Result<Vec<(ModelKind, Pa
         };
         let meta = Checkpoint::load(&file)?.meta;
         if meta.config.category != category {
+            continue;
+        }
+        if !file.ends_with(crate::checkpoint::files::MODEL) && meta.step < meta.config.train.steps {
+            tracing::info!(
+                "skipping {}: a run still training (step {} of {}, no model.ckpt yet)",
+                dir.display(),
+                meta.step,
+                meta.config.train.steps
+            );
             continue;
         }
         let rank = ModelKind::ALL
@@ -1592,6 +1602,43 @@ pub(crate) mod tests {
             angular_values: mse_values.clone(),
             mse_values,
         }
+    }
+
+    #[test]
+    fn runs_still_training_are_skipped_and_finished_ones_found() {
+        use crate::checkpoint::files;
+        let runs = tempfile::tempdir().unwrap();
+        let config = TrainConfig::for_category(Category::Can);
+        let save = |folder: &str, file: &str, kind: ModelKind, step: u64| {
+            let dir = runs.path().join(folder);
+            std::fs::create_dir_all(&dir).unwrap();
+            let agent = Agent::untrained(kind, config.clone(), 0, &Device::flex());
+            Checkpoint {
+                meta: crate::checkpoint::CheckpointMeta {
+                    step,
+                    ..agent.meta().clone()
+                },
+                model: Vec::new(),
+                optimizer: Vec::new(),
+            }
+            .save(&dir.join(file))
+            .unwrap();
+        };
+        // A training checkpoint short of its steps: a run another process is still training.
+        save("can-vae", files::CHECKPOINT, ModelKind::Vae, 10);
+        assert!(find_models(runs.path(), Category::Can).unwrap().is_empty());
+        // Its finished model is found, and so is a run stopped at its last step.
+        save("can-vae", files::MODEL, ModelKind::Vae, config.train.steps);
+        save(
+            "can-gqn",
+            files::CHECKPOINT,
+            ModelKind::Gqn,
+            config.train.steps,
+        );
+        let found = find_models(runs.path(), Category::Can).unwrap();
+        assert_eq!(found.len(), 2, "{found:?}");
+        assert!(found[0].1.ends_with("can-vae/model.ckpt"), "{found:?}");
+        assert!(found[1].1.ends_with("can-gqn/checkpoint.ckpt"), "{found:?}");
     }
 
     /// Bottle results whose one-step tables (random and nearby moves alike) hold one row per
