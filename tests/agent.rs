@@ -693,7 +693,7 @@ fn a_refit_fits_the_planner_s_transition_and_leaves_the_imagined_views_as_they_w
     // In place, a folder without its training checkpoint would lose its only joint weights.
     let err = failure(&["refit", "--run", &path(&joint)]);
     assert!(err.contains("pass --out"), "{err}");
-    let refit = dir.path().join("refit");
+    let refit = dir.path().join("runs").join("can-vaesp");
     let out = succeed(&[
         "refit",
         "--run",
@@ -737,6 +737,36 @@ fn a_refit_fits_the_planner_s_transition_and_leaves_the_imagined_views_as_they_w
     );
     assert_eq!(a.image.as_slice(), b.image.as_slice());
     assert_ne!(a.belief.mean, b.belief.mean);
+
+    // The evaluation says how the model plans.
+    let report = dir.path().join("report");
+    eval::evaluate(&EvalOptions {
+        runs: dir.path().join("runs"),
+        out: report.clone(),
+        categories: vec![Category::Can],
+        protocol: Protocol {
+            observations: 4,
+            meshes: 2,
+            candidates: 16,
+            reach_steps: 0,
+            latent_views: 4,
+            refine_rounds: 0,
+            image_space_candidates: 8,
+            ..Protocol::default()
+        },
+        test_objects: TestObjects::FromConfig,
+        device: ComputeDevice::Cpu,
+    })
+    .unwrap();
+    let results: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(report.join("results.json")).unwrap())
+            .unwrap();
+    assert_eq!(results["models"]["vaesp"]["recipe"]["refit"]["steps"], 40);
+    let text = std::fs::read_to_string(report.join("report.md")).unwrap();
+    assert!(
+        text.contains("a belief transition fitted to the frozen encoder"),
+        "{text}"
+    );
 
     // A refit starts from joint weights, and the GQN has no transition.
     let err = failure(&["refit", "--run", &path(&refit)]);

@@ -304,10 +304,15 @@ pub struct ModelRecipe {
     pub lr_schedule: crate::config::LrSchedule,
     /// The run's seed (weights, instances, viewpoints, latent noise).
     pub seed: u64,
+    /// The belief transition fitted for the planner after training (`shapepose refit`), if any;
+    /// absent from results written before it existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub refit: Option<crate::checkpoint::RefitRecord>,
 }
 
 impl ModelRecipe {
-    /// The recipe of a run configured by `config`.
+    /// The recipe of a run configured by `config` (without a refit: that is in the checkpoint's
+    /// metadata, not the configuration).
     pub fn of(config: &TrainConfig) -> Self {
         Self {
             train_instances: config.data.train_instances,
@@ -318,6 +323,7 @@ impl ModelRecipe {
             batch_size: config.train.batch_size,
             lr_schedule: config.train.lr_schedule,
             seed: config.seed,
+            refit: None,
         }
     }
 }
@@ -576,7 +582,10 @@ fn model_entries(
                     checkpoint: path.clone(),
                     step: agent.meta().step,
                     parameters: agent.meta().parameters,
-                    recipe: Some(ModelRecipe::of(agent.config())),
+                    recipe: Some(ModelRecipe {
+                        refit: agent.meta().refit,
+                        ..ModelRecipe::of(agent.config())
+                    }),
                 },
             )
         })

@@ -174,6 +174,25 @@ fn departures_section(md: &mut String, r: &CategoryResults) {
             }
         ))
     );
+    let refitted = recipes
+        .iter()
+        .any(|(_, recipe)| recipe.is_some_and(|r| r.refit.is_some()));
+    if refitted {
+        let _ = writeln!(
+            md,
+            "- **The planner's transition** — paper: the jointly trained transition; here: {}.",
+            per_model(&|recipe| match &recipe.refit {
+                None => "the jointly trained one (the GQN plans without one)".into(),
+                Some(refit) => format!(
+                    "a belief transition fitted to the frozen encoder after training (`shapepose refit`: {} steps × {} view pairs; held-out transition KL {:.0} → {:.0} nats), the jointly trained one still drawing the imagined views",
+                    refit.steps,
+                    refit.batch_size,
+                    refit.held_out_kl_before,
+                    refit.held_out_kl_after
+                ),
+            })
+        );
+    }
     let _ = writeln!(
         md,
         "- **Seeds** — paper: none stated, one run per model; here: training seed {}, one run per model; this evaluation's seed {}.\n",
