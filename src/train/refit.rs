@@ -66,13 +66,15 @@ pub struct RefitOptions {
 }
 
 impl Default for RefitOptions {
-    /// 1,500 steps of 128 pairs at 1e-3 (the generalising can VAEsp: held-out transition KL 196
-    /// -> 20 nats in 300 steps, 17 in 1,500; reach 0.0046 -> 0.0037, docs/training.md).
+    /// 4,000 steps of 128 pairs at 1e-3. On the generalising can VAEsp the held-out transition KL
+    /// fell 196 -> 20 nats in 300 steps and 17 in 1,500 (reach 0.0046 -> 0.0037); on the mug,
+    /// 1,500 steps left the 5-step closed loop 21.7 degrees from the goal, 4,000 steps 10.7
+    /// (docs/training.md).
     fn default() -> Self {
         Self {
             run: PathBuf::new(),
             out: None,
-            steps: 1_500,
+            steps: 4_000,
             batch_size: 128,
             learning_rate: 1e-3,
             device: ComputeDevice::Cpu,
@@ -89,8 +91,8 @@ pub struct RefitSummary {
     pub record: RefitRecord,
 }
 
-/// Refits the transition of the model in `options.run` and writes the result (see the module
-/// documentation).
+/// Fits a belief transition to the encoder of the finished model in `options.run` and writes the
+/// result (see the module documentation).
 pub fn refit(options: &RefitOptions) -> Result<RefitSummary> {
     ensure!(options.steps > 0, "a refit needs at least one step");
     ensure!(
@@ -124,7 +126,8 @@ pub fn refit(options: &RefitOptions) -> Result<RefitSummary> {
 }
 
 /// The joint training's weights in `run`: `checkpoint.ckpt`, else `model.ckpt`; refused when
-/// they were refitted already (a refit starts from the joint weights, so that it can be rerun).
+/// they were refitted already (a refit starts from the joint weights, so that it can be rerun)
+/// or the run has not finished.
 fn joint_checkpoint(run: &Path) -> Result<(PathBuf, Checkpoint)> {
     let source = crate::checkpoint::find_checkpoint(run, [files::CHECKPOINT, files::MODEL])?;
     let checkpoint = Checkpoint::load(&source)?;
@@ -133,6 +136,14 @@ fn joint_checkpoint(run: &Path) -> Result<(PathBuf, Checkpoint)> {
             "{} was refitted already; refit the run's joint weights (its {}) instead",
             source.display(),
             files::CHECKPOINT
+        );
+    }
+    let (step, steps) = (checkpoint.meta.step, checkpoint.meta.config.train.steps);
+    if step < steps {
+        bail!(
+            "{} is a run still training (step {step} of {steps}); finish it ({}) before refitting",
+            source.display(),
+            super::run_folder::resume_command(checkpoint.meta.model.name(), run)
         );
     }
     Ok((source, checkpoint))
