@@ -295,3 +295,43 @@ fn held_out_pairs(
         .context("cannot render the refit's held-out pairs")?;
     Ok(batch.into_observations(&device.clone().inner()))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::agent::Agent;
+    use crate::mesh::procedural::Category;
+
+    /// A checkpoint file of an untrained can VAE at `step` in `dir`, named `file`, of a run of
+    /// `steps` steps.
+    fn save(dir: &Path, file: &str, step: u64, steps: u64) {
+        let mut config = TrainConfig::for_category(Category::Can);
+        config.train.steps = steps;
+        let agent = Agent::untrained(ModelKind::Vae, config, 0, &Device::flex());
+        Checkpoint {
+            meta: crate::checkpoint::CheckpointMeta {
+                step,
+                ..agent.meta().clone()
+            },
+            model: Vec::new(),
+            optimizer: Vec::new(),
+        }
+        .save(&dir.join(file))
+        .unwrap();
+    }
+
+    #[test]
+    fn a_run_still_training_is_refused_and_named_with_its_resume_command() {
+        let dir = tempfile::tempdir().unwrap();
+        save(dir.path(), files::CHECKPOINT, 10, 4000);
+        let err = joint_checkpoint(dir.path()).unwrap_err().to_string();
+        assert!(
+            err.contains("still training (step 10 of 4000)") && err.contains("--resume"),
+            "{err}"
+        );
+        // At its last step the run is finished, and its joint weights are the refit's source.
+        save(dir.path(), files::CHECKPOINT, 4000, 4000);
+        let (source, _) = joint_checkpoint(dir.path()).unwrap();
+        assert!(source.ends_with(files::CHECKPOINT));
+    }
+}
