@@ -321,6 +321,29 @@ pub fn model_from_checkpoint<M: GenerativeModel>(
     Ok((model, checkpoint.meta))
 }
 
+/// Checkpoint files for tests that need a run folder without training one.
+#[cfg(test)]
+pub(crate) mod test_support {
+    use super::*;
+
+    /// Writes to `path` a checkpoint of an untrained `kind` model with `config`, at `step`, holding
+    /// metadata only (no weights): enough for what reads a checkpoint's metadata.
+    pub(crate) fn save_metadata_only(path: &Path, kind: ModelKind, config: TrainConfig, step: u64) {
+        let device = burn::prelude::Device::flex();
+        let agent = crate::agent::Agent::untrained(kind, config, 0, &device);
+        Checkpoint {
+            meta: CheckpointMeta {
+                step,
+                ..agent.meta().clone()
+            },
+            model: Vec::new(),
+            optimizer: Vec::new(),
+        }
+        .save(path)
+        .unwrap();
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -105,7 +105,7 @@ pub(super) fn by_efe(efe: &[f32]) -> impl Fn(&usize, &usize) -> std::cmp::Orderi
 
 /// Indices of the `count` (at least 1) lowest-EFE candidates by [`by_efe`], in no particular
 /// order: a selection, not a sort.
-pub(super) fn lowest(efe: &[f32], count: usize) -> Vec<usize> {
+pub(crate) fn lowest(efe: &[f32], count: usize) -> Vec<usize> {
     let count = count.clamp(1, efe.len());
     let mut order: Vec<usize> = (0..efe.len()).collect();
     if count < order.len() {

@@ -1169,13 +1169,12 @@ impl<'a> TaskViews<'a> {
             .iter()
             .map(|agent| {
                 let efe = agent.encoded_efe(&self.preferred, &rendered)?;
-                let best = efe
-                    .iter()
-                    .enumerate()
-                    .filter(|(_, e)| !e.is_nan())
-                    .min_by(|a, b| a.1.total_cmp(b.1))
-                    .map(|(i, _)| i)
-                    .context("every encoded candidate's EFE is NaN: the encoder's outputs are not finite")?;
+                // The planner's own choice rule: the lowest EFE, NaN worst, ties to the first.
+                let best = crate::agent::search::lowest(&efe, 1)[0];
+                ensure!(
+                    !efe[best].is_nan(),
+                    "every encoded candidate's EFE is NaN: the encoder's outputs are not finite"
+                );
                 Ok((
                     mse(rendered.view(best), self.target.view(0)),
                     angular_error(&candidates[best], &self.task.preferred),
@@ -1616,22 +1615,13 @@ pub(crate) mod tests {
     #[test]
     fn runs_still_training_are_skipped_and_finished_ones_found() {
         use crate::checkpoint::files;
+        use crate::checkpoint::test_support::save_metadata_only;
         let runs = tempfile::tempdir().unwrap();
         let config = TrainConfig::for_category(Category::Can);
         let save = |folder: &str, file: &str, kind: ModelKind, step: u64| {
             let dir = runs.path().join(folder);
             std::fs::create_dir_all(&dir).unwrap();
-            let agent = Agent::untrained(kind, config.clone(), 0, &Device::flex());
-            Checkpoint {
-                meta: crate::checkpoint::CheckpointMeta {
-                    step,
-                    ..agent.meta().clone()
-                },
-                model: Vec::new(),
-                optimizer: Vec::new(),
-            }
-            .save(&dir.join(file))
-            .unwrap();
+            save_metadata_only(&dir.join(file), kind, config.clone(), step);
         };
         // A training checkpoint short of its steps: a run another process is still training.
         save("can-vae", files::CHECKPOINT, ModelKind::Vae, 10);

@@ -3,7 +3,7 @@
 use burn::nn::{LeakyRelu, LeakyReluConfig, Linear, LinearConfig};
 use burn::prelude::*;
 
-use super::blocks::{ConvDecoder, ConvEncoder, Gaussian, GaussianHead};
+use super::blocks::{ConvDecoder, ConvEncoder, Gaussian, GaussianHead, Transition};
 use super::{GenerativeModel, ImageError, ModelKind, Noise, Objective, Observations};
 use crate::camera::POSE_LEN;
 use crate::config::ModelConfig;
@@ -83,12 +83,8 @@ impl GenerativeModel for Gqn {
         None
     }
 
-    fn with_belief_transition(self) -> Self {
-        self
-    }
-
-    fn only_belief_transition_trains(self) -> Self {
-        self.no_grad()
+    fn transition_slots(&mut self) -> Option<(&Transition, &mut Option<Transition>)> {
+        None
     }
 }
 

@@ -295,15 +295,33 @@ pub trait GenerativeModel: Module + Sized {
         )
     }
 
+    /// The jointly trained transition and the belief transition's slot (`None` until a refit),
+    /// for the refit's two steps below; `None` for a model without a transition (the GQN).
+    fn transition_slots(&mut self) -> Option<(&Transition, &mut Option<Transition>)>;
+
     /// The model with a belief transition (the planner's, see [`predict_belief`]
     /// (GenerativeModel::predict_belief)): where it has none yet, a copy of the jointly trained
     /// transition with parameters of its own, which the refit trains. The GQN, which has no
     /// transition, as it is.
-    fn with_belief_transition(self) -> Self;
+    fn with_belief_transition(mut self) -> Self {
+        if let Some((joint, belief @ None)) = self.transition_slots() {
+            *belief = Some(joint.fresh_copy());
+        }
+        self
+    }
 
     /// The model with every parameter but the belief transition's frozen (not tracked by
     /// autodiff), so that the refit trains it alone; the GQN, which has none, entirely frozen.
-    fn only_belief_transition_trains(self) -> Self;
+    fn only_belief_transition_trains(mut self) -> Self {
+        let belief = self
+            .transition_slots()
+            .and_then(|(_, belief)| belief.clone());
+        let mut frozen = self.no_grad();
+        if let Some((_, slot)) = frozen.transition_slots() {
+            *slot = belief;
+        }
+        frozen
+    }
 
     /// Image means (unclamped, see [`to_image`]) of latents `[N, D]` seen from the absolute
     /// `pose` `[N, 7]` (only the GQN's decoder uses the pose).

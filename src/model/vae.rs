@@ -78,22 +78,8 @@ impl GenerativeModel for Vae {
         self.decoder.forward(latent)
     }
 
-    fn with_belief_transition(self) -> Self {
-        match self.belief_transition {
-            Some(_) => self,
-            None => Self {
-                belief_transition: Some(self.transition.fresh_copy()),
-                ..self
-            },
-        }
-    }
-
-    fn only_belief_transition_trains(self) -> Self {
-        let belief_transition = self.belief_transition.clone();
-        Self {
-            belief_transition,
-            ..self.no_grad()
-        }
+    fn transition_slots(&mut self) -> Option<(&Transition, &mut Option<Transition>)> {
+        Some((&self.transition, &mut self.belief_transition))
     }
 }
 

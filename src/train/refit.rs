@@ -299,7 +299,7 @@ fn held_out_pairs(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::agent::Agent;
+    use crate::checkpoint::test_support::save_metadata_only;
     use crate::mesh::procedural::Category;
 
     /// A checkpoint file of an untrained can VAE at `step` in `dir`, named `file`, of a run of
@@ -307,17 +307,7 @@ mod tests {
     fn save(dir: &Path, file: &str, step: u64, steps: u64) {
         let mut config = TrainConfig::for_category(Category::Can);
         config.train.steps = steps;
-        let agent = Agent::untrained(ModelKind::Vae, config, 0, &Device::flex());
-        Checkpoint {
-            meta: crate::checkpoint::CheckpointMeta {
-                step,
-                ..agent.meta().clone()
-            },
-            model: Vec::new(),
-            optimizer: Vec::new(),
-        }
-        .save(&dir.join(file))
-        .unwrap();
+        save_metadata_only(&dir.join(file), ModelKind::Vae, config, step);
     }
 
     #[test]
