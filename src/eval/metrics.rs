@@ -152,7 +152,11 @@ pub fn ssim(a: &[f32], b: &[f32]) -> f64 {
 
 /// SSIM of two views in the models' format (`3 × 120 × 120`).
 pub fn view_ssim(a: &[f32], b: &[f32]) -> f64 {
-    debug_assert_eq!(a.len(), 3 * (IMAGE_SIZE * IMAGE_SIZE) as usize);
+    assert_eq!(
+        a.len(),
+        3 * (IMAGE_SIZE * IMAGE_SIZE) as usize,
+        "a view is 3 × 120 × 120 values"
+    );
     ssim(a, b)
 }
 

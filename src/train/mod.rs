@@ -245,7 +245,10 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
         }
         let started = Instant::now();
         let (batch, waited) = prefetcher.next_batch()?;
-        debug_assert_eq!(batch.step, state.step);
+        assert_eq!(
+            batch.step, state.step,
+            "the prefetcher delivered another step's batch"
+        );
         let observations = batch.into_observations(&device);
         let mut noise = Noise::for_step(config.seed, state.step, &device);
         let objective = model.objective(&observations, &mut noise, config.geco.image_error());
