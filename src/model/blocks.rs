@@ -69,17 +69,23 @@ impl Gaussian {
     /// scores point `k`.
     pub fn neg_log_density(&self, points: Tensor<2>) -> Tensor<1> {
         let [k, _] = points.dims();
-        let (mean, log_var) = if self.mean.dims()[0] == 1 && k != 1 {
-            (
-                self.mean.clone().repeat_dim(0, k),
-                self.log_var.clone().repeat_dim(0, k),
-            )
-        } else {
-            (self.mean.clone(), self.log_var.clone())
-        };
+        let [mean, log_var, var] = self.for_rows(k);
         let ln_2pi = (2.0 * std::f64::consts::PI).ln();
-        let terms = log_var.clone() + (points - mean).square() / log_var.exp() + ln_2pi;
+        let terms = log_var + (points - mean).square() / var + ln_2pi;
         terms.sum_dim(1).squeeze_dim::<1>(1).mul_scalar(0.5)
+    }
+
+    /// The mean, log-variance and variance that score `k` rows: a one-row belief's repeated `k`
+    /// times (its variance computed once, before the repeat: a planner scores thousands of
+    /// candidates against one goal), any other belief's as they are.
+    fn for_rows(&self, k: usize) -> [Tensor<2>; 3] {
+        let var = self.log_var.clone().exp();
+        let parts = [self.mean.clone(), self.log_var.clone(), var];
+        if self.mean.dims()[0] == 1 && k != 1 {
+            parts.map(|t| t.repeat_dim(0, k))
+        } else {
+            parts
+        }
     }
 
     /// The expected negative log density under this belief of a point drawn from each row of
@@ -90,16 +96,12 @@ impl Gaussian {
     /// mean. Broadcasts a one-row belief as `neg_log_density` does.
     pub fn expected_neg_log_density(&self, predicted: &Gaussian) -> Tensor<1> {
         let [k, _] = predicted.mean.dims();
-        let log_var = if self.log_var.dims()[0] == 1 && k != 1 {
-            self.log_var.clone().repeat_dim(0, k)
-        } else {
-            self.log_var.clone()
-        };
-        let spread = (predicted.log_var.clone().exp() / log_var.exp())
-            .sum_dim(1)
-            .squeeze_dim::<1>(1)
-            .mul_scalar(0.5);
-        self.neg_log_density(predicted.mean.clone()) + spread
+        let [mean, log_var, var] = self.for_rows(k);
+        let ln_2pi = (2.0 * std::f64::consts::PI).ln();
+        let terms = log_var
+            + ((predicted.mean.clone() - mean).square() + predicted.log_var.clone().exp()) / var
+            + ln_2pi;
+        terms.sum_dim(1).squeeze_dim::<1>(1).mul_scalar(0.5)
     }
 
     /// Columns `start..start + len` of the belief (a part of the latent, e.g. the VAEsp's pose).
@@ -337,7 +339,6 @@ impl Transition {
     /// as one [`kernels::dense_stack`], block by block in cache; in training, and on other
     /// devices, as burn's layers ([`forward_by_layers`](Self::forward_by_layers)).
     pub fn forward(&self, state: Tensor<2>, action: Tensor<2>) -> Gaussian {
-        let x = Tensor::cat(vec![state, action], 1);
         let slope = Some(self.activation.negative_slope as f32);
         let mut stack: Vec<_> = self
             .layers
@@ -351,7 +352,7 @@ impl Transition {
             parts: vec![&self.head.mean, &self.head.log_var],
             slope: None,
         });
-        match kernels::dense_stack(&x, &stack) {
+        match kernels::dense_stack(&[&state, &action], &stack) {
             Some(both) => {
                 let latent = both.dims()[1] / 2;
                 let (lo, hi) = LOG_VAR_RANGE;
@@ -360,7 +361,7 @@ impl Transition {
                     log_var: both.narrow(1, latent, latent).clamp(lo, hi),
                 }
             }
-            None => self.forward_by_layers(x),
+            None => self.forward_by_layers(Tensor::cat(vec![state, action], 1)),
         }
     }
 
@@ -432,7 +433,7 @@ mod tests {
         let action = Tensor::<2>::random([250, 7], normal, &device);
         let x = Tensor::cat(vec![state.clone(), action.clone()], 1);
         let fused_runs = kernels::dense_stack(
-            &x,
+            &[&x],
             &[kernels::DenseLayer {
                 parts: vec![&transition.layers[0]],
                 slope: None,

@@ -15,7 +15,7 @@
 
 use std::arch::x86_64::*;
 
-use super::tiling::{at, dot_tiles, pack_panels, row_products};
+use super::tiling::{Epilogue, at, dot_tiles, pack_panels, row_products};
 
 /// Rows of `A` per panel of [`product`]: 6 × 2 accumulators, 2 loads of `B` and a broadcast fill
 /// 15 of the 16 vector registers.
@@ -43,50 +43,97 @@ unsafe fn strips<const PACKED: bool>(
     (m, n): (usize, usize),
     panel: impl Fn(usize) -> *const f32,
     a_rs: usize,
-    b: &[f32],
-    b_rows: &[usize],
-    c: &mut [f32],
-    c_rs: usize,
+    (b, b_rows): (&[f32], &[usize]),
+    (c, c_rs): (&mut [f32], usize),
+    epilogue: Epilogue,
 ) {
     for j in (0..n).step_by(STRIP) {
         let width = STRIP.min(n - j);
-        // SAFETY: `strips` is only inlined into functions with AVX2 enabled.
-        let masks = unsafe { [lanes(width), lanes(width.saturating_sub(8))] };
+        // SAFETY: `strips` is only inlined into functions with AVX2 enabled, and the epilogue's
+        // bias holds `n` values (caller's contract), of which the masks read the strip's.
+        let (masks, finish) = unsafe {
+            let masks = [lanes(width), lanes(width.saturating_sub(8))];
+            (masks, Finish::of(epilogue, j, masks))
+        };
         for p in 0..m.div_ceil(ROWS) {
             let rows = ROWS.min(m - p * ROWS);
             // SAFETY: the strip's columns `j..j + width` and the panel's rows lie inside `B` and
             // `C` (caller's contract); masked lanes are neither read nor written.
             unsafe {
-                let b = b.as_ptr().add(j);
-                let c = c.as_mut_ptr().add(p * ROWS * c_rs + j);
+                let b = (b.as_ptr().add(j), b_rows);
+                let c = (c.as_mut_ptr().add(p * ROWS * c_rs + j), c_rs);
                 let a = (panel(p), a_rs);
                 let full = width == STRIP;
                 match (rows, full) {
-                    (6, true) => strip_kernel::<6, true, PACKED>(a, b, b_rows, masks, c, c_rs),
-                    (6, false) => strip_kernel::<6, false, PACKED>(a, b, b_rows, masks, c, c_rs),
-                    (5, _) => strip_kernel::<5, false, PACKED>(a, b, b_rows, masks, c, c_rs),
-                    (4, _) => strip_kernel::<4, false, PACKED>(a, b, b_rows, masks, c, c_rs),
-                    (3, _) => strip_kernel::<3, false, PACKED>(a, b, b_rows, masks, c, c_rs),
-                    (2, _) => strip_kernel::<2, false, PACKED>(a, b, b_rows, masks, c, c_rs),
-                    _ => strip_kernel::<1, false, PACKED>(a, b, b_rows, masks, c, c_rs),
+                    (6, true) => strip_kernel::<6, true, PACKED>(a, b, masks, finish, c),
+                    (6, false) => strip_kernel::<6, false, PACKED>(a, b, masks, finish, c),
+                    (5, _) => strip_kernel::<5, false, PACKED>(a, b, masks, finish, c),
+                    (4, _) => strip_kernel::<4, false, PACKED>(a, b, masks, finish, c),
+                    (3, _) => strip_kernel::<3, false, PACKED>(a, b, masks, finish, c),
+                    (2, _) => strip_kernel::<2, false, PACKED>(a, b, masks, finish, c),
+                    _ => strip_kernel::<1, false, PACKED>(a, b, masks, finish, c),
                 }
             }
         }
     }
 }
 
-/// `R` rows × one strip of [`product`]: `c[i][0..16] = Σₖ A[i][k] · b[k][0..16]` (`A[i][k]` at
-/// `a + at::<PACKED, ROWS>(i, k, a_rs)`); with
-/// `FULL` every lane is read and written, otherwise only those of `masks`.
+/// An [`Epilogue`] in registers for one strip: the strip's 16 bias values and the slope.
+#[derive(Clone, Copy)]
+struct Finish {
+    bias: Option<[__m256; 2]>,
+    slope: Option<__m256>,
+}
+
+impl Finish {
+    /// The epilogue of the strip whose first column is `j` (`masks` its lanes).
+    ///
+    /// # Safety
+    /// The bias, if any, must hold the strip's unmasked columns.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn of(epilogue: Epilogue, j: usize, masks: [__m256i; 2]) -> Self {
+        let bias = match epilogue.bias {
+            // SAFETY: the unmasked lanes lie inside the bias (caller's contract).
+            Some(bias) => unsafe {
+                let at = bias.as_ptr().add(j);
+                Some([
+                    _mm256_maskload_ps(at, masks[0]),
+                    _mm256_maskload_ps(at.add(8), masks[1]),
+                ])
+            },
+            None => None,
+        };
+        let slope = epilogue.slope.map(|slope| _mm256_set1_ps(slope));
+        Self { bias, slope }
+    }
+
+    /// Vector `v` of a row's sums, finished: plus the bias, then through the LeakyReLU (`x` where
+    /// `x > 0`, else `slope · x`, as `host::leaky_relu`).
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    fn apply(self, v: usize, mut x: __m256) -> __m256 {
+        if let Some(bias) = self.bias {
+            x = _mm256_add_ps(x, bias[v]);
+        }
+        if let Some(slope) = self.slope {
+            let positive = _mm256_cmp_ps::<_CMP_GT_OQ>(x, _mm256_setzero_ps());
+            x = _mm256_blendv_ps(_mm256_mul_ps(x, slope), x, positive);
+        }
+        x
+    }
+}
+
+/// `R` rows × one strip of [`product`]: `c[i][0..16] = finish(Σₖ A[i][k] · b[k][0..16])`
+/// (`A[i][k]` at `a + at::<PACKED, ROWS>(i, k, a_rs)`); with `FULL` every lane is read and
+/// written, otherwise only those of `masks`.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
 unsafe fn strip_kernel<const R: usize, const FULL: bool, const PACKED: bool>(
     (a, a_rs): (*const f32, usize),
-    b: *const f32,
-    b_rows: &[usize],
+    (b, b_rows): (*const f32, &[usize]),
     masks: [__m256i; 2],
-    c: *mut f32,
-    c_rs: usize,
+    finish: Finish,
+    (c, c_rs): (*mut f32, usize),
 ) {
     // SAFETY (whole body): pointers as promised by `product`.
     unsafe {
@@ -112,10 +159,11 @@ unsafe fn strip_kernel<const R: usize, const FULL: bool, const PACKED: bool>(
         for (i, acc) in acc.iter().enumerate() {
             let row = c.add(i * c_rs);
             for v in 0..2 {
+                let x = finish.apply(v, acc[v]);
                 if FULL {
-                    _mm256_storeu_ps(row.add(8 * v), acc[v]);
+                    _mm256_storeu_ps(row.add(8 * v), x);
                 } else {
-                    _mm256_maskstore_ps(row.add(8 * v), masks[v], acc[v]);
+                    _mm256_maskstore_ps(row.add(8 * v), masks[v], x);
                 }
             }
         }

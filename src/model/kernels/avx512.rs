@@ -20,7 +20,7 @@
 
 use std::arch::x86_64::*;
 
-use super::tiling::{at, dot_tiles, pack_panels, row_products};
+use super::tiling::{Epilogue, at, dot_tiles, pack_panels, row_products};
 
 /// Rows of `A` per panel of [`product`]: 6 × 4 accumulators, 4 loads of `B` and a broadcast
 /// fill 29 of the 32 vector registers.
@@ -48,47 +48,97 @@ unsafe fn strips<const PACKED: bool>(
     (m, n): (usize, usize),
     panel: impl Fn(usize) -> *const f32,
     a_rs: usize,
-    b: &[f32],
-    b_rows: &[usize],
-    c: &mut [f32],
-    c_rs: usize,
+    (b, b_rows): (&[f32], &[usize]),
+    (c, c_rs): (&mut [f32], usize),
+    epilogue: Epilogue,
 ) {
     for j in (0..n).step_by(STRIP) {
         let width = STRIP.min(n - j);
         let masks = [0, 16, 32, 48].map(|v| lanes(width.saturating_sub(v)));
+        // SAFETY: `strips` is only inlined into functions with AVX-512 enabled, and the
+        // epilogue's bias holds `n` values (caller's contract), of which the masks read the
+        // strip's.
+        let finish = unsafe { Finish::of(epilogue, j, masks) };
         for p in 0..m.div_ceil(ROWS) {
             let rows = ROWS.min(m - p * ROWS);
             // SAFETY: the strip's columns `j..j + width` and the panel's rows lie inside `B` and
             // `C` (caller's contract); masked lanes are neither read nor written.
             unsafe {
-                let b = b.as_ptr().add(j);
-                let c = c.as_mut_ptr().add(p * ROWS * c_rs + j);
+                let b = (b.as_ptr().add(j), b_rows);
+                let c = (c.as_mut_ptr().add(p * ROWS * c_rs + j), c_rs);
                 let a = (panel(p), a_rs);
                 match rows {
-                    6 => strip_kernel::<6, PACKED>(a, b, b_rows, masks, c, c_rs),
-                    5 => strip_kernel::<5, PACKED>(a, b, b_rows, masks, c, c_rs),
-                    4 => strip_kernel::<4, PACKED>(a, b, b_rows, masks, c, c_rs),
-                    3 => strip_kernel::<3, PACKED>(a, b, b_rows, masks, c, c_rs),
-                    2 => strip_kernel::<2, PACKED>(a, b, b_rows, masks, c, c_rs),
-                    _ => strip_kernel::<1, PACKED>(a, b, b_rows, masks, c, c_rs),
+                    6 => strip_kernel::<6, PACKED>(a, b, masks, finish, c),
+                    5 => strip_kernel::<5, PACKED>(a, b, masks, finish, c),
+                    4 => strip_kernel::<4, PACKED>(a, b, masks, finish, c),
+                    3 => strip_kernel::<3, PACKED>(a, b, masks, finish, c),
+                    2 => strip_kernel::<2, PACKED>(a, b, masks, finish, c),
+                    _ => strip_kernel::<1, PACKED>(a, b, masks, finish, c),
                 }
             }
         }
     }
 }
 
-/// `R` rows × one strip of [`product`]: `c[i][0..64] = Σₖ A[i][k] · b[k][0..64]` (`A[i][k]` at
-/// `a + at::<PACKED, ROWS>(i, k, a_rs)`), lanes outside `masks` untouched.
+/// An [`Epilogue`] in registers for one strip: the strip's 64 bias values and the slope.
+#[derive(Clone, Copy)]
+struct Finish {
+    bias: Option<[__m512; 4]>,
+    slope: Option<__m512>,
+}
+
+impl Finish {
+    /// The epilogue of the strip whose first column is `j` (`masks` its lanes).
+    ///
+    /// # Safety
+    /// The bias, if any, must hold the strip's unmasked columns.
+    #[target_feature(enable = "avx512f,avx512vl")]
+    unsafe fn of(epilogue: Epilogue, j: usize, masks: [__mmask16; 4]) -> Self {
+        let bias = match epilogue.bias {
+            // SAFETY: the unmasked lanes lie inside the bias (caller's contract).
+            Some(bias) => unsafe {
+                let at = bias.as_ptr().add(j);
+                Some([
+                    _mm512_maskz_loadu_ps(masks[0], at),
+                    _mm512_maskz_loadu_ps(masks[1], at.add(16)),
+                    _mm512_maskz_loadu_ps(masks[2], at.add(32)),
+                    _mm512_maskz_loadu_ps(masks[3], at.add(48)),
+                ])
+            },
+            None => None,
+        };
+        let slope = epilogue.slope.map(|slope| _mm512_set1_ps(slope));
+        Self { bias, slope }
+    }
+
+    /// Vector `v` of a row's sums, finished: plus the bias, then through the LeakyReLU (`x` where
+    /// `x > 0`, else `slope · x`, as `host::leaky_relu`).
+    #[target_feature(enable = "avx512f,avx512vl")]
+    #[inline]
+    fn apply(self, v: usize, mut x: __m512) -> __m512 {
+        if let Some(bias) = self.bias {
+            x = _mm512_add_ps(x, bias[v]);
+        }
+        if let Some(slope) = self.slope {
+            let positive = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(x, _mm512_setzero_ps());
+            x = _mm512_mask_blend_ps(positive, _mm512_mul_ps(x, slope), x);
+        }
+        x
+    }
+}
+
+/// `R` rows × one strip of [`product`]: `c[i][0..64] = finish(Σₖ A[i][k] · b[k][0..64])`
+/// (`A[i][k]` at `a + at::<PACKED, ROWS>(i, k, a_rs)`), lanes outside `masks` untouched.
 #[inline(always)]
 unsafe fn strip_kernel<const R: usize, const PACKED: bool>(
     (a, a_rs): (*const f32, usize),
-    b: *const f32,
-    b_rows: &[usize],
+    (b, b_rows): (*const f32, &[usize]),
     masks: [__mmask16; 4],
-    c: *mut f32,
-    c_rs: usize,
+    finish: Finish,
+    (c, c_rs): (*mut f32, usize),
 ) {
-    // SAFETY (whole body): pointers as promised by `product`.
+    // SAFETY (whole body): pointers as promised by `product`, and `strip_kernel` is only
+    // inlined into functions with AVX-512 enabled.
     unsafe {
         let mut acc = [[_mm512_setzero_ps(); 4]; R];
         for (kk, &start) in b_rows.iter().enumerate() {
@@ -108,7 +158,7 @@ unsafe fn strip_kernel<const R: usize, const PACKED: bool>(
         for (i, acc) in acc.iter().enumerate() {
             let row = c.add(i * c_rs);
             for v in 0..4 {
-                _mm512_mask_storeu_ps(row.add(16 * v), masks[v], acc[v]);
+                _mm512_mask_storeu_ps(row.add(16 * v), masks[v], finish.apply(v, acc[v]));
             }
         }
     }

@@ -96,26 +96,36 @@ pub struct DenseLayer<'a> {
     pub slope: Option<f32>,
 }
 
-/// `x` (`[N, inputs]`) through `layers` in turn, for inference on the Flex CPU device: blocks of
-/// rows go through every layer while they are in cache, on the hand-written products, with the
-/// bias and activation applied as each block is written (see `dense.rs`). `None` where that does
-/// not apply — a tensor tracked by autodiff (training), another device, a CPU without the
-/// products, a layer without a bias or sizes that do not chain — and the caller runs burn's
-/// layers instead.
-pub fn dense_stack(x: &Tensor<2>, layers: &[DenseLayer]) -> Option<Tensor<2>> {
+/// `x` (`[N, inputs]`, given as parts side by side: the state and the action, say) through
+/// `layers` in turn, for inference on the Flex CPU device: blocks of rows are joined and go
+/// through every layer while they are in cache, on the hand-written products, with the bias and
+/// activation applied as each block is written (see `dense.rs`). `None` where that does not apply
+/// — a tensor tracked by autodiff (training), another device, a CPU without the products, a layer
+/// without a bias or sizes that do not chain — and the caller runs burn's layers instead.
+pub fn dense_stack(x: &[&Tensor<2>], layers: &[DenseLayer]) -> Option<Tensor<2>> {
     #[cfg(target_arch = "x86_64")]
     {
         let products = host::products()?;
-        let input = on::<Flex, 2>(x)?;
+        let parts = x
+            .iter()
+            .map(|part| (part.dtype() == DType::F32).then(|| on::<Flex, 2>(part))?)
+            .collect::<Option<Vec<_>>>()?;
         let host_layers = layers.iter().map(host_dense).collect::<Option<Vec<_>>>()?;
         let (first, last) = (host_layers.first()?, host_layers.last()?);
-        let [rows, inputs] = x.dims();
+        let rows = x.first()?.dims()[0];
+        let inputs: usize = x.iter().map(|part| part.dims()[1]).sum();
         let chained = host_layers.windows(2).all(|w| w[0].outputs == w[1].inputs);
-        if inputs != first.inputs || !chained || x.dtype() != DType::F32 {
+        if inputs != first.inputs || !chained || x.iter().any(|part| part.dims()[0] != rows) {
             return None;
         }
         let outputs = last.outputs;
-        let values = dense::stack_forward(products, &values(&input), &host_layers);
+        let parts: Vec<_> = parts.iter().map(values).collect();
+        let parts: Vec<(&[f32], usize)> = parts
+            .iter()
+            .zip(x)
+            .map(|(values, part)| (&values[..], part.dims()[1]))
+            .collect();
+        let values = dense::stack_forward(products, &parts, &host_layers);
         Some(Tensor::from_primitive::<Flex>(flex_tensor(
             values,
             [rows, outputs],

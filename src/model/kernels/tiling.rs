@@ -22,6 +22,26 @@ pub(super) fn pack_panels(
     packed
 }
 
+/// What a product kernel applies to each finished value of `C` before it stores it: a bias per
+/// column of `C` (added to the sum), then a LeakyReLU of that negative slope. A dense layer's
+/// bias and activation ride along with its product this way instead of taking two more passes
+/// over `C` (`dense.rs`).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Epilogue<'a> {
+    /// One value per column of `C`.
+    pub bias: Option<&'a [f32]>,
+    /// The LeakyReLU's negative slope.
+    pub slope: Option<f32>,
+}
+
+impl Epilogue<'_> {
+    /// Store the sums as they are.
+    pub const NONE: Epilogue<'static> = Epilogue {
+        bias: None,
+        slope: None,
+    };
+}
+
 /// Defines a kernel file's two entry points of `C[m×n] = A[m×k] · B[k×n]` over its own
 /// `strips::<PACKED>` (the strips and panels loop, inlined) and `ROWS`, compiled for `$features`:
 /// `product`, whose `A` is given by its row and column strides and packed into panels first, and
@@ -53,27 +73,45 @@ macro_rules! row_products {
             let panels = packed.as_ptr();
             // SAFETY: panel `p` starts `p · k · ROWS` into `packed` and holds `k` columns of
             // `ROWS` values; the rest is the caller's contract.
-            unsafe { strips::<true>((m, n), |p| panels.add(p * k * ROWS), 0, b, b_rows, c, c_rs) }
+            unsafe {
+                strips::<true>(
+                    (m, n),
+                    |p| panels.add(p * k * ROWS),
+                    0,
+                    (b, b_rows),
+                    (c, c_rs),
+                    Epilogue::NONE,
+                )
+            }
         }
 
         /// [`product`] for an `A` of contiguous rows `a_rs` apart, read where it lies instead of
-        /// packed first.
+        /// packed first, with `epilogue` applied to each value of `C` as it is stored.
         ///
         /// # Safety
-        /// As for [`product`], with `a` holding `m` rows of `k` values, `a_rs` apart.
+        /// As for [`product`], with `a` holding `m` rows of `k` values, `a_rs` apart, and the
+        /// epilogue's bias `n` values.
         #[target_feature(enable = $features)]
         pub unsafe fn product_rows(
             (m, n): (usize, usize),
             (a, a_rs): (&[f32], usize),
-            b: &[f32],
-            b_rows: &[usize],
-            c: &mut [f32],
-            c_rs: usize,
+            (b, b_rows): (&[f32], &[usize]),
+            (c, c_rs): (&mut [f32], usize),
+            epilogue: Epilogue,
         ) {
             let a = a.as_ptr();
             // SAFETY: rows `p · ROWS ..` of `A` start `p · ROWS · a_rs` into `a` (caller's
             // contract).
-            unsafe { strips::<false>((m, n), |p| a.add(p * ROWS * a_rs), a_rs, b, b_rows, c, c_rs) }
+            unsafe {
+                strips::<false>(
+                    (m, n),
+                    |p| a.add(p * ROWS * a_rs),
+                    a_rs,
+                    (b, b_rows),
+                    (c, c_rs),
+                    epilogue,
+                )
+            }
         }
     };
 }
