@@ -95,10 +95,11 @@ impl Finish {
         let bias = match epilogue.bias {
             // SAFETY: the unmasked lanes lie inside the bias (caller's contract).
             Some(bias) => unsafe {
-                let at = bias.as_ptr().add(j);
+                // `wrapping_add`: a narrow strip's masked vector may start past the bias's end.
+                let at = bias.as_ptr().wrapping_add(j);
                 Some([
                     _mm256_maskload_ps(at, masks[0]),
-                    _mm256_maskload_ps(at.add(8), masks[1]),
+                    _mm256_maskload_ps(at.wrapping_add(8), masks[1]),
                 ])
             },
             None => None,

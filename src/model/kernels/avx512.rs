@@ -97,12 +97,13 @@ impl Finish {
         let bias = match epilogue.bias {
             // SAFETY: the unmasked lanes lie inside the bias (caller's contract).
             Some(bias) => unsafe {
-                let at = bias.as_ptr().add(j);
+                // `wrapping_add`: a narrow strip's masked vectors may start past the bias's end.
+                let at = bias.as_ptr().wrapping_add(j);
                 Some([
                     _mm512_maskz_loadu_ps(masks[0], at),
-                    _mm512_maskz_loadu_ps(masks[1], at.add(16)),
-                    _mm512_maskz_loadu_ps(masks[2], at.add(32)),
-                    _mm512_maskz_loadu_ps(masks[3], at.add(48)),
+                    _mm512_maskz_loadu_ps(masks[1], at.wrapping_add(16)),
+                    _mm512_maskz_loadu_ps(masks[2], at.wrapping_add(32)),
+                    _mm512_maskz_loadu_ps(masks[3], at.wrapping_add(48)),
                 ])
             },
             None => None,

@@ -26,7 +26,7 @@ pub(super) fn pack_panels(
 /// column of `C` (added to the sum), then a LeakyReLU of that negative slope. A dense layer's
 /// bias and activation ride along with its product this way instead of taking two more passes
 /// over `C` (`dense.rs`).
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Clone, Copy)]
 pub struct Epilogue<'a> {
     /// One value per column of `C`.
     pub bias: Option<&'a [f32]>,
