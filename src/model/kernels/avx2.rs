@@ -147,7 +147,9 @@ unsafe fn strip_kernel<const R: usize, const FULL: bool, const PACKED: bool>(
                 bv[v] = if FULL {
                     _mm256_loadu_ps(row.add(8 * v))
                 } else {
-                    _mm256_maskload_ps(row.add(8 * v), masks[v])
+                    // A masked vector of a narrow strip may start past the row's end: no `add`,
+                    // whose in-bounds rule would not hold.
+                    _mm256_maskload_ps(row.wrapping_add(8 * v), masks[v])
                 };
             }
             for (i, acc) in acc.iter_mut().enumerate() {
@@ -164,7 +166,7 @@ unsafe fn strip_kernel<const R: usize, const FULL: bool, const PACKED: bool>(
                 if FULL {
                     _mm256_storeu_ps(row.add(8 * v), x);
                 } else {
-                    _mm256_maskstore_ps(row.add(8 * v), masks[v], x);
+                    _mm256_maskstore_ps(row.wrapping_add(8 * v), masks[v], x);
                 }
             }
         }

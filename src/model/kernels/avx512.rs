@@ -147,7 +147,9 @@ unsafe fn strip_kernel<const R: usize, const PACKED: bool>(
             // Loops, not closures: a closure does not inherit this function's target features.
             let mut bv = [_mm512_setzero_ps(); 4];
             for v in 0..4 {
-                bv[v] = _mm512_maskz_loadu_ps(masks[v], row.add(16 * v));
+                // A masked vector of a narrow strip may start past the row's end: no `add`,
+                // whose in-bounds rule would not hold.
+                bv[v] = _mm512_maskz_loadu_ps(masks[v], row.wrapping_add(16 * v));
             }
             for (i, acc) in acc.iter_mut().enumerate() {
                 let av = _mm512_set1_ps(*a.add(at::<PACKED, ROWS>(i, kk, a_rs)));
@@ -159,7 +161,7 @@ unsafe fn strip_kernel<const R: usize, const PACKED: bool>(
         for (i, acc) in acc.iter().enumerate() {
             let row = c.add(i * c_rs);
             for v in 0..4 {
-                _mm512_mask_storeu_ps(row.add(16 * v), masks[v], finish.apply(v, acc[v]));
+                _mm512_mask_storeu_ps(row.wrapping_add(16 * v), masks[v], finish.apply(v, acc[v]));
             }
         }
     }
