@@ -109,6 +109,14 @@ pub struct GecoConfig {
     /// errors; the generalising recipe weights chroma so that its models learn colour.
     #[serde(default = "plain_chroma_weight")]
     pub chroma_weight: f64,
+    /// Weight of the VAEsp's pose agreement in the loss: the symmetric KL between the pose
+    /// beliefs of the two instances that each sample shows from the same viewpoints. The planner
+    /// compares the pose latent of a view of *another* instance with its own object's, so a pose
+    /// latent that differs between instances at one viewpoint misleads it (the reaching reports'
+    /// `(encoded views)` rows). 0, the default and the paper's, leaves the term out of the loss;
+    /// the trainer logs it either way.
+    #[serde(default)]
+    pub pose_agreement: f64,
 }
 
 /// The paper's chroma weight, 1: the plain sum of squared errors (the default of
@@ -145,6 +153,12 @@ pub struct ScheduleConfig {
     /// Samples in the held-out batch.
     #[serde(default = "default_held_out_samples")]
     pub held_out_samples: usize,
+    /// A checkpoint of a finished run of the same model and architecture whose weights this run
+    /// starts from instead of fresh ones (a fine-tune: the optimiser, GECO's multiplier and the
+    /// step count start afresh). A relative path is read from the working directory. Absent: fresh
+    /// weights.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_from: Option<std::path::PathBuf>,
 }
 
 /// The shape of the learning rate over a run (after any warm-up).
@@ -282,6 +296,7 @@ impl TrainConfig {
                 rate: 5e-3,
                 smoothing: 0.99,
                 chroma_weight: plain_chroma_weight(),
+                pose_agreement: 0.0,
             },
             train: ScheduleConfig {
                 learning_rate: 1e-3,
@@ -293,6 +308,7 @@ impl TrainConfig {
                 warmup_steps: 0,
                 held_out_every: 250,
                 held_out_samples: default_held_out_samples(),
+                init_from: None,
             },
             data: DataConfig {
                 train_instances: [0, 15],
@@ -374,7 +390,7 @@ impl ModelConfig {
 
 impl GecoConfig {
     /// Checks the `[geco]` section: a positive tolerance, λ bounds in order with λ₀ between them,
-    /// a chroma weight within [0.01, 1000].
+    /// a chroma weight within [0.01, 1000], a pose agreement weight within [0, 10000].
     fn validate(&self) -> Result<(), ConfigError> {
         let g = self;
         positive("geco.tolerance", g.tolerance)?;
@@ -397,6 +413,7 @@ impl GecoConfig {
         within("geco.rate", g.rate, 0.0, 1.0)?;
         within("geco.smoothing", g.smoothing, 0.0, 0.9999)?;
         within("geco.chroma_weight", g.chroma_weight, 0.01, 1000.0)?;
+        within("geco.pose_agreement", g.pose_agreement, 0.0, 10_000.0)?;
         Ok(())
     }
 
@@ -880,6 +897,30 @@ mod tests {
         too_many.data.test_instances = [0, 1_000_000_000];
         let err = too_many.validate().unwrap_err().to_string();
         assert!(err.contains("`data.test_instances`"), "{err}");
+    }
+
+    /// The pose-agreement fine-tune (docs/training.md) is the generalising mug recipe with the
+    /// term weighted, λ started at its cap, a short schedule, and the weights of a committed run
+    /// that has not been refitted; nothing else differs.
+    #[test]
+    fn the_pose_agreement_fine_tune_changes_only_what_it_says() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let general = TrainConfig::load(&root.join("config/general/mug.toml")).unwrap();
+        let tune = TrainConfig::load(&root.join("config/general/pose-agreement/mug.toml")).unwrap();
+        assert_eq!(tune.geco.pose_agreement, 100.0);
+        assert_eq!(general.geco.pose_agreement, 0.0);
+        let source = tune.train.init_from.clone().unwrap();
+        let checkpoint = crate::checkpoint::Checkpoint::load(&root.join(&source)).unwrap();
+        assert_eq!(checkpoint.meta.model, crate::model::ModelKind::Vaesp);
+        assert!(checkpoint.meta.refit.is_none(), "{}", source.display());
+        assert_eq!(checkpoint.meta.config, general);
+        let mut expected = general.clone();
+        expected.geco.pose_agreement = tune.geco.pose_agreement;
+        expected.geco.lambda_init = expected.geco.lambda_max;
+        expected.train.steps = 3000;
+        expected.train.warmup_steps = 100;
+        expected.train.init_from = Some(source);
+        assert_eq!(tune, expected);
     }
 
     #[test]

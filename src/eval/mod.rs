@@ -308,11 +308,31 @@ pub struct ModelRecipe {
     /// absent from results written before it existed.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub refit: Option<crate::checkpoint::RefitRecord>,
+    /// Weight of the VAEsp's pose agreement in the loss (`geco.pose_agreement`); 0, the paper's,
+    /// is what results written before it existed mean.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub pose_agreement: f64,
+    /// Where the run's first weights came from, for a fine-tune (`[train] init_from`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_from: Option<InitFrom>,
+}
+
+/// The checkpoint a fine-tune started from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct InitFrom {
+    /// The checkpoint file, as the run's configuration names it.
+    pub checkpoint: PathBuf,
+    /// Its training step, where the file could be read when the recipe was taken.
+    pub step: Option<u64>,
+}
+
+fn is_zero(value: &f64) -> bool {
+    *value == 0.0
 }
 
 impl ModelRecipe {
     /// The recipe of a run configured by `config` (without a refit: that is in the checkpoint's
-    /// metadata, not the configuration).
+    /// metadata, not the configuration); a fine-tune's source checkpoint is read for its step.
     pub fn of(config: &TrainConfig) -> Self {
         Self {
             train_instances: config.data.train_instances,
@@ -324,6 +344,13 @@ impl ModelRecipe {
             lr_schedule: config.train.lr_schedule,
             seed: config.seed,
             refit: None,
+            pose_agreement: config.geco.pose_agreement,
+            init_from: config.train.init_from.as_ref().map(|checkpoint| InitFrom {
+                checkpoint: checkpoint.clone(),
+                step: crate::checkpoint::Checkpoint::load(checkpoint)
+                    .ok()
+                    .map(|c| c.meta.step),
+            }),
         }
     }
 }

@@ -37,6 +37,11 @@ impl Geco {
         self.config.tolerance
     }
 
+    /// The weight of the VAEsp's pose disagreement in the loss (`geco.pose_agreement`).
+    pub fn pose_agreement(&self) -> f64 {
+        self.config.pose_agreement
+    }
+
     /// The constraint value for a batch whose mean per-image SSE is `sse`.
     pub fn constraint(&self, sse: f64) -> f64 {
         sse - self.config.tolerance
@@ -61,14 +66,21 @@ impl Geco {
     }
 }
 
-/// The GECO loss `KL + λ·(SSE − tolerance)` of an objective, with the SSE the mean per-image sum of
-/// squared errors over the reconstructions and the predictions, and λ held constant.
+/// The GECO loss `KL + w·D + λ·(SSE − tolerance)` of an objective, with the SSE the mean per-image
+/// sum of squared errors over the reconstructions and the predictions, λ held constant, and `D`
+/// the VAEsp's pose disagreement weighted by `w`, the config's `pose_agreement` (absent at 0).
 pub fn geco_loss(objective: &Objective, geco: &Geco) -> Tensor<1> {
     let kl = objective.kl_prior.clone() + objective.kl_transition.clone();
     let sse = (objective.reconstruction_sse.clone().mean()
         + objective.prediction_sse.clone().mean())
     .mul_scalar(0.5);
-    kl + (sse - geco.tolerance()).mul_scalar(geco.lambda)
+    let loss = kl + (sse - geco.tolerance()).mul_scalar(geco.lambda);
+    match &objective.pose_disagreement {
+        Some(disagreement) if geco.pose_agreement() != 0.0 => {
+            loss + disagreement.clone().mul_scalar(geco.pose_agreement())
+        }
+        _ => loss,
+    }
 }
 
 #[cfg(test)]

@@ -64,6 +64,7 @@ impl GenerativeModel for Gqn {
             prediction_sse: sse.narrow(0, b, b),
             kl_prior: posterior.kl_to_standard_normal().mean(),
             kl_transition: Tensor::zeros([1], &device),
+            pose_disagreement: None,
         }
     }
 

@@ -194,6 +194,10 @@ pub struct Objective {
     /// KL of the next observation's posterior to the transition's predicted belief, mean over
     /// samples, `[1]` (zero for the GQN, which has no transition).
     pub kl_transition: Tensor<1>,
+    /// The VAEsp's pose disagreement: the symmetric KL between the pose beliefs of its two
+    /// instances seen from the same viewpoint, mean over samples and views, `[1]`; weighted by
+    /// `geco.pose_agreement` in the loss. `None` for the models without a pose latent.
+    pub pose_disagreement: Option<Tensor<1>>,
 }
 
 /// Standard-normal noise for the reparameterisation trick, drawn on the host from a seeded

@@ -58,6 +58,7 @@ impl GenerativeModel for Vae {
             prediction_sse: sse.narrow(0, b, b),
             kl_prior: current.kl_to_standard_normal().mean(),
             kl_transition: next.kl_to(&predicted).mean(),
+            pose_disagreement: None,
         }
     }
 

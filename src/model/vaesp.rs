@@ -125,8 +125,20 @@ impl Vaesp {
                 + current.pose.kl_to_standard_normal())
             .mean(),
             kl_transition: next_pose.kl_to(&predicted).mean(),
+            pose_disagreement: Some(pose_disagreement(&beliefs.pose, b)),
         }
     }
+}
+
+/// The symmetric KL between the pose beliefs of instance A (rows `0..b` and `2b..3b` of `pose`,
+/// the first and next views) and instance B (rows `b..2b` and `3b..4b`), each pair seen from one
+/// viewpoint: mean over the `2b` pairs, `[1]`. Zero when the encoder gives both instances the
+/// same pose belief at every viewpoint.
+fn pose_disagreement(pose: &Gaussian, b: usize) -> Tensor<1> {
+    let symmetric_kl = |a: Gaussian, partner: Gaussian| a.kl_to(&partner) + partner.kl_to(&a);
+    let first = symmetric_kl(pose.rows(0, b), pose.rows(b, b));
+    let next = symmetric_kl(pose.rows(2 * b, b), pose.rows(3 * b, b));
+    (first + next).mean().mul_scalar(0.25)
 }
 
 impl GenerativeModel for Vaesp {
@@ -255,6 +267,98 @@ mod tests {
         assert!(
             diff > 1.0,
             "decoding another shape in the same pose changed nothing ({diff})"
+        );
+    }
+
+    /// The pose disagreement is the symmetric KL (the mean of both directions) per viewpoint:
+    /// instance A's pose belief N(0, 1) and B's N(1, 2) in each of 8 dimensions differ by
+    /// ½·(KL(A‖B) + KL(B‖A)) = ½·8·½·((1 + 1)/2 + (2 + 1)/1 − 2) = 4 nats, at both viewpoints.
+    #[test]
+    fn pose_disagreement_is_the_symmetric_kl_per_viewpoint() {
+        let device = Device::flex();
+        let b = 3;
+        let rows = |mean: f32, var: f32| Gaussian {
+            mean: Tensor::full([b, 8], mean, &device),
+            log_var: Tensor::full([b, 8], var.ln(), &device),
+        };
+        let (a, partner) = (rows(0.0, 1.0), rows(1.0, 2.0));
+        let pose = Gaussian {
+            mean: Tensor::cat(
+                vec![a.mean.clone(), partner.mean.clone(), a.mean, partner.mean],
+                0,
+            ),
+            log_var: Tensor::cat(
+                vec![
+                    a.log_var.clone(),
+                    partner.log_var.clone(),
+                    a.log_var,
+                    partner.log_var,
+                ],
+                0,
+            ),
+        };
+        let found = values(pose_disagreement(&pose, b))[0];
+        assert!((found - 4.0).abs() < 1e-5, "{found}");
+    }
+
+    /// The trained can VAEsp's objective reports the disagreement of its own encoder's pose
+    /// beliefs: none between two copies of one instance, some between two instances; the loss
+    /// adds it at the config's weight, and not at all at 0.
+    #[test]
+    fn the_objective_weighs_the_encoders_pose_disagreement() {
+        let device = Device::flex();
+        let shipped =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/can-vaesp/model.ckpt");
+        let (model, meta) = crate::checkpoint::load_model::<Vaesp>(&shipped, &device).unwrap();
+        let objective = |batch: &Observations| {
+            model.objective(
+                batch,
+                &mut Noise::for_step(1, 0, &device),
+                ImageError::PLAIN,
+            )
+        };
+        let mut twins = random_batch(2, true, &device);
+        twins.partner = Some((twins.first.clone(), twins.next.clone()));
+        let same = values(objective(&twins).pose_disagreement.unwrap())[0];
+        assert!(
+            same.abs() < 1e-3,
+            "two copies of one instance disagree by {same}"
+        );
+
+        let batch = random_batch(2, true, &device);
+        let (partner_first, partner_next) = batch.partner.clone().unwrap();
+        let beliefs = model.encode(Tensor::cat(
+            vec![
+                batch.first.clone(),
+                partner_first,
+                batch.next.clone(),
+                partner_next,
+            ],
+            0,
+        ));
+        let expected = values(pose_disagreement(&beliefs.pose, 2))[0];
+        let objective = objective(&batch);
+        let found = values(objective.pose_disagreement.clone().unwrap())[0];
+        assert!(
+            expected > 0.1,
+            "two random instances encode alike: {expected}"
+        );
+        assert!(
+            (found - expected).abs() <= 1e-4 * expected,
+            "{found} vs {expected}"
+        );
+
+        let mut config = meta.config.geco;
+        let mut loss_at = |weight: f64| {
+            config.pose_agreement = weight;
+            let geco = super::super::geco::Geco::new(&config);
+            f64::from(values(super::super::geco::geco_loss(&objective, &geco))[0])
+        };
+        let (unweighted, weighted) = (loss_at(0.0), loss_at(10.0));
+        let added = weighted - unweighted;
+        assert!(
+            (added - 10.0 * f64::from(found)).abs() <= 1e-4 * weighted.abs().max(1.0),
+            "the weight added {added}, against 10 × {found}"
         );
     }
 

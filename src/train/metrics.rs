@@ -49,6 +49,11 @@ pub struct StepMetrics {
     /// Total KL of the held-out batch, beside `held_out_mse`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub held_out_kl: Option<f64>,
+    /// The VAEsp's pose disagreement (the symmetric KL between two instances' pose beliefs at one
+    /// viewpoint, see [`crate::model::Objective`]), whether or not the loss weighs it; absent for
+    /// the other models and in records written before it existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pose_disagreement: Option<f64>,
 }
 
 /// The append-only `metrics.jsonl` of a run.
@@ -292,6 +297,7 @@ mod tests {
             learning_rate: Some(1e-3),
             held_out_mse: None,
             held_out_kl: None,
+            pose_disagreement: None,
         }
     }
 

@@ -16,7 +16,7 @@ use std::sync::atomic::{AtomicI32, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result, bail, ensure};
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::prelude::*;
 use burn::store::ModuleRecord;
@@ -154,6 +154,7 @@ struct Window {
     pred_sse: f64,
     kl_prior: f64,
     kl_transition: f64,
+    pose_disagreement: Option<f64>,
     constraint: f64,
     wait: Duration,
     elapsed: Duration,
@@ -185,6 +186,16 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
     let parameters = model.num_params();
     let mut optimizer = AdamConfig::new().with_epsilon(1e-8).init();
     let mut state = RunState::new(&config);
+    if resumed.is_none()
+        && let Some(source) = &config.train.init_from
+    {
+        model = fine_tune_start(model, source, &config)?;
+        tracing::info!(
+            "starting {} from the weights of {}",
+            M::KIND,
+            source.display()
+        );
+    }
     if let Some(checkpoint) = resumed {
         model = model
             .try_load_record(ModuleRecord::from_bytes(Bytes::from_bytes_vec(
@@ -369,6 +380,41 @@ fn checkpoint_to_resume<M: GenerativeModel>(
         }
         None
     })
+}
+
+/// `model` with the weights of the checkpoint `source` (`[train] init_from`): a run of the same
+/// kind and architecture, before any refit (a refitted planner transition fits the encoder it was
+/// fitted to, which the fine-tune moves).
+fn fine_tune_start<M: GenerativeModel>(model: M, source: &Path, config: &TrainConfig) -> Result<M> {
+    let checkpoint = Checkpoint::load(source)
+        .with_context(|| format!("cannot read init_from {}", source.display()))?;
+    let meta = &checkpoint.meta;
+    ensure!(
+        meta.model == M::KIND,
+        "init_from {} holds a {} model; this run trains a {}",
+        source.display(),
+        meta.model,
+        M::KIND
+    );
+    ensure!(
+        meta.config.model == config.model,
+        "init_from {} has another architecture ([model]) than this run: {:?} against {:?}",
+        source.display(),
+        meta.config.model,
+        config.model
+    );
+    ensure!(
+        meta.refit.is_none(),
+        "init_from {} holds a refitted planner transition; start from the run's {} (the state \
+         before the refit)",
+        source.display(),
+        files::CHECKPOINT
+    );
+    model
+        .try_load_record(ModuleRecord::from_bytes(Bytes::from_bytes_vec(
+            checkpoint.model,
+        ))?)
+        .with_context(|| format!("the weights of {} do not fit this model", source.display()))
 }
 
 /// The configuration of a run: a resumed run's own (see [`resumed_config`]), else the config
@@ -674,6 +720,7 @@ struct ObjectiveValues {
     pred_sse: f64,
     kl_prior: f64,
     kl_transition: f64,
+    pose_disagreement: Option<f64>,
 }
 
 impl ObjectiveValues {
@@ -692,6 +739,7 @@ impl ObjectiveValues {
             pred_sse: mean(&objective.prediction_sse)?,
             kl_prior: mean(&objective.kl_prior)?,
             kl_transition: mean(&objective.kl_transition)?,
+            pose_disagreement: objective.pose_disagreement.as_ref().map(mean).transpose()?,
         })
     }
 
@@ -719,6 +767,9 @@ impl Window {
         self.pred_sse += terms.pred_sse;
         self.kl_prior += terms.kl_prior;
         self.kl_transition += terms.kl_transition;
+        if let Some(d) = terms.pose_disagreement {
+            *self.pose_disagreement.get_or_insert(0.0) += d;
+        }
         self.constraint += constraint;
         self.wait += wait;
         self.elapsed += elapsed;
@@ -743,6 +794,7 @@ impl Window {
             learning_rate: None,
             held_out_mse: None,
             held_out_kl: None,
+            pose_disagreement: self.pose_disagreement.map(|d| d / n),
         }
     }
 }
@@ -818,7 +870,9 @@ struct StepLoss {
 fn finite_loss(objective: &Objective, state: &RunState, out: &Path) -> Result<StepLoss> {
     let terms = ObjectiveValues::read(objective)?;
     let constraint = state.geco.constraint(terms.mean_sse());
-    let loss_value = terms.kl() + state.geco.lambda * constraint;
+    let loss_value = terms.kl()
+        + state.geco.pose_agreement() * terms.pose_disagreement.unwrap_or(0.0)
+        + state.geco.lambda * constraint;
     if !loss_value.is_finite() {
         bail!(
             "the loss became {loss_value} at step {} (reconstruction SSE {}, KL {}); the last checkpoint in {} is intact",
@@ -1042,5 +1096,63 @@ mod tests {
                 .to_string()
                 .contains("vaesp")
         );
+    }
+
+    /// A fine-tune (`[train] init_from`) starts from the source's weights exactly, and refuses a
+    /// source of another kind, another architecture, or one refitted for the planner.
+    #[test]
+    fn a_fine_tune_starts_from_the_source_weights_and_refuses_a_mismatch() {
+        let device = Device::flex();
+        let config = TrainConfig::for_category(Category::Mug);
+        device.seed(2);
+        let source = Vaesp::init(&config.model, &device);
+        let state = RunState::new(&config);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(files::CHECKPOINT);
+        let save = |config: &TrainConfig| {
+            save_checkpoint(&path, &source, None, config, &state, 0).unwrap()
+        };
+        save(&config);
+        device.seed(3);
+        let fresh = Vaesp::init(&config.model, &device);
+        let batch = random_batch(2, true, &device);
+        let output =
+            |m: &Vaesp| values(m.reconstruct(batch.first.clone(), batch.first_pose.clone()));
+        assert_ne!(
+            output(&fresh),
+            output(&source),
+            "two seeds gave the same weights"
+        );
+        let started = fine_tune_start(fresh, &path, &config).unwrap();
+        assert_eq!(output(&started), output(&source));
+
+        let error = |result: Result<Vae>| format!("{:#}", result.unwrap_err());
+        let vae = Vae::init(&config.model, &device);
+        assert!(error(fine_tune_start(vae, &path, &config)).contains("holds a vaesp model"));
+        let mut wider = config.clone();
+        wider.model.encoder_channels[0] = 8;
+        save(&wider);
+        let message = format!(
+            "{:#}",
+            fine_tune_start(Vaesp::init(&config.model, &device), &path, &config).unwrap_err()
+        );
+        assert!(message.contains("another architecture"), "{message}");
+
+        save(&config);
+        let mut checkpoint = Checkpoint::load(&path).unwrap();
+        checkpoint.meta.refit = Some(crate::checkpoint::RefitRecord {
+            steps: 10,
+            batch_size: 2,
+            learning_rate: 1e-3,
+            held_out_kl_before: 1.0,
+            held_out_kl_after: 0.5,
+            seconds: 1.0,
+        });
+        checkpoint.save(&path).unwrap();
+        let message = format!(
+            "{:#}",
+            fine_tune_start(Vaesp::init(&config.model, &device), &path, &config).unwrap_err()
+        );
+        assert!(message.contains("refitted planner transition"), "{message}");
     }
 }

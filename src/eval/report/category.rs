@@ -161,18 +161,46 @@ fn departures_section(md: &mut String, r: &CategoryResults) {
         md,
         "- **Shape swap** — the VAEsp swaps the shape latents of two instances seen from the same viewpoint for every sample of every batch; the paper swaps them at random (which would halve the signal that separates the two latents)."
     );
+    if recipes
+        .iter()
+        .any(|(_, recipe)| recipe.is_some_and(|r| r.pose_agreement != 0.0))
+    {
+        let _ = writeln!(
+            md,
+            "- **Pose agreement** — paper: none; here: {}.",
+            per_model(&|recipe| if recipe.pose_agreement == 0.0 {
+                "none".into()
+            } else {
+                format!(
+                    "the symmetric KL between the pose beliefs of the two instances each sample shows from one viewpoint, weighted {} in the loss (`geco.pose_agreement`), so that another instance's view of the preferred viewpoint encodes to the pose latent the agent's own object has there",
+                    recipe.pose_agreement
+                )
+            })
+        );
+    }
     let _ = writeln!(
         md,
         "- **Training length** — paper: not stated; here: {}.",
-        per_model(&|recipe| format!(
-            "{} steps × {} samples, {} learning rate",
-            recipe.steps,
-            recipe.batch_size,
-            match recipe.lr_schedule {
-                LrSchedule::Constant => "constant",
-                LrSchedule::Cosine => "cosine",
+        per_model(&|recipe| {
+            let length = format!(
+                "{} steps × {} samples, {} learning rate",
+                recipe.steps,
+                recipe.batch_size,
+                match recipe.lr_schedule {
+                    LrSchedule::Constant => "constant",
+                    LrSchedule::Cosine => "cosine",
+                }
+            );
+            match &recipe.init_from {
+                None => length,
+                Some(from) => format!(
+                    "{length}, fine-tuned from the weights of `{}`{}",
+                    from.checkpoint.display(),
+                    from.step
+                        .map_or(String::new(), |step| format!(" (step {step})"))
+                ),
             }
-        ))
+        })
     );
     let refitted = recipes
         .iter()
@@ -486,4 +514,50 @@ fn factor_metrics_markdown(md: &mut String, r: &CategoryResults) {
         "\nThe field's metrics, with the definitions of disentanglement_lib (Locatello et al. 2019), on the posterior means of {} random views of the test objects, each view's true factors known: the azimuth as its sine and cosine, the elevation, the radius (continuous; each discretised into 20 bins for MIG) and the object (discrete). MIG (Chen et al. 2018): per factor, the gap in mutual information between the two latent dimensions most informative of it, over the factor's entropy; 1 when one dimension alone carries each factor. DCI (Eastwood & Williams 2018): importances of the dimensions for predicting each factor, here from lasso regressions (the library's gradient-boosted trees are not reimplemented); disentanglement is 1 when each dimension matters for one factor, completeness when each factor rests on one dimension, informativeness how well the factors are predicted (test-set R² of the continuous factors; the object's linear classification accuracy). SAP (Kumar et al. 2018): per factor, the gap between the two dimensions that predict it best on their own. Two ceilings hold for a perfect encoder too: the azimuth's sine and cosine depend on each other (MIG at most about 0.46 each), and with more objects than bins the object's MIG is at most ln 20 / ln objects. The score above measures another thing: how each dimension divides its variance between pose and shape, without naming the factors.\n",
         first.views
     );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::TrainConfig;
+    use crate::eval::{InitFrom, ModelEntry};
+    use crate::mesh::procedural::Category;
+
+    /// A fine-tune's recipe names its source and its pose agreement among the departures; a
+    /// recipe without either says nothing of them.
+    #[test]
+    fn departures_name_a_fine_tune_and_its_pose_agreement() {
+        let mut results = crate::eval::tests::results_with(&[]);
+        let entry = |recipe: ModelRecipe| ModelEntry {
+            checkpoint: "run/model.ckpt".into(),
+            step: 3000,
+            parameters: 1,
+            recipe: Some(recipe),
+        };
+        let plain = ModelRecipe::of(&TrainConfig::for_category(Category::Bottle));
+        results.models.insert("vae".into(), entry(plain.clone()));
+        let mut md = String::new();
+        departures_section(&mut md, &results);
+        assert!(!md.contains("Pose agreement"), "{md}");
+        assert!(!md.contains("fine-tuned"), "{md}");
+
+        let tuned = ModelRecipe {
+            pose_agreement: 100.0,
+            init_from: Some(InitFrom {
+                checkpoint: "models/training/bottle-vaesp/checkpoint.ckpt".into(),
+                step: Some(16_000),
+            }),
+            ..plain
+        };
+        results.models.insert("vaesp".into(), entry(tuned));
+        let mut md = String::new();
+        departures_section(&mut md, &results);
+        for needle in [
+            "**Pose agreement** — paper: none; here: vae none; vaesp the symmetric KL",
+            "weighted 100 in the loss",
+            "fine-tuned from the weights of `models/training/bottle-vaesp/checkpoint.ckpt` (step 16000)",
+        ] {
+            assert!(md.contains(needle), "lacks {needle}: {md}");
+        }
+    }
 }
