@@ -189,7 +189,7 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
     if resumed.is_none()
         && let Some(source) = &config.train.init_from
     {
-        model = fine_tune_start(model, source, &config)?;
+        model = fine_tune_start(source, &config, &device)?;
         tracing::info!(
             "starting {} from the weights of {}",
             M::KIND,
@@ -382,20 +382,17 @@ fn checkpoint_to_resume<M: GenerativeModel>(
     })
 }
 
-/// `model` with the weights of the checkpoint `source` (`[train] init_from`): a run of the same
-/// kind and architecture, before any refit (a refitted planner transition fits the encoder it was
-/// fitted to, which the fine-tune moves).
-fn fine_tune_start<M: GenerativeModel>(model: M, source: &Path, config: &TrainConfig) -> Result<M> {
+/// The model held by the checkpoint `source` (`[train] init_from`) on `device`: a run of this
+/// run's kind (checked by [`model_from_checkpoint`]) and architecture, before any refit (a
+/// refitted planner transition fits the encoder it was fitted to, which the fine-tune moves).
+fn fine_tune_start<M: GenerativeModel>(
+    source: &Path,
+    config: &TrainConfig,
+    device: &Device,
+) -> Result<M> {
     let checkpoint = Checkpoint::load(source)
         .with_context(|| format!("cannot read init_from {}", source.display()))?;
     let meta = &checkpoint.meta;
-    ensure!(
-        meta.model == M::KIND,
-        "init_from {} holds a {} model; this run trains a {}",
-        source.display(),
-        meta.model,
-        M::KIND
-    );
     ensure!(
         meta.config.model == config.model,
         "init_from {} has another architecture ([model]) than this run: {:?} against {:?}",
@@ -410,11 +407,8 @@ fn fine_tune_start<M: GenerativeModel>(model: M, source: &Path, config: &TrainCo
         source.display(),
         files::CHECKPOINT
     );
-    model
-        .try_load_record(ModuleRecord::from_bytes(Bytes::from_bytes_vec(
-            checkpoint.model,
-        ))?)
-        .with_context(|| format!("the weights of {} do not fit this model", source.display()))
+    let (model, _) = model_from_checkpoint(checkpoint, source, device)?;
+    Ok(model)
 }
 
 /// The configuration of a run: a resumed run's own (see [`resumed_config`]), else the config
@@ -1113,28 +1107,29 @@ mod tests {
             save_checkpoint(&path, &source, None, config, &state, 0).unwrap()
         };
         save(&config);
-        device.seed(3);
-        let fresh = Vaesp::init(&config.model, &device);
         let batch = random_batch(2, true, &device);
         let output =
             |m: &Vaesp| values(m.reconstruct(batch.first.clone(), batch.first_pose.clone()));
+        // What the fine-tune would hold had it kept its own fresh weights from this seed.
+        device.seed(3);
+        let fresh = Vaesp::init(&config.model, &device);
         assert_ne!(
             output(&fresh),
             output(&source),
             "two seeds gave the same weights"
         );
-        let started = fine_tune_start(fresh, &path, &config).unwrap();
+        device.seed(3);
+        let started: Vaesp = fine_tune_start(&path, &config, &device).unwrap();
         assert_eq!(output(&started), output(&source));
 
         let error = |result: Result<Vae>| format!("{:#}", result.unwrap_err());
-        let vae = Vae::init(&config.model, &device);
-        assert!(error(fine_tune_start(vae, &path, &config)).contains("holds a vaesp model"));
+        assert!(error(fine_tune_start(&path, &config, &device)).contains("holds a vaesp model"));
         let mut wider = config.clone();
         wider.model.encoder_channels[0] = 8;
         save(&wider);
         let message = format!(
             "{:#}",
-            fine_tune_start(Vaesp::init(&config.model, &device), &path, &config).unwrap_err()
+            fine_tune_start::<Vaesp>(&path, &config, &device).unwrap_err()
         );
         assert!(message.contains("another architecture"), "{message}");
 
@@ -1151,7 +1146,7 @@ mod tests {
         checkpoint.save(&path).unwrap();
         let message = format!(
             "{:#}",
-            fine_tune_start(Vaesp::init(&config.model, &device), &path, &config).unwrap_err()
+            fine_tune_start::<Vaesp>(&path, &config, &device).unwrap_err()
         );
         assert!(message.contains("refitted planner transition"), "{message}");
     }
