@@ -14,7 +14,7 @@ use shapepose::model::ComputeDevice;
 
 fn shipped(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("models")
+        .join("models/paper")
         .join(name)
 }
 
@@ -84,7 +84,7 @@ fn a_trained_agent_reaches_preferred_views_better_than_random_actions() {
 fn eval_writes_a_report_that_people_and_programs_can_read() {
     let out = tempfile::tempdir().unwrap();
     let options = EvalOptions {
-        runs: Path::new(env!("CARGO_MANIFEST_DIR")).join("models"),
+        runs: Path::new(env!("CARGO_MANIFEST_DIR")).join("models/paper"),
         out: out.path().to_path_buf(),
         categories: vec![Category::Can],
         protocol: Protocol {

@@ -502,7 +502,7 @@ fn what_users_type_gets_a_clear_message() {
 
 #[test]
 fn info_reads_a_checkpoint_file_as_well_as_its_folder() {
-    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/can-vae");
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/paper/can-vae");
     for path in [shipped.clone(), shipped.join("model.ckpt")] {
         let out = succeed(&["info", path.to_str().unwrap()]);
         let text = String::from_utf8_lossy(&out.stdout);

@@ -123,7 +123,7 @@ fn planning_over_ten_thousand_candidates_scores_every_one_and_picks_the_lowest()
 fn the_gqn_plans_in_image_space_over_every_candidate() {
     // The shipped, trained GQN: image-space scoring compares each candidate's decoded view with
     // the preferred image.
-    let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/can-gqn");
+    let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/paper/can-gqn");
     let agent = Agent::load(&shipped, &Device::flex()).unwrap();
     let device = agent.device().clone();
     let views = random_views(2, 12, &device);
@@ -164,7 +164,7 @@ fn the_latent_models_plan_in_image_space_on_request() {
     // EFE is the constant alone, below every other; their own criterion is unchanged.
     for kind in ["vae", "vaesp"] {
         let shipped =
-            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("models/can-{kind}"));
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("models/paper/can-{kind}"));
         let agent = Agent::load(&shipped, &Device::flex()).unwrap();
         assert_eq!(agent.criterion(), Criterion::Latent);
         let views = random_views(1, 14, agent.device());

@@ -1788,7 +1788,7 @@ pub(crate) mod tests {
             (1, high, low),
         ];
         let constant = world.render(&[(1, low)]).unwrap();
-        let run = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/can-vaesp");
+        let run = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/paper/can-vaesp");
         let agents = [(
             ModelKind::Vaesp,
             Agent::load(&run, &Device::flex()).unwrap(),

@@ -4,8 +4,8 @@
 //! or changed; one that cannot be loaded (half-written, corrupt) is skipped with a logged error
 //! while the model it would replace keeps serving.
 //!
-//! Two checkpoints may name the same (category, model), e.g. `models/can-vaesp/` and
-//! `models/experiments/can-vaesp-500-instances/`: the one nearer the root serves, and at the same
+//! Two checkpoints may name the same (category, model), e.g. `models/can-vaesp/` (the
+//! generalising default) and `models/paper/can-vaesp/` (the paper's protocol): the one nearer the root serves, and at the same
 //! depth the more recently written one (a training job's newer checkpoint).
 
 use std::collections::HashMap;

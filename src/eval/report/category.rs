@@ -544,7 +544,7 @@ mod tests {
         let tuned = ModelRecipe {
             pose_agreement: 100.0,
             init_from: Some(InitFrom {
-                checkpoint: "models/training/bottle-vaesp/checkpoint.ckpt".into(),
+                checkpoint: "models/bottle-vaesp/checkpoint.ckpt".into(),
                 step: Some(16_000),
             }),
             ..plain
@@ -555,7 +555,7 @@ mod tests {
         for needle in [
             "**Pose agreement** — paper: none; here: vae none; vaesp the symmetric KL",
             "weighted 100 in the loss",
-            "fine-tuned from the weights of `models/training/bottle-vaesp/checkpoint.ckpt` (step 16000)",
+            "fine-tuned from the weights of `models/bottle-vaesp/checkpoint.ckpt` (step 16000)",
         ] {
             assert!(md.contains(needle), "lacks {needle}: {md}");
         }
