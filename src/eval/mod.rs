@@ -575,7 +575,9 @@ fn load_agents(runs: &Path, category: Category, device: &Device) -> Result<Loade
 }
 
 /// The test world of the models' configuration `reference`: its meshes, the test objects the
-/// options name (at least two), and the training objects' reference images.
+/// options name (at least one; with one, the reaching tasks show the agent its own object and the
+/// disentanglement experiments, which compare objects, are not run), and the training objects'
+/// reference images.
 fn test_world(
     options: &EvalOptions,
     reference: &TrainConfig,
@@ -585,8 +587,8 @@ fn test_world(
         MeshLibrary::open(reference.mesh_selection()).context("cannot load the models' meshes")?;
     let objects = load_test_objects(&options.test_objects, &library)?;
     ensure!(
-        objects.len() >= 2,
-        "the reaching experiment needs at least two test objects"
+        !objects.is_empty(),
+        "the evaluation needs at least one test object"
     );
     let world = World::new(objects, reference.data.msaa)?;
     let training =
@@ -679,14 +681,19 @@ fn evaluate_category(
     let comparisons = compare_rows(&reaching);
     let mut disentanglement = BTreeMap::new();
     let mut factor_scores = BTreeMap::new();
-    for (kind, agent) in &agents {
+    // Shape against pose needs two shapes: with one test object the sections say so instead.
+    let comparable = world.meshes.len() >= 2;
+    for (kind, agent) in agents.iter().filter(|_| comparable) {
         let (score, violin) = latent_experiment(agent, &world, &ranges, &protocol)?;
         crate::render::save_png(&violin, &out.join(format!("violin-{kind}.png")))?;
         disentanglement.insert(kind.name().to_string(), score);
         let scores = factors::factor_experiment(agent, &world, &ranges, &protocol)?;
         factor_scores.insert(kind.name().to_string(), scores);
     }
-    if let Some((_, vaesp)) = agents.iter().find(|(k, _)| *k == ModelKind::Vaesp) {
+    if let Some((_, vaesp)) = agents
+        .iter()
+        .find(|(k, _)| *k == ModelKind::Vaesp && comparable)
+    {
         let grid = swap_grid(vaesp, &world, &ranges, protocol.seed)?;
         crate::render::save_png(&grid, &out.join("swap-grid.png"))?;
     }
@@ -1078,8 +1085,8 @@ type ReachOutcome = (
 /// Tasks of the reaching sheet (`reaching.png`), the first of the experiment.
 const REACH_SHEET_TASKS: usize = 4;
 
-/// `count` reaching tasks: the agent's objects in turn, each shown another object, from random
-/// start and preferred viewpoints.
+/// `count` reaching tasks: the agent's objects in turn, each shown another object (its own where
+/// the world holds one), from random start and preferred viewpoints.
 fn reach_tasks(
     world: &World,
     ranges: &ViewpointRanges,
@@ -1091,11 +1098,17 @@ fn reach_tasks(
     Ok((0..count)
         .map(|m| {
             let object = m % n_objects;
-            let other = rng.random_range(0..n_objects - 1);
+            let other = rng.random_range(0..n_objects.max(2) - 1);
             ReachTask {
                 object,
                 start: sampler.sample(),
-                preferred_object: if other >= object { other + 1 } else { other },
+                preferred_object: if n_objects == 1 {
+                    object
+                } else if other >= object {
+                    other + 1
+                } else {
+                    other
+                },
                 preferred: sampler.sample(),
             }
         })
@@ -1755,6 +1768,40 @@ pub(crate) mod tests {
         assert!((first.mean_difference + 0.004).abs() < 1e-12, "{first:?}");
         assert!(first.test.p_value < 0.01, "{first:?}");
         assert!(comparisons.iter().all(|c| c.mean_difference < 0.0));
+    }
+
+    /// A model entry for report tests: its checkpoint, step and size, no recipe.
+    pub(crate) fn model_entry() -> ModelEntry {
+        ModelEntry {
+            checkpoint: "run/model.ckpt".into(),
+            step: 1,
+            parameters: 1,
+            recipe: None,
+        }
+    }
+
+    /// Each task shows the agent another object, every object in turn takes the agent's part,
+    /// and a world of one object shows the agent that object (the one goal there is).
+    #[test]
+    fn reach_tasks_show_another_object_or_the_only_one() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let ranges = ViewpointRanges::default();
+        let tasks = reach_tasks(&can_and_mug(), &ranges, 6, &mut rng).unwrap();
+        let pairs: Vec<(usize, usize)> =
+            tasks.iter().map(|t| (t.object, t.preferred_object)).collect();
+        assert_eq!(pairs, [(0, 1), (1, 0), (0, 1), (1, 0), (0, 1), (1, 0)]);
+
+        let can = World::new(
+            vec![(
+                "can 1000".into(),
+                crate::mesh::procedural::instance(Category::Can, 1000),
+            )],
+            1,
+        )
+        .unwrap();
+        let tasks = reach_tasks(&can, &ranges, 3, &mut rng).unwrap();
+        assert!(tasks.iter().all(|t| (t.object, t.preferred_object) == (0, 0)));
+        assert!(tasks.iter().all(|t| t.start != t.preferred));
     }
 
     /// A can and a mug of the test split, on the evaluation's renderers.

@@ -41,12 +41,15 @@ fn protocol_section(md: &mut String, r: &CategoryResults) {
             m.parameters
         );
     }
+    let names = match r.test_objects.as_slice() {
+        [only] => only.clone(),
+        [first, .., last] => format!("{first} … {last}"),
+        [] => String::new(),
+    };
     let _ = writeln!(
         md,
-        "- test objects: {} ({} … {}), never seen in training",
-        r.test_objects.len(),
-        r.test_objects.first().map_or("", String::as_str),
-        r.test_objects.last().map_or("", String::as_str)
+        "- test objects: {} ({names}), never seen in training",
+        r.test_objects.len()
     );
     let g = &r.ranges;
     let _ = writeln!(
@@ -320,7 +323,8 @@ fn reaching_section(md: &mut String, r: &CategoryResults) {
     reaching_scale_note(md, r);
     let _ = writeln!(
         md,
-        "\nThe preferred image shows a different test instance; the MSE is between renders of the agent's own object at the preferred and at the reached viewpoint. *random*: a uniformly random candidate; *oracle*: the candidate whose true render is closest to the target, the best any planner over the same candidates can do (the `+ CEM` rows draw candidates of their own after the first round, so they could beat it). *Beats random*: a lower MSE than the random candidate by the paired test below at p < 0.05. The VAE and VAEsp score candidates in latent space (the expected negative log density of the predicted latent under the preferred image's posterior, over the VAEsp's pose latent only); the GQN, whose latent does not depend on the viewpoint, in image space (the likelihood of the preferred image under the view it decodes at the candidate pose).{}\n",
+        "\nThe preferred image shows {}; the MSE is between renders of the agent's own object at the preferred and at the reached viewpoint. *random*: a uniformly random candidate; *oracle*: the candidate whose true render is closest to the target, the best any planner over the same candidates can do (the `+ CEM` rows draw candidates of their own after the first round, so they could beat it). *Beats random*: a lower MSE than the random candidate by the paired test below at p < 0.05. The VAE and VAEsp score candidates in latent space (the expected negative log density of the predicted latent under the preferred image's posterior, over the VAEsp's pose latent only); the GQN, whose latent does not depend on the viewpoint, in image space (the likelihood of the preferred image under the view it decodes at the candidate pose).{}\n",
+        preferred_object_text(r),
         image_space_note(r.protocol.image_space_candidates)
     );
     let _ = writeln!(
@@ -356,13 +360,36 @@ fn reaching_section(md: &mut String, r: &CategoryResults) {
     let _ = writeln!(md, "![reaching](reaching.png)\n");
     let _ = writeln!(
         md,
-        "Rows: the first four tasks. Columns: the preferred image (another instance), the start view, then per model the reached view and the view the model imagined.\n"
+        "Rows: the first four tasks. Columns: the preferred image ({}), the start view, then per model the reached view and the view the model imagined.\n",
+        if r.test_objects.len() == 1 {
+            "the agent's own object"
+        } else {
+            "another instance"
+        }
     );
+}
+
+/// What the reaching tasks' preferred images show: another test instance, or, where the test set
+/// holds one object (a real category with one scan), the agent's own object, which leaves out the
+/// gap between two instances' pose latents that the other tasks measure too.
+fn preferred_object_text(r: &CategoryResults) -> &'static str {
+    if r.test_objects.len() == 1 {
+        "the agent's own object, the only test object (so these tasks, unlike those of a test set of several objects, do not ask the encoder to place two instances' poses alike)"
+    } else {
+        "a different test instance"
+    }
 }
 
 /// The score, slot score and field's metrics per model, and the violin plots.
 fn disentanglement_section(md: &mut String, r: &CategoryResults) {
     let _ = writeln!(md, "## Disentanglement (Figure 3, appendix)\n");
+    if r.test_objects.len() < 2 {
+        let _ = writeln!(
+            md,
+            "Not measured: the test set holds one object, and separating shape from pose needs views of two.\n"
+        );
+        return;
+    }
     table(
         md,
         &["", "score", "VAEsp slot score"],
@@ -382,9 +409,9 @@ fn disentanglement_section(md: &mut String, r: &CategoryResults) {
     }
 }
 
-/// The VAEsp's swap grid, where the category has a VAEsp.
+/// The VAEsp's swap grid, where the category has a VAEsp and the test set two objects to swap.
 fn swap_section(md: &mut String, r: &CategoryResults) {
-    if r.models.contains_key("vaesp") {
+    if r.models.contains_key("vaesp") && r.test_objects.len() >= 2 {
         let _ = writeln!(md, "## Shape–pose swap (Figure 5)\n");
         let _ = writeln!(md, "![swap grid](swap-grid.png)\n");
         let _ = writeln!(
@@ -559,5 +586,38 @@ mod tests {
         ] {
             assert!(md.contains(needle), "lacks {needle}: {md}");
         }
+    }
+
+    /// A test set of one object (a real category with one scan) says that its reaching tasks show
+    /// the agent its own object and that the disentanglement and swap, which need two objects,
+    /// were not measured; a test set of two says neither.
+    #[test]
+    fn a_single_test_object_is_named_and_its_missing_experiments_explained() {
+        let mut results = crate::eval::tests::results_with(&[]);
+        results
+            .models
+            .insert("vaesp".into(), crate::eval::tests::model_entry());
+        results.test_objects = vec!["ycb_025_mug".into()];
+        let md = category_markdown(&results);
+        for needle in [
+            "- test objects: 1 (ycb_025_mug), never seen",
+            "The preferred image shows the agent's own object, the only test object",
+            "Columns: the preferred image (the agent's own object)",
+            "Not measured: the test set holds one object",
+        ] {
+            assert!(md.contains(needle), "lacks {needle}: {md}");
+        }
+        assert!(!md.contains("swap-grid.png"), "{md}");
+
+        results.test_objects = vec!["ycb_002".into(), "ycb_005".into()];
+        let md = category_markdown(&results);
+        for needle in [
+            "- test objects: 2 (ycb_002 … ycb_005)",
+            "The preferred image shows a different test instance",
+            "swap-grid.png",
+        ] {
+            assert!(md.contains(needle), "lacks {needle}: {md}");
+        }
+        assert!(!md.contains("Not measured"), "{md}");
     }
 }
