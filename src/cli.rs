@@ -8,7 +8,7 @@ use std::process::ExitCode;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicI32, Ordering};
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use clap::{Args, Parser, Subcommand};
 use std::net::SocketAddr;
 
@@ -281,8 +281,8 @@ struct TrainArgs {
     /// with the run's own configuration).
     #[arg(long, required_unless_present_any = ["resume", "job_index"])]
     config: Option<PathBuf>,
-    /// Which model: vaesp, vae or gqn.
-    #[arg(long, required_unless_present = "job_index")]
+    /// Which model: vaesp, vae or gqn (with --resume: optional, read from the run's checkpoint).
+    #[arg(long, required_unless_present_any = ["job_index", "resume"])]
     model: Option<ModelKind>,
     /// Train pair N (0–11) of the twelve (category, model) pairs, categories in the order bottle,
     /// bowl, can, mug and models vae, gqn, vaesp: the config is `--config-dir/<category>.toml`,
@@ -985,6 +985,21 @@ fn job_pair(index: usize) -> Result<(Category, ModelKind)> {
     ))
 }
 
+/// The model of the run in `out` that `train --resume` continues without `--model`: the one its
+/// training checkpoint names.
+fn resumed_model(out: &Path) -> Result<ModelKind> {
+    let checkpoint = out.join(crate::checkpoint::files::CHECKPOINT);
+    if !checkpoint.is_file() {
+        bail!(
+            "{} holds no {}, so there is no model to read; pass --model (vaesp, vae or gqn) to \
+             start the run",
+            out.display(),
+            crate::checkpoint::files::CHECKPOINT
+        );
+    }
+    Ok(crate::checkpoint::Checkpoint::load(&checkpoint)?.meta.model)
+}
+
 fn train(args: TrainArgs) -> Result<ExitCode> {
     let (config_file, model, out) = match (args.job_index, &args.runs) {
         (Some(index), Some(runs)) => {
@@ -996,11 +1011,14 @@ fn train(args: TrainArgs) -> Result<ExitCode> {
                 Some(runs.join(format!("{name}-{model}"))),
             )
         }
-        _ => (
-            args.config,
-            args.model.context("--model is required")?,
-            args.out,
-        ),
+        _ => {
+            let model = match (args.model, &args.out) {
+                (Some(model), _) => model,
+                (None, Some(out)) if args.resume => resumed_model(out)?,
+                (None, _) => bail!("--model is required (vaesp, vae or gqn)"),
+            };
+            (args.config, model, args.out)
+        }
     };
     let config = config_file.as_deref().map(TrainConfig::load).transpose()?;
     let out = match (out, &config) {

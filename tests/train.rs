@@ -916,15 +916,11 @@ fn resume_continues_the_run_not_the_flags() {
     let err = refused(&resume(with_value(first.clone(), "--steps", "5")));
     assert!(err.contains("is at step 10 but --steps 5"), "{err}");
 
-    // More steps, with no config file at all: the run's own config, the new length applied and
-    // logged, and the earlier finish's results replaced by the new one's.
+    // More steps, with neither a config file nor --model: the run's own config and model, the
+    // new length applied and logged, and the earlier finish's results replaced by the new one's.
     let out_arg = out.display().to_string();
-    let longer = run_logged(
-        &[
-            "train", "--model", "vae", "--out", &out_arg, "--resume", "--steps", "15",
-        ]
-        .map(String::from),
-    );
+    let longer =
+        run_logged(&["train", "--out", &out_arg, "--resume", "--steps", "15"].map(String::from));
     assert!(
         String::from_utf8_lossy(&longer.stderr).contains("train.steps: 10 -> 15"),
         "{}",
@@ -934,9 +930,17 @@ fn resume_continues_the_run_not_the_flags() {
         Checkpoint::load(&out.join("model.ckpt")).unwrap().meta.step,
         15
     );
+    assert_eq!(
+        Checkpoint::load(&out.join("model.ckpt")).unwrap().meta.model,
+        ModelKind::Vae
+    );
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["step"], 15);
+    // Without a checkpoint there is no model to read: --model is asked for.
+    let empty = dir.path().join("empty").display().to_string();
+    let err = refused(&["train", "--out", &empty, "--resume"].map(String::from));
+    assert!(err.contains("holds no checkpoint.ckpt") && err.contains("pass --model"), "{err}");
     assert_eq!(
         Checkpoint::load(&out.join("checkpoint.ckpt"))
             .unwrap()
