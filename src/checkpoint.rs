@@ -103,8 +103,12 @@ pub struct CheckpointMeta {
 /// How a model's belief transition was fitted to its frozen encoder ([`crate::train::refit`]).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct RefitRecord {
-    /// Optimisation steps of the refit.
+    /// Optimisation steps of the refit (those it took, where a signal stopped it).
     pub steps: u64,
+    /// The steps it was to take, where a signal stopped it before them (absent: it took them
+    /// all, and from older files).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub planned_steps: Option<u64>,
     /// Samples (view pairs) per step.
     pub batch_size: usize,
     /// Peak learning rate (cosine decay to zero).

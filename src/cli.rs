@@ -805,6 +805,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 batch_size: args.batch,
                 learning_rate: args.learning_rate,
                 device: args.device,
+                interrupt: Some(stop_on_signals()?),
             })?;
             println!(
                 "{}",
@@ -813,6 +814,10 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     "refit": summary.record,
                 })
             );
+            if let Some(signal) = summary.interrupted_by {
+                // The shell's convention for a process ended by signal N.
+                return Ok(ExitCode::from(128 + signal as u8));
+            }
         }
         Command::Sheet(args) => {
             let sheet = crate::eval::comparison_sheet(&crate::eval::SheetOptions {

@@ -803,6 +803,44 @@ fn sigint_and_sigterm_finish_the_step_checkpoint_it_and_the_run_resumes_from_the
     }
 }
 
+/// SIGTERM stops a refit after its current step, which writes the transition fitted so far and
+/// records the steps it took of those planned; the exit code says which signal.
+#[test]
+fn a_refit_stopped_by_sigterm_writes_what_it_fitted_and_says_so() {
+    let dir = tempfile::tempdir().unwrap();
+    let joint = dir.path().join("joint");
+    std::fs::create_dir_all(&joint).unwrap();
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/paper/can-vaesp/model.ckpt");
+    std::fs::copy(shipped, joint.join("model.ckpt")).unwrap();
+    let out = dir.path().join("refit");
+    let args = [
+        "refit", "--run", &joint.display().to_string(), "--out", &out.display().to_string(),
+        "--steps", "100000", "--batch", "4",
+    ]
+    .map(String::from);
+    let log = dir.path().join("stderr.log");
+    let mut child = spawn(&args, &log);
+    let deadline = Instant::now() + Duration::from_secs(300);
+    // The first progress line comes after the first steps.
+    while !std::fs::read_to_string(&log).unwrap().contains("refit: steps") {
+        assert!(Instant::now() < deadline, "no refit step in 300 s");
+        assert!(child.try_wait().unwrap().is_none(), "the refit ended early");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    send(child.id(), libc::SIGTERM);
+    let status = child.wait().unwrap();
+    let stderr = std::fs::read_to_string(&log).unwrap();
+    assert_eq!(status.code(), Some(143), "{status}\n{stderr}");
+    assert!(stderr.contains("of 100000 steps; writing the transition"), "{stderr}");
+    let refit = Checkpoint::load(&out.join("model.ckpt"))
+        .unwrap()
+        .meta
+        .refit
+        .unwrap();
+    assert!((1..100_000).contains(&refit.steps), "{refit:?}");
+    assert_eq!(refit.planned_steps, Some(100_000));
+}
+
 #[test]
 fn a_run_started_as_pid_1_of_a_new_pid_namespace_stops_on_sigterm() {
     // SAFETY: `geteuid` only reads the process's credentials.

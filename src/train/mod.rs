@@ -1137,6 +1137,7 @@ mod tests {
         let mut checkpoint = Checkpoint::load(&path).unwrap();
         checkpoint.meta.refit = Some(crate::checkpoint::RefitRecord {
             steps: 10,
+            planned_steps: None,
             batch_size: 2,
             learning_rate: 1e-3,
             held_out_kl_before: 1.0,

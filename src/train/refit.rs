@@ -22,6 +22,7 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+use std::sync::atomic::{AtomicI32, Ordering};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail, ensure};
@@ -63,6 +64,9 @@ pub struct RefitOptions {
     pub learning_rate: f64,
     /// Where the tensors live.
     pub device: ComputeDevice,
+    /// Set to a signal's number (by a handler), it stops the refit after the current step, which
+    /// then writes the transition it has, recording the steps it took of those planned.
+    pub interrupt: Option<Arc<AtomicI32>>,
 }
 
 impl Default for RefitOptions {
@@ -78,6 +82,7 @@ impl Default for RefitOptions {
             batch_size: 128,
             learning_rate: 1e-3,
             device: ComputeDevice::Cpu,
+            interrupt: None,
         }
     }
 }
@@ -89,6 +94,8 @@ pub struct RefitSummary {
     pub model: PathBuf,
     /// Steps, batch, learning rate, held-out loss before and after, seconds.
     pub record: RefitRecord,
+    /// The signal that stopped the refit before its planned steps, if one did.
+    pub interrupted_by: Option<i32>,
 }
 
 /// Fits a belief transition to the encoder of the finished model in `options.run` and writes the
@@ -212,7 +219,18 @@ fn run<M: GenerativeModel>(
     let mut prefetcher = Prefetcher::start(pairs, gpu, 0, config.data.prefetch);
     let mut optimizer = AdamConfig::new().with_epsilon(1e-8).init();
     let mut progress = ProgressLog::new("refit: steps", options.steps as usize);
+    let mut taken = 0;
+    let mut interrupted_by = None;
     for step in 0..options.steps {
+        if let Some(signal) = options
+            .interrupt
+            .as_ref()
+            .map(|flag| flag.load(Ordering::SeqCst))
+            .filter(|&signal| signal != 0)
+        {
+            interrupted_by = Some(signal);
+            break;
+        }
         let (batch, _) = prefetcher.next_batch()?;
         let loss = model
             .transition_fit(&batch.into_observations(&device), layout)
@@ -225,13 +243,26 @@ fn run<M: GenerativeModel>(
         );
         let grads = GradientsParams::from_grads(loss.backward(), &model);
         model = optimizer.step(schedule.learning_rate_at(step), model, grads);
-        progress.tick(step as usize + 1);
+        taken = step + 1;
+        progress.tick(taken as usize);
     }
     drop(prefetcher);
+    if let Some(signal) = interrupted_by {
+        ensure!(
+            taken > 0,
+            "stopped by signal {signal} before the refit's first step; nothing was written"
+        );
+        tracing::warn!(
+            "stopped by signal {signal} after {taken} of {} steps; writing the transition fitted \
+             so far (run the refit again for all of them: it starts from the joint weights)",
+            options.steps
+        );
+    }
     let after = score(&model)?;
 
     let record = RefitRecord {
-        steps: options.steps,
+        steps: taken,
+        planned_steps: interrupted_by.map(|_| options.steps),
         batch_size: options.batch_size,
         learning_rate: options.learning_rate,
         held_out_kl_before: before,
@@ -262,6 +293,7 @@ fn run<M: GenerativeModel>(
     Ok(RefitSummary {
         model: model_path,
         record,
+        interrupted_by,
     })
 }
 
