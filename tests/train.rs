@@ -814,15 +814,25 @@ fn a_refit_stopped_by_sigterm_writes_what_it_fitted_and_says_so() {
     std::fs::copy(shipped, joint.join("model.ckpt")).unwrap();
     let out = dir.path().join("refit");
     let args = [
-        "refit", "--run", &joint.display().to_string(), "--out", &out.display().to_string(),
-        "--steps", "100000", "--batch", "4",
+        "refit",
+        "--run",
+        &joint.display().to_string(),
+        "--out",
+        &out.display().to_string(),
+        "--steps",
+        "100000",
+        "--batch",
+        "4",
     ]
     .map(String::from);
     let log = dir.path().join("stderr.log");
     let mut child = spawn(&args, &log);
     let deadline = Instant::now() + Duration::from_secs(300);
     // The first progress line comes after the first steps.
-    while !std::fs::read_to_string(&log).unwrap().contains("refit: steps") {
+    while !std::fs::read_to_string(&log)
+        .unwrap()
+        .contains("refit: steps")
+    {
         assert!(Instant::now() < deadline, "no refit step in 300 s");
         assert!(child.try_wait().unwrap().is_none(), "the refit ended early");
         std::thread::sleep(Duration::from_millis(50));
@@ -831,7 +841,10 @@ fn a_refit_stopped_by_sigterm_writes_what_it_fitted_and_says_so() {
     let status = child.wait().unwrap();
     let stderr = std::fs::read_to_string(&log).unwrap();
     assert_eq!(status.code(), Some(143), "{status}\n{stderr}");
-    assert!(stderr.contains("of 100000 steps; writing the transition"), "{stderr}");
+    assert!(
+        stderr.contains("of 100000 steps; writing the transition"),
+        "{stderr}"
+    );
     let refit = Checkpoint::load(&out.join("model.ckpt"))
         .unwrap()
         .meta
@@ -969,7 +982,10 @@ fn resume_continues_the_run_not_the_flags() {
         15
     );
     assert_eq!(
-        Checkpoint::load(&out.join("model.ckpt")).unwrap().meta.model,
+        Checkpoint::load(&out.join("model.ckpt"))
+            .unwrap()
+            .meta
+            .model,
         ModelKind::Vae
     );
     let summary: serde_json::Value =
@@ -978,7 +994,10 @@ fn resume_continues_the_run_not_the_flags() {
     // Without a checkpoint there is no model to read: --model is asked for.
     let empty = dir.path().join("empty").display().to_string();
     let err = refused(&["train", "--out", &empty, "--resume"].map(String::from));
-    assert!(err.contains("holds no checkpoint.ckpt") && err.contains("pass --model"), "{err}");
+    assert!(
+        err.contains("holds no checkpoint.ckpt") && err.contains("pass --model"),
+        "{err}"
+    );
     assert_eq!(
         Checkpoint::load(&out.join("checkpoint.ckpt"))
             .unwrap()

@@ -163,8 +163,8 @@ fn the_latent_models_plan_in_image_space_on_request() {
     // the view the model imagines after candidate 41's action, so that candidate's image-space
     // EFE is the constant alone, below every other; their own criterion is unchanged.
     for kind in ["vae", "vaesp"] {
-        let shipped =
-            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("models/paper/can-{kind}"));
+        let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join(format!("models/paper/can-{kind}"));
         let agent = Agent::load(&shipped, &Device::flex()).unwrap();
         assert_eq!(agent.criterion(), Criterion::Latent);
         let views = random_views(1, 14, agent.device());

@@ -1787,8 +1787,10 @@ pub(crate) mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let ranges = ViewpointRanges::default();
         let tasks = reach_tasks(&can_and_mug(), &ranges, 6, &mut rng).unwrap();
-        let pairs: Vec<(usize, usize)> =
-            tasks.iter().map(|t| (t.object, t.preferred_object)).collect();
+        let pairs: Vec<(usize, usize)> = tasks
+            .iter()
+            .map(|t| (t.object, t.preferred_object))
+            .collect();
         assert_eq!(pairs, [(0, 1), (1, 0), (0, 1), (1, 0), (0, 1), (1, 0)]);
 
         let can = World::new(
@@ -1800,7 +1802,11 @@ pub(crate) mod tests {
         )
         .unwrap();
         let tasks = reach_tasks(&can, &ranges, 3, &mut rng).unwrap();
-        assert!(tasks.iter().all(|t| (t.object, t.preferred_object) == (0, 0)));
+        assert!(
+            tasks
+                .iter()
+                .all(|t| (t.object, t.preferred_object) == (0, 0))
+        );
         assert!(tasks.iter().all(|t| t.start != t.preferred));
     }
 

@@ -307,8 +307,8 @@ mod tests {
     #[test]
     fn the_objective_weighs_the_encoders_pose_disagreement() {
         let device = Device::flex();
-        let shipped =
-            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/paper/can-vaesp/model.ckpt");
+        let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("models/paper/can-vaesp/model.ckpt");
         let (model, meta) = crate::checkpoint::load_model::<Vaesp>(&shipped, &device).unwrap();
         let objective = |batch: &Observations| {
             model.objective(

@@ -217,7 +217,8 @@ fn departures_section(md: &mut String, r: &CategoryResults) {
                 Some(refit) => format!(
                     "a belief transition fitted to the frozen encoder after training (`shapepose refit`: {} steps × {} view pairs; held-out transition KL {:.0} → {:.0} nats), the jointly trained one still drawing the imagined views",
                     match refit.planned_steps {
-                        Some(planned) => format!("{} of {planned} (stopped by a signal)", refit.steps),
+                        Some(planned) =>
+                            format!("{} of {planned} (stopped by a signal)", refit.steps),
                         None => refit.steps.to_string(),
                     },
                     refit.batch_size,
