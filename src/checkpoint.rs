@@ -111,7 +111,7 @@ pub struct RefitRecord {
     pub planned_steps: Option<u64>,
     /// Samples (view pairs) per step.
     pub batch_size: usize,
-    /// Peak learning rate (cosine decay to zero).
+    /// Peak learning rate, of a cosine decay to zero over the planned steps.
     pub learning_rate: f64,
     /// The transition KL (nats) on the refit's held-out pairs before the refit (the jointly
     /// trained transition's).

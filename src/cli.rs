@@ -301,8 +301,9 @@ struct TrainArgs {
     /// Run folder [default: runs/<category>-<model>].
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Continue the run in --out from its checkpoint, with its own configuration (starts fresh if
-    /// there is none). Only --steps, --checkpoint-every, --log-every and --metrics-addr may change.
+    /// Continue the run in --out from its checkpoint, with its own configuration and model
+    /// (starts fresh if there is none, given --model). Only --steps, --checkpoint-every,
+    /// --log-every and --metrics-addr may change.
     #[arg(long)]
     resume: bool,
     /// Steps between checkpoints (overrides train.checkpoint_every).
@@ -798,15 +799,26 @@ fn run(cli: Cli) -> Result<ExitCode> {
             println!("{}", serde_json::json!({ "mse": mse, "ssim": ssim }));
         }
         Command::Refit(args) => {
-            let summary = crate::train::refit::refit(&RefitOptions {
+            let interrupt = stop_on_signals()?;
+            let summary = match crate::train::refit::refit(&RefitOptions {
                 run: args.run,
                 out: args.out,
                 steps: args.steps,
                 batch_size: args.batch,
                 learning_rate: args.learning_rate,
                 device: args.device,
-                interrupt: Some(stop_on_signals()?),
-            })?;
+                interrupt: Some(interrupt.clone()),
+            }) {
+                Ok(summary) => summary,
+                // A signal that ended the refit before it could write is still the exit code.
+                Err(error) => match interrupt.load(Ordering::SeqCst) {
+                    0 => return Err(error),
+                    signal => {
+                        eprintln!("Error: {error:#}");
+                        return Ok(ExitCode::from(128 + signal as u8));
+                    }
+                },
+            };
             println!(
                 "{}",
                 serde_json::json!({
@@ -994,6 +1006,13 @@ fn job_pair(index: usize) -> Result<(Category, ModelKind)> {
 /// training checkpoint names.
 fn resumed_model(out: &Path) -> Result<ModelKind> {
     let checkpoint = out.join(crate::checkpoint::files::CHECKPOINT);
+    if !checkpoint.is_file() && out.join(crate::checkpoint::files::MODEL).is_file() {
+        bail!(
+            "{} holds a finished model and no {}: there is no run to resume",
+            out.display(),
+            crate::checkpoint::files::CHECKPOINT
+        );
+    }
     if !checkpoint.is_file() {
         bail!(
             "{} holds no {}, so there is no model to read; pass --model (vaesp, vae or gqn) to \

@@ -804,7 +804,8 @@ fn sigint_and_sigterm_finish_the_step_checkpoint_it_and_the_run_resumes_from_the
 }
 
 /// SIGTERM stops a refit after its current step, which writes the transition fitted so far and
-/// records the steps it took of those planned; the exit code says which signal.
+/// records the steps it took of those planned, unless that would replace a finished refit; the
+/// exit code says which signal.
 #[test]
 fn a_refit_stopped_by_sigterm_writes_what_it_fitted_and_says_so() {
     let dir = tempfile::tempdir().unwrap();
@@ -812,46 +813,67 @@ fn a_refit_stopped_by_sigterm_writes_what_it_fitted_and_says_so() {
     std::fs::create_dir_all(&joint).unwrap();
     let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/paper/can-vaesp/model.ckpt");
     std::fs::copy(shipped, joint.join("model.ckpt")).unwrap();
-    let out = dir.path().join("refit");
-    let args = [
-        "refit",
-        "--run",
-        &joint.display().to_string(),
-        "--out",
-        &out.display().to_string(),
-        "--steps",
-        "100000",
-        "--batch",
-        "4",
-    ]
-    .map(String::from);
-    let log = dir.path().join("stderr.log");
-    let mut child = spawn(&args, &log);
-    let deadline = Instant::now() + Duration::from_secs(300);
-    // The first progress line comes after the first steps.
-    while !std::fs::read_to_string(&log)
-        .unwrap()
-        .contains("refit: steps")
-    {
-        assert!(Instant::now() < deadline, "no refit step in 300 s");
-        assert!(child.try_wait().unwrap().is_none(), "the refit ended early");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    send(child.id(), libc::SIGTERM);
-    let status = child.wait().unwrap();
-    let stderr = std::fs::read_to_string(&log).unwrap();
-    assert_eq!(status.code(), Some(143), "{status}\n{stderr}");
+    let refit_into = |out: &Path, steps: &str| {
+        [
+            "refit",
+            "--run",
+            &joint.display().to_string(),
+            "--out",
+            &out.display().to_string(),
+            "--steps",
+            steps,
+            "--batch",
+            "4",
+        ]
+        .map(String::from)
+    };
+    let stopped = |out: &Path| {
+        let log = out.with_extension("log");
+        let mut child = spawn(&refit_into(out, "100000"), &log);
+        let deadline = Instant::now() + Duration::from_secs(300);
+        // The first progress line comes after the first steps.
+        while !std::fs::read_to_string(&log)
+            .unwrap()
+            .contains("refit: steps")
+        {
+            assert!(Instant::now() < deadline, "no refit step in 300 s");
+            assert!(child.try_wait().unwrap().is_none(), "the refit ended early");
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        send(child.id(), libc::SIGTERM);
+        let status = child.wait().unwrap();
+        let stderr = std::fs::read_to_string(&log).unwrap();
+        assert_eq!(status.code(), Some(143), "{status}\n{stderr}");
+        stderr
+    };
+    let refit_of = |out: &Path| {
+        Checkpoint::load(&out.join("model.ckpt"))
+            .unwrap()
+            .meta
+            .refit
+            .unwrap()
+    };
+
+    let partial = dir.path().join("partial");
+    let stderr = stopped(&partial);
     assert!(
         stderr.contains("of 100000 steps; writing the transition"),
         "{stderr}"
     );
-    let refit = Checkpoint::load(&out.join("model.ckpt"))
-        .unwrap()
-        .meta
-        .refit
-        .unwrap();
+    let refit = refit_of(&partial);
     assert!((1..100_000).contains(&refit.steps), "{refit:?}");
     assert_eq!(refit.planned_steps, Some(100_000));
+
+    // A finished refit is not replaced by a stopped one.
+    let finished = dir.path().join("finished");
+    run(&refit_into(&finished, "3"));
+    let stderr = stopped(&finished);
+    assert!(
+        stderr.contains("holds a finished refit") && stderr.contains("nothing was written"),
+        "{stderr}"
+    );
+    let refit = refit_of(&finished);
+    assert_eq!((refit.steps, refit.planned_steps), (3, None));
 }
 
 #[test]
@@ -1017,6 +1039,12 @@ fn resume_continues_the_run_not_the_flags() {
         let err = refused(&[small_run("vae", &shipped, 20), extra].concat());
         assert!(err.contains("holds a finished model"), "{err}");
     }
+    let shipped_arg = shipped.display().to_string();
+    let err = refused(&["train", "--out", &shipped_arg, "--resume"].map(String::from));
+    assert!(
+        err.contains("holds a finished model and no checkpoint.ckpt"),
+        "{err}"
+    );
     assert_eq!(
         Checkpoint::load(&shipped.join("model.ckpt"))
             .unwrap()

@@ -5,8 +5,9 @@
 //! while the model it would replace keeps serving.
 //!
 //! Two checkpoints may name the same (category, model), e.g. `models/can-vaesp/` (the
-//! generalising default) and `models/paper/can-vaesp/` (the paper's protocol): the one nearer the root serves, and at the same
-//! depth the more recently written one (a training job's newer checkpoint).
+//! generalising default) and `models/paper/can-vaesp/` (the paper's protocol): the one nearer
+//! the root serves, and at the same depth the more recently written one (a training job's newer
+//! checkpoint).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};

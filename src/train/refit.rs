@@ -252,6 +252,20 @@ fn run<M: GenerativeModel>(
             taken > 0,
             "stopped by signal {signal} before the refit's first step; nothing was written"
         );
+        let existing = out.join(files::MODEL);
+        if let Ok(previous) = Checkpoint::load(&existing)
+            && previous
+                .meta
+                .refit
+                .is_some_and(|r| r.planned_steps.is_none())
+        {
+            bail!(
+                "stopped by signal {signal} after {taken} of {} steps; {} holds a finished refit, \
+                 which a partial one would replace, so nothing was written",
+                options.steps,
+                existing.display()
+            );
+        }
         tracing::warn!(
             "stopped by signal {signal} after {taken} of {} steps; writing the transition fitted \
              so far (run the refit again for all of them: it starts from the joint weights)",

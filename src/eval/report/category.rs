@@ -59,13 +59,17 @@ fn protocol_section(md: &mut String, r: &CategoryResults) {
     );
     let _ = writeln!(
         md,
-        "- one-step prediction: {} observations (object and both viewpoints drawn at random); reaching: {} tasks × {} candidates, multi-step reaching: {} steps × {} candidates; disentanglement: sets of {} views, 5 anchor groups; seed {}\n",
+        "- one-step prediction: {} observations (object and both viewpoints drawn at random); reaching: {} tasks × {} candidates, multi-step reaching: {} steps × {} candidates; disentanglement: {}; seed {}\n",
         p.observations,
         p.meshes,
         p.candidates,
         p.reach_steps,
         p.reach_step_candidates,
-        p.latent_views,
+        if r.test_objects.len() < 2 {
+            "not run (one test object)".to_string()
+        } else {
+            format!("sets of {} views, 5 anchor groups", p.latent_views)
+        },
         p.seed
     );
 
@@ -116,7 +120,7 @@ fn departures_section(md: &mut String, r: &CategoryResults) {
     };
     let _ = writeln!(
         md,
-        "- **Meshes** — paper: 15 ShapeNet instances per category; here: {}, tested on the {} test objects listed above, which no model saw. ShapeNet cannot be shipped; `eval --test-meshes` evaluates on real meshes.",
+        "- **Meshes** — paper: 15 ShapeNet instances per category; here: {}, tested on the {} listed above, which no model saw. ShapeNet cannot be shipped; `eval --test-meshes` evaluates on real meshes.",
         per_model(&|recipe| if recipe.real_meshes {
             "real meshes ([data.meshes])".into()
         } else {
@@ -127,7 +131,10 @@ fn departures_section(md: &mut String, r: &CategoryResults) {
                 recipe.train_instances[1] - recipe.train_instances[0]
             )
         }),
-        r.test_objects.len()
+        match r.test_objects.len() {
+            1 => "test object".to_string(),
+            n => format!("{n} test objects"),
+        }
     );
     let tolerance = paper_tolerance(r.category);
     let _ = writeln!(
@@ -215,13 +222,12 @@ fn departures_section(md: &mut String, r: &CategoryResults) {
             per_model(&|recipe| match &recipe.refit {
                 None => "the jointly trained one (the GQN plans without one)".into(),
                 Some(refit) => format!(
-                    "a belief transition fitted to the frozen encoder after training (`shapepose refit`: {} steps × {} view pairs; held-out transition KL {:.0} → {:.0} nats), the jointly trained one still drawing the imagined views",
-                    match refit.planned_steps {
-                        Some(planned) =>
-                            format!("{} of {planned} (stopped by a signal)", refit.steps),
-                        None => refit.steps.to_string(),
-                    },
+                    "a belief transition fitted to the frozen encoder after training (`shapepose refit`: {} steps × {} view pairs{}; held-out transition KL {:.0} → {:.0} nats), the jointly trained one still drawing the imagined views",
+                    refit.steps,
                     refit.batch_size,
+                    refit.planned_steps.map_or(String::new(), |planned| format!(
+                        ", stopped by a signal of {planned} planned"
+                    )),
                     refit.held_out_kl_before,
                     refit.held_out_kl_after
                 ),
