@@ -811,9 +811,9 @@ fn run(cli: Cli) -> Result<ExitCode> {
             }) {
                 Ok(summary) => summary,
                 // A signal that ended the refit before it could write is still the exit code.
-                Err(error) => match interrupt.load(Ordering::SeqCst) {
-                    0 => return Err(error),
-                    signal => {
+                Err(error) => match crate::train::signal_received(Some(&interrupt)) {
+                    None => return Err(error),
+                    Some(signal) => {
                         eprintln!("Error: {error:#}");
                         return Ok(ExitCode::from(128 + signal as u8));
                     }
@@ -1006,19 +1006,18 @@ fn job_pair(index: usize) -> Result<(Category, ModelKind)> {
 /// training checkpoint names.
 fn resumed_model(out: &Path) -> Result<ModelKind> {
     let checkpoint = out.join(crate::checkpoint::files::CHECKPOINT);
-    if !checkpoint.is_file() && out.join(crate::checkpoint::files::MODEL).is_file() {
-        bail!(
-            "{} holds a finished model and no {}: there is no run to resume",
-            out.display(),
-            crate::checkpoint::files::CHECKPOINT
-        );
-    }
     if !checkpoint.is_file() {
+        let name = crate::checkpoint::files::CHECKPOINT;
+        if out.join(crate::checkpoint::files::MODEL).is_file() {
+            bail!(
+                "{} holds a finished model and no {name}: there is no run to resume",
+                out.display()
+            );
+        }
         bail!(
-            "{} holds no {}, so there is no model to read; pass --model (vaesp, vae or gqn) to \
-             start the run",
-            out.display(),
-            crate::checkpoint::files::CHECKPOINT
+            "{} holds no {name}, so there is no model to read; pass --model (vaesp, vae or gqn) \
+             to start the run",
+            out.display()
         );
     }
     Ok(crate::checkpoint::Checkpoint::load(&checkpoint)?.meta.model)

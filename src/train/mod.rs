@@ -100,6 +100,14 @@ pub struct TrainSummary {
     pub out: PathBuf,
 }
 
+/// The signal a handler stored in `interrupt` (see [`TrainOptions::interrupt`]), if one did: what
+/// the training and the refit loops check before each step.
+pub(crate) fn signal_received(interrupt: Option<&Arc<AtomicI32>>) -> Option<i32> {
+    interrupt
+        .map(|flag| flag.load(Ordering::SeqCst))
+        .filter(|&signal| signal != 0)
+}
+
 /// Runs a training job to its configured number of steps, or until [`TrainOptions::interrupt`] is
 /// set.
 pub fn train(options: &TrainOptions) -> Result<TrainSummary> {
@@ -245,12 +253,7 @@ fn run<M: GenerativeModel>(options: &TrainOptions) -> Result<TrainSummary> {
     let mut interrupted_by = None;
 
     while state.step < stop_at {
-        if let Some(signal) = options
-            .interrupt
-            .as_ref()
-            .map(|flag| flag.load(Ordering::SeqCst))
-            .filter(|&signal| signal != 0)
-        {
+        if let Some(signal) = signal_received(options.interrupt.as_ref()) {
             interrupted_by = Some(signal);
             break;
         }

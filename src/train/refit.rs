@@ -22,7 +22,7 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicI32, Ordering};
+use std::sync::atomic::AtomicI32;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail, ensure};
@@ -222,12 +222,7 @@ fn run<M: GenerativeModel>(
     let mut taken = 0;
     let mut interrupted_by = None;
     for step in 0..options.steps {
-        if let Some(signal) = options
-            .interrupt
-            .as_ref()
-            .map(|flag| flag.load(Ordering::SeqCst))
-            .filter(|&signal| signal != 0)
-        {
+        if let Some(signal) = super::signal_received(options.interrupt.as_ref()) {
             interrupted_by = Some(signal);
             break;
         }
