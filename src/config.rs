@@ -117,6 +117,18 @@ pub struct GecoConfig {
     /// the trainer logs it either way.
     #[serde(default)]
     pub pose_agreement: f64,
+    /// Weight of the VAEsp's pose contrast in the loss: the distance between the pose means of
+    /// the two instances each sample shows from one viewpoint, over the distance between one
+    /// instance's two viewpoints, in units of the (held) pose widths (`model::vaesp`). Unlike the
+    /// agreement's KL, widening the beliefs cannot lower it. 0, the default and the paper's,
+    /// leaves it out of the loss; the trainer logs it either way.
+    #[serde(default)]
+    pub pose_contrast: f64,
+    /// Weight of the decoded images' mean structural dissimilarity `1 − SSIM` (the evaluation's
+    /// measure, docs/design.md) in the loss, beside GECO's constraint on the squared error, which
+    /// alone rewards blur. 0, the default and the paper's, leaves it out and does not compute it.
+    #[serde(default)]
+    pub ssim_weight: f64,
 }
 
 /// The paper's chroma weight, 1: the plain sum of squared errors (the default of
@@ -297,6 +309,8 @@ impl TrainConfig {
                 smoothing: 0.99,
                 chroma_weight: plain_chroma_weight(),
                 pose_agreement: 0.0,
+                pose_contrast: 0.0,
+                ssim_weight: 0.0,
             },
             train: ScheduleConfig {
                 learning_rate: 1e-3,
@@ -414,13 +428,17 @@ impl GecoConfig {
         within("geco.smoothing", g.smoothing, 0.0, 0.9999)?;
         within("geco.chroma_weight", g.chroma_weight, 0.01, 1000.0)?;
         within("geco.pose_agreement", g.pose_agreement, 0.0, 10_000.0)?;
+        within("geco.pose_contrast", g.pose_contrast, 0.0, 1_000_000.0)?;
+        within("geco.ssim_weight", g.ssim_weight, 0.0, 10_000_000.0)?;
         Ok(())
     }
 
-    /// How the objective measures an image's error under this section's `chroma_weight`.
+    /// How the objective measures an image's error under this section's `chroma_weight` and
+    /// `ssim_weight` (the SSIM is scored only where it is weighed).
     pub fn image_error(&self) -> ImageError {
         ImageError {
             chroma_weight: self.chroma_weight as f32,
+            structure: self.ssim_weight > 0.0,
         }
     }
 }
@@ -899,28 +917,44 @@ mod tests {
         assert!(err.contains("`data.test_instances`"), "{err}");
     }
 
-    /// The pose-agreement fine-tune (docs/training.md) is the generalising mug recipe with the
-    /// term weighted, λ started at its cap, a short schedule, and the weights of a committed run
-    /// that has not been refitted; nothing else differs.
+    /// The pose-agreement, pose-contrast and SSIM fine-tunes (docs/training.md) are each their
+    /// category's generalising recipe with the term weighted, λ started at its cap, a short
+    /// schedule, and the weights of a committed run that has not been refitted; nothing else
+    /// differs.
     #[test]
-    fn the_pose_agreement_fine_tune_changes_only_what_it_says() {
+    fn the_fine_tunes_change_only_what_they_say() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-        let general = TrainConfig::load(&root.join("config/general/mug.toml")).unwrap();
-        let tune = TrainConfig::load(&root.join("config/general/pose-agreement/mug.toml")).unwrap();
-        assert_eq!(tune.geco.pose_agreement, 100.0);
-        assert_eq!(general.geco.pose_agreement, 0.0);
-        let source = tune.train.init_from.clone().unwrap();
-        let checkpoint = crate::checkpoint::Checkpoint::load(&root.join(&source)).unwrap();
-        assert_eq!(checkpoint.meta.model, crate::model::ModelKind::Vaesp);
-        assert!(checkpoint.meta.refit.is_none(), "{}", source.display());
-        assert_eq!(checkpoint.meta.config, general);
-        let mut expected = general.clone();
-        expected.geco.pose_agreement = tune.geco.pose_agreement;
-        expected.geco.lambda_init = expected.geco.lambda_max;
-        expected.train.steps = 3000;
-        expected.train.warmup_steps = 100;
-        expected.train.init_from = Some(source);
-        assert_eq!(tune, expected);
+        type Weight = fn(&mut GecoConfig) -> &mut f64;
+        let agreement: Weight = |g| &mut g.pose_agreement;
+        let contrast: Weight = |g| &mut g.pose_contrast;
+        let ssim: Weight = |g| &mut g.ssim_weight;
+        let tunes = std::iter::once(("pose-agreement", Category::Mug, agreement, 100.0))
+            .chain(
+                [Category::Mug, Category::Bottle].map(|c| ("pose-contrast", c, contrast, 30_000.0)),
+            )
+            .chain([Category::Mug, Category::Bowl].map(|c| ("ssim", c, ssim, 100_000.0)))
+            .chain([Category::Mug, Category::Bottle].map(|c| ("continued", c, ssim, 0.0)));
+        for (folder, category, weight, value) in tunes {
+            let name = category.name();
+            let general = TrainConfig::load(&root.join(format!("config/general/{name}.toml")));
+            let mut general = general.unwrap();
+            let path = root.join(format!("config/general/{folder}/{name}.toml"));
+            let mut tune = TrainConfig::load(&path).unwrap();
+            assert_eq!(*weight(&mut tune.geco), value, "{}", path.display());
+            assert_eq!(*weight(&mut general.geco), 0.0, "{name}");
+            let source = tune.train.init_from.clone().unwrap();
+            let checkpoint = crate::checkpoint::Checkpoint::load(&root.join(&source)).unwrap();
+            assert_eq!(checkpoint.meta.model, crate::model::ModelKind::Vaesp);
+            assert!(checkpoint.meta.refit.is_none(), "{}", source.display());
+            assert_eq!(checkpoint.meta.config, general);
+            let mut expected = general.clone();
+            *weight(&mut expected.geco) = value;
+            expected.geco.lambda_init = expected.geco.lambda_max;
+            expected.train.steps = 3000;
+            expected.train.warmup_steps = 100;
+            expected.train.init_from = Some(source);
+            assert_eq!(tune, expected, "{}", path.display());
+        }
     }
 
     #[test]

@@ -187,7 +187,7 @@ fn metric_lines(dir: &Path) -> Vec<(u64, String)> {
 }
 
 /// A record's step and timing-independent values, as exact bits.
-type CurvePoint = (u64, [u64; 8], [Option<u64>; 4]);
+type CurvePoint = (u64, [u64; 8], [Option<u64>; 6]);
 
 /// Every value of a record that does not depend on timing, as exact bits. The destructuring names
 /// every field, so a field added to the records has to be placed on one side or the other.
@@ -209,6 +209,8 @@ fn curve_values(m: &StepMetrics) -> CurvePoint {
         held_out_mse,
         held_out_kl,
         pose_disagreement,
+        pose_contrast,
+        structural_dissimilarity,
     } = *m;
     let values = [
         loss,
@@ -220,8 +222,15 @@ fn curve_values(m: &StepMetrics) -> CurvePoint {
         lambda,
         constraint,
     ];
-    let optional =
-        [learning_rate, held_out_mse, held_out_kl, pose_disagreement].map(|v| v.map(f64::to_bits));
+    let optional = [
+        learning_rate,
+        held_out_mse,
+        held_out_kl,
+        pose_disagreement,
+        pose_contrast,
+        structural_dissimilarity,
+    ]
+    .map(|v| v.map(f64::to_bits));
     (step, values.map(f64::to_bits), optional)
 }
 

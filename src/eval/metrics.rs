@@ -59,15 +59,17 @@ pub fn mse(a: &[f32], b: &[f32]) -> f64 {
 }
 
 /// Side of the SSIM window.
-const WINDOW: usize = 11;
+pub const WINDOW: usize = 11;
 /// Standard deviation of the SSIM window's Gaussian weights.
 const SIGMA: f64 = 1.5;
-/// SSIM stabilisers for data range 1: `(0.01·1)²` and `(0.03·1)²`.
-const C1: f64 = 0.0001;
-const C2: f64 = 0.0009;
+/// SSIM stabiliser of the means for data range 1: `(0.01·1)²`.
+pub const C1: f64 = 0.0001;
+/// SSIM stabiliser of the variances for data range 1: `(0.03·1)²`.
+pub const C2: f64 = 0.0009;
 
-/// The normalised 11-tap Gaussian (σ = 1.5) that SSIM windows are weighted with.
-fn gaussian_taps() -> [f64; WINDOW] {
+/// The normalised 11-tap Gaussian (σ = 1.5) that SSIM windows are weighted with (also the
+/// training objective's SSIM term, `model::kernels::image_ssim`).
+pub fn gaussian_taps() -> [f64; WINDOW] {
     let radius = (WINDOW / 2) as f64;
     let mut taps = [0.0; WINDOW];
     for (i, t) in taps.iter_mut().enumerate() {

@@ -312,6 +312,14 @@ pub struct ModelRecipe {
     /// is what results written before it existed mean.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub pose_agreement: f64,
+    /// Weight of the VAEsp's pose contrast in the loss (`geco.pose_contrast`); 0, the paper's,
+    /// is what results written before it existed mean.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub pose_contrast: f64,
+    /// Weight of the decoded images' `1 − SSIM` in the loss (`geco.ssim_weight`); 0, the
+    /// paper's, is what results written before it existed mean.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub ssim_weight: f64,
     /// Where the run's first weights came from, for a fine-tune (`[train] init_from`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init_from: Option<InitFrom>,
@@ -345,6 +353,8 @@ impl ModelRecipe {
             seed: config.seed,
             refit: None,
             pose_agreement: config.geco.pose_agreement,
+            pose_contrast: config.geco.pose_contrast,
+            ssim_weight: config.geco.ssim_weight,
             init_from: config.train.init_from.as_ref().map(|checkpoint| InitFrom {
                 checkpoint: checkpoint.clone(),
                 step: crate::checkpoint::Checkpoint::load(checkpoint)

@@ -42,6 +42,17 @@ impl Geco {
         self.config.pose_agreement
     }
 
+    /// The weight of the VAEsp's pose contrast in the loss (`geco.pose_contrast`).
+    pub fn pose_contrast(&self) -> f64 {
+        self.config.pose_contrast
+    }
+
+    /// The weight of the images' structural dissimilarity `1 − SSIM` in the loss
+    /// (`geco.ssim_weight`).
+    pub fn ssim_weight(&self) -> f64 {
+        self.config.ssim_weight
+    }
+
     /// The constraint value for a batch whose mean per-image SSE is `sse`.
     pub fn constraint(&self, sse: f64) -> f64 {
         sse - self.config.tolerance
@@ -66,21 +77,30 @@ impl Geco {
     }
 }
 
-/// The GECO loss `KL + w·D + λ·(SSE − tolerance)` of an objective, with the SSE the mean per-image
-/// sum of squared errors over the reconstructions and the predictions, λ held constant, and `D`
-/// the VAEsp's pose disagreement weighted by `w`, the config's `pose_agreement` (absent at 0).
+/// The GECO loss `KL + w·D + v·R + s·(1 − SSIM) + λ·(SSE − tolerance)` of an objective, with the
+/// SSE the mean per-image sum of squared errors over the reconstructions and the predictions, λ
+/// held constant, `D` the VAEsp's pose disagreement weighted by `w`, the config's
+/// `pose_agreement`, `R` its pose contrast weighted by `v`, the config's `pose_contrast`, and
+/// `1 − SSIM` the decoded images' mean structural dissimilarity weighted by `s`, the config's
+/// `ssim_weight` (each absent at 0).
 pub fn geco_loss(objective: &Objective, geco: &Geco) -> Tensor<1> {
     let kl = objective.kl_prior.clone() + objective.kl_transition.clone();
     let sse = (objective.reconstruction_sse.clone().mean()
         + objective.prediction_sse.clone().mean())
     .mul_scalar(0.5);
-    let loss = kl + (sse - geco.tolerance()).mul_scalar(geco.lambda);
-    match &objective.pose_disagreement {
-        Some(disagreement) if geco.pose_agreement() != 0.0 => {
-            loss + disagreement.clone().mul_scalar(geco.pose_agreement())
+    let mut loss = kl + (sse - geco.tolerance()).mul_scalar(geco.lambda);
+    for (term, weight) in [
+        (&objective.pose_disagreement, geco.pose_agreement()),
+        (&objective.pose_contrast, geco.pose_contrast()),
+        (&objective.structural_dissimilarity, geco.ssim_weight()),
+    ] {
+        if let Some(term) = term
+            && weight != 0.0
+        {
+            loss = loss + term.clone().mul_scalar(weight);
         }
-        _ => loss,
     }
+    loss
 }
 
 #[cfg(test)]

@@ -58,13 +58,16 @@ impl GenerativeModel for Gqn {
         );
         let device = posterior.mean.device();
         // One pass scores both halves: rows 0..b against the current views, b..2b the next.
-        let sse = error.sse(decoded, &[batch.first.clone(), batch.next.clone()]);
+        let targets = [batch.first.clone(), batch.next.clone()];
+        let sse = error.sse(decoded.clone(), &targets);
         Objective {
             reconstruction_sse: sse.clone().narrow(0, 0, b),
             prediction_sse: sse.narrow(0, b, b),
             kl_prior: posterior.kl_to_standard_normal().mean(),
             kl_transition: Tensor::zeros([1], &device),
             pose_disagreement: None,
+            pose_contrast: None,
+            structural_dissimilarity: error.dissimilarity(decoded, &targets),
         }
     }
 

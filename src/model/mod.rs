@@ -198,6 +198,14 @@ pub struct Objective {
     /// instances seen from the same viewpoint, mean over samples and views, `[1]`; weighted by
     /// `geco.pose_agreement` in the loss. `None` for the models without a pose latent.
     pub pose_disagreement: Option<Tensor<1>>,
+    /// The VAEsp's pose contrast: the pose means' distance between its two instances at one
+    /// viewpoint over their distance between viewpoints, `[1]`; weighted by `geco.pose_contrast`
+    /// in the loss. `None` for the models without a pose latent.
+    pub pose_contrast: Option<Tensor<1>>,
+    /// The mean structural dissimilarity `1 − SSIM` of the decoded images (reconstructions and
+    /// predictions) against their targets, `[1]`; weighted by `geco.ssim_weight` in the loss.
+    /// `None` unless the objective's [`ImageError`] scores it.
+    pub structural_dissimilarity: Option<Tensor<1>>,
 }
 
 /// Standard-normal noise for the reparameterisation trick, drawn on the host from a seeded
@@ -421,16 +429,36 @@ pub use kernels::image_sse;
 pub struct ImageError {
     /// How many times each pixel's chroma error counts (1: the plain sum of squared errors).
     pub chroma_weight: f32,
+    /// Whether the objective also scores each image's structural dissimilarity, 1 − SSIM (the
+    /// evaluation's measure), which `[geco] ssim_weight` weighs in the loss: the squared error
+    /// rewards the blur that averages plausible views, SSIM rewards the local contrast and
+    /// structure that blur loses.
+    pub structure: bool,
 }
 
 impl ImageError {
     /// The plain sum of squared errors (the paper's objective).
-    pub const PLAIN: Self = Self { chroma_weight: 1.0 };
+    pub const PLAIN: Self = Self {
+        chroma_weight: 1.0,
+        structure: false,
+    };
 
     /// Per-image error `[N]` of `output` `[N, 3, H, W]` against the images of `targets` stacked in
     /// order, as [`image_sse`] lays them out ([`kernels::chroma_weighted_sse`]).
     pub fn sse(self, output: Tensor<4>, targets: &[Tensor<4>]) -> Tensor<1> {
         kernels::chroma_weighted_sse(output, targets, self.chroma_weight)
+    }
+
+    /// The mean structural dissimilarity `1 − SSIM` `[1]` of `output` `[N, 3, H, W]` against the
+    /// stacked `targets` ([`kernels::image_ssim`]), when this error scores it (`None` otherwise,
+    /// and nothing is computed).
+    pub fn dissimilarity(self, output: Tensor<4>, targets: &[Tensor<4>]) -> Option<Tensor<1>> {
+        self.structure.then(|| {
+            kernels::image_ssim(output, targets)
+                .neg()
+                .add_scalar(1.0)
+                .mean()
+        })
     }
 }
 
@@ -638,7 +666,10 @@ mod tests {
             TensorData::new([[0.2f32; 4], [-0.2; 4], [0.0; 4]].concat(), [1, 3, 2, 2]),
             &device,
         );
-        let weighted = ImageError { chroma_weight: 9.0 };
+        let weighted = ImageError {
+            chroma_weight: 9.0,
+            structure: false,
+        };
         let value = |error: ImageError, e: &Tensor<4>| {
             let sse = error.sse(target.clone() + e.clone(), std::slice::from_ref(&target));
             sse.into_scalar()

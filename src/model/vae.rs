@@ -52,13 +52,16 @@ impl GenerativeModel for Vae {
             .decoder
             .forward(Tensor::cat(vec![state, next_state], 0));
         // One pass scores both halves: rows 0..b against the current views, b..2b the next.
-        let sse = error.sse(decoded, &[batch.first.clone(), batch.next.clone()]);
+        let targets = [batch.first.clone(), batch.next.clone()];
+        let sse = error.sse(decoded.clone(), &targets);
         Objective {
             reconstruction_sse: sse.clone().narrow(0, 0, b),
             prediction_sse: sse.narrow(0, b, b),
             kl_prior: current.kl_to_standard_normal().mean(),
             kl_transition: next.kl_to(&predicted).mean(),
             pose_disagreement: None,
+            pose_contrast: None,
+            structural_dissimilarity: error.dissimilarity(decoded, &targets),
         }
     }
 

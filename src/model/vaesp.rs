@@ -114,10 +114,8 @@ impl Vaesp {
         // One pass scores all four quarters: rows 0..2b against the first views' targets, 2b..4b
         // against the next views.
         let [first_a, first_b] = first_targets;
-        let sse = error.sse(
-            decoded,
-            &[first_a, first_b, batch.next.clone(), partner_next],
-        );
+        let targets = [first_a, first_b, batch.next.clone(), partner_next];
+        let sse = error.sse(decoded.clone(), &targets);
         Objective {
             reconstruction_sse: sse.clone().narrow(0, 0, 2 * b),
             prediction_sse: sse.narrow(0, 2 * b, 2 * b),
@@ -126,6 +124,8 @@ impl Vaesp {
             .mean(),
             kl_transition: next_pose.kl_to(&predicted).mean(),
             pose_disagreement: Some(pose_disagreement(&beliefs.pose, b)),
+            pose_contrast: Some(pose_contrast(&beliefs.pose, b)),
+            structural_dissimilarity: error.dissimilarity(decoded, &targets),
         }
     }
 }
@@ -139,6 +139,26 @@ fn pose_disagreement(pose: &Gaussian, b: usize) -> Tensor<1> {
     let first = symmetric_kl(pose.rows(0, b), pose.rows(b, b));
     let next = symmetric_kl(pose.rows(2 * b, b), pose.rows(3 * b, b));
     (first + next).mean().mul_scalar(0.25)
+}
+
+/// How far apart the pose means of two instances lie at one viewpoint, relative to how far one
+/// instance's lie between its two viewpoints, `[1]`: the sum over the `2b` same-viewpoint pairs
+/// (rows of A `0..b`, `2b..3b` against B's `b..2b`, `3b..4b`) of the squared difference of the
+/// means in units of the pair's mean variance, over the same sum for the `2b` same-instance
+/// pairs (first against next view). The variances are held (detached), so neither widening the
+/// beliefs nor shrinking every mean lowers it, unlike the KL of [`pose_disagreement`]: only pose
+/// means that mark the viewpoint alike for both instances do, which is what the planner's nearest
+/// pose to a preferred image of another instance needs.
+fn pose_contrast(pose: &Gaussian, b: usize) -> Tensor<1> {
+    let distance = |x: Gaussian, y: Gaussian| {
+        let scale = (x.log_var.exp() + y.log_var.exp()).mul_scalar(0.5).detach();
+        ((x.mean - y.mean).square() / scale).sum()
+    };
+    let [a_first, b_first, a_next, b_next] = [0, b, 2 * b, 3 * b].map(|start| pose.rows(start, b));
+    let across_instances =
+        distance(a_first.clone(), b_first.clone()) + distance(a_next.clone(), b_next.clone());
+    let across_viewpoints = distance(a_first, a_next) + distance(b_first, b_next);
+    across_instances / (across_viewpoints + 1e-6)
 }
 
 impl GenerativeModel for Vaesp {
@@ -201,6 +221,7 @@ mod tests {
     use super::super::image_sse;
     use super::super::test_support::{check_model_shapes, paper_config, random_batch};
     use super::*;
+    use crate::config::GecoConfig;
 
     #[test]
     fn shapes() {
@@ -301,11 +322,39 @@ mod tests {
         assert!((found - 4.0).abs() < 1e-5, "{found}");
     }
 
-    /// The trained can VAEsp's objective reports the disagreement of its own encoder's pose
-    /// beliefs: none between two copies of one instance, some between two instances; the loss
-    /// adds it at the config's weight, and not at all at 0.
+    /// The pose contrast in a known case, and what it is blind to. Unit widths, one sample, two
+    /// dimensions: A at (0, 0) and (0, 4), B at (1, 0) and (1, 4) from the first and next
+    /// viewpoint. The instances lie 1 apart at each viewpoint, each instance's viewpoints 4 apart,
+    /// so the contrast is (1 + 1) / (16 + 16). Scaling every mean and width alike, or widening
+    /// every belief, leaves it where it was; moving B onto A at each viewpoint brings it to 0.
     #[test]
-    fn the_objective_weighs_the_encoders_pose_disagreement() {
+    fn pose_contrast_is_the_instances_distance_over_the_viewpoints_in_held_widths() {
+        let device = Device::flex();
+        let pose = |means: [[f32; 2]; 4], var: f32| Gaussian {
+            mean: Tensor::<1>::from_floats(means.as_flattened(), &device).reshape([4, 2]),
+            log_var: Tensor::full([4, 2], var.ln(), &device),
+        };
+        let points = [[0.0, 0.0], [1.0, 0.0], [0.0, 4.0], [1.0, 4.0]];
+        let contrast = |means, var| values(pose_contrast(&pose(means, var), 1))[0];
+        let expected = 2.0 / 32.0;
+        let found = contrast(points, 1.0);
+        assert!((found - expected).abs() < 1e-6, "{found}");
+        let scaled = points.map(|p| p.map(|x| 3.0 * x));
+        for (case, value) in [
+            ("means and widths scaled by 3", contrast(scaled, 9.0)),
+            ("every belief 10 times wider", contrast(points, 10.0)),
+        ] {
+            assert!((value - expected).abs() < 1e-6, "{case}: {value}");
+        }
+        let agreeing = [[0.0, 0.0], [0.0, 0.0], [0.0, 4.0], [0.0, 4.0]];
+        assert_eq!(contrast(agreeing, 1.0), 0.0);
+    }
+
+    /// The trained can VAEsp's objective reports the disagreement and the contrast of its own
+    /// encoder's pose beliefs: none between two copies of one instance, some between two
+    /// instances; the loss adds each at the config's weight, and not at all at 0.
+    #[test]
+    fn the_objective_weighs_the_encoders_pose_disagreement_and_contrast() {
         let device = Device::flex();
         let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("models/paper/can-vaesp/model.ckpt");
@@ -319,11 +368,17 @@ mod tests {
         };
         let mut twins = random_batch(2, true, &device);
         twins.partner = Some((twins.first.clone(), twins.next.clone()));
-        let same = values(objective(&twins).pose_disagreement.unwrap())[0];
-        assert!(
-            same.abs() < 1e-3,
-            "two copies of one instance disagree by {same}"
-        );
+        let twin_objective = objective(&twins);
+        for (term, same) in [
+            ("disagreement", twin_objective.pose_disagreement),
+            ("contrast", twin_objective.pose_contrast),
+        ] {
+            let same = values(same.unwrap())[0];
+            assert!(
+                same.abs() < 1e-3,
+                "two copies of one instance have a pose {term} of {same}"
+            );
+        }
 
         let batch = random_batch(2, true, &device);
         let (partner_first, partner_next) = batch.partner.clone().unwrap();
@@ -348,18 +403,34 @@ mod tests {
             "{found} vs {expected}"
         );
 
-        let mut config = meta.config.geco;
-        let mut loss_at = |weight: f64| {
-            config.pose_agreement = weight;
-            let geco = super::super::geco::Geco::new(&config);
-            f64::from(values(super::super::geco::geco_loss(&objective, &geco))[0])
-        };
-        let (unweighted, weighted) = (loss_at(0.0), loss_at(10.0));
-        let added = weighted - unweighted;
+        let contrast = values(objective.pose_contrast.clone().unwrap())[0];
         assert!(
-            (added - 10.0 * f64::from(found)).abs() <= 1e-4 * weighted.abs().max(1.0),
-            "the weight added {added}, against 10 × {found}"
+            contrast > 0.0,
+            "two random instances' pose contrast is {contrast}"
         );
+
+        // Each weight adds its own term, 10 times over, and nothing at 0.
+        for (term, value, set) in [
+            (
+                "agreement",
+                found,
+                (|c, w| c.pose_agreement = w) as fn(&mut GecoConfig, f64),
+            ),
+            ("contrast", contrast, |c, w| c.pose_contrast = w),
+        ] {
+            let loss_at = |weight: f64| {
+                let mut config = meta.config.geco.clone();
+                set(&mut config, weight);
+                let geco = super::super::geco::Geco::new(&config);
+                f64::from(values(super::super::geco::geco_loss(&objective, &geco))[0])
+            };
+            let (unweighted, weighted) = (loss_at(0.0), loss_at(10.0));
+            let added = weighted - unweighted;
+            assert!(
+                (added - 10.0 * f64::from(value)).abs() <= 1e-4 * weighted.abs().max(1.0),
+                "the {term} weight added {added}, against 10 × {value}"
+            );
+        }
     }
 
     /// A batch whose instance A is seen as all-black views and instance B as all-white ones.

@@ -54,6 +54,14 @@ pub struct StepMetrics {
     /// the other models and in records written before it existed.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pose_disagreement: Option<f64>,
+    /// The VAEsp's pose contrast ([`crate::model::Objective`]), whether or not the loss weighs it;
+    /// absent for the other models and in records written before it existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pose_contrast: Option<f64>,
+    /// The decoded images' mean `1 − SSIM` ([`crate::model::Objective`]), where the loss weighs
+    /// it (`geco.ssim_weight`); absent otherwise and in records written before it existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub structural_dissimilarity: Option<f64>,
 }
 
 /// The append-only `metrics.jsonl` of a run.
@@ -298,6 +306,8 @@ mod tests {
             held_out_mse: None,
             held_out_kl: None,
             pose_disagreement: None,
+            pose_contrast: None,
+            structural_dissimilarity: None,
         }
     }
 

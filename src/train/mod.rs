@@ -163,6 +163,8 @@ struct Window {
     kl_prior: f64,
     kl_transition: f64,
     pose_disagreement: Option<f64>,
+    pose_contrast: Option<f64>,
+    structural_dissimilarity: Option<f64>,
     constraint: f64,
     wait: Duration,
     elapsed: Duration,
@@ -718,6 +720,8 @@ struct ObjectiveValues {
     kl_prior: f64,
     kl_transition: f64,
     pose_disagreement: Option<f64>,
+    pose_contrast: Option<f64>,
+    structural_dissimilarity: Option<f64>,
 }
 
 impl ObjectiveValues {
@@ -737,6 +741,12 @@ impl ObjectiveValues {
             kl_prior: mean(&objective.kl_prior)?,
             kl_transition: mean(&objective.kl_transition)?,
             pose_disagreement: objective.pose_disagreement.as_ref().map(mean).transpose()?,
+            pose_contrast: objective.pose_contrast.as_ref().map(mean).transpose()?,
+            structural_dissimilarity: objective
+                .structural_dissimilarity
+                .as_ref()
+                .map(mean)
+                .transpose()?,
         })
     }
 
@@ -767,6 +777,12 @@ impl Window {
         if let Some(d) = terms.pose_disagreement {
             *self.pose_disagreement.get_or_insert(0.0) += d;
         }
+        if let Some(c) = terms.pose_contrast {
+            *self.pose_contrast.get_or_insert(0.0) += c;
+        }
+        if let Some(d) = terms.structural_dissimilarity {
+            *self.structural_dissimilarity.get_or_insert(0.0) += d;
+        }
         self.constraint += constraint;
         self.wait += wait;
         self.elapsed += elapsed;
@@ -792,6 +808,8 @@ impl Window {
             held_out_mse: None,
             held_out_kl: None,
             pose_disagreement: self.pose_disagreement.map(|d| d / n),
+            pose_contrast: self.pose_contrast.map(|c| c / n),
+            structural_dissimilarity: self.structural_dissimilarity.map(|d| d / n),
         }
     }
 }
@@ -869,6 +887,8 @@ fn finite_loss(objective: &Objective, state: &RunState, out: &Path) -> Result<St
     let constraint = state.geco.constraint(terms.mean_sse());
     let loss_value = terms.kl()
         + state.geco.pose_agreement() * terms.pose_disagreement.unwrap_or(0.0)
+        + state.geco.pose_contrast() * terms.pose_contrast.unwrap_or(0.0)
+        + state.geco.ssim_weight() * terms.structural_dissimilarity.unwrap_or(0.0)
         + state.geco.lambda * constraint;
     if !loss_value.is_finite() {
         bail!(

@@ -171,22 +171,49 @@ fn departures_section(md: &mut String, r: &CategoryResults) {
         md,
         "- **Shape swap** — the VAEsp swaps the shape latents of two instances seen from the same viewpoint for every sample of every batch; the paper swaps them at random (which would halve the signal that separates the two latents)."
     );
-    if recipes
-        .iter()
-        .any(|(_, recipe)| recipe.is_some_and(|r| r.pose_agreement != 0.0))
-    {
-        let _ = writeln!(
-            md,
-            "- **Pose agreement** — paper: none; here: {}.",
-            per_model(&|recipe| if recipe.pose_agreement == 0.0 {
-                "none".into()
-            } else {
-                format!(
-                    "the symmetric KL between the pose beliefs of the two instances each sample shows from one viewpoint, weighted {} in the loss (`geco.pose_agreement`), so that another instance's view of the preferred viewpoint encodes to the pose latent the agent's own object has there",
-                    recipe.pose_agreement
-                )
-            })
-        );
+    // The loss terms beyond the paper's, each named where a model weighs it.
+    type Weight = fn(&ModelRecipe) -> f64;
+    const POSE_PURPOSE: &str = "so that another instance's view of the preferred viewpoint encodes to the pose latent the agent's own object has there";
+    for (name, weight, what, key, purpose) in [
+        (
+            "Pose agreement",
+            (|r| r.pose_agreement) as Weight,
+            "the symmetric KL between the pose beliefs of the two instances each sample shows from one viewpoint",
+            "geco.pose_agreement",
+            POSE_PURPOSE,
+        ),
+        (
+            "Pose contrast",
+            |r| r.pose_contrast,
+            "the distance between the pose means of the two instances each sample shows from one viewpoint, over the distance between one instance's two viewpoints, in held pose widths",
+            "geco.pose_contrast",
+            POSE_PURPOSE,
+        ),
+        (
+            "Structural dissimilarity",
+            |r| r.ssim_weight,
+            "the decoded images' mean 1 − SSIM",
+            "geco.ssim_weight",
+            "so that images keep the local contrast and structure that the squared error trades for blur",
+        ),
+    ] {
+        if recipes
+            .iter()
+            .any(|(_, recipe)| recipe.is_some_and(|r| weight(r) != 0.0))
+        {
+            let _ = writeln!(
+                md,
+                "- **{name}** — paper: none; here: {}.",
+                per_model(&|recipe| if weight(recipe) == 0.0 {
+                    "none".into()
+                } else {
+                    format!(
+                        "{what}, weighted {} in the loss (`{key}`), {purpose}",
+                        weight(recipe)
+                    )
+                })
+            );
+        }
     }
     let _ = writeln!(
         md,

@@ -910,6 +910,232 @@ pub fn sse_backward(
     gradient
 }
 
+/// The SSIM window of docs/design.md (`crate::eval::metrics`) in `f32`: its Gaussian taps.
+fn ssim_taps() -> Vec<f32> {
+    crate::eval::metrics::gaussian_taps()
+        .iter()
+        .map(|&t| t as f32)
+        .collect()
+}
+
+multiversion! {
+    /// `out` `[(H − k + 1) × (W − k + 1)]`: the `H × W` `plane` weighted by the separable window
+    /// `taps` (`k` of them) at every position where the window fits inside it, through the scratch
+    /// `rows` `[H × (W − k + 1)]` (the rows filtered first).
+    fn window_means(plane: &[f32], width: usize, taps: &[f32], rows: &mut [f32], out: &mut [f32]) => window_means_kernel
+}
+
+#[inline(always)]
+fn window_means_kernel(
+    plane: &[f32],
+    width: usize,
+    taps: &[f32],
+    rows: &mut [f32],
+    out: &mut [f32],
+) {
+    let inner = width + 1 - taps.len();
+    for (line, row) in plane.chunks(width).zip(rows.chunks_mut(inner)) {
+        row.fill(0.0);
+        for (k, &t) in taps.iter().enumerate() {
+            add_scaled(row, t, &line[k..k + inner]);
+        }
+    }
+    for (y, means) in out.chunks_mut(inner).enumerate() {
+        means.fill(0.0);
+        for (k, &t) in taps.iter().enumerate() {
+            add_scaled(means, t, &rows[(y + k) * inner..(y + k + 1) * inner]);
+        }
+    }
+}
+
+multiversion! {
+    /// The adjoint of [`window_means`]: `out` `[H × W]` receives, at each pixel, the sum over the
+    /// windows covering it of `map`'s value there times the pixel's weight in that window.
+    fn window_means_adjoint(map: &[f32], width: usize, taps: &[f32], rows: &mut [f32], out: &mut [f32]) => window_means_adjoint_kernel
+}
+
+#[inline(always)]
+fn window_means_adjoint_kernel(
+    map: &[f32],
+    width: usize,
+    taps: &[f32],
+    rows: &mut [f32],
+    out: &mut [f32],
+) {
+    let inner = width + 1 - taps.len();
+    rows.fill(0.0);
+    for (y, values) in map.chunks(inner).enumerate() {
+        for (k, &t) in taps.iter().enumerate() {
+            add_scaled(&mut rows[(y + k) * inner..(y + k + 1) * inner], t, values);
+        }
+    }
+    for (line, row) in out.chunks_mut(width).zip(rows.chunks(inner)) {
+        line.fill(0.0);
+        for (k, &t) in taps.iter().enumerate() {
+            add_scaled(&mut line[k..k + inner], t, row);
+        }
+    }
+}
+
+/// `dst += t · src`, element by element, over the shorter of the two (inlined into the caller's
+/// target features).
+#[inline(always)]
+fn add_scaled(dst: &mut [f32], t: f32, src: &[f32]) {
+    for (d, s) in dst.iter_mut().zip(src) {
+        *d += t * s;
+    }
+}
+
+/// The windowed statistics of one pair of planes (`a` the target, `b` the output) that SSIM is
+/// built from, one value per window position.
+struct WindowStatistics {
+    mean_a: Vec<f32>,
+    mean_b: Vec<f32>,
+    var_a: Vec<f32>,
+    var_b: Vec<f32>,
+    cov: Vec<f32>,
+}
+
+impl WindowStatistics {
+    fn of(a: &[f32], b: &[f32], width: usize, taps: &[f32]) -> Self {
+        let inner = width + 1 - taps.len();
+        let windows = (a.len() / width + 1 - taps.len()) * inner;
+        let mut rows = vec![0.0; a.len() / width * inner];
+        let mut means = |plane: &[f32]| {
+            let mut out = vec![0.0; windows];
+            window_means(plane, width, taps, &mut rows, &mut out);
+            out
+        };
+        let products = |f: fn(f32, f32) -> f32| -> Vec<f32> {
+            a.iter().zip(b).map(|(&p, &q)| f(p, q)).collect()
+        };
+        let (mean_a, mean_b) = (means(a), means(b));
+        // Second moments, then the (population) variances and covariance.
+        let mut var_a = means(&products(|p, _| p * p));
+        let mut var_b = means(&products(|_, q| q * q));
+        let mut cov = means(&products(|p, q| p * q));
+        for i in 0..windows {
+            var_a[i] -= mean_a[i] * mean_a[i];
+            var_b[i] -= mean_b[i] * mean_b[i];
+            cov[i] -= mean_a[i] * mean_b[i];
+        }
+        Self {
+            mean_a,
+            mean_b,
+            var_a,
+            var_b,
+            cov,
+        }
+    }
+
+    /// The four factors of window `i`'s SSIM `(l1 · c1) / (l2 · c2)`: `2μaμb + C1`,
+    /// `2σab + C2`, `μa² + μb² + C1` and `σa² + σb² + C2`.
+    fn factors(&self, i: usize) -> [f32; 4] {
+        let (c1, c2) = (
+            crate::eval::metrics::C1 as f32,
+            crate::eval::metrics::C2 as f32,
+        );
+        let (ma, mb) = (self.mean_a[i], self.mean_b[i]);
+        [
+            2.0 * ma * mb + c1,
+            2.0 * self.cov[i] + c2,
+            ma * ma + mb * mb + c1,
+            self.var_a[i] + self.var_b[i] + c2,
+        ]
+    }
+
+    /// The mean SSIM over the windows.
+    fn ssim(&self) -> f64 {
+        let total: f64 = (0..self.mean_a.len())
+            .map(|i| {
+                let [l1, c1, l2, c2] = self.factors(i);
+                f64::from((l1 * c1) / (l2 * c2))
+            })
+            .sum();
+        total / self.mean_a.len() as f64
+    }
+}
+
+/// Per-image SSIM of `output` `[N, channels, H, W]` against its `N` target rows, as
+/// docs/design.md defines it (`crate::eval::metrics::ssim`: the 11×11 Gaussian window over every
+/// position where it fits, averaged over positions and channels), in `f32` arithmetic.
+pub fn ssim_forward(output: &[f32], targets: &[&[f32]], channels: usize, width: usize) -> Vec<f32> {
+    let len = output.len() / targets.len().max(1);
+    let taps = ssim_taps();
+    output
+        .par_chunks(len)
+        .zip(targets.par_iter())
+        .map(|(output, target)| {
+            let plane = len / channels;
+            let total: f64 = output
+                .chunks(plane)
+                .zip(target.chunks(plane))
+                .map(|(b, a)| WindowStatistics::of(a, b, width, &taps).ssim())
+                .sum();
+            (total / channels as f64) as f32
+        })
+        .collect()
+}
+
+/// The gradient of [`ssim_forward`] for `output` given the gradient `grad` `[N]` of the SSIMs.
+/// With `μ`, `E[b²]` and `E[ab]` the window means of `b`, `b²` and `ab`, each window's SSIM
+/// `S = (l1 · c1) / (l2 · c2)` has `∂ ln S / ∂μb = 2μa/l1 − 2μb/l2 − 2μa/c1 + 2μb/c2`,
+/// `∂ ln S / ∂E[ab] = 2/c1` and `∂ ln S / ∂E[b²] = −1/c2`; the window means' adjoint carries
+/// each back to the pixels, where `∂E[b²]/∂b = 2b` and `∂E[ab]/∂b = a` weigh them.
+pub fn ssim_backward(
+    output: &[f32],
+    targets: &[&[f32]],
+    grad: &[f32],
+    channels: usize,
+    width: usize,
+) -> Vec<f32> {
+    let len = output.len() / targets.len().max(1);
+    let taps = ssim_taps();
+    let mut gradient = vec![0.0; output.len()];
+    gradient
+        .par_chunks_mut(len)
+        .zip(output.par_chunks(len))
+        .zip(targets.par_iter().zip(grad))
+        .for_each(|((dst, output), (target, g))| {
+            let plane = len / channels;
+            let height = plane / width;
+            let inner = width + 1 - taps.len();
+            let mut rows = vec![0.0; height * inner];
+            let mut spread = vec![0.0; plane];
+            for ((dst, b), a) in dst
+                .chunks_mut(plane)
+                .zip(output.chunks(plane))
+                .zip(target.chunks(plane))
+            {
+                let stats = WindowStatistics::of(a, b, width, &taps);
+                let windows = stats.mean_a.len();
+                // Each window's share of the image's SSIM, times the incoming gradient.
+                let scale = g / (channels * windows) as f32;
+                let (mut by_mean, mut by_square, mut by_product) =
+                    (vec![0.0; windows], vec![0.0; windows], vec![0.0; windows]);
+                for i in 0..windows {
+                    let [l1, c1, l2, c2] = stats.factors(i);
+                    let s = scale * (l1 * c1) / (l2 * c2);
+                    let (ma, mb) = (stats.mean_a[i], stats.mean_b[i]);
+                    by_mean[i] =
+                        s * (2.0 * ma / l1 - 2.0 * mb / l2 - 2.0 * ma / c1 + 2.0 * mb / c2);
+                    by_square[i] = -s / c2;
+                    by_product[i] = 2.0 * s / c1;
+                }
+                window_means_adjoint(&by_mean, width, &taps, &mut rows, dst);
+                window_means_adjoint(&by_square, width, &taps, &mut rows, &mut spread);
+                for ((d, s), q) in dst.iter_mut().zip(&spread).zip(b) {
+                    *d += 2.0 * q * s;
+                }
+                window_means_adjoint(&by_product, width, &taps, &mut rows, &mut spread);
+                for ((d, s), p) in dst.iter_mut().zip(&spread).zip(a) {
+                    *d += p * s;
+                }
+            }
+        });
+    gradient
+}
+
 /// The dot product of two equally long slices, in eight independent lanes so that it vectorises
 /// (a single running sum would force one addition after another).
 #[inline(always)]

@@ -299,40 +299,168 @@ pub fn chroma_weighted_sse(
     targets: &[Tensor<4>],
     chroma_weight: f32,
 ) -> Tensor<1> {
-    let [n, c, h, w] = output.dims();
-    if n == 0 || targets.is_empty() {
-        return Tensor::zeros([n], &output.device());
-    }
-    let stacked: usize = targets.iter().map(|t| t.dims()[0]).sum();
-    let fast = output.dtype() == DType::F32
-        && stacked == n
-        && c * h * w > 0
-        && targets
-            .iter()
-            .all(|t| t.dtype() == DType::F32 && t.dims()[1..] == [c, h, w]);
-    if fast {
-        let sse = sse_tracked::<NoCheckpointing>(&output, targets, chroma_weight)
-            .or_else(|| sse_tracked::<BalancedCheckpointing>(&output, targets, chroma_weight))
-            .or_else(|| {
-                let output = on::<Flex, 4>(&output)?;
-                let targets: Option<Vec<_>> = targets.iter().map(on::<Flex, 4>).collect();
-                Some(Tensor::from_primitive::<Flex>(sse_forward(
-                    &output,
-                    &targets?,
-                    chroma_weight,
-                )))
-            });
-        if let Some(sse) = sse {
-            return sse;
-        }
-    }
-    chroma_weighted_sse_by_operations(output, targets, chroma_weight)
+    ImageScore::Sse { chroma_weight }.score(output, targets)
 }
 
-/// [`chroma_weighted_sse`] as burn's operations, the path for devices without the CPU kernels.
+/// Per-image SSIM, `[N]`, of `output` `[N, C, H, W]` against the images of `targets` stacked in
+/// order (as [`image_sse`] takes them), as docs/design.md defines it (`crate::eval::metrics::ssim`,
+/// the evaluation's measure): the 11×11 Gaussian window (σ = 1.5) at every position where it fits,
+/// averaged over positions and channels. The gradient flows to `output` only. On the Flex CPU
+/// device it is one pass over the images forward and one backward; elsewhere the window means are
+/// products with fixed banded matrices. Images must be at least 11 pixels each way.
+pub fn image_ssim(output: Tensor<4>, targets: &[Tensor<4>]) -> Tensor<1> {
+    let [_, _, h, w] = output.dims();
+    let window = crate::eval::metrics::WINDOW;
+    assert!(
+        h >= window && w >= window,
+        "SSIM needs images of at least {window}×{window} pixels, not {h}×{w}"
+    );
+    ImageScore::Ssim.score(output, targets)
+}
+
+/// A per-image score of decoded images against observed (constant) target images, computed by
+/// the CPU kernels in one pass forward and one backward, or by burn's operations elsewhere.
+#[derive(Debug, Clone, Copy)]
+enum ImageScore {
+    /// [`chroma_weighted_sse`].
+    Sse { chroma_weight: f32 },
+    /// [`image_ssim`].
+    Ssim,
+}
+
+impl ImageScore {
+    /// The scores `[N]` of `output` against the stacked `targets`.
+    fn score(self, output: Tensor<4>, targets: &[Tensor<4>]) -> Tensor<1> {
+        let [n, c, h, w] = output.dims();
+        if n == 0 || targets.is_empty() {
+            return Tensor::zeros([n], &output.device());
+        }
+        let stacked: usize = targets.iter().map(|t| t.dims()[0]).sum();
+        let fast = output.dtype() == DType::F32
+            && stacked == n
+            && c * h * w > 0
+            && targets
+                .iter()
+                .all(|t| t.dtype() == DType::F32 && t.dims()[1..] == [c, h, w]);
+        if fast {
+            let scores = self
+                .tracked::<NoCheckpointing>(&output, targets)
+                .or_else(|| self.tracked::<BalancedCheckpointing>(&output, targets))
+                .or_else(|| {
+                    let output = on::<Flex, 4>(&output)?;
+                    let targets: Option<Vec<_>> = targets.iter().map(on::<Flex, 4>).collect();
+                    Some(Tensor::from_primitive::<Flex>(
+                        self.forward(&output, &targets?),
+                    ))
+                });
+            if let Some(scores) = scores {
+                return scores;
+            }
+        }
+        self.by_operations(output, targets)
+    }
+
+    /// The scores as burn's operations, the path for devices without the CPU kernels.
+    fn by_operations(self, output: Tensor<4>, targets: &[Tensor<4>]) -> Tensor<1> {
+        let targets = Tensor::cat(targets.to_vec(), 0).detach();
+        match self {
+            ImageScore::Sse { chroma_weight } => {
+                chroma_weighted_sse_by_operations(output, targets, chroma_weight)
+            }
+            ImageScore::Ssim => ssim_by_operations(output, targets),
+        }
+    }
+
+    /// The scores `[N]` on the CPU kernels.
+    fn forward(self, output: &FlexTensor, targets: &[FlexTensor]) -> FlexTensor {
+        let [n, channels, _, width] = output.shape().dims::<4>();
+        let output = values(output);
+        let targets: Vec<_> = targets.iter().map(values).collect();
+        let rows = target_rows(&targets, output.len() / n);
+        let scores = match self {
+            ImageScore::Sse { chroma_weight } => {
+                host::sse_forward(&output, &rows, channels, chroma_weight)
+            }
+            ImageScore::Ssim => host::ssim_forward(&output, &rows, channels, width),
+        };
+        flex_tensor(scores, [n])
+    }
+
+    /// The gradient for `output` on the CPU kernels, given the gradient `grad` `[N]` of the scores.
+    fn backward(
+        self,
+        output: &FlexTensor,
+        targets: &[FlexTensor],
+        grad: &FlexTensor,
+    ) -> FlexTensor {
+        let shape = output.shape();
+        let [n, channels, _, width] = shape.dims::<4>();
+        let output = values(output);
+        let targets: Vec<_> = targets.iter().map(values).collect();
+        let rows = target_rows(&targets, output.len() / n);
+        let grad = values(grad);
+        let gradient = match self {
+            ImageScore::Sse { chroma_weight } => {
+                host::sse_backward(&output, &rows, &grad, channels, chroma_weight)
+            }
+            ImageScore::Ssim => host::ssim_backward(&output, &rows, &grad, channels, width),
+        };
+        flex_tensor(gradient, shape)
+    }
+
+    /// The scores on the autodiff Flex device with checkpointing strategy `C`, or `None` when the
+    /// tensors are not there.
+    fn tracked<C: CheckpointStrategy>(
+        self,
+        output: &Tensor<4>,
+        targets: &[Tensor<4>],
+    ) -> Option<Tensor<1>>
+    where
+        DispatchTensor: DispatchKindConversion<Autodiff<Flex, C>>,
+    {
+        let output = on::<Autodiff<Flex, C>, 4>(output)?;
+        let targets: Vec<FlexTensor> = targets
+            .iter()
+            .map(|t| Some(on::<Autodiff<Flex, C>, 4>(t)?.primitive().clone()))
+            .collect::<Option<_>>()?;
+        let scores = self.forward(output.primitive(), &targets);
+        let scores = match ScoreBackward
+            .prepare::<C>([output.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(prep) => {
+                prep.finish((output.primitive().clone(), targets, self), scores)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(scores),
+        };
+        Some(Tensor::from_primitive::<Autodiff<Flex, C>>(scores))
+    }
+}
+
+/// The backward step of an [`ImageScore`] on the autodiff Flex device: the parent is the output;
+/// the state holds the output, the targets and the score.
+#[derive(Debug)]
+struct ScoreBackward;
+
+impl Backward<Flex, 1> for ScoreBackward {
+    type State = (FlexTensor, Vec<FlexTensor>, ImageScore);
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let [output_node] = ops.parents;
+        let grad = grads.consume::<Flex>(&ops.node);
+        if let Some(node) = output_node {
+            let (output, targets, score) = ops.state;
+            grads.register::<Flex>(node.id, score.backward(&output, &targets, &grad));
+        }
+    }
+}
+
+/// [`chroma_weighted_sse`] as burn's operations, the path for devices without the CPU kernels;
+/// `targets` are the stacked, detached target images.
 fn chroma_weighted_sse_by_operations(
     output: Tensor<4>,
-    targets: &[Tensor<4>],
+    targets: Tensor<4>,
     chroma_weight: f32,
 ) -> Tensor<1> {
     let n = output.dims()[0];
@@ -345,82 +473,60 @@ fn chroma_weighted_sse_by_operations(
         let brightness = x.clone().mean_dim(1).repeat_dim(1, channels);
         x.mul_scalar(scale) + brightness.mul_scalar(1.0 - scale)
     };
-    let targets = weigh(Tensor::cat(targets.to_vec(), 0).detach());
-    (weigh(output) - targets)
+    (weigh(output) - weigh(targets))
         .square()
         .reshape([n as i32, -1])
         .sum_dim(1)
         .squeeze_dim::<1>(1)
 }
 
+/// The `[side − 10, side]` matrix whose rows are the SSIM window's Gaussian taps at each position
+/// where the window fits: its product with a column of `side` values is their window means.
+fn ssim_window_matrix(side: usize) -> Vec<f32> {
+    let taps = crate::eval::metrics::gaussian_taps();
+    let inner = side + 1 - taps.len();
+    let mut matrix = vec![0.0; inner * side];
+    for (position, row) in matrix.chunks_mut(side).enumerate() {
+        for (k, t) in taps.iter().enumerate() {
+            row[position + k] = *t as f32;
+        }
+    }
+    matrix
+}
+
+/// [`image_ssim`] as burn's operations, the path for devices without the CPU kernels; `targets`
+/// are the stacked, detached target images.
+fn ssim_by_operations(output: Tensor<4>, targets: Tensor<4>) -> Tensor<1> {
+    let [n, _, h, w] = output.dims();
+    let device = output.device();
+    let window = |side: usize| {
+        let inner = side + 1 - crate::eval::metrics::WINDOW;
+        Tensor::<2>::from_data(
+            TensorData::new(ssim_window_matrix(side), [inner, side]),
+            &device,
+        )
+    };
+    let (rows, columns) = (
+        window(h).unsqueeze::<4>(),
+        window(w).transpose().unsqueeze::<4>(),
+    );
+    let means = |x: Tensor<4>| rows.clone().matmul(x.matmul(columns.clone()));
+    let (mean_a, mean_b) = (means(targets.clone()), means(output.clone()));
+    let var_a = means(targets.clone().square()) - mean_a.clone().square();
+    let var_b = means(output.clone().square()) - mean_b.clone().square();
+    let cov = means(targets * output) - mean_a.clone() * mean_b.clone();
+    let (c1, c2) = (crate::eval::metrics::C1, crate::eval::metrics::C2);
+    let ssim = ((mean_a.clone() * mean_b.clone())
+        .mul_scalar(2.0)
+        .add_scalar(c1)
+        * cov.mul_scalar(2.0).add_scalar(c2))
+        / ((mean_a.square() + mean_b.square()).add_scalar(c1) * (var_a + var_b).add_scalar(c2));
+    ssim.reshape([n as i32, -1]).mean_dim(1).squeeze_dim::<1>(1)
+}
+
 /// The target rows of [`image_sse`], one slice per image, borrowed from `targets`' values.
 fn target_rows<'a>(targets: &'a [Cow<'a, [f32]>], len: usize) -> Vec<&'a [f32]> {
     targets.iter().flat_map(|t| t.chunks(len)).collect()
-}
-
-fn sse_forward(output: &FlexTensor, targets: &[FlexTensor], chroma_weight: f32) -> FlexTensor {
-    let [n, channels, ..] = output.shape().dims::<4>();
-    let output = values(output);
-    let targets: Vec<_> = targets.iter().map(values).collect();
-    let rows = target_rows(&targets, output.len() / n);
-    flex_tensor(
-        host::sse_forward(&output, &rows, channels, chroma_weight),
-        [n],
-    )
-}
-
-/// The backward step of [`chroma_weighted_sse`] on the autodiff Flex device: the parent is the
-/// output; the state holds the output, the targets and the chroma weight.
-#[derive(Debug)]
-struct SseBackward;
-
-impl Backward<Flex, 1> for SseBackward {
-    type State = (FlexTensor, Vec<FlexTensor>, f32);
-
-    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
-        let [output_node] = ops.parents;
-        let grad = grads.consume::<Flex>(&ops.node);
-        if let Some(node) = output_node {
-            let (output, targets, chroma_weight) = ops.state;
-            let shape = output.shape();
-            let [n, channels, ..] = shape.dims::<4>();
-            let output = values(&output);
-            let targets: Vec<_> = targets.iter().map(values).collect();
-            let rows = target_rows(&targets, output.len() / n);
-            let gradient =
-                host::sse_backward(&output, &rows, &values(&grad), channels, chroma_weight);
-            grads.register::<Flex>(node.id, flex_tensor(gradient, shape));
-        }
-    }
-}
-
-/// [`chroma_weighted_sse`] on the autodiff Flex device with checkpointing strategy `C`, or `None`
-/// when the tensors are not there.
-fn sse_tracked<C: CheckpointStrategy>(
-    output: &Tensor<4>,
-    targets: &[Tensor<4>],
-    chroma_weight: f32,
-) -> Option<Tensor<1>>
-where
-    DispatchTensor: DispatchKindConversion<Autodiff<Flex, C>>,
-{
-    let output = on::<Autodiff<Flex, C>, 4>(output)?;
-    let targets: Vec<FlexTensor> = targets
-        .iter()
-        .map(|t| Some(on::<Autodiff<Flex, C>, 4>(t)?.primitive().clone()))
-        .collect::<Option<_>>()?;
-    let sse = sse_forward(output.primitive(), &targets, chroma_weight);
-    let sse = match SseBackward
-        .prepare::<C>([output.node()])
-        .compute_bound()
-        .stateful()
-    {
-        OpsKind::Tracked(prep) => {
-            prep.finish((output.primitive().clone(), targets, chroma_weight), sse)
-        }
-        OpsKind::UnTracked(prep) => prep.finish(sse),
-    };
-    Some(Tensor::from_primitive::<Autodiff<Flex, C>>(sse))
 }
 
 /// The `[to, from]` matrix of 1-D linear interpolation from `from` to `to` samples with half-pixel
@@ -939,44 +1045,91 @@ mod tests {
             .squeeze_dim::<1>(1)
     }
 
-    /// The fused chroma-weighted error gives the operations' (the path of other devices) per
-    /// image and for the output's gradient, with targets from two batches, on both autodiff
-    /// devices and without autodiff.
+    /// Each fused image score (the chroma-weighted error, the SSIM) gives the operations' (the
+    /// path of other devices) per image and for the output's gradient, with targets from two
+    /// batches, on both autodiff devices and without autodiff. The SSIM's images are a target
+    /// and a noisy, brightened copy of it, so that its windows span the measure's range.
     #[test]
-    fn the_fused_chroma_weighted_error_gives_the_operations_values_and_gradients() {
-        let device = Device::flex();
-        let image = |n| Tensor::<4>::random([n, 3, 9, 11], Distribution::Default, &device);
-        let (output, first, second) = (image(5), image(2), image(3));
-        let targets = [first, second];
-        assert_close(
-            host_values(chroma_weighted_sse(output.clone(), &targets, 7.0)),
-            host_values(chroma_weighted_sse_by_operations(output, &targets, 7.0)),
-            "forward",
-        );
-        for device in [
-            Device::flex().autodiff(),
-            Device::flex().autodiff().gradient_checkpointing(),
+    fn the_fused_image_scores_give_the_operations_values_and_gradients() {
+        for (score, size) in [
+            (ImageScore::Sse { chroma_weight: 7.0 }, [9, 11]),
+            (ImageScore::Ssim, [13, 17]),
         ] {
-            let image = |n| Tensor::<4>::random([n, 3, 9, 11], Distribution::Default, &device);
-            let (output, targets) = (image(5).require_grad(), [image(2), image(3)]);
-            let weights = Tensor::<1>::random([5], Distribution::Default, &device);
-            let run = |sse: Tensor<1>| {
-                let values = host_values(sse.clone());
-                let grads = (sse * weights.clone()).sum().backward();
-                (
-                    values,
-                    host_values(output.grad(&grads).expect("output gradient")),
-                )
+            let what = |part: &str| format!("{score:?} {part}");
+            let images = |device: &Device| {
+                let image = |n| {
+                    Tensor::<4>::random([n, 3, size[0], size[1]], Distribution::Default, device)
+                };
+                let (first, second) = (image(2), image(3));
+                let truth = Tensor::cat(vec![first.clone(), second.clone()], 0);
+                let output = truth.mul_scalar(0.8).add_scalar(0.1) + image(5).mul_scalar(0.3);
+                (output, [first, second])
             };
-            let (ours, our_gradient) = run(chroma_weighted_sse(output.clone(), &targets, 7.0));
-            let (theirs, their_gradient) = run(chroma_weighted_sse_by_operations(
-                output.clone(),
-                &targets,
-                7.0,
-            ));
-            assert_close(ours, theirs, "tracked forward");
-            assert_close(our_gradient, their_gradient, "gradient");
+            let (output, targets) = images(&Device::flex());
+            assert_close(
+                host_values(score.score(output.clone(), &targets)),
+                host_values(score.by_operations(output, &targets)),
+                &what("forward"),
+            );
+            for device in [
+                Device::flex().autodiff(),
+                Device::flex().autodiff().gradient_checkpointing(),
+            ] {
+                let (output, targets) = images(&device);
+                let output = output.detach().require_grad();
+                let weights = Tensor::<1>::random([5], Distribution::Default, &device);
+                let run = |scores: Tensor<1>| {
+                    let values = host_values(scores.clone());
+                    let grads = (scores * weights.clone()).sum().backward();
+                    (
+                        values,
+                        host_values(output.grad(&grads).expect("output gradient")),
+                    )
+                };
+                let (ours, our_gradient) = run(score.score(output.clone(), &targets));
+                let (theirs, their_gradient) = run(score.by_operations(output.clone(), &targets));
+                assert_close(ours, theirs, &what("tracked forward"));
+                assert_close(our_gradient, their_gradient, &what("gradient"));
+            }
         }
+    }
+
+    /// The objective's SSIM is the evaluation's (`eval::metrics::ssim`, checked against
+    /// scikit-image): 1 for an image against itself, and the same value for a blurred, shifted
+    /// copy of a structured image, per image of a batch.
+    #[test]
+    fn image_ssim_is_the_evaluations_ssim() {
+        let device = Device::flex();
+        let side = 24;
+        let plane = |phase: f32| -> Vec<f32> {
+            (0..3 * side * side)
+                .map(|i| {
+                    let (c, y, x) = (i / (side * side), (i / side) % side, i % side);
+                    let wave =
+                        ((x as f32 + phase) * 0.7).sin() * ((y as f32) * 0.4 + c as f32).cos();
+                    0.5 + 0.4 * wave
+                })
+                .collect()
+        };
+        let (truth, other) = ([plane(0.0), plane(3.0)], [plane(0.5), plane(1.0)]);
+        let batch = |images: &[Vec<f32>; 2]| {
+            Tensor::<4>::from_data(
+                TensorData::new(images.concat(), [2, 3, side, side]),
+                &device,
+            )
+        };
+        let ours = host_values(image_ssim(batch(&other), &[batch(&truth)]));
+        for i in 0..2 {
+            let expected = crate::eval::metrics::ssim(&other[i], &truth[i]) as f32;
+            assert!(
+                (ours[i] - expected).abs() < 1e-5,
+                "{i}: {} against {expected}",
+                ours[i]
+            );
+            assert!(expected < 0.99, "{i}: the pair must differ ({expected})");
+        }
+        let same = host_values(image_ssim(batch(&truth), &[batch(&truth)]));
+        assert!(same.iter().all(|s| (s - 1.0).abs() < 1e-5), "{same:?}");
     }
 
     /// The fused squared errors give burn's per image, with targets stacked from several batches
