@@ -143,6 +143,9 @@ pub struct TrainBenchOptions {
     pub device: crate::model::ComputeDevice,
     /// The objective's chroma weight (`geco.chroma_weight`; 1: the paper's plain squared error).
     pub chroma_weight: f64,
+    /// The weight of the images' `1 − SSIM` in the loss (`geco.ssim_weight`; 0: not computed, the
+    /// paper's objective), so that the term's cost per step can be read off.
+    pub ssim_weight: f64,
 }
 
 /// Milliseconds of one phase of a step over the timed steps.
@@ -203,6 +206,7 @@ fn train_steps<M: crate::model::GenerativeModel>(
     let mut config = TrainConfig::for_category(Category::Can);
     config.train.batch_size = options.batch;
     config.geco.chroma_weight = options.chroma_weight;
+    config.geco.ssim_weight = options.ssim_weight;
     config.validate()?;
     let (device, gpu) = options.device.open(true)?;
     device.seed(0);
@@ -270,11 +274,12 @@ impl fmt::Display for TrainBench {
             steps,
             device,
             chroma_weight,
+            ssim_weight,
             ..
         } = &self.options;
         writeln!(
             f,
-            "train {model} batch {batch} chroma weight {chroma_weight} on {device:?} ({} threads, {} parameters, {} images/step):",
+            "train {model} batch {batch} chroma weight {chroma_weight} SSIM weight {ssim_weight} on {device:?} ({} threads, {} parameters, {} images/step):",
             self.threads, self.parameters, self.images_per_step
         )?;
         for (name, t) in [

@@ -651,6 +651,10 @@ enum BenchCommand {
         /// The objective's chroma weight (`geco.chroma_weight`; 1: the paper's plain error).
         #[arg(long, default_value_t = 1.0)]
         chroma_weight: f64,
+        /// The weight of the images' 1 − SSIM in the loss (`geco.ssim_weight`; 0: the paper's
+        /// objective, the SSIM not computed).
+        #[arg(long, default_value_t = 0.0)]
+        ssim_weight: f64,
         /// Also time every encoder and decoder layer alone, forward and backward.
         #[arg(long)]
         profile: bool,
@@ -921,6 +925,7 @@ fn run_bench(what: BenchCommand) -> Result<()> {
             warmup,
             device,
             chroma_weight,
+            ssim_weight,
             profile,
         } => {
             let report = bench::train(&TrainBenchOptions {
@@ -930,6 +935,7 @@ fn run_bench(what: BenchCommand) -> Result<()> {
                 warmup,
                 device,
                 chroma_weight,
+                ssim_weight,
             })?;
             print!("{report}");
             if profile {

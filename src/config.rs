@@ -932,7 +932,10 @@ mod tests {
             .chain(
                 [Category::Mug, Category::Bottle].map(|c| ("pose-contrast", c, contrast, 30_000.0)),
             )
-            .chain([Category::Mug, Category::Bowl].map(|c| ("ssim", c, ssim, 100_000.0)))
+            .chain(
+                [Category::Mug, Category::Bowl, Category::Can]
+                    .map(|c| ("ssim", c, ssim, 100_000.0)),
+            )
             .chain([Category::Mug, Category::Bottle].map(|c| ("continued", c, ssim, 0.0)));
         for (folder, category, weight, value) in tunes {
             let name = category.name();

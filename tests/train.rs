@@ -404,7 +404,18 @@ fn training_refuses_bad_configs_and_runs_it_would_overwrite() {
 #[test]
 fn bench_train_prints_step_phases_and_images_per_second() {
     let out = succeed(&[
-        "bench", "train", "--model", "gqn", "--batch", "2", "--steps", "2", "--warmup", "0",
+        "bench",
+        "train",
+        "--model",
+        "gqn",
+        "--batch",
+        "2",
+        "--steps",
+        "2",
+        "--warmup",
+        "0",
+        "--ssim-weight",
+        "1000",
     ]);
     let text = String::from_utf8_lossy(&out.stdout);
     for expected in [
@@ -414,6 +425,7 @@ fn bench_train_prints_step_phases_and_images_per_second() {
         "step",
         "images/s",
         "291779 parameters",
+        "SSIM weight 1000",
     ] {
         assert!(text.contains(expected), "{expected} not in\n{text}");
     }
