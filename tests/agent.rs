@@ -243,8 +243,22 @@ fn eval_writes_a_report_that_people_and_programs_can_read() {
         "paper: 280 for can; here: 280 (all models)",
         "beats both references",
         "on another scale",
+        "object SSIM",
     ] {
         assert!(report.contains(needle), "report lacks {needle}");
+    }
+    // Every row scores each observation's object SSIM (the object is always in the frame), a
+    // valid SSIM below the whole image's for the references: the object is where they differ.
+    for row in json["prediction"].as_array().unwrap() {
+        let object: Vec<f64> = serde_json::from_value(row["object_ssim_values"].clone()).unwrap();
+        assert_eq!(object.len(), row["mse_values"].as_array().unwrap().len());
+        assert!(
+            object.iter().all(|s| (-1.0..=1.0).contains(s)),
+            "{object:?}"
+        );
+        if row["name"] == "no motion" {
+            assert!(row["object_ssim"]["mean"].as_f64() < row["ssim"]["mean"].as_f64());
+        }
     }
     // Every model row is tested against both one-step references on SSIM and MSE in both
     // one-step tables, and every planner against random actions; no reference against itself.

@@ -104,8 +104,8 @@ fn local_means(plane: &[f64], side: usize, taps: &[f64; WINDOW]) -> Vec<f64> {
     means
 }
 
-/// SSIM of one `side × side` channel.
-fn ssim_plane(a: &[f64], b: &[f64], side: usize, taps: &[f64; WINDOW]) -> f64 {
+/// The SSIM of every window position of one `side × side` channel, `(side − 10)²` values.
+fn ssim_map(a: &[f64], b: &[f64], side: usize, taps: &[f64; WINDOW]) -> Vec<f64> {
     let products = |f: &dyn Fn(f64, f64) -> f64| -> Vec<f64> {
         a.iter().zip(b).map(|(&p, &q)| f(p, q)).collect()
     };
@@ -113,18 +113,47 @@ fn ssim_plane(a: &[f64], b: &[f64], side: usize, taps: &[f64; WINDOW]) -> f64 {
     let mean_aa = local_means(&products(&|p, _| p * p), side, taps);
     let mean_bb = local_means(&products(&|_, q| q * q), side, taps);
     let mean_ab = local_means(&products(&|p, q| p * q), side, taps);
-    let mut total = 0.0;
-    for i in 0..mean_a.len() {
-        let (ma, mb) = (mean_a[i], mean_b[i]);
-        let (var_a, var_b, cov) = (
-            mean_aa[i] - ma * ma,
-            mean_bb[i] - mb * mb,
-            mean_ab[i] - ma * mb,
-        );
-        total += ((2.0 * ma * mb + C1) * (2.0 * cov + C2))
-            / ((ma * ma + mb * mb + C1) * (var_a + var_b + C2));
+    (0..mean_a.len())
+        .map(|i| {
+            let (ma, mb) = (mean_a[i], mean_b[i]);
+            let (var_a, var_b, cov) = (
+                mean_aa[i] - ma * ma,
+                mean_bb[i] - mb * mb,
+                mean_ab[i] - ma * mb,
+            );
+            ((2.0 * ma * mb + C1) * (2.0 * cov + C2))
+                / ((ma * ma + mb * mb + C1) * (var_a + var_b + C2))
+        })
+        .collect()
+}
+
+/// The mean over the three channels of planar RGB images `a` and `b` `[3, side, side]` of the
+/// mean SSIM over the window positions where `keep` (given the position's index) holds; `None`
+/// where it holds nowhere.
+fn ssim_over(a: &[f32], b: &[f32], keep: impl Fn(usize) -> bool) -> Option<f64> {
+    assert_eq!(a.len(), b.len(), "images of different sizes");
+    let plane = a.len() / 3;
+    let side = (plane as f64).sqrt().round() as usize;
+    assert!(
+        side * side * 3 == a.len() && side >= WINDOW,
+        "expected planar RGB images of at least {WINDOW}×{WINDOW}"
+    );
+    let kept: Vec<usize> = (0..(side + 1 - WINDOW).pow(2))
+        .filter(|&i| keep(i))
+        .collect();
+    if kept.is_empty() {
+        return None;
     }
-    total / mean_a.len() as f64
+    let taps = gaussian_taps();
+    let widen = |s: &[f32]| s.iter().map(|&v| f64::from(v)).collect::<Vec<_>>();
+    let total: f64 = (0..3)
+        .map(|c| {
+            let range = c * plane..(c + 1) * plane;
+            let map = ssim_map(&widen(&a[range.clone()]), &widen(&b[range]), side, &taps);
+            kept.iter().map(|&i| map[i]).sum::<f64>() / kept.len() as f64
+        })
+        .sum();
+    Some(total / 3.0)
 }
 
 /// The structural similarity of two planar RGB images `[3, side, side]` (Wang et al. 2004, as
@@ -134,22 +163,30 @@ fn ssim_plane(a: &[f64], b: &[f64], side: usize, taps: &[f64; WINDOW]) -> f64 {
 /// gaussian_weights=True, sigma=1.5, use_sample_covariance=False, data_range=1,
 /// channel_axis=…)`, which the tests check against committed reference values.
 pub fn ssim(a: &[f32], b: &[f32]) -> f64 {
-    assert_eq!(a.len(), b.len(), "images of different sizes");
-    let plane = a.len() / 3;
-    let side = (plane as f64).sqrt().round() as usize;
-    assert!(
-        side * side * 3 == a.len() && side >= WINDOW,
-        "expected planar RGB images of at least {WINDOW}×{WINDOW}"
-    );
-    let taps = gaussian_taps();
-    let widen = |s: &[f32]| s.iter().map(|&v| f64::from(v)).collect::<Vec<_>>();
-    (0..3)
-        .map(|c| {
-            let range = c * plane..(c + 1) * plane;
-            ssim_plane(&widen(&a[range.clone()]), &widen(&b[range]), side, &taps)
-        })
-        .sum::<f64>()
-        / 3.0
+    ssim_over(a, b, |_| true).expect("an image of at least one window has a window")
+}
+
+/// The SSIM of planar RGB views `a` and `b` `[3, side, side]` over the windows that see the
+/// object: those whose 11×11 footprint holds at least one pixel where `mask` (one flag per
+/// pixel, the true view's silhouette) is set. At this framing most windows of [`ssim`] show
+/// black background only, where a faint haze costs much and the object nothing; this one scores
+/// the object and its outline alone. `None` for an empty mask.
+pub fn masked_ssim(a: &[f32], b: &[f32], mask: &[bool]) -> Option<f64> {
+    assert_eq!(a.len(), 3 * mask.len(), "one mask flag per pixel");
+    let side = (mask.len() as f64).sqrt().round() as usize;
+    let inner = (side + 1).saturating_sub(WINDOW);
+    // Whether each window position's footprint holds a mask pixel: rows, then columns.
+    let mut rows = vec![false; side * inner];
+    for (line, row) in mask.chunks(side).zip(rows.chunks_mut(inner.max(1))) {
+        for (x, r) in row.iter_mut().enumerate().take(inner) {
+            *r = line[x..x + WINDOW].iter().any(|&on| on);
+        }
+    }
+    let sees = |i: usize| {
+        let (y, x) = (i / inner, i % inner);
+        (y..y + WINDOW).any(|r| rows[r * inner + x])
+    };
+    ssim_over(a, b, sees)
 }
 
 /// SSIM of two views in the models' format (`3 × 120 × 120`).
@@ -307,6 +344,40 @@ mod tests {
         assert!((masked_mse(&a, &b, &[false, true]) - 0.01 / 3.0).abs() < 1e-8);
         assert!((masked_mse(&a, &b, &[true, true]) - mse(&a, &b)).abs() < 1e-12);
         assert_eq!(masked_mse(&a, &b, &[false, false]), 0.0);
+    }
+
+    /// The object SSIM is the SSIM when every pixel is the object's, none without the object,
+    /// and blind to a change whose pixels no window that sees the object covers; a change the
+    /// windows that see the object do cover lowers it.
+    #[test]
+    fn masked_ssim_scores_the_windows_that_see_the_object_only() {
+        let side = 40;
+        let image: Vec<f32> = (0..3 * side * side)
+            .map(|i| ((i * 37) % 101) as f32 / 100.0)
+            .collect();
+        let mut other = image.clone();
+        // A change in the bottom-right corner, beyond the reach of the windows seeing a mask in
+        // the top-left 6×6 pixels (their footprints end at row and column 15).
+        for c in 0..3 {
+            for y in 30..side {
+                for x in 30..side {
+                    other[c * side * side + y * side + x] = 0.0;
+                }
+            }
+        }
+        let full = vec![true; side * side];
+        let ssim_all = masked_ssim(&image, &other, &full).unwrap();
+        assert!((ssim_all - ssim(&image, &other)).abs() < 1e-12);
+        assert!(ssim_all < 0.99, "{ssim_all}");
+        let corner: Vec<bool> = (0..side * side)
+            .map(|p| p / side < 6 && p % side < 6)
+            .collect();
+        assert!((masked_ssim(&image, &other, &corner).unwrap() - 1.0).abs() < 1e-12);
+        let near: Vec<bool> = (0..side * side)
+            .map(|p| p / side == 25 && p % side == 25)
+            .collect();
+        assert!(masked_ssim(&image, &other, &near).unwrap() < 0.99);
+        assert_eq!(masked_ssim(&image, &other, &vec![false; side * side]), None);
     }
 
     #[test]

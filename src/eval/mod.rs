@@ -49,7 +49,9 @@ use crate::model::{ComputeDevice, ModelKind};
 use crate::progress::{ProgressLog, format_duration};
 use crate::render::{GpuMesh, ImageBatch, MAX_VIEWS_PER_CALL, RenderSettings, Renderer, View};
 use disentangle::Disentanglement;
-use metrics::{SignedRank, masked_mse, mean_std, mse, view_ssim, wilcoxon_signed_rank};
+use metrics::{
+    SignedRank, masked_mse, masked_ssim, mean_std, mse, view_ssim, wilcoxon_signed_rank,
+};
 
 /// Candidates of the image-space reaching rows by default: decoding an image per candidate costs
 /// about 0.9 ms on a 2-core CPU, so the 10,000 of the paper's rows would add 15 minutes a
@@ -163,12 +165,20 @@ pub struct PredictionRow {
     /// MSE over the object's own pixels in the true next view (its silhouette), which the black
     /// background cannot dilute.
     pub object_mse: Stat,
+    /// SSIM over the windows that see the object in the true next view (those whose footprint
+    /// holds a pixel of its silhouette, [`metrics::masked_ssim`]), which the black background's
+    /// windows cannot dominate; absent in results written before it existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub object_ssim: Option<Stat>,
     /// Per-observation MSE.
     pub mse_values: Vec<f64>,
     /// Per-observation SSIM.
     pub ssim_values: Vec<f64>,
     /// Per-observation object MSE.
     pub object_mse_values: Vec<f64>,
+    /// Per-observation object SSIM (empty in results written before it existed).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub object_ssim_values: Vec<f64>,
 }
 
 /// One row of the object colour table: how far the mean colour over the true object's pixels of a
@@ -812,22 +822,26 @@ fn one_step_prediction(
     let next_masks = world.masks(&moves.iter().map(|&(o, _, v)| (o, v)).collect::<Vec<_>>())?;
 
     let score = |name: &str, predicted: &ImageBatch| -> PredictionRow {
-        let (mut mse_values, mut ssim_values, mut object_mse_values) =
-            (Vec::new(), Vec::new(), Vec::new());
+        let (mut mse_values, mut ssim_values, mut object_mse_values, mut object_ssim_values) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for (i, mask) in next_masks.iter().enumerate().take(predicted.len()) {
             let (p, truth) = (predicted.view(i), nexts.view(i));
             mse_values.push(mse(p, truth));
             ssim_values.push(view_ssim(p, truth));
             object_mse_values.push(masked_mse(p, truth, mask));
+            // A view with no object pixel (the object outside the frame) has no such windows.
+            object_ssim_values.extend(masked_ssim(p, truth, mask));
         }
         PredictionRow {
             name: name.to_string(),
             mse: Stat::of(&mse_values),
             ssim: Stat::of(&ssim_values),
             object_mse: Stat::of(&object_mse_values),
+            object_ssim: Some(Stat::of(&object_ssim_values)),
             mse_values,
             ssim_values,
             object_mse_values,
+            object_ssim_values,
         }
     };
     let mut rows = Vec::new();
@@ -1725,7 +1739,9 @@ pub(crate) mod tests {
                     mse: Stat::of(&mse),
                     ssim: Stat::of(ssim),
                     object_mse: Stat::of(&mse),
+                    object_ssim: None,
                     object_mse_values: mse.clone(),
+                    object_ssim_values: Vec::new(),
                     mse_values: mse,
                     ssim_values: ssim.to_vec(),
                 }
