@@ -774,14 +774,18 @@ impl Window {
         self.pred_sse += terms.pred_sse;
         self.kl_prior += terms.kl_prior;
         self.kl_transition += terms.kl_transition;
-        if let Some(d) = terms.pose_disagreement {
-            *self.pose_disagreement.get_or_insert(0.0) += d;
-        }
-        if let Some(c) = terms.pose_contrast {
-            *self.pose_contrast.get_or_insert(0.0) += c;
-        }
-        if let Some(d) = terms.structural_dissimilarity {
-            *self.structural_dissimilarity.get_or_insert(0.0) += d;
+        // The optional terms: a sum once a step has reported them.
+        for (sum, term) in [
+            (&mut self.pose_disagreement, terms.pose_disagreement),
+            (&mut self.pose_contrast, terms.pose_contrast),
+            (
+                &mut self.structural_dissimilarity,
+                terms.structural_dissimilarity,
+            ),
+        ] {
+            if let Some(value) = term {
+                *sum.get_or_insert(0.0) += value;
+            }
         }
         self.constraint += constraint;
         self.wait += wait;
