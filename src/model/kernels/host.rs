@@ -1044,6 +1044,25 @@ impl WindowStatistics {
         ]
     }
 
+    /// Window `i`'s SSIM `S = (l1 · c1) / (l2 · c2)` differentiated by the window means of the
+    /// output `b`, of `b²` and of `ab` (the target `a` fixed): `∂S/∂μb = 2μa (c1 − l1) / (l2 c2)
+    /// + 2μb S (1/c2 − 1/l2)`, `∂S/∂E[b²] = −S/c2` and `∂S/∂E[ab] = 2 l1 / (l2 c2)`. Only `l2`
+    /// (at least `C1`) and `c2` (at least `C2`) divide: `l1` and `c1` cross zero wherever an
+    /// output's window mean or a covariance turns negative enough, and a gradient written as
+    /// `S · ∂ln S`, which divides by them, is infinite there (it made a fine-tune's every
+    /// gradient infinite at its 1,071st step).
+    fn partials(&self, i: usize) -> [f32; 3] {
+        let [l1, c1, l2, c2] = self.factors(i);
+        let (ma, mb) = (self.mean_a[i], self.mean_b[i]);
+        let denominator = l2 * c2;
+        let s = (l1 * c1) / denominator;
+        [
+            2.0 * ma * (c1 - l1) / denominator + 2.0 * mb * s * (1.0 / c2 - 1.0 / l2),
+            -s / c2,
+            2.0 * l1 / denominator,
+        ]
+    }
+
     /// The mean SSIM over the windows.
     fn ssim(&self) -> f64 {
         let total: f64 = (0..self.mean_a.len())
@@ -1079,9 +1098,8 @@ pub fn ssim_forward(output: &[f32], targets: &[&[f32]], channels: usize, width: 
 
 /// The gradient of [`ssim_forward`] for `output` given the gradient `grad` `[N]` of the SSIMs.
 /// With `μ`, `E[b²]` and `E[ab]` the window means of `b`, `b²` and `ab`, each window's SSIM
-/// `S = (l1 · c1) / (l2 · c2)` has `∂ ln S / ∂μb = 2μa/l1 − 2μb/l2 − 2μa/c1 + 2μb/c2`,
-/// `∂ ln S / ∂E[ab] = 2/c1` and `∂ ln S / ∂E[b²] = −1/c2`; the window means' adjoint carries
-/// each back to the pixels, where `∂E[b²]/∂b = 2b` and `∂E[ab]/∂b = a` weigh them.
+/// has the partial derivatives of `WindowStatistics::partials`; the window means' adjoint
+/// carries each back to the pixels, where `∂E[b²]/∂b = 2b` and `∂E[ab]/∂b = a` weigh them.
 pub fn ssim_backward(
     output: &[f32],
     targets: &[&[f32]],
@@ -1114,13 +1132,10 @@ pub fn ssim_backward(
                 let (mut by_mean, mut by_square, mut by_product) =
                     (vec![0.0; windows], vec![0.0; windows], vec![0.0; windows]);
                 for i in 0..windows {
-                    let [l1, c1, l2, c2] = stats.factors(i);
-                    let s = scale * (l1 * c1) / (l2 * c2);
-                    let (ma, mb) = (stats.mean_a[i], stats.mean_b[i]);
-                    by_mean[i] =
-                        s * (2.0 * ma / l1 - 2.0 * mb / l2 - 2.0 * ma / c1 + 2.0 * mb / c2);
-                    by_square[i] = -s / c2;
-                    by_product[i] = 2.0 * s / c1;
+                    let [mean, square, product] = stats.partials(i);
+                    by_mean[i] = scale * mean;
+                    by_square[i] = scale * square;
+                    by_product[i] = scale * product;
                 }
                 window_means_adjoint(&by_mean, width, &taps, &mut rows, dst);
                 window_means_adjoint(&by_square, width, &taps, &mut rows, &mut spread);
@@ -1524,6 +1539,57 @@ pub fn resize_backward(grad: &[f32], from: [usize; 2], to: [usize; 2]) -> Vec<f3
 #[cfg(test)]
 pub(super) mod tests {
     use super::*;
+
+    /// A window whose luminance factor `l1` and structure factor `c1` are exactly zero (an
+    /// output mean of `−C1 / 2μa`, a covariance of `−C2 / 2`: both occur in training, where the
+    /// decoder's outputs are unbounded) has finite partial derivatives, the quotient rule's, and
+    /// so has a generic window; the gradient in the form `S · ∂ln S` was `0 · ∞` there.
+    #[test]
+    fn ssim_partials_are_the_quotient_rule_s_where_l1_and_c1_vanish() {
+        let (k1, k2) = (crate::eval::metrics::C1, crate::eval::metrics::C2);
+        // S of one window from the target's mean and second moment and the output's statistics.
+        let (mean_a, square_a) = (0.5f64, 0.26f64);
+        let ssim = |mean_b: f64, square_b: f64, product: f64| {
+            let (var_a, var_b) = (square_a - mean_a * mean_a, square_b - mean_b * mean_b);
+            let cov = product - mean_a * mean_b;
+            ((2.0 * mean_a * mean_b + k1) * (2.0 * cov + k2))
+                / ((mean_a * mean_a + mean_b * mean_b + k1) * (var_a + var_b + k2))
+        };
+        // l1 = 2 · 0.5 · μb + C1 and c1 = 2σab + C2, exactly zero in f32 at these values.
+        let (zero_l1, zero_c1) = (-(k1 as f32), -(k2 as f32) / 2.0);
+        for (mean_b, cov, vanishing) in [
+            (zero_l1, 0.003f32, [true, false]),
+            (0.2, zero_c1, [false, true]),
+            (zero_l1, zero_c1, [true, true]),
+            (0.3, 0.004, [false, false]),
+        ] {
+            let stats = WindowStatistics {
+                mean_a: vec![mean_a as f32],
+                mean_b: vec![mean_b],
+                var_a: vec![(square_a - mean_a * mean_a) as f32],
+                var_b: vec![0.02],
+                cov: vec![cov],
+            };
+            let [l1, c1, ..] = stats.factors(0);
+            assert_eq!([l1 == 0.0, c1 == 0.0], vanishing, "l1 {l1}, c1 {c1}");
+            let partials = stats.partials(0);
+            let (mb, square_b) = (f64::from(mean_b), 0.02 + f64::from(mean_b).powi(2));
+            let product = f64::from(cov) + mean_a * mb;
+            let h = 1e-6;
+            let expected = [
+                (ssim(mb + h, square_b, product) - ssim(mb - h, square_b, product)) / (2.0 * h),
+                (ssim(mb, square_b + h, product) - ssim(mb, square_b - h, product)) / (2.0 * h),
+                (ssim(mb, square_b, product + h) - ssim(mb, square_b, product - h)) / (2.0 * h),
+            ];
+            for (got, want) in partials.iter().zip(expected) {
+                assert!(got.is_finite(), "{partials:?} at μb {mean_b}, σab {cov}");
+                assert!(
+                    (f64::from(*got) - want).abs() <= 1e-3 * want.abs().max(1.0),
+                    "{partials:?} against {expected:?} at μb {mean_b}, σab {cov}"
+                );
+            }
+        }
+    }
 
     /// On a CPU with AVX-512, the tests above run the kernels' AVX-512 copies; this one runs them
     /// again in a child process told to take the AVX2 copies, so both instruction sets are checked
