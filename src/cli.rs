@@ -670,6 +670,9 @@ pub fn main() -> ExitCode {
     if !matches!(cli.command, Command::Serve(_)) {
         retain_freed_memory();
     }
+    if cli.command.opens_no_socket() {
+        die_quietly_on_a_closed_pipe();
+    }
     init_logging(cli.log_format);
     keep_default_device_on_the_cpu(&cli);
     match run(cli) {
@@ -729,6 +732,34 @@ fn retain_freed_memory() {
             libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD);
             libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD);
         }
+    }
+}
+
+impl Command {
+    /// Whether the command neither serves nor calls anything over a socket (`serve`, `bench`'s
+    /// load and attack, `train`'s and `pipeline`'s metrics endpoint do), so that a closed socket
+    /// cannot be what raises SIGPIPE in it.
+    fn opens_no_socket(&self) -> bool {
+        !matches!(
+            self,
+            Command::Serve(_)
+                | Command::Bench { .. }
+                | Command::Train(_)
+                | Command::Pipeline { .. }
+        )
+    }
+}
+
+/// `shapepose info run | head -1` must end as `ls | head -1` does, not with a panic: Rust ignores
+/// SIGPIPE, so a print to a pipe whose reader is gone fails and `println!` panics on it. Commands
+/// that open no socket take the default action back, the end that every Unix tool has there;
+/// the others keep ignoring it, so that one client's closed connection cannot end a server or a
+/// training run.
+fn die_quietly_on_a_closed_pipe() {
+    #[cfg(unix)]
+    // SAFETY: restoring a signal's default disposition, before any thread starts.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
 }
 

@@ -513,6 +513,28 @@ fn info_reads_a_checkpoint_file_as_well_as_its_folder() {
     }
 }
 
+/// `shapepose info run | head -1` ends as any Unix tool does when the reader of its output is
+/// gone (by SIGPIPE), not with a panic about a failed print.
+#[test]
+fn a_closed_pipe_ends_a_printing_command_without_a_panic() {
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/paper/can-vae");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_shapepose"))
+        .args(["info", shipped.to_str().unwrap()])
+        .stdout(writer)
+        .stderr(std::process::Stdio::piped())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    #[cfg(unix)]
+    {
+        use std::os::unix::process::ExitStatusExt;
+        assert_eq!(out.status.signal(), Some(libc::SIGPIPE), "{stderr}");
+    }
+}
+
 #[test]
 fn pipeline_renders_trains_and_evaluates_end_to_end() {
     let dir = tempfile::tempdir().unwrap();
