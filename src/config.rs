@@ -917,8 +917,8 @@ mod tests {
         assert!(err.contains("`data.test_instances`"), "{err}");
     }
 
-    /// The pose-agreement, pose-contrast and SSIM fine-tunes (docs/training.md) are each their
-    /// category's generalising recipe with the term weighted, λ started at its cap, a short
+    /// The pose-agreement, pose-contrast and SSIM fine-tunes (docs/training.md), of the VAEsp and
+    /// (`ssim-vae`) of the VAE, are each their category's generalising recipe with the term weighted, λ started at its cap, a short
     /// schedule, and the weights of a committed run that has not been refitted; nothing else
     /// differs.
     #[test]
@@ -928,16 +928,26 @@ mod tests {
         let agreement: Weight = |g| &mut g.pose_agreement;
         let contrast: Weight = |g| &mut g.pose_contrast;
         let ssim: Weight = |g| &mut g.ssim_weight;
-        let tunes = std::iter::once(("pose-agreement", Category::Mug, agreement, 100.0))
+        use crate::model::ModelKind::{Vae, Vaesp};
+        let tunes = std::iter::once(("pose-agreement", Category::Mug, agreement, 100.0, Vaesp))
             .chain(
-                [Category::Mug, Category::Bottle].map(|c| ("pose-contrast", c, contrast, 30_000.0)),
+                [Category::Mug, Category::Bottle]
+                    .map(|c| ("pose-contrast", c, contrast, 30_000.0, Vaesp)),
             )
             .chain(
                 [Category::Mug, Category::Bowl, Category::Can]
-                    .map(|c| ("ssim", c, ssim, 100_000.0)),
+                    .map(|c| ("ssim", c, ssim, 100_000.0, Vaesp)),
             )
-            .chain([Category::Mug, Category::Bottle].map(|c| ("continued", c, ssim, 0.0)));
-        for (folder, category, weight, value) in tunes {
+            .chain(std::iter::once((
+                "ssim-heavy",
+                Category::Can,
+                ssim,
+                300_000.0,
+                Vaesp,
+            )))
+            .chain([Category::Mug, Category::Bowl].map(|c| ("ssim-vae", c, ssim, 100_000.0, Vae)))
+            .chain([Category::Mug, Category::Bottle].map(|c| ("continued", c, ssim, 0.0, Vaesp)));
+        for (folder, category, weight, value, kind) in tunes {
             let name = category.name();
             let general = TrainConfig::load(&root.join(format!("config/general/{name}.toml")));
             let mut general = general.unwrap();
@@ -947,7 +957,7 @@ mod tests {
             assert_eq!(*weight(&mut general.geco), 0.0, "{name}");
             let source = tune.train.init_from.clone().unwrap();
             let checkpoint = crate::checkpoint::Checkpoint::load(&root.join(&source)).unwrap();
-            assert_eq!(checkpoint.meta.model, crate::model::ModelKind::Vaesp);
+            assert_eq!(checkpoint.meta.model, kind, "{}", source.display());
             assert!(checkpoint.meta.refit.is_none(), "{}", source.display());
             assert_eq!(checkpoint.meta.config, general);
             let mut expected = general.clone();
