@@ -1045,8 +1045,9 @@ impl WindowStatistics {
     }
 
     /// Window `i`'s SSIM `S = (l1 · c1) / (l2 · c2)` differentiated by the window means of the
-    /// output `b`, of `b²` and of `ab` (the target `a` fixed): `∂S/∂μb = 2μa (c1 − l1) / (l2 c2)
-    /// + 2μb S (1/c2 − 1/l2)`, `∂S/∂E[b²] = −S/c2` and `∂S/∂E[ab] = 2 l1 / (l2 c2)`. Only `l2`
+    /// output `b`, of `b²` and of `ab` (the target `a` fixed):
+    /// `∂S/∂μb = 2μa (c1 − l1) / (l2 c2) + 2μb S (1/c2 − 1/l2)`, `∂S/∂E[b²] = −S/c2` and
+    /// `∂S/∂E[ab] = 2 l1 / (l2 c2)`. Only `l2`
     /// (at least `C1`) and `c2` (at least `C2`) divide: `l1` and `c1` cross zero wherever an
     /// output's window mean or a covariance turns negative enough, and a gradient written as
     /// `S · ∂ln S`, which divides by them, is infinite there (it made a fine-tune's every
