@@ -127,10 +127,9 @@ fn ssim_map(a: &[f64], b: &[f64], side: usize, taps: &[f64; WINDOW]) -> Vec<f64>
         .collect()
 }
 
-/// The mean over the three channels of planar RGB images `a` and `b` `[3, side, side]` of the
-/// mean SSIM over the window positions where `keep` (given the position's index) holds; `None`
-/// where it holds nowhere.
-fn ssim_over(a: &[f32], b: &[f32], keep: impl Fn(usize) -> bool) -> Option<f64> {
+/// The SSIM maps ([`ssim_map`]) of the three channels of planar RGB images `a` and `b`
+/// `[3, side, side]`, and `side`.
+fn ssim_maps(a: &[f32], b: &[f32]) -> ([Vec<f64>; 3], usize) {
     assert_eq!(a.len(), b.len(), "images of different sizes");
     let plane = a.len() / 3;
     let side = (plane as f64).sqrt().round() as usize;
@@ -138,20 +137,25 @@ fn ssim_over(a: &[f32], b: &[f32], keep: impl Fn(usize) -> bool) -> Option<f64> 
         side * side * 3 == a.len() && side >= WINDOW,
         "expected planar RGB images of at least {WINDOW}×{WINDOW}"
     );
-    let kept: Vec<usize> = (0..(side + 1 - WINDOW).pow(2))
-        .filter(|&i| keep(i))
-        .collect();
+    let taps = gaussian_taps();
+    let widen = |s: &[f32]| s.iter().map(|&v| f64::from(v)).collect::<Vec<_>>();
+    let maps = [0, 1, 2].map(|c| {
+        let range = c * plane..(c + 1) * plane;
+        ssim_map(&widen(&a[range.clone()]), &widen(&b[range]), side, &taps)
+    });
+    (maps, side)
+}
+
+/// The mean over the three channels of the mean of each channel's SSIM map over the window
+/// positions where `keep` (given the position's index) holds; `None` where it holds nowhere.
+fn mean_where(maps: &[Vec<f64>; 3], keep: impl Fn(usize) -> bool) -> Option<f64> {
+    let kept: Vec<usize> = (0..maps[0].len()).filter(|&i| keep(i)).collect();
     if kept.is_empty() {
         return None;
     }
-    let taps = gaussian_taps();
-    let widen = |s: &[f32]| s.iter().map(|&v| f64::from(v)).collect::<Vec<_>>();
-    let total: f64 = (0..3)
-        .map(|c| {
-            let range = c * plane..(c + 1) * plane;
-            let map = ssim_map(&widen(&a[range.clone()]), &widen(&b[range]), side, &taps);
-            kept.iter().map(|&i| map[i]).sum::<f64>() / kept.len() as f64
-        })
+    let total: f64 = maps
+        .iter()
+        .map(|map| kept.iter().map(|&i| map[i]).sum::<f64>() / kept.len() as f64)
         .sum();
     Some(total / 3.0)
 }
@@ -163,22 +167,23 @@ fn ssim_over(a: &[f32], b: &[f32], keep: impl Fn(usize) -> bool) -> Option<f64> 
 /// gaussian_weights=True, sigma=1.5, use_sample_covariance=False, data_range=1,
 /// channel_axis=…)`, which the tests check against committed reference values.
 pub fn ssim(a: &[f32], b: &[f32]) -> f64 {
-    ssim_over(a, b, |_| true).expect("an image of at least one window has a window")
+    mean_where(&ssim_maps(a, b).0, |_| true).expect("an image of at least one window has a window")
 }
 
-/// The SSIM of planar RGB views `a` and `b` `[3, side, side]` over the windows that see the
-/// object: those whose 11×11 footprint holds at least one pixel where `mask` (one flag per
-/// pixel, the true view's silhouette) is set. At this framing most windows of [`ssim`] show
-/// black background only, where a faint haze costs much and the object nothing; this one scores
-/// the object and its outline alone. `None` for an empty mask.
-pub fn masked_ssim(a: &[f32], b: &[f32], mask: &[bool]) -> Option<f64> {
+/// The [`ssim`] of planar RGB views `a` and `b` `[3, side, side]`, and from the same windows
+/// their SSIM over those that see the object: the windows whose 11×11 footprint holds at least
+/// one pixel where `mask` (one flag per pixel, the true view's silhouette) is set (`None` for an
+/// empty mask). At this framing most windows of [`ssim`] show black background only, where a
+/// faint haze costs much and the object nothing; the second scores the object and its outline
+/// alone.
+pub fn ssim_with_object(a: &[f32], b: &[f32], mask: &[bool]) -> (f64, Option<f64>) {
     assert_eq!(a.len(), 3 * mask.len(), "one mask flag per pixel");
-    let side = (mask.len() as f64).sqrt().round() as usize;
-    let inner = (side + 1).saturating_sub(WINDOW);
+    let (maps, side) = ssim_maps(a, b);
+    let inner = side + 1 - WINDOW;
     // Whether each window position's footprint holds a mask pixel: rows, then columns.
     let mut rows = vec![false; side * inner];
-    for (line, row) in mask.chunks(side).zip(rows.chunks_mut(inner.max(1))) {
-        for (x, r) in row.iter_mut().enumerate().take(inner) {
+    for (line, row) in mask.chunks(side).zip(rows.chunks_mut(inner)) {
+        for (x, r) in row.iter_mut().enumerate() {
             *r = line[x..x + WINDOW].iter().any(|&on| on);
         }
     }
@@ -186,17 +191,29 @@ pub fn masked_ssim(a: &[f32], b: &[f32], mask: &[bool]) -> Option<f64> {
         let (y, x) = (i / inner, i % inner);
         (y..y + WINDOW).any(|r| rows[r * inner + x])
     };
-    ssim_over(a, b, sees)
+    let whole = mean_where(&maps, |_| true).expect("an image of at least one window has a window");
+    (whole, mean_where(&maps, sees))
 }
 
-/// SSIM of two views in the models' format (`3 × 120 × 120`).
-pub fn view_ssim(a: &[f32], b: &[f32]) -> f64 {
+/// Panics unless `a` is a view in the models' format (`3 × 120 × 120`).
+fn assert_view(a: &[f32]) {
     assert_eq!(
         a.len(),
         3 * (IMAGE_SIZE * IMAGE_SIZE) as usize,
         "a view is 3 × 120 × 120 values"
     );
+}
+
+/// SSIM of two views in the models' format (`3 × 120 × 120`).
+pub fn view_ssim(a: &[f32], b: &[f32]) -> f64 {
+    assert_view(a);
     ssim(a, b)
+}
+
+/// [`ssim_with_object`] of two views in the models' format (`3 × 120 × 120`).
+pub fn view_ssim_with_object(a: &[f32], b: &[f32], mask: &[bool]) -> (f64, Option<f64>) {
+    assert_view(a);
+    ssim_with_object(a, b, mask)
 }
 
 /// Mean and (population) standard deviation.
@@ -348,9 +365,15 @@ mod tests {
 
     /// The object SSIM is the SSIM when every pixel is the object's, none without the object,
     /// and blind to a change whose pixels no window that sees the object covers; a change the
-    /// windows that see the object do cover lowers it.
+    /// windows that see the object do cover lowers it. The whole view's SSIM beside it is
+    /// [`ssim`]'s, whatever the mask.
     #[test]
     fn masked_ssim_scores_the_windows_that_see_the_object_only() {
+        let masked_ssim = |a: &[f32], b: &[f32], mask: &[bool]| {
+            let (whole, object) = ssim_with_object(a, b, mask);
+            assert_eq!(whole, ssim(a, b));
+            object
+        };
         let side = 40;
         let image: Vec<f32> = (0..3 * side * side)
             .map(|i| ((i * 37) % 101) as f32 / 100.0)

@@ -49,9 +49,7 @@ use crate::model::{ComputeDevice, ModelKind};
 use crate::progress::{ProgressLog, format_duration};
 use crate::render::{GpuMesh, ImageBatch, MAX_VIEWS_PER_CALL, RenderSettings, Renderer, View};
 use disentangle::Disentanglement;
-use metrics::{
-    SignedRank, masked_mse, masked_ssim, mean_std, mse, view_ssim, wilcoxon_signed_rank,
-};
+use metrics::{SignedRank, masked_mse, mean_std, mse, view_ssim_with_object, wilcoxon_signed_rank};
 
 /// Candidates of the image-space reaching rows by default: decoding an image per candidate costs
 /// about 0.9 ms on a 2-core CPU, so the 10,000 of the paper's rows would add 15 minutes a
@@ -166,7 +164,7 @@ pub struct PredictionRow {
     /// background cannot dilute.
     pub object_mse: Stat,
     /// SSIM over the windows that see the object in the true next view (those whose footprint
-    /// holds a pixel of its silhouette, [`metrics::masked_ssim`]), which the black background's
+    /// holds a pixel of its silhouette, [`metrics::ssim_with_object`]), which the black background's
     /// windows cannot dominate; absent in results written before it existed.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub object_ssim: Option<Stat>,
@@ -827,10 +825,12 @@ fn one_step_prediction(
         for (i, mask) in next_masks.iter().enumerate().take(predicted.len()) {
             let (p, truth) = (predicted.view(i), nexts.view(i));
             mse_values.push(mse(p, truth));
-            ssim_values.push(view_ssim(p, truth));
             object_mse_values.push(masked_mse(p, truth, mask));
-            // A view with no object pixel (the object outside the frame) has no such windows.
-            object_ssim_values.extend(masked_ssim(p, truth, mask));
+            // One SSIM map for both; a view with no object pixel (the object outside the frame)
+            // has no windows that see it.
+            let (whole, object) = view_ssim_with_object(p, truth, mask);
+            ssim_values.push(whole);
+            object_ssim_values.extend(object);
         }
         PredictionRow {
             name: name.to_string(),
