@@ -736,16 +736,17 @@ fn retain_freed_memory() {
 }
 
 impl Command {
-    /// Whether the command neither serves nor calls anything over a socket (`serve`, `bench`'s
-    /// load and attack, `train`'s and `pipeline`'s metrics endpoint do), so that a closed socket
+    /// Whether the command neither serves nor calls anything over a socket (`serve`, `bench
+    /// serve` and `bench attack` do, and `train` serves its metrics), so that a closed socket
     /// cannot be what raises SIGPIPE in it.
     fn opens_no_socket(&self) -> bool {
         !matches!(
             self,
             Command::Serve(_)
-                | Command::Bench { .. }
                 | Command::Train(_)
-                | Command::Pipeline { .. }
+                | Command::Bench {
+                    what: BenchCommand::Serve(_) | BenchCommand::Attack(_)
+                }
         )
     }
 }
