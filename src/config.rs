@@ -918,9 +918,9 @@ mod tests {
     }
 
     /// The pose-agreement, pose-contrast and SSIM fine-tunes (docs/training.md), of the VAEsp and
-    /// (`ssim-vae`) of the VAE, are each their category's generalising recipe with the term weighted, λ started at its cap, a short
-    /// schedule, and the weights of a committed run that has not been refitted; nothing else
-    /// differs.
+    /// (`ssim-vae`) of the VAE, are each their category's generalising recipe with the term
+    /// weighted, λ started at its cap, a short schedule, and the weights of a committed run of
+    /// that model that has not been refitted; nothing else differs.
     #[test]
     fn the_fine_tunes_change_only_what_they_say() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR"));
