@@ -929,6 +929,7 @@ mod tests {
         let contrast: Weight = |g| &mut g.pose_contrast;
         let ssim: Weight = |g| &mut g.ssim_weight;
         use crate::model::ModelKind::{Vae, Vaesp};
+        // (folder, category, weight, value, kind, the folder of the recipe the tune starts from)
         let tunes = std::iter::once(("pose-agreement", Category::Mug, agreement, 100.0, Vaesp))
             .chain(
                 [Category::Mug, Category::Bottle]
@@ -946,10 +947,21 @@ mod tests {
                 Vaesp,
             )))
             .chain([Category::Mug, Category::Bowl].map(|c| ("ssim-vae", c, ssim, 100_000.0, Vae)))
-            .chain([Category::Mug, Category::Bottle].map(|c| ("continued", c, ssim, 0.0, Vaesp)));
-        for (folder, category, weight, value, kind) in tunes {
+            .chain([Category::Mug, Category::Bottle].map(|c| ("continued", c, ssim, 0.0, Vaesp)))
+            .map(|(folder, category, weight, value, kind)| {
+                (folder, category, weight, value, kind, "")
+            })
+            .chain(std::iter::once((
+                "wide/ssim-heavy",
+                Category::Can,
+                ssim,
+                300_000.0,
+                Vaesp,
+                "wide/",
+            )));
+        for (folder, category, weight, value, kind, base) in tunes {
             let name = category.name();
-            let general = TrainConfig::load(&root.join(format!("config/general/{name}.toml")));
+            let general = TrainConfig::load(&root.join(format!("config/general/{base}{name}.toml")));
             let mut general = general.unwrap();
             let path = root.join(format!("config/general/{folder}/{name}.toml"));
             let mut tune = TrainConfig::load(&path).unwrap();
@@ -967,6 +979,23 @@ mod tests {
             expected.train.warmup_steps = 100;
             expected.train.init_from = Some(source);
             assert_eq!(tune, expected, "{}", path.display());
+        }
+    }
+
+    /// The wide recipes are their category's generalising recipe with every convolution 1.5 times
+    /// as wide, and nothing else changed: what they measure is the width's.
+    #[test]
+    fn the_wide_recipes_change_only_the_widths() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/general");
+        for category in [Category::Can, Category::Mug] {
+            let name = category.name();
+            let general = TrainConfig::load(&root.join(format!("{name}.toml"))).unwrap();
+            let wide = TrainConfig::load(&root.join(format!("wide/{name}.toml"))).unwrap();
+            let mut expected = general.clone();
+            expected.model.encoder_channels =
+                general.model.encoder_channels.iter().map(|c| c + c / 2).collect();
+            assert_eq!(wide.model.encoder_channels, [6, 12, 24, 48, 96, 192]);
+            assert_eq!(wide, expected, "{name}");
         }
     }
 
