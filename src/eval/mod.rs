@@ -230,6 +230,13 @@ pub struct MultiStep {
     pub mse: Vec<Stat>,
     /// Per step, the angular error.
     pub angular_error: Vec<Stat>,
+    /// Per step, each task's MSE, for paired tests between steps and between runs (empty in
+    /// results written before they were kept).
+    #[serde(default)]
+    pub mse_values: Vec<Vec<f64>>,
+    /// Per step, each task's angular error (empty likewise).
+    #[serde(default)]
+    pub angular_values: Vec<Vec<f64>>,
 }
 
 /// Every number of one category's evaluation.
@@ -1337,18 +1344,24 @@ impl ReachTally {
 
     /// The rows, the closed loop's rows (none without steps) and each model's median plan time.
     fn finish(self) -> (Vec<ReachRow>, Vec<MultiStep>, BTreeMap<String, f64>) {
-        let stat_of = |v: &[(f64, f64)], part: fn(&(f64, f64)) -> f64| {
-            Stat::of(&v.iter().map(part).collect::<Vec<_>>())
-        };
+        let stats = |values: &[Vec<f64>]| values.iter().map(|v| Stat::of(v)).collect();
         let multi_step = self
             .names
             .iter()
             .zip(&self.per_step)
             .filter(|(_, steps)| !steps.is_empty())
-            .map(|(name, steps)| MultiStep {
-                name: name.clone(),
-                mse: steps.iter().map(|v| stat_of(v, |p| p.0)).collect(),
-                angular_error: steps.iter().map(|v| stat_of(v, |p| p.1)).collect(),
+            .map(|(name, steps)| {
+                let values = |part: fn(&(f64, f64)) -> f64| -> Vec<Vec<f64>> {
+                    steps.iter().map(|v| v.iter().map(part).collect()).collect()
+                };
+                let (mse_values, angular_values) = (values(|p| p.0), values(|p| p.1));
+                MultiStep {
+                    name: name.clone(),
+                    mse: stats(&mse_values),
+                    angular_error: stats(&angular_values),
+                    mse_values,
+                    angular_values,
+                }
             })
             .collect();
         let plan_seconds = self

@@ -6,6 +6,7 @@ use super::paper::{PAPER_REACHING, paper, paper_parameters, paper_tolerance};
 use super::{beats_cell, prediction_table, stat, table};
 use crate::config::LrSchedule;
 use crate::eval::claims::{REACH_REFERENCE, ReportTable, SIGNIFICANCE};
+use crate::eval::metrics::wilcoxon_signed_rank;
 use crate::eval::{CategoryResults, ModelRecipe};
 
 /// The whole `report.md` of one category.
@@ -523,6 +524,41 @@ fn multi_step_table(md: &mut String, r: &CategoryResults) {
                 .collect()
         }),
     );
+    closing_in(md, r);
+}
+
+/// Whether each model's closed loop ends nearer the goal than its first step took it: the last
+/// step's per-task MSE against the first's, by a paired two-sided Wilcoxon test (results written
+/// before the per-task values were kept have none, and get no line).
+fn closing_in(md: &mut String, r: &CategoryResults) {
+    let tests: Vec<String> = r
+        .multi_step
+        .iter()
+        .filter_map(|m| {
+            let (first, last) = (m.mse_values.first()?, m.mse_values.last()?);
+            if m.mse_values.len() < 2 || first.is_empty() || first.len() != last.len() {
+                return None;
+            }
+            let test = wilcoxon_signed_rank(last, first);
+            let lower = last.iter().zip(first).filter(|(l, f)| l < f).count();
+            let higher = last.iter().zip(first).filter(|(l, f)| l > f).count();
+            let mean_difference =
+                last.iter().zip(first).map(|(l, f)| l - f).sum::<f64>() / last.len() as f64;
+            Some(format!(
+                "{} {mean_difference:+.4}, lower on {lower} and higher on {higher} of {} tasks, p = {:.2e}",
+                m.name,
+                last.len(),
+                test.p_value
+            ))
+        })
+        .collect();
+    if !tests.is_empty() {
+        let _ = writeln!(
+            md,
+            "\nThe last step against the first (MSE, paired two-sided Wilcoxon over the tasks): {}.",
+            tests.join("; ")
+        );
+    }
 }
 
 /// The table of the field's ground-truth-factor metrics per model, with what each measures.
@@ -584,7 +620,7 @@ fn factor_metrics_markdown(md: &mut String, r: &CategoryResults) {
 mod tests {
     use super::*;
     use crate::config::TrainConfig;
-    use crate::eval::{InitFrom, ModelEntry};
+    use crate::eval::{InitFrom, ModelEntry, MultiStep, Stat};
     use crate::mesh::procedural::Category;
 
     /// A fine-tune's recipe names its source and its pose agreement among the departures; a
@@ -623,6 +659,33 @@ mod tests {
         ] {
             assert!(md.contains(needle), "lacks {needle}: {md}");
         }
+    }
+
+    /// The closed loop's line tests its last step against its first on the per-task values: a
+    /// loop that lowered every task's error is lower on all ten, at the exact p of ten same-sign
+    /// differences (2 / 2^10); results without per-task values get no line.
+    #[test]
+    fn the_closed_loop_is_tested_last_step_against_first() {
+        let mut results = crate::eval::tests::results_with(&[]);
+        // Distinct differences (0.0002 t for task t), so that no ties make the test inexact.
+        let first: Vec<f64> = (1..=10).map(|t| 0.01 + 0.001 * f64::from(t)).collect();
+        let last: Vec<f64> = (1..=10).map(|t| first[t - 1] - 0.0002 * t as f64).collect();
+        let steps = [first, vec![0.0; 10], last];
+        results.multi_step = vec![MultiStep {
+            name: "vaesp".into(),
+            mse: steps.iter().map(|v| Stat::of(v)).collect(),
+            angular_error: steps.iter().map(|v| Stat::of(v)).collect(),
+            mse_values: steps.to_vec(),
+            angular_values: steps.to_vec(),
+        }];
+        let mut md = String::new();
+        multi_step_table(&mut md, &results);
+        let needle = "vaesp -0.0011, lower on 10 and higher on 0 of 10 tasks, p = 1.95e-3.";
+        assert!(md.contains(needle), "lacks {needle}: {md}");
+        results.multi_step[0].mse_values.clear();
+        let mut md = String::new();
+        multi_step_table(&mut md, &results);
+        assert!(md.contains("| vaesp |") && !md.contains("The last step"), "{md}");
     }
 
     /// A test set of one object (a real category with one scan) says that its reaching tasks show
