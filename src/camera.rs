@@ -317,21 +317,7 @@ impl Action {
         let q = self.rotation;
         [t.x, t.y, t.z, q.x, q.y, q.z, q.w]
     }
-
-    /// Whether the action leaves the camera where it is: a move shorter than
-    /// [`NO_MOTION_TOLERANCE`] world units and a turn of less than about twice that in radians
-    /// (the rotation's vector part is the sine of half the angle). The tolerance absorbs the
-    /// rounding of poses composed step by step, as a closed loop's are.
-    pub fn is_no_motion(&self) -> bool {
-        self.translation.length() < NO_MOTION_TOLERANCE
-            && self.rotation.xyz().length() < NO_MOTION_TOLERANCE
-    }
 }
-
-/// Below this length of move (world units) and of rotation vector, an action is no motion
-/// ([`Action::is_no_motion`]): a hundred-thousandth of a world unit, a turn of about a thousandth
-/// of a degree; far above `f32` rounding and far below any move a planner draws.
-pub const NO_MOTION_TOLERANCE: f32 = 1e-5;
 
 /// The perspective projection shared by every view: [`FIELD_OF_VIEW_DEG`], square aspect, depth in
 /// `[0, 1]` as wgpu expects.
@@ -464,26 +450,6 @@ mod tests {
         let p = Viewpoint::new(50.0, 20.0, 1.6).unwrap().pose();
         let action = p.action_to(&p);
         assert_eq!(action.to_array(), [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
-    }
-
-    #[test]
-    fn only_moves_within_rounding_are_no_motion() {
-        let start = Viewpoint::new(50.0, 20.0, 1.6).unwrap();
-        let p = start.pose();
-        assert!(p.action_to(&p).is_no_motion());
-        // Out and back in five steps, as a closed loop composes its poses: rounding only.
-        let hops = [[80.0, 30.0, 1.5], [-120.0, 60.0, 1.7], [10.0, -10.0, 1.55], [50.0, 20.0, 1.6]];
-        let mut pose = p;
-        for [azimuth, elevation, radius] in hops {
-            let next = Viewpoint::new(azimuth, elevation, radius).unwrap().pose();
-            pose = pose.apply(&pose.action_to(&next));
-        }
-        assert!(pose.action_to(&p).is_no_motion(), "{:?}", pose.action_to(&p));
-        // A thousandth of a degree of azimuth is a move.
-        let nudged = Viewpoint::new(50.001, 20.0, 1.6).unwrap().pose();
-        assert!(!p.action_to(&nudged).is_no_motion());
-        let closer = Viewpoint::new(50.0, 20.0, 1.5999).unwrap().pose();
-        assert!(!p.action_to(&closer).is_no_motion());
     }
 
     #[test]

@@ -734,7 +734,6 @@ impl Agent {
         let predicted =
             with_model!(self, m => m.predict_belief(&now.repeat_rows(k), self.rows7(&rows)))
                 .context("this model has no transition to plan with")?;
-        let predicted = posterior_where_still(now, predicted, actions, &self.device);
         match options.samples {
             0 => latent_efe_of(goal, &predicted, self.layout()),
             samples => {
@@ -868,38 +867,6 @@ impl Agent {
             });
         }
         Ok(trajectory)
-    }
-}
-
-/// `predicted` (`[K, D]`, one row per action) with the row of each no-motion action
-/// ([`Action::is_no_motion`]) replaced by the current posterior `now` (one row). Without a move the
-/// next view is the current one, whose belief the encoder has already given; the transition's
-/// prediction for a zero action is only its learned approximation of that. A closed loop offers
-/// staying put at every step; scored by the transition's belief for it, staying often lost to
-/// moves that only looked better, and the loop's later steps drifted away from views it had
-/// reached (docs/agent-and-evaluation.md, *Search*).
-fn posterior_where_still(
-    now: &Gaussian,
-    predicted: Gaussian,
-    actions: &[Action],
-    device: &Device,
-) -> Gaussian {
-    let still: Vec<f32> = actions
-        .iter()
-        .map(|a| if a.is_no_motion() { 1.0 } else { 0.0 })
-        .collect();
-    if !still.contains(&1.0) {
-        return predicted;
-    }
-    let k = actions.len();
-    let mask = Tensor::<2>::from_data(TensorData::new(still, [k, 1]), device);
-    let keep = mask.clone().neg().add_scalar(1.0);
-    let blend = |predicted: Tensor<2>, current: &Tensor<2>| {
-        predicted * keep.clone() + current.clone().repeat_dim(0, k) * mask.clone()
-    };
-    Gaussian {
-        mean: blend(predicted.mean, &now.mean),
-        log_var: blend(predicted.log_var, &now.log_var),
     }
 }
 

@@ -56,41 +56,6 @@ fn the_candidate_whose_predicted_pose_is_the_preferred_one_has_the_lowest_efe() 
 }
 
 #[test]
-fn staying_put_is_scored_by_the_current_posterior_and_a_move_by_the_transition() {
-    for kind in [ModelKind::Vae, ModelKind::Vaesp] {
-        let agent = agent(kind);
-        let views = random_views(2, 7, agent.device());
-        let (observation, preferred) = (
-            ImageBatch::from_planar(views.view(0).to_vec()).unwrap(),
-            ImageBatch::from_planar(views.view(1).to_vec()).unwrap(),
-        );
-        let here = Viewpoint::new(30.0, 10.0, 1.6).unwrap();
-        let there = Viewpoint::new(-60.0, 40.0, 1.5).unwrap();
-        let plan = agent
-            .plan_over(
-                &observation,
-                &here.pose(),
-                &preferred,
-                &[here, there],
-                2,
-                Criterion::Latent,
-            )
-            .unwrap();
-        let (now, goal) = agent.now_and_goal(&observation, &preferred).unwrap();
-        let posterior = latent_efe_of(&goal, &now, agent.layout()).unwrap()[0];
-        let actions = [here, there].map(|v| here.pose().action_to(&v.pose()).to_array());
-        let predicted = with_model!(agent, m => m.predict_belief(&now.repeat_rows(2), agent.rows7(&actions)))
-            .unwrap();
-        let transition = latent_efe_of(&goal, &predicted, agent.layout()).unwrap();
-        let close = |a: f32, b: f32| (a - b).abs() <= 1e-4 * a.abs().max(1.0);
-        assert!(close(plan.efe[0], posterior), "{kind:?}: {} vs {posterior}", plan.efe[0]);
-        assert!(close(plan.efe[1], transition[1]), "{kind:?}: {:?} vs {transition:?}", plan.efe);
-        // The transition's own belief for no move is not the posterior, so the test can tell.
-        assert!(!close(transition[0], posterior), "{kind:?}: {transition:?} vs {posterior}");
-    }
-}
-
-#[test]
 fn planning_over_ten_thousand_candidates_scores_every_one_and_picks_the_lowest() {
     for kind in [ModelKind::Vae, ModelKind::Vaesp] {
         let agent = agent(kind);
