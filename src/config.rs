@@ -961,7 +961,8 @@ mod tests {
             )));
         for (folder, category, weight, value, kind, base) in tunes {
             let name = category.name();
-            let general = TrainConfig::load(&root.join(format!("config/general/{base}{name}.toml")));
+            let general =
+                TrainConfig::load(&root.join(format!("config/general/{base}{name}.toml")));
             let mut general = general.unwrap();
             let path = root.join(format!("config/general/{folder}/{name}.toml"));
             let mut tune = TrainConfig::load(&path).unwrap();
@@ -992,8 +993,12 @@ mod tests {
             let general = TrainConfig::load(&root.join(format!("{name}.toml"))).unwrap();
             let wide = TrainConfig::load(&root.join(format!("wide/{name}.toml"))).unwrap();
             let mut expected = general.clone();
-            expected.model.encoder_channels =
-                general.model.encoder_channels.iter().map(|c| c + c / 2).collect();
+            expected.model.encoder_channels = general
+                .model
+                .encoder_channels
+                .iter()
+                .map(|c| c + c / 2)
+                .collect();
             assert_eq!(wide.model.encoder_channels, [6, 12, 24, 48, 96, 192]);
             assert_eq!(wide, expected, "{name}");
         }

@@ -685,7 +685,10 @@ mod tests {
         results.multi_step[0].mse_values.clear();
         let mut md = String::new();
         multi_step_table(&mut md, &results);
-        assert!(md.contains("| vaesp |") && !md.contains("The last step"), "{md}");
+        assert!(
+            md.contains("| vaesp |") && !md.contains("The last step"),
+            "{md}"
+        );
     }
 
     /// A test set of one object (a real category with one scan) says that its reaching tasks show
