@@ -951,14 +951,17 @@ mod tests {
             .map(|(folder, category, weight, value, kind)| {
                 (folder, category, weight, value, kind, "")
             })
-            .chain(std::iter::once((
-                "wide/ssim-heavy",
-                Category::Can,
-                ssim,
-                300_000.0,
-                Vaesp,
-                "wide/",
-            )));
+            .chain([
+                (
+                    "wide/ssim-heavy",
+                    Category::Can,
+                    ssim,
+                    300_000.0,
+                    Vaesp,
+                    "wide/",
+                ),
+                ("wide/ssim", Category::Mug, ssim, 100_000.0, Vaesp, "wide/"),
+            ]);
         for (folder, category, weight, value, kind, base) in tunes {
             let name = category.name();
             let general =
