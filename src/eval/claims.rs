@@ -81,7 +81,7 @@ pub struct BaselineTest {
 }
 
 /// Tests `a` against `b` on paired `values`, `None` where the samples do not pair up.
-fn paired(a: &[f64], b: &[f64]) -> Option<(f64, SignedRank)> {
+pub(crate) fn paired(a: &[f64], b: &[f64]) -> Option<(f64, SignedRank)> {
     if a.len() != b.len() || a.is_empty() {
         return None;
     }

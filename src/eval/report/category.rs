@@ -5,8 +5,7 @@ use std::fmt::Write as _;
 use super::paper::{PAPER_REACHING, paper, paper_parameters, paper_tolerance};
 use super::{beats_cell, prediction_table, stat, table};
 use crate::config::LrSchedule;
-use crate::eval::claims::{REACH_REFERENCE, ReportTable, SIGNIFICANCE};
-use crate::eval::metrics::wilcoxon_signed_rank;
+use crate::eval::claims::{REACH_REFERENCE, ReportTable, SIGNIFICANCE, paired};
 use crate::eval::{CategoryResults, ModelRecipe};
 
 /// The whole `report.md` of one category.
@@ -536,14 +535,12 @@ fn closing_in(md: &mut String, r: &CategoryResults) {
         .iter()
         .filter_map(|m| {
             let (first, last) = (m.mse_values.first()?, m.mse_values.last()?);
-            if m.mse_values.len() < 2 || first.is_empty() || first.len() != last.len() {
+            if m.mse_values.len() < 2 {
                 return None;
             }
-            let test = wilcoxon_signed_rank(last, first);
+            let (mean_difference, test) = paired(last, first)?;
             let lower = last.iter().zip(first).filter(|(l, f)| l < f).count();
             let higher = last.iter().zip(first).filter(|(l, f)| l > f).count();
-            let mean_difference =
-                last.iter().zip(first).map(|(l, f)| l - f).sum::<f64>() / last.len() as f64;
             Some(format!(
                 "{} {mean_difference:+.4}, lower on {lower} and higher on {higher} of {} tasks, p = {:.2e}",
                 m.name,
