@@ -368,6 +368,10 @@ struct EvalArgs {
     /// expected free energy by Monte Carlo (0: the closed form).
     #[arg(long, default_value_t = 0)]
     samples: usize,
+    /// Degrees over which the `+ CEM` rows' and the multi-step reach's plans correct the
+    /// transition's predictions near the camera by its error at staying put (0: no correction).
+    #[arg(long, default_value_t = Protocol::default().anchor_width_deg)]
+    anchor_width: f32,
     /// Candidates of the `vae (image space)` and `vaesp (image space)` reaching rows, which score
     /// by the GQN's criterion over the first this many of each task's candidates (0: no such rows).
     #[arg(long, default_value_t = Protocol::default().image_space_candidates)]
@@ -453,6 +457,10 @@ struct PlannerArgs {
     /// by Monte Carlo (0: the closed form of the expectation).
     #[arg(long, default_value_t = 0)]
     samples: usize,
+    /// Degrees over which each plan corrects the transition's predictions near the camera by its
+    /// error at staying put (0: no correction, the paper's plan).
+    #[arg(long, default_value_t = crate::agent::DEFAULT_ANCHOR_WIDTH_DEG)]
+    anchor_width: f32,
 }
 
 #[derive(Args)]
@@ -935,6 +943,7 @@ fn run_bench(what: BenchCommand) -> Result<()> {
                 candidates,
                 refine_rounds: planner.refine_rounds,
                 samples: planner.samples,
+                anchor_width_deg: planner.anchor_width,
                 ..Default::default()
             };
             print!("{}", bench::plan(model, &options, repeats, device)?);
@@ -1182,6 +1191,7 @@ fn eval(args: EvalArgs) -> Result<()> {
             latent_views: args.latent_views,
             refine_rounds: args.refine_rounds,
             samples: args.samples,
+            anchor_width_deg: args.anchor_width,
             image_space_candidates: args.image_space_candidates,
             seed: args.seed,
         },
@@ -1243,6 +1253,7 @@ fn reach(args: ReachArgs) -> Result<()> {
         seed: args.seed,
         refine_rounds: args.planner.refine_rounds,
         samples: args.planner.samples,
+        anchor_width_deg: args.planner.anchor_width,
         out: args.out,
         device: args.device,
     })?;

@@ -681,6 +681,9 @@ pub struct ReachJob {
     pub refine_rounds: usize,
     /// Monte Carlo latents per candidate (0: the closed-form expected free energy).
     pub samples: usize,
+    /// Angular width of each plan's local correction of the transition, degrees
+    /// ([`PlanOptions::anchor_width_deg`](crate::agent::PlanOptions::anchor_width_deg)).
+    pub anchor_width_deg: f32,
     /// Folder for the rendered and imagined views and a strip of the trajectory.
     pub out: Option<PathBuf>,
     /// Where the model runs.
@@ -743,6 +746,7 @@ pub fn reach(job: &ReachJob) -> Result<Vec<ReachStepReport>> {
         seed: job.seed,
         refine_rounds: job.refine_rounds,
         samples: job.samples,
+        anchor_width_deg: job.anchor_width_deg,
         ..Default::default()
     };
     let trajectory = agent.reach(&scene, job.start, &preferred, job.steps, &options)?;

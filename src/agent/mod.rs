@@ -31,7 +31,9 @@
 //! the best candidates ([`search`]). A closed-loop [`reach`](Agent::reach) starts every step from the posterior of the
 //! view it has just observed, and seeds the step's search with staying where it is and with the
 //! previous step's best candidates, so that the loop can settle instead of jumping between
-//! independent random draws.
+//! independent random draws. Each plan corrects the transition's predictions near the camera by
+//! the error it makes at staying put ([`PlanOptions::anchor_width_deg`]), which the closed loop's
+//! later steps, planning near where the camera already is, gain from.
 
 pub mod observation;
 pub mod search;
@@ -72,6 +74,15 @@ pub const MAX_SAMPLES: usize = 256;
 
 /// The most candidates one plan may score (memory and time stay bounded).
 pub const MAX_CANDIDATES: usize = 1_000_000;
+
+/// Default angular width of a plan's local correction of the transition
+/// ([`PlanOptions::anchor_width_deg`]), degrees. Measured on the shipped VAEsp's closed loop over
+/// 50 test tasks (docs/agent-and-evaluation.md, Search): after five steps the mug's MSE 0.0053 →
+/// 0.0048 (paired p = 0.045) and the can's 0.0024 → 0.0020 (p = 0.066).
+pub const DEFAULT_ANCHOR_WIDTH_DEG: f32 = 25.0;
+
+/// The widest local correction a plan may ask for, degrees (half a turn: every candidate).
+pub const MAX_ANCHOR_WIDTH_DEG: f32 = 180.0;
 
 /// Best candidates a reach step hands on to the next step's search.
 const REACH_CARRIED_CANDIDATES: usize = 8;
@@ -168,6 +179,14 @@ pub struct PlanOptions {
     /// Latents drawn from each candidate's predicted belief to estimate its EFE (0: the closed
     /// form of the expectation; the GQN, scored in image space, always uses its posterior mean).
     pub samples: usize,
+    /// Angular width, degrees, of the local correction of the transition's predictions (0: none,
+    /// the paper's plan). Where the camera is, the transition's error is known: the observation's
+    /// posterior mean minus what the transition predicts for staying put. Each candidate's
+    /// predicted mean moves by that error weighted by `exp(−(θ / width)²)`, θ the angle between
+    /// the candidate's and the camera's directions from the object, so that staying put is
+    /// scored by the posterior itself, moves nearby by a corrected prediction, and far moves as
+    /// predicted (the error there is not the one measured here). Latent criterion only.
+    pub anchor_width_deg: f32,
 }
 
 impl Default for PlanOptions {
@@ -179,17 +198,19 @@ impl Default for PlanOptions {
             keep_best: 5,
             refine_rounds: DEFAULT_REFINE_ROUNDS,
             samples: 0,
+            anchor_width_deg: DEFAULT_ANCHOR_WIDTH_DEG,
         }
     }
 }
 
 impl PlanOptions {
-    /// The paper's planner: one uniform draw of `candidates`, no refinement.
+    /// The paper's planner: one uniform draw of `candidates`, no refinement, no correction.
     pub fn uniform(candidates: usize, seed: u64) -> Self {
         Self {
             candidates,
             seed,
             refine_rounds: 0,
+            anchor_width_deg: 0.0,
             ..Self::default()
         }
     }
@@ -210,6 +231,11 @@ impl PlanOptions {
             self.samples <= MAX_SAMPLES,
             "samples must be at most {MAX_SAMPLES} per candidate, got {}",
             self.samples
+        );
+        ensure!(
+            (0.0..=MAX_ANCHOR_WIDTH_DEG).contains(&self.anchor_width_deg),
+            "the anchor width must be between 0 and {MAX_ANCHOR_WIDTH_DEG} degrees, got {}",
+            self.anchor_width_deg
         );
         Ok(())
     }
@@ -674,7 +700,11 @@ impl Agent {
                     .iter()
                     .map(|v| current.action_to(&v.pose()))
                     .collect();
-                self.latent_efe(now, goal, &actions, options)
+                let anchor = Anchor {
+                    current,
+                    weights: anchor_weights(current, candidates, options.anchor_width_deg),
+                };
+                self.latent_efe(now, goal, &actions, &anchor, options)
             }
         }
     }
@@ -721,19 +751,30 @@ impl Agent {
 
     /// EFE of each action in latent space: the expected negative log density of the predicted
     /// latent under the preferred posterior, over the pose columns (closed form, or a Monte Carlo
-    /// average over `options.samples` latents drawn with `options.seed`).
+    /// average over `options.samples` latents drawn with `options.seed`), the predictions
+    /// corrected by `anchor`.
     fn latent_efe(
         &self,
         now: &Gaussian,
         goal: &Gaussian,
         actions: &[Action],
+        anchor: &Anchor<'_>,
         options: &PlanOptions,
     ) -> Result<Vec<f32>> {
         let k = actions.len();
         let rows: Vec<_> = actions.iter().map(Action::to_array).collect();
-        let predicted =
+        let mut predicted =
             with_model!(self, m => m.predict_belief(&now.repeat_rows(k), self.rows7(&rows)))
                 .context("this model has no transition to plan with")?;
+        if anchor.weights.iter().any(|&w| w > 0.0) {
+            let still = anchor.current.action_to(anchor.current).to_array();
+            let staying = with_model!(self, m => m.predict_belief(now, self.rows7(&[still])))
+                .context("this model has no transition to plan with")?;
+            let error = now.mean.clone() - staying.mean;
+            let weights =
+                Tensor::<1>::from_floats(anchor.weights.as_slice(), &self.device).reshape([k, 1]);
+            predicted.mean = predicted.mean + weights * error.repeat_dim(0, k);
+        }
         match options.samples {
             0 => latent_efe_of(goal, &predicted, self.layout()),
             samples => {
@@ -868,6 +909,29 @@ impl Agent {
         }
         Ok(trajectory)
     }
+}
+
+/// Where a plan's local correction of the transition applies ([`PlanOptions::anchor_width_deg`]):
+/// the camera's pose and one weight per candidate.
+struct Anchor<'a> {
+    current: &'a Pose,
+    weights: Vec<f32>,
+}
+
+/// Each candidate's weight in the local correction: `exp(−(θ / width)²)`, θ the angle in degrees
+/// between the candidate's and `current`'s directions from the object (all zero at width 0).
+fn anchor_weights(current: &Pose, candidates: &[Viewpoint], width_deg: f32) -> Vec<f32> {
+    if width_deg <= 0.0 {
+        return vec![0.0; candidates.len()];
+    }
+    let here = current.position.normalize();
+    candidates
+        .iter()
+        .map(|v| {
+            let cos = here.dot(v.pose().position.normalize()).clamp(-1.0, 1.0);
+            (-(cos.acos().to_degrees() / width_deg).powi(2)).exp()
+        })
+        .collect()
 }
 
 /// The checkpoint file of `path`: the file itself, or a run folder's `model.ckpt` (finished

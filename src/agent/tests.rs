@@ -93,18 +93,23 @@ fn planning_over_ten_thousand_candidates_scores_every_one_and_picks_the_lowest()
             .unwrap()
             .sample_many(uniform_round);
         assert_eq!(&plan.candidates[..uniform_round], &uniform[..]);
-        // Each batched score equals the candidate scored alone, from either round, the last one
-        // included, and the action leads to the candidate's viewpoint.
+        // Each batched score equals the candidate scored alone (anchored alike), from either
+        // round, the last one included, and the action leads to the candidate's viewpoint.
         let candidates = &plan.candidates;
+        let alone_options = PlanOptions {
+            candidates: 1,
+            refine_rounds: 0,
+            ..options
+        };
         for index in [0, 2_100, 4_321, 9_999] {
             let alone = agent
-                .plan_over(
+                .plan_seeded(
                     &observation,
                     &current,
                     &preferred,
+                    &alone_options,
                     &candidates[index..=index],
-                    1,
-                    agent.criterion(),
+                    &|| true,
                 )
                 .unwrap();
             let (batched, single) = (plan.efe[index], alone.chosen.efe);
@@ -251,6 +256,13 @@ fn bad_plans_are_errors() {
             },
             "samples must be at most 256 per candidate, got 1000",
         ),
+        (
+            PlanOptions {
+                anchor_width_deg: f32::NAN,
+                ..PlanOptions::default()
+            },
+            "the anchor width must be between 0 and 180 degrees, got NaN",
+        ),
     ] {
         let err = agent
             .plan(&one, &pose, &one, &options)
@@ -362,4 +374,65 @@ fn a_gqn_plan_stops_between_batches_once_its_client_gives_up() {
         .plan_while(&one, &pose, &preferred, &options, &|| true)
         .unwrap();
     assert_eq!(plan.efe.len(), 10 * GQN_PLAN_CHUNK);
+}
+
+#[test]
+fn the_anchor_scores_staying_put_by_the_posterior_and_leaves_far_moves_as_predicted() {
+    // An untrained VAEsp's transition is far off: its prediction for staying put is not the
+    // observation's posterior. With the anchor, staying put is scored at the posterior's mean
+    // (with the predicted width); the move to the opposite side (180°, weight e^-51.8) as the
+    // transition predicts it; without the anchor both as predicted.
+    let agent = agent(ModelKind::Vaesp);
+    let views = random_views(2, 17, agent.device());
+    let one = |i: usize| ImageBatch::from_planar(views.view(i).to_vec()).unwrap();
+    let here = Viewpoint::new(20.0, 10.0, 1.6).unwrap();
+    let opposite = Viewpoint::new(-160.0, -10.0, 1.6).unwrap();
+    let plan = |anchor_width_deg: f32| {
+        let options = PlanOptions {
+            candidates: 2,
+            anchor_width_deg,
+            ..PlanOptions::default()
+        };
+        let seeds = [here, opposite];
+        agent
+            .plan_seeded(&one(0), &here.pose(), &one(1), &options, &seeds, &|| true)
+            .unwrap()
+    };
+    let (anchored, plain) = (plan(DEFAULT_ANCHOR_WIDTH_DEG), plan(0.0));
+    assert_eq!(anchored.candidates, [here, opposite]);
+
+    let (now, goal) = agent.now_and_goal(&one(0), &one(1)).unwrap();
+    let still = here.pose().action_to(&here.pose()).to_array();
+    let staying = with_model!(agent, m => m.predict_belief(&now, agent.rows7(&[still]))).unwrap();
+    let at_posterior = Gaussian {
+        mean: now.mean.clone(),
+        log_var: staying.log_var.clone(),
+    };
+    let expected = |belief: &Gaussian| latent_efe_of(&goal, belief, agent.layout()).unwrap()[0];
+    let close = |a: f32, b: f32| (a - b).abs() <= 1e-4 * a.abs().max(1.0);
+    assert!(
+        close(anchored.efe[0], expected(&at_posterior)),
+        "{} vs {}",
+        anchored.efe[0],
+        expected(&at_posterior)
+    );
+    assert!(close(plain.efe[0], expected(&staying)));
+    assert!(!close(anchored.efe[0], plain.efe[0]), "{:?}", plain.efe);
+    assert!(close(anchored.efe[1], plain.efe[1]));
+}
+
+#[test]
+fn anchor_weights_fall_with_the_angle_from_the_camera() {
+    let here = Viewpoint::new(0.0, 0.0, 1.5).unwrap();
+    let at = |azimuth: f32, radius: f32| Viewpoint::new(azimuth, 0.0, radius).unwrap();
+    let weights = anchor_weights(
+        &here.pose(),
+        &[at(0.0, 1.7), at(25.0, 1.6), at(90.0, 1.6)],
+        25.0,
+    );
+    // The same direction farther away is still "here"; one width away weighs e^-1.
+    assert!((weights[0] - 1.0).abs() < 1e-5, "{weights:?}");
+    assert!((weights[1] - (-1.0f32).exp()).abs() < 1e-3, "{weights:?}");
+    assert!(weights[2] < 1e-5, "{weights:?}");
+    assert_eq!(anchor_weights(&here.pose(), &[at(0.0, 1.6)], 0.0), [0.0]);
 }

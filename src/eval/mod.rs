@@ -77,6 +77,10 @@ pub struct Protocol {
     pub refine_rounds: usize,
     /// Monte Carlo latents per candidate of the refined planner (0: the closed-form expectation).
     pub samples: usize,
+    /// Angular width, degrees, of the refined planner's local correction of the transition
+    /// ([`PlanOptions::anchor_width_deg`]; 0: none, as in files written before it existed).
+    #[serde(default)]
+    pub anchor_width_deg: f32,
     /// Candidates of the `<model> (image space)` reaching rows: the VAE and VAEsp scored by the
     /// GQN's image-space criterion over the first this many of each task's candidates (0: no such
     /// rows; absent from older files).
@@ -97,6 +101,7 @@ impl Default for Protocol {
             latent_views: 50,
             refine_rounds: crate::agent::CEM_ROUNDS,
             samples: 0,
+            anchor_width_deg: crate::agent::DEFAULT_ANCHOR_WIDTH_DEG,
             image_space_candidates: DEFAULT_IMAGE_SPACE_CANDIDATES,
             seed: 0,
         }
@@ -1167,6 +1172,7 @@ fn reach_plan_options(
             protocol.refine_rounds
         },
         samples: protocol.samples,
+        anchor_width_deg: protocol.anchor_width_deg,
     }
 }
 

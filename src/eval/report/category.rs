@@ -75,12 +75,20 @@ fn protocol_section(md: &mut String, r: &CategoryResults) {
 
     let _ = writeln!(
         md,
-        "- planner: the paper's rows score one uniform draw of candidates by the expected free energy in closed form (the expectation under the predicted belief, which the paper takes at its mean only); the `+ CEM` rows and the multi-step reach refine that draw with {} rounds of the cross-entropy method over the same budget, scoring {}\n",
+        "- planner: the paper's rows score one uniform draw of candidates by the expected free energy in closed form (the expectation under the predicted belief, which the paper takes at its mean only); the `+ CEM` rows and the multi-step reach refine that draw with {} rounds of the cross-entropy method over the same budget, scoring {}, {}\n",
         p.refine_rounds,
         if p.samples == 0 {
             "by the closed form too".to_string()
         } else {
             format!("by Monte Carlo over {} latents per candidate", p.samples)
+        },
+        if p.anchor_width_deg > 0.0 {
+            format!(
+                "with the transition's predictions corrected by its error at staying put, weighted by exp(−(θ / {}°)²) at θ from the camera",
+                p.anchor_width_deg
+            )
+        } else {
+            "with the transition's predictions as they are".to_string()
         }
     );
 }
