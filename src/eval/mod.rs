@@ -49,7 +49,7 @@ use crate::model::{ComputeDevice, ModelKind};
 use crate::progress::{ProgressLog, format_duration};
 use crate::render::{GpuMesh, ImageBatch, MAX_VIEWS_PER_CALL, RenderSettings, Renderer, View};
 use disentangle::Disentanglement;
-use metrics::{SignedRank, masked_mse, mean_std, mse, view_ssim_with_object, wilcoxon_signed_rank};
+use metrics::{SignedRank, masked_mse, mean_std, mse, view_ssim_with_object};
 
 /// Candidates of the image-space reaching rows by default: decoding an image per candidate costs
 /// about 0.9 ms on a 2-core CPU, so the 10,000 of the paper's rows would add 15 minutes a
@@ -1540,7 +1540,8 @@ fn oracle(
     Ok(best)
 }
 
-/// Paired tests of every model against every other model and against random actions.
+/// Paired tests of every model against every other model and against random actions, on the
+/// tasks' MSE ([`claims::paired`]; every row holds one value per task).
 fn compare_rows(rows: &[ReachRow]) -> Vec<Comparison> {
     let models: Vec<&ReachRow> = rows
         .iter()
@@ -1550,18 +1551,14 @@ fn compare_rows(rows: &[ReachRow]) -> Vec<Comparison> {
     let mut out = Vec::new();
     for (i, a) in models.iter().enumerate() {
         for b in models.iter().skip(i + 1).copied().chain(random) {
-            let diff: Vec<f64> = a
-                .mse_values
-                .iter()
-                .zip(&b.mse_values)
-                .map(|(x, y)| x - y)
-                .collect();
-            out.push(Comparison {
-                a: a.name.clone(),
-                b: b.name.clone(),
-                test: wilcoxon_signed_rank(&a.mse_values, &b.mse_values),
-                mean_difference: mean_std(&diff).0,
-            });
+            if let Some((mean_difference, test)) = claims::paired(&a.mse_values, &b.mse_values) {
+                out.push(Comparison {
+                    a: a.name.clone(),
+                    b: b.name.clone(),
+                    test,
+                    mean_difference,
+                });
+            }
         }
     }
     out
