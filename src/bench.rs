@@ -545,11 +545,12 @@ impl fmt::Display for PlanBench {
             candidates,
             refine_rounds,
             samples,
+            anchor_width_deg,
             ..
         } = self.options;
         writeln!(
             f,
-            "plan {} over {candidates} candidates ({refine_rounds} refinement rounds, {samples} latent samples) on {:?} ({} threads): {:.2} ms median, {:.2} ms min, {:.0} candidates/s ({} timed plans)",
+            "plan {} over {candidates} candidates ({refine_rounds} refinement rounds, {samples} latent samples, correction within {anchor_width_deg}°) on {:?} ({} threads): {:.2} ms median, {:.2} ms min, {:.0} candidates/s ({} timed plans)",
             self.model,
             self.device,
             self.threads,
