@@ -986,23 +986,28 @@ mod tests {
         }
     }
 
-    /// The can's stacked fine-tune is the recipe of the run it starts from, the shipped can
-    /// VAEsp, as its checkpoint records it, with the pose contrast added and nothing else
-    /// changed: 3,000 more steps of the same recipe, so what it measures is the contrast's.
+    /// The stacked fine-tunes are the recipe of the shipped run they start from, as its
+    /// checkpoint records it, with the pose contrast added and nothing else changed: 3,000 more
+    /// steps of the same recipe, so what they measure is the contrast's.
     #[test]
-    fn the_stacked_fine_tune_adds_only_the_pose_contrast_to_the_run_it_starts_from() {
+    fn the_stacked_fine_tunes_add_only_the_pose_contrast_to_the_run_they_start_from() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-        let path = root.join("config/general/wide/ssim-heavy/pose-contrast/can.toml");
-        let tune = TrainConfig::load(&path).unwrap();
-        let source = tune.train.init_from.clone().unwrap();
-        let checkpoint = crate::checkpoint::Checkpoint::load(&root.join(&source)).unwrap();
-        assert_eq!(checkpoint.meta.model, crate::model::ModelKind::Vaesp);
-        assert!(checkpoint.meta.refit.is_none(), "{}", source.display());
-        let mut expected = checkpoint.meta.config.clone();
-        assert_eq!(expected.geco.pose_contrast, 0.0, "{}", source.display());
-        expected.geco.pose_contrast = 30_000.0;
-        expected.train.init_from = Some(source);
-        assert_eq!(tune, expected, "{}", path.display());
+        for (folder, category) in [
+            ("wide/ssim-heavy/pose-contrast", Category::Can),
+            ("ssim/pose-contrast", Category::Bowl),
+        ] {
+            let path = root.join(format!("config/general/{folder}/{}.toml", category.name()));
+            let tune = TrainConfig::load(&path).unwrap();
+            let source = tune.train.init_from.clone().unwrap();
+            let checkpoint = crate::checkpoint::Checkpoint::load(&root.join(&source)).unwrap();
+            assert_eq!(checkpoint.meta.model, crate::model::ModelKind::Vaesp);
+            assert!(checkpoint.meta.refit.is_none(), "{}", source.display());
+            let mut expected = checkpoint.meta.config.clone();
+            assert_eq!(expected.geco.pose_contrast, 0.0, "{}", source.display());
+            expected.geco.pose_contrast = 30_000.0;
+            expected.train.init_from = Some(source);
+            assert_eq!(tune, expected, "{}", path.display());
+        }
     }
 
     /// The wide recipes are their category's generalising recipe with every convolution 1.5 times
