@@ -696,15 +696,10 @@ impl Agent {
                 self.image_space_efe(now, current, preferred, candidates, keep_going)
             }
             Criterion::Latent => {
-                let actions: Vec<Action> = candidates
-                    .iter()
-                    .map(|v| current.action_to(&v.pose()))
-                    .collect();
-                let anchor = Anchor {
-                    current,
-                    weights: anchor_weights(current, candidates, options.anchor_width_deg),
-                };
-                self.latent_efe(now, goal, &actions, &anchor, options)
+                let poses: Vec<Pose> = candidates.iter().map(Viewpoint::pose).collect();
+                let actions: Vec<Action> = poses.iter().map(|p| current.action_to(p)).collect();
+                let anchor = Anchor::around(current, &poses, options.anchor_width_deg);
+                self.latent_efe(now, goal, &actions, anchor.as_ref(), options)
             }
         }
     }
@@ -752,13 +747,13 @@ impl Agent {
     /// EFE of each action in latent space: the expected negative log density of the predicted
     /// latent under the preferred posterior, over the pose columns (closed form, or a Monte Carlo
     /// average over `options.samples` latents drawn with `options.seed`), the predictions
-    /// corrected by `anchor`.
+    /// corrected by `anchor` where there is one.
     fn latent_efe(
         &self,
         now: &Gaussian,
         goal: &Gaussian,
         actions: &[Action],
-        anchor: &Anchor<'_>,
+        anchor: Option<&Anchor>,
         options: &PlanOptions,
     ) -> Result<Vec<f32>> {
         let k = actions.len();
@@ -766,8 +761,8 @@ impl Agent {
         let mut predicted =
             with_model!(self, m => m.predict_belief(&now.repeat_rows(k), self.rows7(&rows)))
                 .context("this model has no transition to plan with")?;
-        if anchor.weights.iter().any(|&w| w > 0.0) {
-            let still = anchor.current.action_to(anchor.current).to_array();
+        if let Some(anchor) = anchor {
+            let still = anchor.still.to_array();
             let staying = with_model!(self, m => m.predict_belief(now, self.rows7(&[still])))
                 .context("this model has no transition to plan with")?;
             let error = now.mean.clone() - staying.mean;
@@ -911,27 +906,34 @@ impl Agent {
     }
 }
 
-/// Where a plan's local correction of the transition applies ([`PlanOptions::anchor_width_deg`]):
-/// the camera's pose and one weight per candidate.
-struct Anchor<'a> {
-    current: &'a Pose,
+/// A plan's local correction of the transition ([`PlanOptions::anchor_width_deg`]): the action
+/// of staying where the camera is, and one weight per candidate.
+struct Anchor {
+    still: Action,
     weights: Vec<f32>,
 }
 
-/// Each candidate's weight in the local correction: `exp(−(θ / width)²)`, θ the angle in degrees
-/// between the candidate's and `current`'s directions from the object (all zero at width 0).
-fn anchor_weights(current: &Pose, candidates: &[Viewpoint], width_deg: f32) -> Vec<f32> {
-    if width_deg <= 0.0 {
-        return vec![0.0; candidates.len()];
-    }
-    let here = current.position.normalize();
-    candidates
-        .iter()
-        .map(|v| {
-            let cos = here.dot(v.pose().position.normalize()).clamp(-1.0, 1.0);
-            (-(cos.acos().to_degrees() / width_deg).powi(2)).exp()
+impl Anchor {
+    /// The correction around the camera at `current` for candidates at `poses`, each weighing
+    /// `exp(−(θ / width)²)`, θ the angle in degrees between the candidate's and the camera's
+    /// directions from the object; `None` at width 0 (no correction).
+    fn around(current: &Pose, poses: &[Pose], width_deg: f32) -> Option<Self> {
+        if width_deg <= 0.0 {
+            return None;
+        }
+        let here = current.position.normalize();
+        let weights = poses
+            .iter()
+            .map(|p| {
+                let cos = here.dot(p.position.normalize()).clamp(-1.0, 1.0);
+                (-(cos.acos().to_degrees() / width_deg).powi(2)).exp()
+            })
+            .collect();
+        Some(Self {
+            still: current.action_to(current),
+            weights,
         })
-        .collect()
+    }
 }
 
 /// The checkpoint file of `path`: the file itself, or a run folder's `model.ckpt` (finished

@@ -425,14 +425,11 @@ fn the_anchor_scores_staying_put_by_the_posterior_and_leaves_far_moves_as_predic
 fn anchor_weights_fall_with_the_angle_from_the_camera() {
     let here = Viewpoint::new(0.0, 0.0, 1.5).unwrap();
     let at = |azimuth: f32, radius: f32| Viewpoint::new(azimuth, 0.0, radius).unwrap();
-    let weights = anchor_weights(
-        &here.pose(),
-        &[at(0.0, 1.7), at(25.0, 1.6), at(90.0, 1.6)],
-        25.0,
-    );
+    let poses = [at(0.0, 1.7), at(25.0, 1.6), at(90.0, 1.6)].map(|v| v.pose());
+    let weights = Anchor::around(&here.pose(), &poses, 25.0).unwrap().weights;
     // The same direction farther away is still "here"; one width away weighs e^-1.
     assert!((weights[0] - 1.0).abs() < 1e-5, "{weights:?}");
     assert!((weights[1] - (-1.0f32).exp()).abs() < 1e-3, "{weights:?}");
     assert!(weights[2] < 1e-5, "{weights:?}");
-    assert_eq!(anchor_weights(&here.pose(), &[at(0.0, 1.6)], 0.0), [0.0]);
+    assert!(Anchor::around(&here.pose(), &[at(0.0, 1.6).pose()], 0.0).is_none());
 }
