@@ -159,7 +159,8 @@ fn eval_writes_a_report_that_people_and_programs_can_read() {
             "vae (encoded views)",
             "vaesp (encoded views)",
             "random",
-            "oracle"
+            "oracle",
+            "oracle (azimuth unknown)"
         ]
     );
     // The nearby one-step rows: the same rows over moves of at most 60° azimuth and 30°

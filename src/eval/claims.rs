@@ -20,6 +20,11 @@ pub const ONE_STEP_REFERENCES: [&str; 2] = ["no motion", "mean training image"];
 /// The reaching reference a planner must beat.
 pub const REACH_REFERENCE: &str = "random";
 
+/// The reaching rows that are references, not planners: [`REACH_REFERENCE`], the oracle (the
+/// candidate whose true render is closest to the target) and the oracle that does not know the
+/// azimuth (`TaskViews::azimuth_blind` in the evaluation).
+pub const REACH_REFERENCES: [&str; 3] = [REACH_REFERENCE, "oracle", "oracle (azimuth unknown)"];
+
 /// Which table of a category's report a test belongs to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -149,9 +154,9 @@ pub fn baseline_tests(r: &CategoryResults) -> Vec<BaselineTest> {
     tests
 }
 
-/// Whether a reaching row is a planner (not one of the references).
-fn is_planner(row: &ReachRow) -> bool {
-    row.name != REACH_REFERENCE && row.name != "oracle"
+/// Whether a reaching row is a planner (not one of the [`REACH_REFERENCES`]).
+pub fn is_planner(row: &ReachRow) -> bool {
+    !REACH_REFERENCES.contains(&row.name.as_str())
 }
 
 /// The tests of `model` in `table` that it does not pass, for a flag beside its row: empty when

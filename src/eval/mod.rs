@@ -1026,12 +1026,9 @@ fn training_reference(
         .collect();
     let batch = world.render(&views)?;
     let masks = world.masks(&views)?;
-    let mut mean = vec![0.0f32; crate::render::VIEW_LEN];
+    let mean = batch.mean_view();
     let (mut colour, mut lit) = ([0.0f64; 3], 0usize);
     for (i, mask) in masks.iter().enumerate() {
-        for (m, v) in mean.iter_mut().zip(batch.view(i)) {
-            *m += v / count as f32;
-        }
         let plane = mask.len();
         for p in (0..plane).filter(|&p| mask[p]) {
             for (c, sum) in colour.iter_mut().enumerate() {
@@ -1213,20 +1210,47 @@ impl<'a> TaskViews<'a> {
         ))
     }
 
-    /// The scores of the two reference rows: a candidate drawn uniformly at random from
-    /// `candidates` (what acting without a model reaches), and the oracle, the candidate whose
-    /// true render is closest to the target (the best any planner over them can do).
+    /// The scores of the three reference rows ([`claims::REACH_REFERENCES`]): a candidate drawn
+    /// uniformly at random from `candidates` (what acting without a model reaches); the oracle,
+    /// the candidate whose true render is closest to the target (the best any planner over them
+    /// can do); and the oracle that does not know the azimuth, the candidate whose true render is
+    /// closest on average to the agent's own object seen from the preferred elevation and radius
+    /// at every azimuth of a ring of [`AZIMUTH_BLIND_VIEWS`] (its angle: the mean angle to those
+    /// views). On objects of revolution whose marks (a label's logo) sit at a random azimuth on
+    /// each instance (bottles, cans), another object's view says nothing of where the agent's
+    /// own marks will be: no planner that reads the pose from another object's view can expect to
+    /// do better than the third row, while the oracle, which renders the agent's own object, can.
+    /// On a plain object of revolution (the procedural bowls) the two oracles agree; on a mug,
+    /// whose handle gives the azimuth away, the third bounds nothing.
     fn references(
         &self,
         candidates: &[Viewpoint],
         rng: &mut ChaCha8Rng,
-    ) -> Result<((f64, f64), (f64, f64))> {
+    ) -> Result<[(f64, f64); 3]> {
         let random = candidates[rng.random_range(0..candidates.len())];
-        let (best, best_mse) = oracle(self.world, self.task.object, candidates, &self.target)?;
-        Ok((
+        let goal = self.task.preferred;
+        let ring = (0..AZIMUTH_BLIND_VIEWS)
+            .map(|i| {
+                let azimuth = -180.0 + 360.0 * i as f32 / AZIMUTH_BLIND_VIEWS as f32;
+                Viewpoint::new(azimuth, goal.elevation, goal.radius)
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let own: Vec<_> = ring.iter().map(|&v| (self.task.object, v)).collect();
+        let ring_views = self.world.render(&own)?;
+        let [(best, best_mse), (blind, blind_mse)] = oracles(
+            self.world,
+            self.task.object,
+            candidates,
+            &self.target,
+            &ring_views,
+        )?;
+        let ring_angle =
+            ring.iter().map(|v| angular_error(&blind, v)).sum::<f64>() / ring.len() as f64;
+        Ok([
             self.score(&random)?,
-            (best_mse, angular_error(&best, &self.task.preferred)),
-        ))
+            (best_mse, angular_error(&best, &goal)),
+            (blind_mse, ring_angle),
+        ])
     }
 
     /// Per agent, the MSE and angle of the candidate a perfect transition would choose: the one
@@ -1318,7 +1342,7 @@ impl ReachTally {
     fn new(names: Vec<String>, models: usize, steps: usize) -> Self {
         let names: Vec<String> = names
             .into_iter()
-            .chain(["random".to_string(), "oracle".to_string()])
+            .chain(claims::REACH_REFERENCES.map(String::from))
             .collect();
         Self {
             mse: vec![Vec::new(); names.len()],
@@ -1330,10 +1354,14 @@ impl ReachTally {
     }
 
     fn random_row(&self) -> usize {
-        self.names.len() - 2
+        self.names.len() - 3
     }
 
     fn oracle_row(&self) -> usize {
+        self.names.len() - 2
+    }
+
+    fn azimuth_blind_row(&self) -> usize {
         self.names.len() - 1
     }
 
@@ -1486,9 +1514,10 @@ fn reaching(
                 );
             }
         }
-        let (random, best) = views.references(&candidates, &mut rng)?;
+        let [random, best, blind] = views.references(&candidates, &mut rng)?;
         tally.record(tally.random_row(), random);
         tally.record(tally.oracle_row(), best);
+        tally.record(tally.azimuth_blind_row(), blind);
         if m < REACH_SHEET_TASKS {
             sheet_tiles.extend(views.sheet_row(reached_views)?);
         }
@@ -1503,6 +1532,10 @@ fn reaching(
         crate::render::contact_sheet(&sheet_tiles, columns),
     ))
 }
+
+/// Azimuths of the targets the oracle that does not know the azimuth scores against
+/// ([`TaskViews::references`]), 22.5° apart.
+const AZIMUTH_BLIND_VIEWS: usize = 16;
 
 /// The reaching row of a latent model planning by the GQN's image-space criterion.
 pub fn image_space_name(kind: ModelKind) -> String {
@@ -1519,21 +1552,31 @@ pub fn refined_name(kind: ModelKind) -> String {
     format!("{} + CEM", kind.name())
 }
 
-/// The candidate whose true render of `object` is closest (MSE) to `target`, and that MSE.
-fn oracle(
+/// The candidate whose true render of `object` is closest (MSE) to `target`, and the one closest
+/// on average to the views of `ring`, each with that MSE. The mean squared distance to the ring's
+/// views is the squared distance to their mean image plus their spread about it, so the second is
+/// the candidate nearest the mean image, scored with one MSE instead of one per ring view.
+fn oracles(
     world: &World,
     object: usize,
     candidates: &[Viewpoint],
     target: &ImageBatch,
-) -> Result<(Viewpoint, f64)> {
-    let mut best = (candidates[0], f64::INFINITY);
+    ring: &ImageBatch,
+) -> Result<[(Viewpoint, f64); 2]> {
+    let n = ring.len();
+    let mean_view = ring.mean_view();
+    let spread = (0..n).map(|t| mse(ring.view(t), &mean_view)).sum::<f64>() / n as f64;
+    let mut best = [(candidates[0], f64::INFINITY); 2];
     for chunk in candidates.chunks(512) {
         let views: Vec<_> = chunk.iter().map(|&v| (object, v)).collect();
         let rendered = world.render(&views)?;
         for (i, v) in chunk.iter().enumerate() {
-            let e = mse(rendered.view(i), target.view(0));
-            if e < best.1 {
-                best = (*v, e);
+            let view = rendered.view(i);
+            let on_ring = mse(view, &mean_view) + spread;
+            for (b, e) in best.iter_mut().zip([mse(view, target.view(0)), on_ring]) {
+                if e < b.1 {
+                    *b = (*v, e);
+                }
             }
         }
     }
@@ -1543,11 +1586,8 @@ fn oracle(
 /// Paired tests of every model against every other model and against random actions, on the
 /// tasks' MSE ([`claims::paired`]; every row holds one value per task).
 fn compare_rows(rows: &[ReachRow]) -> Vec<Comparison> {
-    let models: Vec<&ReachRow> = rows
-        .iter()
-        .filter(|r| r.name != "random" && r.name != "oracle")
-        .collect();
-    let random = rows.iter().find(|r| r.name == "random");
+    let models: Vec<&ReachRow> = rows.iter().filter(|r| claims::is_planner(r)).collect();
+    let random = rows.iter().find(|r| r.name == claims::REACH_REFERENCE);
     let mut out = Vec::new();
     for (i, a) in models.iter().enumerate() {
         for b in models.iter().skip(i + 1).copied().chain(random) {
@@ -1796,6 +1836,7 @@ pub(crate) mod tests {
             row("vae", worse),
             row("random", random),
             row("oracle", vec![0.0; 12]),
+            row("oracle (azimuth unknown)", vec![0.0; 12]),
         ];
         let comparisons = compare_rows(&rows);
         let pairs: Vec<(&str, &str)> = comparisons
@@ -1935,7 +1976,7 @@ pub(crate) mod tests {
         let best = scores.iter().map(|s| s.0).fold(f64::INFINITY, f64::min);
         let mut picked = std::collections::BTreeSet::new();
         for _ in 0..48 {
-            let (random, oracle) = views.references(&candidates, &mut rng).unwrap();
+            let [random, oracle, _] = views.references(&candidates, &mut rng).unwrap();
             let index = scores.iter().position(|s| *s == random);
             picked.insert(index.expect("the random row scores one of the candidates"));
             // The oracle renders its candidates in a batch, the scores one by one.
@@ -1948,6 +1989,47 @@ pub(crate) mod tests {
         }
         // 48 uniform draws from 12 candidates miss at most a few of them.
         assert!(picked.len() >= 9, "{picked:?}");
+    }
+
+    /// The oracle that does not know the azimuth is the oracle on a plain object of revolution,
+    /// seen alike from every azimuth (the light follows the camera), and far behind it on a can,
+    /// whose label's logo turns with the azimuth; from a candidate on the equator its angle is
+    /// the mean of the ring's, 90°.
+    #[test]
+    fn the_azimuth_blind_oracle_misses_only_what_turns_with_the_azimuth() {
+        let objects = [(Category::Bowl, 1000), (Category::Can, 1000)].map(|(c, id)| {
+            (
+                format!("{c} {id}"),
+                crate::mesh::procedural::instance(c, id),
+            )
+        });
+        let world = World::new(objects.to_vec(), 1).unwrap();
+        // Candidates at the goal's elevation and radius, every 10° of azimuth.
+        let candidates: Vec<Viewpoint> = (0..36)
+            .map(|i| viewpoint(-175.0 + 10.0 * i as f32, 0.0))
+            .collect();
+        let references = |object: usize| {
+            let task = ReachTask {
+                object,
+                start: viewpoint(0.0, 20.0),
+                preferred_object: 1 - object,
+                preferred: viewpoint(40.0, 0.0),
+            };
+            let views = TaskViews::render(&world, &task).unwrap();
+            let mut rng = ChaCha8Rng::seed_from_u64(0);
+            views.references(&candidates, &mut rng).unwrap()
+        };
+        let [_, bowl_oracle, bowl_blind] = references(0);
+        let [_, can_oracle, can_blind] = references(1);
+        assert!(
+            (bowl_blind.0 - bowl_oracle.0).abs() < 2e-5,
+            "bowl: oracle {bowl_oracle:?}, blind {bowl_blind:?}"
+        );
+        assert!(
+            can_blind.0 > 3.0 * can_oracle.0 + 1e-4,
+            "can: oracle {can_oracle:?}, blind {can_blind:?}"
+        );
+        assert!((bowl_blind.1 - 90.0).abs() < 1e-3, "{bowl_blind:?}");
     }
 
     #[test]

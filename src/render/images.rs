@@ -82,6 +82,18 @@ impl ImageBatch {
         &self.data[i * VIEW_LEN..(i + 1) * VIEW_LEN]
     }
 
+    /// The mean of the views, value by value, `[3, 120, 120]` (zeros for an empty batch).
+    pub fn mean_view(&self) -> Vec<f32> {
+        let mut mean = vec![0.0f32; VIEW_LEN];
+        let n = self.len().max(1) as f32;
+        for i in 0..self.len() {
+            for (m, &v) in mean.iter_mut().zip(self.view(i)) {
+                *m += v / n;
+            }
+        }
+        mean
+    }
+
     /// The RGB value of pixel `(x, y)` of view `i`.
     pub fn pixel(&self, i: usize, x: u32, y: u32) -> [f32; 3] {
         let plane = (IMAGE_SIZE * IMAGE_SIZE) as usize;
@@ -171,6 +183,23 @@ pub fn save_png(image: &RgbImage, path: &Path) -> Result<(), RenderError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_mean_view_averages_value_by_value() {
+        let ramp: Vec<f32> = (0..VIEW_LEN).map(|i| i as f32 / VIEW_LEN as f32).collect();
+        let flipped: Vec<f32> = ramp.iter().map(|v| 1.0 - v).collect();
+        let batch = ImageBatch::from_planar([ramp.clone(), flipped, ramp].concat()).unwrap();
+        let mean = batch.mean_view();
+        for (i, m) in mean.iter().enumerate() {
+            let expected = (1.0 + i as f32 / VIEW_LEN as f32) / 3.0;
+            assert!(
+                (m - expected).abs() < 1e-6,
+                "value {i}: {m} against {expected}"
+            );
+        }
+        let empty = ImageBatch::from_planar(Vec::new()).unwrap();
+        assert!(empty.mean_view().iter().all(|&m| m == 0.0));
+    }
 
     #[test]
     fn image_round_trip_keeps_pixels_and_layout() {
