@@ -880,7 +880,7 @@ struct StepLoss {
     terms: ObjectiveValues,
     /// The GECO constraint `SSE − tolerance`.
     constraint: f64,
-    /// The loss's value, `KL + λ·constraint`.
+    /// The loss's value, read back from `loss` (one formula, [`geco_loss`]'s).
     value: f64,
 }
 
@@ -889,11 +889,8 @@ struct StepLoss {
 fn finite_loss(objective: &Objective, state: &RunState, out: &Path) -> Result<StepLoss> {
     let terms = ObjectiveValues::read(objective)?;
     let constraint = state.geco.constraint(terms.mean_sse());
-    let loss_value = terms.kl()
-        + state.geco.pose_agreement() * terms.pose_disagreement.unwrap_or(0.0)
-        + state.geco.pose_contrast() * terms.pose_contrast.unwrap_or(0.0)
-        + state.geco.ssim_weight() * terms.structural_dissimilarity.unwrap_or(0.0)
-        + state.geco.lambda * constraint;
+    let loss = geco_loss(objective, &state.geco);
+    let loss_value = f64::from(loss.clone().into_scalar::<f32>());
     if !loss_value.is_finite() {
         bail!(
             "the loss became {loss_value} at step {} (reconstruction SSE {}, KL {}); the last checkpoint in {} is intact",
@@ -904,7 +901,7 @@ fn finite_loss(objective: &Objective, state: &RunState, out: &Path) -> Result<St
         );
     }
     Ok(StepLoss {
-        loss: geco_loss(objective, &state.geco),
+        loss,
         terms,
         constraint,
         value: loss_value,
@@ -1040,6 +1037,45 @@ mod tests {
 
     fn values(t: Tensor<4>) -> Vec<f32> {
         t.into_data().try_into_vec().unwrap()
+    }
+
+    /// The loss's value is GECO's `KL + λ·(SSE − tolerance)` plus the weighted terms, read back
+    /// from the tensor that is differentiated; a NaN anywhere is an error that names the step
+    /// and says the last checkpoint is intact.
+    #[test]
+    fn a_steps_loss_is_the_geco_loss_and_a_nan_one_is_an_error() {
+        let device = Device::flex();
+        let one = |v: f32| Tensor::<1>::from_floats([v], &device);
+        let mut config = TrainConfig::for_category(Category::Can);
+        config.geco.pose_agreement = 0.0;
+        config.geco.pose_contrast = 10.0;
+        let state = RunState::new(&config);
+        let objective = |kl_prior: f32| Objective {
+            reconstruction_sse: Tensor::<1>::from_floats([100.0, 300.0], &device),
+            prediction_sse: Tensor::<1>::from_floats([200.0, 200.0], &device),
+            kl_prior: one(kl_prior),
+            kl_transition: one(5.0),
+            pose_disagreement: Some(one(7.0)),
+            pose_contrast: Some(one(0.5)),
+            structural_dissimilarity: None,
+        };
+        let out = Path::new("run-folder");
+        let step = finite_loss(&objective(20.0), &state, out).unwrap();
+        let (lambda, tolerance) = (state.geco.lambda, config.geco.tolerance);
+        // Mean SSE 200; the pose disagreement weighs 0 here, the contrast 10.
+        let expected = 25.0 + 10.0 * 0.5 + lambda * (200.0 - tolerance);
+        assert!(
+            (step.value - expected).abs() <= 1e-5 * expected.abs(),
+            "{} against {expected}",
+            step.value
+        );
+        assert_eq!(step.constraint, 200.0 - tolerance);
+        let err = finite_loss(&objective(f32::NAN), &state, out)
+            .err()
+            .expect("a NaN loss is an error")
+            .to_string();
+        assert!(err.contains("the loss became NaN at step 0"), "{err}");
+        assert!(err.contains("run-folder is intact"), "{err}");
     }
 
     #[test]
