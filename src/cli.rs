@@ -325,6 +325,15 @@ struct TrainArgs {
     /// Seed (overrides seed).
     #[arg(long)]
     seed: Option<u64>,
+    /// Once the run has finished its steps, fit the planner's transition to its frozen encoder,
+    /// as `shapepose refit --run` on the run folder does (the VAE and VAEsp; the GQN has no
+    /// transition), unless its model.ckpt holds a whole refit already: a cluster's job then ends
+    /// with the model the planner needs, and a rescheduled pod does not fit it twice.
+    #[arg(long)]
+    refit: bool,
+    /// With --refit: the refit's optimisation steps.
+    #[arg(long, default_value_t = RefitOptions::default().steps, requires = "refit")]
+    refit_steps: u64,
 }
 
 #[derive(Args)]
@@ -844,36 +853,15 @@ fn run(cli: Cli) -> Result<ExitCode> {
         }
         Command::Refit(args) => {
             let interrupt = stop_on_signals()?;
-            let summary = match crate::train::refit::refit(&RefitOptions {
+            return refit(RefitOptions {
                 run: args.run,
                 out: args.out,
                 steps: args.steps,
                 batch_size: args.batch,
                 learning_rate: args.learning_rate,
                 device: args.device,
-                interrupt: Some(interrupt.clone()),
-            }) {
-                Ok(summary) => summary,
-                // A signal that ended the refit before it could write is still the exit code.
-                Err(error) => match crate::train::signal_received(Some(&interrupt)) {
-                    None => return Err(error),
-                    Some(signal) => {
-                        eprintln!("Error: {error:#}");
-                        return Ok(ExitCode::from(128 + signal as u8));
-                    }
-                },
-            };
-            println!(
-                "{}",
-                serde_json::json!({
-                    "model": summary.model,
-                    "refit": summary.record,
-                })
-            );
-            if let Some(signal) = summary.interrupted_by {
-                // The shell's convention for a process ended by signal N.
-                return Ok(ExitCode::from(128 + signal as u8));
-            }
+                interrupt: Some(interrupt),
+            });
         }
         Command::Sheet(args) => {
             let sheet = crate::eval::comparison_sheet(&crate::eval::SheetOptions {
@@ -1113,12 +1101,76 @@ fn train(args: TrainArgs) -> Result<ExitCode> {
         resume: args.resume,
         device: args.device,
         metrics_addr: args.metrics_addr,
-        interrupt: Some(interrupt),
+        interrupt: Some(interrupt.clone()),
     })?;
     println!(
         "{} steps; run folder {}",
         summary.step,
         summary.out.display()
+    );
+    if let Some(signal) = summary.interrupted_by {
+        // The shell's convention for a process ended by signal N.
+        return Ok(ExitCode::from(128 + signal as u8));
+    }
+    if !args.refit {
+        return Ok(ExitCode::SUCCESS);
+    }
+    if model == ModelKind::Gqn {
+        tracing::info!(
+            "{}: a GQN has no transition to refit",
+            summary.out.display()
+        );
+        return Ok(ExitCode::SUCCESS);
+    }
+    if let Some(record) = whole_refit(&summary.out)? {
+        tracing::info!(
+            "{}: its model.ckpt is refitted already ({} steps); not refitting again",
+            summary.out.display(),
+            record.steps
+        );
+        return Ok(ExitCode::SUCCESS);
+    }
+    refit(RefitOptions {
+        run: summary.out,
+        steps: args.refit_steps,
+        device: args.device,
+        interrupt: Some(interrupt),
+        ..RefitOptions::default()
+    })
+}
+
+/// The record of the refit in the run folder `run`'s model.ckpt, where it holds one that took all
+/// its planned steps.
+fn whole_refit(run: &Path) -> Result<Option<crate::checkpoint::RefitRecord>> {
+    let model = run.join(crate::checkpoint::files::MODEL);
+    if !model.is_file() {
+        return Ok(None);
+    }
+    let refit = crate::checkpoint::Checkpoint::load(&model)?.meta.refit;
+    Ok(refit.filter(|record| record.planned_steps.is_none()))
+}
+
+/// Runs a refit and prints its record as JSON; a signal that stopped it (before or after it
+/// wrote) is the exit code, 128 + the signal.
+fn refit(options: RefitOptions) -> Result<ExitCode> {
+    let interrupt = options.interrupt.clone();
+    let summary = match crate::train::refit::refit(&options) {
+        Ok(summary) => summary,
+        // A signal that ended the refit before it could write is still the exit code.
+        Err(error) => match crate::train::signal_received(interrupt.as_ref()) {
+            None => return Err(error),
+            Some(signal) => {
+                eprintln!("Error: {error:#}");
+                return Ok(ExitCode::from(128 + signal as u8));
+            }
+        },
+    };
+    println!(
+        "{}",
+        serde_json::json!({
+            "model": summary.model,
+            "refit": summary.record,
+        })
     );
     Ok(match summary.interrupted_by {
         // The shell's convention for a process ended by signal N.

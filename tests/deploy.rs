@@ -113,6 +113,8 @@ fn the_job_trains_twelve_pairs_with_resume_and_the_server_has_probes() {
     let pod = &job["spec"]["template"];
     let train = &pod["spec"]["containers"][0];
     assert!(args(train).contains(&"--resume".to_string()));
+    // The planners' models need their transition refitted to the encoder.
+    assert!(args(train).contains(&"--refit".to_string()));
     assert_eq!(
         pod["spec"]["containers"][0]["env"][0]["name"], "JOB_COMPLETION_INDEX",
         "the index must be in the container's environment for $(...) to expand"

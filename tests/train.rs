@@ -824,6 +824,41 @@ fn sigint_and_sigterm_finish_the_step_checkpoint_it_and_the_run_resumes_from_the
     }
 }
 
+/// `train --refit` ends a finished VAE run with its planner's transition fitted to the encoder;
+/// resumed once finished, the run is not refitted again (its model.ckpt stays byte for byte); a
+/// GQN, which has no transition, finishes unrefitted.
+#[test]
+fn train_with_refit_ends_with_the_planners_transition_fitted_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let with_refit = |mut args: Vec<String>| {
+        args.extend(["--refit", "--refit-steps", "2"].map(String::from));
+        run(&args)
+    };
+    let refit_of = |out: &Path| {
+        Checkpoint::load(&out.join("model.ckpt"))
+            .unwrap()
+            .meta
+            .refit
+    };
+
+    let refit_line = |output: &std::process::Output| {
+        String::from_utf8_lossy(&output.stdout).contains("\"refit\":")
+    };
+
+    let vae = dir.path().join("vae");
+    assert!(refit_line(&with_refit(small_run("vae", &vae, 4))));
+    let refit = refit_of(&vae).expect("the finished VAE is refitted");
+    assert_eq!((refit.steps, refit.planned_steps), (2, None));
+    let model = std::fs::read(vae.join("model.ckpt")).unwrap();
+    let resume = ["train", "--resume", "--out", &vae.display().to_string()].map(String::from);
+    assert!(!refit_line(&with_refit(resume.to_vec())));
+    assert_eq!(std::fs::read(vae.join("model.ckpt")).unwrap(), model);
+
+    let gqn = dir.path().join("gqn");
+    assert!(!refit_line(&with_refit(small_run("gqn", &gqn, 2))));
+    assert!(refit_of(&gqn).is_none());
+}
+
 /// SIGTERM stops a refit after its current step, which writes the transition fitted so far and
 /// records the steps it took of those planned, unless that would replace a finished refit; the
 /// exit code says which signal.

@@ -1,7 +1,10 @@
 # Trains the twelve (category, model) pairs in parallel: pod N trains pair N of `shapepose train
 # --job-index` (categories bottle, bowl, can, mug; models vae, gqn, vaesp). `--resume` makes a
 # rescheduled or retried pod continue its run from the last checkpoint; a stopped pod (SIGTERM)
-# finishes its step and checkpoints first, well within the grace period.
+# finishes its step and checkpoints first, well within the grace period. `--refit` then fits the
+# VAE's and VAEsp's planner transition to the frozen encoder (docs/training.md, "The planner's
+# transition"), which a pod rescheduled after it does not redo; one stopped during it refits again
+# from the joint weights.
 apiVersion: batch/v1
 kind: Job
 metadata:
@@ -46,6 +49,7 @@ spec:
             - --runs
             - /runs
             - --resume
+            - --refit
             - --metrics-addr
             - 0.0.0.0:9100
             - --log-format
