@@ -9,8 +9,9 @@
 //! - **Reaching a preferred viewpoint** (Table 2): the preferred image shows a *different* test
 //!   instance; the agent plans one action over K candidates; scored by the MSE between renders of
 //!   its own object at the preferred and the reached viewpoint, and the angular error; with
-//!   *random* actions and the *oracle* (the best candidate chosen with the true images) as
-//!   references, paired Wilcoxon signed-rank tests, and multi-step reaching.
+//!   *random* actions, the *oracle* (the best candidate chosen with the true images) and the
+//!   oracle that does not know the azimuth as references, paired Wilcoxon signed-rank tests, and
+//!   multi-step reaching.
 //! - **Disentanglement** (Figure 3 and appendix): violin plots of every latent dimension for one
 //!   shape from many poses and many shapes from one pose, and the score of [`disentangle`].
 //! - **Figures**: the VAEsp's shape–pose swap grid (Figure 5) and qualitative one-step predictions.
@@ -201,11 +202,13 @@ pub struct ColourRow {
 /// One row of the reaching table.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ReachRow {
-    /// Model name, or the reference (`random`, `oracle`).
+    /// Model name, or the reference (one of [`claims::REACH_REFERENCES`]).
     pub name: String,
-    /// MSE between the own object's renders at the preferred and the reached viewpoint.
+    /// MSE between the own object's renders at the preferred and the reached viewpoint (for
+    /// `oracle (azimuth unknown)`, the mean over the ring of views it scores against).
     pub mse: Stat,
-    /// Angle between the preferred and the reached camera directions, degrees.
+    /// Angle between the preferred and the reached camera directions, degrees (for `oracle
+    /// (azimuth unknown)`, the mean angle to the ring's views).
     pub angular_error: Stat,
     /// Per-mesh MSE.
     pub mse_values: Vec<f64>,
@@ -1221,7 +1224,9 @@ impl<'a> TaskViews<'a> {
     /// own marks will be: no planner that reads the pose from another object's view can expect to
     /// do better than the third row, while the oracle, which renders the agent's own object, can.
     /// On a plain object of revolution (the procedural bowls) the two oracles agree; on a mug,
-    /// whose handle gives the azimuth away, the third bounds nothing.
+    /// whose handle gives the azimuth away, the third bounds nothing, nor where the preferred
+    /// image shows the agent's own object (a test set of one). The ring's fixed azimuths make the
+    /// mean a little low for a candidate near one of them: the bound errs low.
     fn references(
         &self,
         candidates: &[Viewpoint],
@@ -1326,7 +1331,7 @@ impl<'a> TaskViews<'a> {
 }
 
 /// The reaching experiment's figures as they accumulate: per row (the models, their refined
-/// planners, then random and oracle) one MSE and angle per task; per model the closed loop's
+/// planners, then the references) one MSE and angle per task; per model the closed loop's
 /// per step, and its plan times.
 struct ReachTally {
     names: Vec<String>,
@@ -1338,7 +1343,7 @@ struct ReachTally {
 
 impl ReachTally {
     /// A tally of the rows `names` (the first `models` of them the models, which also plan the
-    /// closed loop of `steps`), then random and oracle.
+    /// closed loop of `steps`), then the [`claims::REACH_REFERENCES`].
     fn new(names: Vec<String>, models: usize, steps: usize) -> Self {
         let names: Vec<String> = names
             .into_iter()
@@ -2030,6 +2035,28 @@ pub(crate) mod tests {
             "can: oracle {can_oracle:?}, blind {can_blind:?}"
         );
         assert!((bowl_blind.1 - 90.0).abs() < 1e-3, "{bowl_blind:?}");
+        // The mean-image shortcut scores what the mean over the ring's sixteen views does.
+        let own = |views: &[Viewpoint]| {
+            let pairs: Vec<_> = views.iter().map(|&v| (1, v)).collect();
+            world.render(&pairs).unwrap()
+        };
+        let ring: Vec<Viewpoint> = (0..AZIMUTH_BLIND_VIEWS)
+            .map(|i| viewpoint(-180.0 + 22.5 * i as f32, 0.0))
+            .collect();
+        let (ring_views, rendered) = (own(&ring), own(&candidates));
+        let brute_force = (0..candidates.len())
+            .map(|c| {
+                (0..ring.len())
+                    .map(|t| mse(rendered.view(c), ring_views.view(t)))
+                    .sum::<f64>()
+                    / ring.len() as f64
+            })
+            .fold(f64::INFINITY, f64::min);
+        assert!(
+            (can_blind.0 - brute_force).abs() <= 1e-5 * brute_force,
+            "{} against {brute_force}",
+            can_blind.0
+        );
     }
 
     #[test]

@@ -368,8 +368,9 @@ fn reaching_section(md: &mut String, r: &CategoryResults) {
     reaching_scale_note(md, r);
     let _ = writeln!(
         md,
-        "\nThe preferred image shows {}; the MSE is between renders of the agent's own object at the preferred and at the reached viewpoint. *random*: a uniformly random candidate; *oracle*: the candidate whose true render is closest to the target, the best any planner over the same candidates can do (the `+ CEM` rows draw candidates of their own after the first round, so they could beat it); *oracle (azimuth unknown)*: the candidate whose true render is closest on average to the agent's own object seen from the preferred elevation and radius at 16 azimuths (its angle: the mean angle to those views), the best a planner over the same candidates can expect that knows everything but the azimuth. On objects of revolution whose marks sit at a random azimuth on each instance (bottles and cans: a label's logo), another object's view says nothing of where the agent's own marks will be, so no planner that reads the pose from another object's view beats this row on average, while the oracle, which renders the agent's own object, can; on plain ones (bowls) the two oracles agree, and on mugs, whose handle gives the azimuth away, this one bounds nothing. *Beats random*: a lower MSE than the random candidate by the paired test below at p < 0.05. The VAE and VAEsp score candidates in latent space (the expected negative log density of the predicted latent under the preferred image's posterior, over the VAEsp's pose latent only); the GQN, whose latent does not depend on the viewpoint, in image space (the likelihood of the preferred image under the view it decodes at the candidate pose).{}\n",
+        "\nThe preferred image shows {}; the MSE is between renders of the agent's own object at the preferred and at the reached viewpoint. *random*: a uniformly random candidate; *oracle*: the candidate whose true render is closest to the target, the best any planner over the same candidates can do (the `+ CEM` rows draw candidates of their own after the first round, so they could beat it); *oracle (azimuth unknown)*: the candidate whose true render is closest on average to the agent's own object seen from the preferred elevation and radius at 16 azimuths (its angle: the mean angle to those views), the best a planner over the same candidates can expect that knows everything but the azimuth.{} *Beats random*: a lower MSE than the random candidate by the paired test below at p < 0.05. The VAE and VAEsp score candidates in latent space (the expected negative log density of the predicted latent under the preferred image's posterior, over the VAEsp's pose latent only); the GQN, whose latent does not depend on the viewpoint, in image space (the likelihood of the preferred image under the view it decodes at the candidate pose).{}\n",
         preferred_object_text(r),
+        azimuth_blind_note(r),
         image_space_note(r.protocol.image_space_candidates)
     );
     let _ = writeln!(
@@ -412,6 +413,17 @@ fn reaching_section(md: &mut String, r: &CategoryResults) {
             "another instance"
         }
     );
+}
+
+/// What the oracle that does not know the azimuth bounds: planners that read the pose off another
+/// object's view, on objects of revolution whose marks sit at a random azimuth per instance;
+/// nothing where the preferred image shows the agent's own object.
+fn azimuth_blind_note(r: &CategoryResults) -> &'static str {
+    if r.test_objects.len() == 1 {
+        " Here the preferred image shows the agent's own object, marks included, so that row bounds nothing."
+    } else {
+        " On objects of revolution whose marks sit at a random azimuth on each instance (bottles and cans: a label's logo), another object's view says nothing of where the agent's own marks will be, so no planner that reads the pose from another object's view beats that row on average, while the oracle, which renders the agent's own object, can; on plain ones (bowls) the two oracles agree, and on mugs, whose handle gives the azimuth away, it bounds nothing."
+    }
 }
 
 /// What the reaching tasks' preferred images show: another test instance, or, where the test set
