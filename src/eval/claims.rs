@@ -22,7 +22,7 @@ pub const REACH_REFERENCE: &str = "random";
 
 /// The reaching rows that are references, not planners: [`REACH_REFERENCE`], the oracle (the
 /// candidate whose true render is closest to the target) and the oracle that does not know the
-/// azimuth (`TaskViews::azimuth_blind` in the evaluation).
+/// azimuth (`TaskViews::references` in the evaluation).
 pub const REACH_REFERENCES: [&str; 3] = [REACH_REFERENCE, "oracle", "oracle (azimuth unknown)"];
 
 /// Which table of a category's report a test belongs to.

@@ -1540,7 +1540,7 @@ fn reaching(
 
 /// Azimuths of the targets the oracle that does not know the azimuth scores against
 /// ([`TaskViews::references`]), 22.5° apart.
-const AZIMUTH_BLIND_VIEWS: usize = 16;
+pub(crate) const AZIMUTH_BLIND_VIEWS: usize = 16;
 
 /// The reaching row of a latent model planning by the GQN's image-space criterion.
 pub fn image_space_name(kind: ModelKind) -> String {
